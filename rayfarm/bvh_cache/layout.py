@@ -1,0 +1,81 @@
+"""The flat BVH byte layout: the one definition both Python and OpenCL use.
+
+The seed's layout: nodes in depth-first order in one array, no child pointers.
+
+* ``node_count`` is the size of the node's subtree including itself (a leaf has 1).
+  With exactly one triangle per leaf a subtree of ``n`` triangles has ``2n - 1``
+  nodes, so ``(node_count + 1) / 2`` is the number of triangles it holds.
+* Skipping a subtree advances the node index by ``node_count`` and the triangle
+  index by ``(node_count + 1) / 2``.
+* The children of internal node ``i`` are ``i + 1`` and ``i + 1 + node_count[i + 1]``.
+* ``extra`` is the spare word: for a leaf, the index of its triangle in the
+  leaf-ordered triangle array (so ordered traversal needs no leaf counting); for an
+  internal node, the split axis (0, 1, 2), used to visit the near child first.
+
+Triangles live in a separate float32 array in leaf order, 9 floats each
+(v0, v1, v2), padded to 12 floats (48 bytes) so a triangle is three float4 loads.
+
+OpenCL sources get these names through :func:`opencl_defines`; the kernels'
+``static_assert``-style checks compare ``sizeof`` against the constants here.
+"""
+
+import numpy as np
+
+# Bump whenever the meaning or byte layout of NODE_DTYPE / TRIANGLE_* changes:
+# it is part of every BVH cache key.
+LAYOUT_VERSION = 1
+
+NODE_DTYPE = np.dtype(
+    [
+        ("bmin", np.float32, (3,)),
+        ("node_count", np.uint32),
+        ("bmax", np.float32, (3,)),
+        ("extra", np.uint32),
+    ],
+    align=True,
+)
+NODE_BYTES = 32
+assert NODE_DTYPE.itemsize == NODE_BYTES
+
+# float offsets (in 4-byte words) of the fields inside one node
+NODE_WORD_BMIN = 0
+NODE_WORD_COUNT = 3
+NODE_WORD_BMAX = 4
+NODE_WORD_EXTRA = 7
+
+TRIANGLE_FLOATS = 12  # v0.xyz, pad, v1.xyz, pad, v2.xyz, pad
+TRIANGLE_BYTES = TRIANGLE_FLOATS * 4
+
+
+def empty_nodes(n_triangles: int) -> np.ndarray:
+    """A zeroed node array sized for ``n_triangles`` leaves (2n - 1 nodes)."""
+    return np.zeros(max(2 * n_triangles - 1, 0), dtype=NODE_DTYPE)
+
+
+def pack_triangles(triangles: np.ndarray) -> np.ndarray:
+    """Pack an (n, 3, 3) float array into the padded (n, 12) float32 device layout."""
+    tris = np.asarray(triangles, dtype=np.float32).reshape(-1, 3, 3)
+    packed = np.zeros((tris.shape[0], 3, 4), dtype=np.float32)
+    packed[:, :, :3] = tris
+    return packed.reshape(-1, TRIANGLE_FLOATS)
+
+
+def leaves_in_subtree(node_count):
+    """Triangles held by a subtree with ``node_count`` nodes: the seed's (n+1)/2."""
+    return (node_count + 1) // 2
+
+
+def opencl_defines() -> str:
+    """The ``#define`` block that OpenCL sources include for this layout."""
+    lines = [
+        f"#define RF_LAYOUT_VERSION {LAYOUT_VERSION}",
+        f"#define RF_NODE_BYTES {NODE_BYTES}",
+        f"#define RF_NODE_WORD_BMIN {NODE_WORD_BMIN}",
+        f"#define RF_NODE_WORD_COUNT {NODE_WORD_COUNT}",
+        f"#define RF_NODE_WORD_BMAX {NODE_WORD_BMAX}",
+        f"#define RF_NODE_WORD_EXTRA {NODE_WORD_EXTRA}",
+        f"#define RF_TRIANGLE_FLOATS {TRIANGLE_FLOATS}",
+        # The struct mirrors NODE_DTYPE; kernels check sizeof(rf_node) == RF_NODE_BYTES.
+        "typedef struct { float bmin[3]; uint node_count; float bmax[3]; uint extra; } rf_node;",
+    ]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,1 @@
+"""Scene input: meshes and materials, job specs, cameras and camera animation."""

@@ -1,0 +1,1 @@
+"""Job intake and validation, tiling, priorities, frame assembly, downsampling and output."""

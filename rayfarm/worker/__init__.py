@@ -1,0 +1,1 @@
+"""The tile loop: claim, get scene and BVH, render, store, ack, heartbeat."""
