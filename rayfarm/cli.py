@@ -15,7 +15,8 @@ from rayfarm.errors import RayfarmError
 # Modules that define ``register(subparsers)``; imported lazily so that ``rayfarm
 # --help`` does not pay for OpenCL or Redis imports.
 COMMAND_MODULES = (
-    "rayfarm.bvh_cache.commands",  # bvh stats, cache ls|stats|clear
+    "rayfarm.bvh_cache.commands",  # bvh stats
+    "rayfarm.bvh_cache.cache_commands",  # cache ls|stats|clear
     "rayfarm.kernels.commands",  # devices, render-still
     "rayfarm.scheduler.commands",  # render, submit, scheduler, status, cancel, retry
     "rayfarm.worker.commands",  # worker

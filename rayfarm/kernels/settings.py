@@ -1,0 +1,52 @@
+"""Render settings and tiles: plain data, importable without OpenCL.
+
+The job spec (``rayfarm.scene.jobspec``) fills :class:`RenderSettings`; the renderer
+(``rayfarm.kernels.render``) reads it. Defaults here are the documented defaults.
+"""
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How to render: resolution in output pixels, supersampling k, AO sampling."""
+
+    width: int = 640
+    height: int = 360
+    supersampling: int = 2  # k: k*k subpixels per output pixel
+    tile: int = 64  # tile edge in output pixels
+    samples: int = 32  # AO samples per subpixel
+    sampler: str = "ring"  # ring | ring-jittered | cosine | uniform | fibonacci
+    ao_radius: float = float("inf")  # scene units; inf = sky light
+    albedo: object = "materials"  # "materials" or one grey value
+    background: tuple = (0.0, 0.0, 0.0)
+    seed: int = 1
+    traversal: str = "ordered"  # closest-hit traversal: "ordered" (B) or "skip" (A)
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict (inf as the string "inf")."""
+        d = dict(self.__dict__)
+        d["background"] = list(self.background)
+        if d["ao_radius"] == float("inf"):
+            d["ao_radius"] = "inf"
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "RenderSettings":
+        """Inverse of :meth:`to_dict`."""
+        d = dict(d)
+        if d.get("ao_radius") == "inf":
+            d["ao_radius"] = float("inf")
+        if "background" in d:
+            d["background"] = tuple(d["background"])
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Tile:
+    """A rectangle of the output frame in output pixels: (x0, y0, w, h)."""
+
+    x0: int
+    y0: int
+    w: int
+    h: int
