@@ -1,0 +1,119 @@
+"""Self-describing, hash-verified array blobs: the one byte format for shipped data.
+
+Meshes going through Redis and BVH cache entries on disk and in Redis use this
+format, so one reader checks them all. A blob is::
+
+    MAGIC (8 bytes) | sha256 of the rest (32 bytes) | header length (u64 LE) | header | arrays
+
+The header is UTF-8 JSON: ``{"kind": ..., "meta": {...}, "arrays": [{"name", "dtype",
+"shape", "offset", "nbytes"}]}``. Arrays are raw little-endian bytes at 8-byte aligned
+offsets after the header, so loading is one ``np.frombuffer`` per array, with no
+per-element parsing. The digest covers the header and the arrays, so a flipped byte
+or a truncated blob anywhere is caught before anything is trusted. No pickle.
+"""
+
+import hashlib
+import json
+import struct
+
+import numpy as np
+
+from rayfarm.errors import CacheIntegrityError
+
+MAGIC = b"RFBLOB1\n"
+_DIGEST_BYTES = 32
+_PREFIX = len(MAGIC) + _DIGEST_BYTES + 8
+_ALIGN = 8
+
+
+def _dtype_to_json(dtype: np.dtype):
+    """A JSON-safe description of a (possibly structured) little-endian dtype."""
+    if dtype.names is None:
+        return dtype.newbyteorder("<").str if dtype.byteorder not in "|" else dtype.str
+    formats = []
+    for name in dtype.names:
+        field = dtype.fields[name][0]
+        if field.subdtype is not None:
+            base, shape = field.subdtype
+            formats.append(f"{tuple(shape)}{base.newbyteorder('<').str}")
+        else:
+            formats.append(_dtype_to_json(field))
+    offsets = [dtype.fields[name][1] for name in dtype.names]
+    return {"names": list(dtype.names), "formats": formats, "offsets": offsets, "itemsize": dtype.itemsize}
+
+
+def _dtype_from_json(spec) -> np.dtype:
+    """The dtype described by :func:`_dtype_to_json` (no eval of arbitrary objects)."""
+    if isinstance(spec, str):
+        return np.dtype(spec)
+    if not isinstance(spec, dict):
+        raise ValueError(f"bad dtype description {spec!r}")
+    return np.dtype(
+        {
+            "names": [str(n) for n in spec["names"]],
+            "formats": [str(f) for f in spec["formats"]],
+            "offsets": [int(o) for o in spec["offsets"]],
+            "itemsize": int(spec["itemsize"]),
+        }
+    )
+
+
+def _little_endian(array: np.ndarray) -> np.ndarray:
+    """``array`` as a C-contiguous little-endian array (a copy only when needed)."""
+    array = np.ascontiguousarray(array)
+    if array.dtype.names is None and array.dtype.byteorder == ">":
+        array = array.astype(array.dtype.newbyteorder("<"))
+    return array
+
+
+def pack(kind: str, meta: dict, arrays: dict) -> bytes:
+    """Serialise ``arrays`` (name -> ndarray) and JSON ``meta`` into one verified blob."""
+    entries, chunks, offset = [], [], 0
+    for name, array in arrays.items():
+        array = _little_endian(array)
+        raw = array.tobytes()
+        pad = (-offset) % _ALIGN
+        if pad:
+            chunks.append(b"\0" * pad)
+            offset += pad
+        entries.append(
+            {"name": name, "dtype": _dtype_to_json(array.dtype), "shape": list(array.shape), "offset": offset, "nbytes": len(raw)}
+        )
+        chunks.append(raw)
+        offset += len(raw)
+    header = json.dumps({"kind": kind, "meta": meta, "arrays": entries}, sort_keys=True).encode()
+    header += b" " * ((-len(header)) % _ALIGN)  # keep arrays 8-byte aligned in the blob
+    body = struct.pack("<Q", len(header)) + header + b"".join(chunks)
+    return MAGIC + hashlib.sha256(body).digest() + body
+
+
+def unpack(blob, kind: str, what: str = "blob"):
+    """Verify and decode a blob of ``kind``: returns ``(meta, arrays)``.
+
+    Arrays are read-only views into ``blob`` (zero copy). Raises
+    :class:`CacheIntegrityError` naming ``what`` on a bad magic, a digest mismatch, a
+    truncation or a malformed header.
+    """
+    view = memoryview(blob)
+    if len(view) < _PREFIX or bytes(view[: len(MAGIC)]) != MAGIC:
+        raise CacheIntegrityError(f"{what}: not a rayfarm blob (bad magic or shorter than {_PREFIX} bytes)")
+    expected = bytes(view[len(MAGIC) : len(MAGIC) + _DIGEST_BYTES])
+    body = view[len(MAGIC) + _DIGEST_BYTES :]
+    if hashlib.sha256(body).digest() != expected:
+        raise CacheIntegrityError(f"{what}: sha256 mismatch ({len(view)} bytes): corrupt or truncated")
+    try:
+        (header_len,) = struct.unpack_from("<Q", body, 0)
+        header = json.loads(bytes(body[8 : 8 + header_len]))
+        if header.get("kind") != kind:
+            raise ValueError(f"kind {header.get('kind')!r}, expected {kind!r}")
+        data = body[8 + header_len :]
+        arrays = {}
+        for entry in header["arrays"]:
+            start, nbytes = int(entry["offset"]), int(entry["nbytes"])
+            if start < 0 or start + nbytes > len(data):
+                raise ValueError(f"array {entry['name']!r} runs past the end")
+            dtype = _dtype_from_json(entry["dtype"])
+            arrays[entry["name"]] = np.frombuffer(data[start : start + nbytes], dtype=dtype).reshape(entry["shape"])
+    except (ValueError, KeyError, TypeError, struct.error) as exc:
+        raise CacheIntegrityError(f"{what}: malformed header ({exc})") from None
+    return header["meta"], arrays

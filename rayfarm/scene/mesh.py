@@ -1,0 +1,259 @@
+"""Scene geometry: load mesh files into one flat triangle array with materials.
+
+``load_mesh(paths) -> Mesh`` reads one file or several (concatenated, materials
+appended). OBJ (+ .mtl) goes through our own reader, :mod:`rayfarm.scene.obj`,
+because trimesh reads some OBJ files with the right face count but the wrong
+geometry (tabs after ``v`` and negative indices in the McGuire Cornell boxes; the
+details are in that module). PLY, glTF/GLB, STL and OFF go through trimesh with
+``process=False``, so nothing is merged or reordered.
+
+Then, on every format alike:
+
+* **Zero-area triangles are dropped and counted**: a triangle is zero-area when its
+  corners are collinear up to rounding: ``|(v1 - v0) x (v2 - v0)| <= 1e-12 * l_max^2``
+  in float64 on the coordinates as written in the file (``l_max`` the longest edge),
+  or exactly zero on the float32 corners the renderer sees. The relative tolerance is
+  why Sibenik has 11, not 7: three of its triangles are exactly collinear in the
+  file's decimals but come out at 1e-16 relative in binary. The next-thinnest Sibenik
+  triangle is at 3e-6 relative, a real sliver, and is kept. Zero-area triangles can
+  never be hit and would only add BVH nodes.
+* **Exact duplicates are kept and counted**: triangles with the same three float32
+  corners as another, in any order. Dropping them could change what a test expects
+  to hit (and the Cornell box's duplicated faces are the upstream file's own
+  quirk). Sibenik has 153, CornellBox-Original 4.
+
+Any problem with the input (missing, garbled or truncated file, NaN/Inf, bad index,
+no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file.
+"""
+
+import hashlib
+import logging
+import pathlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rayfarm import blob
+from rayfarm.errors import SceneError
+from rayfarm.scene.materials import WHITE, Material, default_material
+from rayfarm.scene.obj import read_obj
+
+log = logging.getLogger(__name__)
+
+BLOB_KIND = "rayfarm-mesh"
+TRIMESH_SUFFIXES = (".ply", ".gltf", ".glb", ".stl", ".off")
+SUPPORTED_SUFFIXES = (".obj",) + TRIMESH_SUFFIXES
+
+
+@dataclass(frozen=True)
+class MeshStats:
+    """Counts from loading: triangles in the source, zero-area ones dropped, duplicates kept."""
+
+    source_triangles: int
+    zero_area_dropped: int
+    duplicates: int
+
+    def to_json(self) -> dict:
+        """A JSON-safe dict."""
+        return {
+            "source_triangles": self.source_triangles,
+            "zero_area_dropped": self.zero_area_dropped,
+            "duplicates": self.duplicates,
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Mesh:
+    """A triangle soup ready for BVH building: float32 ``(n, 3, 3)`` corners, int32 materials."""
+
+    triangles: np.ndarray
+    material_index: np.ndarray
+    materials: list
+    stats: MeshStats
+    sources: tuple = field(default=())
+
+    def __len__(self) -> int:
+        return len(self.triangles)
+
+    def bbox(self):
+        """(min, max) corners as float64 arrays."""
+        flat = self.triangles.reshape(-1, 3)
+        return flat.min(axis=0).astype(np.float64), flat.max(axis=0).astype(np.float64)
+
+    def _kd_array(self) -> np.ndarray:
+        return np.asarray([m.kd for m in self.materials], dtype="<f4").reshape(-1, 3)
+
+    def content_hash(self) -> str:
+        """sha256 hex of the triangle bytes, material indices and Kd values."""
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(self.triangles, dtype="<f4").tobytes())
+        h.update(np.ascontiguousarray(self.material_index, dtype="<i4").tobytes())
+        h.update(self._kd_array().tobytes())
+        return h.hexdigest()
+
+    def to_blob(self) -> bytes:
+        """A self-describing, sha256-verified blob (see :mod:`rayfarm.blob`); no pickle."""
+        meta = {
+            "materials": [m.to_json() for m in self.materials],
+            "stats": self.stats.to_json(),
+            "sources": [str(s) for s in self.sources],
+            "content_hash": self.content_hash(),
+        }
+        return blob.pack(BLOB_KIND, meta, {"triangles": self.triangles, "material_index": self.material_index})
+
+    @classmethod
+    def from_blob(cls, data) -> "Mesh":
+        """Decode :meth:`to_blob` output; :class:`CacheIntegrityError` if corrupt or truncated."""
+        meta, arrays = blob.unpack(data, BLOB_KIND, what="mesh blob")
+        mesh = cls(
+            triangles=arrays["triangles"],
+            material_index=arrays["material_index"],
+            materials=[Material.from_json(m) for m in meta["materials"]],
+            stats=MeshStats(**meta["stats"]),
+            sources=tuple(meta["sources"]),
+        )
+        return mesh
+
+
+# Relative collinearity tolerance: float64 rounding of decimal coordinates gives
+# ~1e-16; real slivers in the shared scenes start at ~1e-6.
+ZERO_AREA_RTOL = 1e-12
+
+
+def triangle_areas_x2(triangles: np.ndarray) -> np.ndarray:
+    """Twice each triangle's area, float64, from the given corners."""
+    t = np.asarray(triangles, dtype=np.float64)
+    return np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+
+def zero_area_mask(source: np.ndarray, triangles32: np.ndarray) -> np.ndarray:
+    """True for triangles that are degenerate in the file's coordinates or in float32."""
+    t = np.asarray(source, dtype=np.float64)
+    edges = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], axis=1)
+    longest_sq = (edges * edges).sum(axis=2).max(axis=1)
+    collinear = triangle_areas_x2(t) <= ZERO_AREA_RTOL * longest_sq
+    return collinear | (triangle_areas_x2(triangles32) == 0.0)
+
+
+def count_duplicates(triangles: np.ndarray) -> int:
+    """Triangles whose three corners (in any order) equal an earlier triangle's."""
+    if len(triangles) < 2:
+        return 0
+    t = np.ascontiguousarray(triangles, dtype=np.float32)
+    # Canonical corner order: sort the 3 corners of each triangle lexicographically.
+    order = np.lexsort((t[:, :, 2], t[:, :, 1], t[:, :, 0]), axis=1)
+    canon = np.take_along_axis(t, order[:, :, None], axis=1).reshape(len(t), 9)
+    canon = canon + np.float32(0.0)  # -0.0 and 0.0 are the same corner
+    unique = np.unique(canon.view(np.dtype((np.void, 36))).ravel())
+    return len(t) - len(unique)
+
+
+def _trimesh_material(geometry, index: int) -> Material:
+    """The diffuse colour and texture name trimesh found for one geometry, else white."""
+    visual = getattr(geometry, "visual", None)
+    material = getattr(visual, "material", None)
+    if material is None:
+        return default_material()
+    name = getattr(material, "name", None) or f"material{index}"
+    color = getattr(material, "baseColorFactor", None)
+    if color is None:
+        color = getattr(material, "diffuse", None)
+    kd = WHITE
+    if color is not None:
+        color = np.asarray(color, dtype=np.float64)[:3]
+        kd = tuple((color / 255.0 if color.max() > 1.0 else color).tolist())
+    image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
+    texture = getattr(image, "filename", None) if image is not None else None
+    return Material(name, kd, texture)
+
+
+def _read_with_trimesh(path: pathlib.Path):
+    """PLY/glTF/GLB/STL/OFF through trimesh, scene graphs flattened with their transforms."""
+    import trimesh
+
+    try:
+        loaded = trimesh.load(str(path), process=False)
+    except Exception as exc:  # third-party parsers raise anything on bad bytes
+        raise SceneError(f"{path}: cannot read {path.suffix[1:].upper()} mesh: {type(exc).__name__}: {exc}") from None
+    if isinstance(loaded, trimesh.Scene):
+        parts = []
+        for node in loaded.graph.nodes_geometry:
+            transform, name = loaded.graph[node]
+            geometry = loaded.geometry[name]
+            if isinstance(geometry, trimesh.Trimesh):
+                parts.append((trimesh.transform_points(geometry.vertices, transform), geometry))
+    elif isinstance(loaded, trimesh.Trimesh):
+        parts = [(loaded.vertices, loaded)]
+    else:
+        raise SceneError(f"{path}: holds no triangle mesh (trimesh read a {type(loaded).__name__})")
+    tris, mats, materials = [], [], []
+    for i, (vertices, geometry) in enumerate(parts):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(geometry.faces, dtype=np.int64)
+        if len(faces) == 0:
+            continue
+        if faces.min() < 0 or faces.max() >= len(vertices):
+            raise SceneError(
+                f"{path}: face index out of range ({int(faces.min())}..{int(faces.max())} "
+                f"for {len(vertices)} vertices)"
+            )
+        tris.append(vertices[faces])
+        mats.append(np.full(len(faces), len(materials), dtype=np.int32))
+        materials.append(_trimesh_material(geometry, i))
+    if not tris:
+        raise SceneError(f"{path}: no triangles: empty mesh")
+    return np.concatenate(tris), np.concatenate(mats), materials
+
+
+def _read_one(path) -> tuple:
+    """One file as (float64 triangles, int32 material index, materials)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise SceneError(f"{path}: no such mesh file" + (" (it is a directory)" if path.is_dir() else ""))
+    suffix = path.suffix.lower()
+    if suffix == ".obj":
+        try:
+            return read_obj(path)
+        except OSError as exc:
+            raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if suffix in TRIMESH_SUFFIXES:
+        return _read_with_trimesh(path)
+    raise SceneError(f"{path}: unsupported mesh format {suffix!r} (supported: {', '.join(SUPPORTED_SUFFIXES)})")
+
+
+def _check_finite(path, triangles):
+    """NaN or Inf anywhere is a SceneError (trimesh readers do not check)."""
+    bad = ~np.isfinite(triangles).all(axis=(1, 2))
+    if bad.any():
+        raise SceneError(f"{path}: {int(bad.sum())} triangles have NaN or Inf vertex coordinates")
+    big = np.abs(triangles).max()
+    if big > np.finfo(np.float32).max:
+        raise SceneError(f"{path}: coordinate {big:g} overflows float32")
+
+
+def load_mesh(paths) -> Mesh:
+    """Load one mesh file or a list of them into one :class:`Mesh` (see the module doc)."""
+    if isinstance(paths, (str, pathlib.Path)):
+        paths = [paths]
+    paths = [pathlib.Path(p) for p in paths]
+    if not paths:
+        raise SceneError("no mesh files given")
+    tris, mats, materials = [], [], []
+    for path in paths:
+        t, m, mtl = _read_one(path)
+        _check_finite(path, t)
+        tris.append(t)
+        mats.append(m + len(materials))
+        materials.extend(mtl)
+    triangles64 = np.concatenate(tris)
+    material_index = np.concatenate(mats).astype(np.int32)
+    triangles = triangles64.astype(np.float32)
+    keep = ~zero_area_mask(triangles64, triangles)
+    dropped = int((~keep).sum())
+    triangles, material_index = np.ascontiguousarray(triangles[keep]), np.ascontiguousarray(material_index[keep])
+    if len(triangles) == 0:
+        raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
+    if dropped:
+        log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
+    stats = MeshStats(len(triangles64), dropped, count_duplicates(triangles))
+    return Mesh(triangles, material_index, materials, stats, tuple(str(p) for p in paths))
