@@ -47,3 +47,9 @@ class QueueError(RayfarmError):
     """Redis is unreachable or a job/tile id does not exist."""
 
     exit_code = 6
+
+
+class OutputError(RayfarmError):
+    """An output image could not be written (OpenImageIO failed, disk full, no permission)."""
+
+    exit_code = 7

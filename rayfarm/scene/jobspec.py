@@ -1,0 +1,670 @@
+"""The TOML job spec, validated completely into a :class:`Job` (user docs: docs/jobs.md).
+
+A job spec has five tables: ``[job]`` (name, frames, output, priority), ``[scene]``
+(mesh), ``[render]`` (the fields of :class:`~rayfarm.kernels.settings.RenderSettings`,
+whose defaults are the defaults here), ``[bvh]`` (builder, bins) and ``[camera]`` (fov,
+up, interpolation, keys). Only ``[job].name``, ``[job].frames``, ``[scene].mesh`` and
+``[camera].keys`` are required.
+
+:func:`parse_job` checks everything before anything is queued and reports every problem
+at once in one :class:`~rayfarm.errors.JobSpecError` (exit code 2): unknown keys (with a
+"did you mean"), wrong types, sizes outside their caps (the ``MAX_*`` constants below),
+unknown sampler/builder names, missing mesh files, frames outside the camera keys' span,
+NaN/Inf where a finite number is needed, degenerate cameras on any rendered frame, and
+output paths that escape the operator's output root.
+
+Paths: input paths (meshes) resolve against the job file's directory; output paths are
+relative to ``out_root`` (``--out-root``, default the current directory) and must stay
+inside it after resolving ``..`` and symlinks.
+"""
+
+import dataclasses
+import difflib
+import importlib
+import math
+import os
+import re
+import string
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from rayfarm.errors import JobSpecError
+from rayfarm.kernels.settings import RenderSettings
+from rayfarm.scene.animation import INTERPOLATIONS, CameraKey, CameraTrack
+from rayfarm.scene.camera import Camera
+from rayfarm.scene.frames import MAX_FRAME_NUMBER, parse_frames
+
+# Caps: a value beyond one of these is a typo or would exhaust memory, not a render.
+MAX_WIDTH = 16384  # output pixels
+MAX_HEIGHT = 16384
+MAX_SUPERSAMPLING = 16  # k; k*k subpixels per output pixel
+MAX_SAMPLES = 4096  # AO samples per subpixel
+MAX_TILE = 4096  # tile edge in output pixels
+MAX_TILES_PER_FRAME = 16384  # tiles one frame splits into
+MAX_TILE_SUBPIXELS = 2048 * 2048  # subpixels in one tile's buffer (64 MiB of float32 RGBA)
+MIN_BINS, MAX_BINS = 2, 1024  # SAH bins of the binned builder
+MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first
+MAX_SEED = 2**32 - 1  # the seed feeds a 32-bit counter-based hash
+MAX_MESHES = 64  # mesh files per scene
+MAX_NAME_LENGTH = 64
+MAX_CAMERA_KEYS = 10_000
+
+DEFAULT_OUTPUT = "out/{name}/frame_{frame:04d}"
+DEFAULT_PRIORITY = 50
+DEFAULT_BUILDER = "sweep"
+DEFAULT_BINS = 32
+DEFAULT_INTERPOLATION = "catmull-rom"
+
+# Used when the registries (rayfarm.kernels.samplers, rayfarm.bvh_cache.builders) are
+# not importable yet; the registries are the source of truth once they exist.
+FALLBACK_SAMPLERS = ("ring", "ring-jittered", "cosine", "uniform", "fibonacci")
+FALLBACK_BUILDERS = ("sweep", "binned", "median")
+TRAVERSALS = ("ordered", "skip")
+
+NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+OUTPUT_FIELDS = ("name", "frame")
+OUTPUT_EXTENSIONS = (".exr", ".png")
+# sin(angle) between up and the view direction below which the camera basis is undefined.
+MIN_UP_SINE = 1e-6
+MAX_REPORTED_FRAMES = 5  # per-frame problems beyond this are summarised
+
+_BAD = object()  # marks a value that failed its check, so dependent checks are skipped
+
+
+def _camera_default(name):
+    """Default of a :class:`Camera` field (one source of truth for fov and up)."""
+    return next(f.default for f in dataclasses.fields(Camera) if f.name == name)
+
+
+def _render_defaults() -> dict:
+    """Defaults of ``[render]``: the fields of :class:`RenderSettings`."""
+    return {f.name: f.default for f in dataclasses.fields(RenderSettings)}
+
+
+SECTION_KEYS = {
+    "job": ("name", "frames", "output", "priority"),
+    "scene": ("mesh",),
+    "render": tuple(f.name for f in dataclasses.fields(RenderSettings)),
+    "bvh": ("builder", "bins"),
+    "camera": ("fov", "up", "interpolation", "keys"),
+}
+CAMERA_KEY_KEYS = ("frame", "position", "look_at")
+
+
+# --------------------------------------------------------------------------- the Job
+
+
+@dataclass(frozen=True)
+class Job:
+    """A validated job: everything the scheduler and workers need, JSON round-trippable."""
+
+    name: str
+    frames: list
+    output_template: str
+    out_root: Path
+    priority: int = DEFAULT_PRIORITY
+    mesh_paths: list = field(default_factory=list)
+    render: RenderSettings = field(default_factory=RenderSettings)
+    bvh: dict = field(default_factory=lambda: {"builder": DEFAULT_BUILDER, "bins": DEFAULT_BINS})
+    camera: CameraTrack = None
+    source: str = "job spec"
+
+    def output_base(self, frame: int) -> Path:
+        """Where ``frame`` is written, resolved under ``out_root``, without extension."""
+        rel = self.output_template.format(name=self.name, frame=frame)
+        return (Path(self.out_root) / rel).resolve()
+
+    def camera_at(self, frame) -> Camera:
+        """The camera on ``frame``."""
+        return self.camera.camera_at(frame)
+
+    def tile_count(self) -> int:
+        """Tiles per frame: ceil(width / tile) * ceil(height / tile)."""
+        r = self.render
+        return _ceil_div(r.width, r.tile) * _ceil_div(r.height, r.tile)
+
+    def total_tiles(self) -> int:
+        """Tiles in the whole job."""
+        return self.tile_count() * len(self.frames)
+
+    def with_out_root(self, out_root) -> "Job":
+        """This job writing under another output root; re-checks that outputs stay inside."""
+        root = Path(out_root).resolve()
+        problems = []
+        _check_output_paths(problems, self.output_template, self.name, self.frames, root)
+        if problems:
+            raise JobSpecError(problems, source=self.source)
+        return dataclasses.replace(self, out_root=root)
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict (paths as strings, inf as "inf") for storing in Redis."""
+        return {
+            "name": self.name,
+            "frames": list(self.frames),
+            "output": self.output_template,
+            "out_root": str(self.out_root),
+            "priority": self.priority,
+            "mesh": [str(p) for p in self.mesh_paths],
+            "render": self.render.to_dict(),
+            "bvh": dict(self.bvh),
+            "camera": self.camera.to_dict(),
+            "source": self.source,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Job":
+        """Inverse of :meth:`to_dict`. Does not re-validate: mesh files may be elsewhere."""
+        return cls(
+            name=d["name"],
+            frames=[int(f) for f in d["frames"]],
+            output_template=d["output"],
+            out_root=Path(d["out_root"]),
+            priority=int(d["priority"]),
+            mesh_paths=[Path(p) for p in d["mesh"]],
+            render=RenderSettings.from_dict(d["render"]),
+            bvh=dict(d["bvh"]),
+            camera=CameraTrack.from_dict(d["camera"]),
+            source=d.get("source", "job spec"),
+        )
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def load_job(path, out_root=".") -> Job:
+    """Read and validate a TOML job file; every problem goes into one ``JobSpecError``."""
+    path = Path(path)
+    source = str(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise JobSpecError([f"job file not found: {path}"], source=source) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise JobSpecError([f"cannot read the job file: {exc}"], source=source) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise JobSpecError([f"not valid TOML: {exc}"], source=source) from None
+    return parse_job(data, base_dir=path.resolve().parent, out_root=out_root, source=source)
+
+
+def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
+    """Validate a parsed job spec; raise one ``JobSpecError`` naming every problem."""
+    problems = []
+    tables = _top_level(problems, data)
+    job_t, scene_t, render_t, bvh_t, camera_t = (tables[s] for s in SECTION_KEYS)
+
+    name = _job_name(problems, job_t)
+    frames = _job_frames(problems, job_t)
+    priority = _job_priority(problems, job_t)
+    template = _job_output(problems, job_t)
+    meshes = _scene_meshes(problems, scene_t, Path(base_dir))
+    render = _render_settings(problems, render_t)
+    bvh = _bvh_settings(problems, bvh_t)
+    track = _camera_track(problems, camera_t)
+    root = Path(out_root).resolve()
+
+    if render is not _BAD:
+        _check_tiling(problems, render)
+    if frames is not _BAD and track is not _BAD:
+        _check_frames_in_span(problems, frames, track)
+    if template is not _BAD and name is not _BAD and frames is not _BAD:
+        _check_output_paths(problems, template, name, frames, root)
+    if problems:
+        raise JobSpecError(problems, source=source)
+    return Job(
+        name=name,
+        frames=frames,
+        output_template=template,
+        out_root=root,
+        priority=priority,
+        mesh_paths=meshes,
+        render=render,
+        bvh=bvh,
+        camera=track,
+        source=source,
+    )
+
+
+# --------------------------------------------------------------------------- tables and keys
+
+
+def _top_level(problems, data) -> dict:
+    """The five tables (empty where absent); unknown tables and non-tables are problems."""
+    if not isinstance(data, dict):
+        problems.append(f"the job spec must be a TOML table, not {_type_name(data)}")
+        data = {}
+    _unknown_keys(problems, data, SECTION_KEYS, "", is_section=True)
+    tables = {}
+    for section in SECTION_KEYS:
+        value = data.get(section, {})
+        if not isinstance(value, dict):
+            problems.append(f"[{section}] must be a table, not {_type_name(value)}")
+            value = {}
+        _unknown_keys(problems, value, SECTION_KEYS[section], f"[{section}].")
+        tables[section] = value
+    return tables
+
+
+def _unknown_keys(problems, table, allowed, prefix, is_section=False) -> None:
+    """Report keys of ``table`` not in ``allowed``, suggesting the likely intended one."""
+    for key in table:
+        if key in allowed:
+            continue
+        what = f"unknown table [{key}]" if is_section else f"unknown key {prefix}{key}"
+        problems.append(what + _suggestion(key, allowed, prefix))
+
+
+def _suggestion(key, allowed, prefix) -> str:
+    """'; did you mean ...?' from a close spelling here or the same key in another table."""
+    close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
+    if close:
+        return f"; did you mean {prefix}{close[0]}?" if prefix else f"; did you mean [{close[0]}]?"
+    elsewhere = [s for s, keys in SECTION_KEYS.items() if key in keys and f"[{s}]." != prefix]
+    if elsewhere:
+        return f"; did you mean [{elsewhere[0]}].{key}?"
+    return f" (allowed: {', '.join(allowed)})"
+
+
+# --------------------------------------------------------------------------- value checks
+
+
+def _type_name(value) -> str:
+    """A TOML-ish type name for messages."""
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string",
+            list: "an array", dict: "a table"}.get(type(value), type(value).__name__)
+
+
+def _check_int(problems, where, value, lo, hi, cap=None):
+    """An integer (not a bool) in lo..hi, or ``_BAD``."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        problems.append(f"{where} must be an integer, not {_type_name(value)} {value!r}")
+        return _BAD
+    if not lo <= value <= hi:
+        limit = f" ({cap})" if cap else ""
+        problems.append(f"{where} = {value} is out of range: allowed {lo}..{hi}{limit}")
+        return _BAD
+    return value
+
+
+def _check_number(problems, where, value, lo=-math.inf, hi=math.inf, lo_open=False, hi_open=False):
+    """A finite int/float in the given interval, or ``_BAD``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        problems.append(f"{where} must be a number, not {_type_name(value)} {value!r}")
+        return _BAD
+    value = float(value)
+    if not math.isfinite(value):
+        problems.append(f"{where} must be a finite number, not {value}")
+        return _BAD
+    too_low = value <= lo if lo_open else value < lo
+    too_high = value >= hi if hi_open else value > hi
+    if too_low or too_high:
+        left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+        problems.append(f"{where} = {value:g} is out of range: allowed {left}{lo:g}, {hi:g}{right}")
+        return _BAD
+    return value
+
+
+def _check_vec3(problems, where, value, nonnegative=False):
+    """Three finite numbers as a tuple of floats, or ``_BAD``."""
+    if not isinstance(value, list) or len(value) != 3:
+        problems.append(f"{where} must be an array of 3 numbers, not {_type_name(value)} {value!r}")
+        return _BAD
+    lo = 0.0 if nonnegative else -math.inf
+    out = [_check_number(problems, f"{where}[{i}]", x, lo=lo) for i, x in enumerate(value)]
+    return _BAD if _BAD in out else tuple(out)
+
+
+def _check_choice(problems, where, value, names):
+    """One of ``names``, or ``_BAD`` (with a did-you-mean)."""
+    if not isinstance(value, str):
+        problems.append(f"{where} must be a string, not {_type_name(value)} {value!r}")
+        return _BAD
+    if value not in names:
+        close = difflib.get_close_matches(value, list(names), n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        problems.append(f"{where} = {value!r} is not one of: {', '.join(names)}{hint}")
+        return _BAD
+    return value
+
+
+def _registry_names(module_name, attr, fallback) -> tuple:
+    """Names registered in ``module_name.attr``; ``fallback`` while the module is absent."""
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module_name.startswith(exc.name):
+            return tuple(fallback)
+        raise
+    registry = getattr(module, attr, None)
+    return tuple(registry) if registry else tuple(fallback)
+
+
+def sampler_names() -> tuple:
+    """Valid ``[render].sampler`` values."""
+    return _registry_names("rayfarm.kernels.samplers", "SAMPLERS", FALLBACK_SAMPLERS)
+
+
+def builder_names() -> tuple:
+    """Valid ``[bvh].builder`` values."""
+    return _registry_names("rayfarm.bvh_cache.builders", "BUILDERS", FALLBACK_BUILDERS)
+
+
+# --------------------------------------------------------------------------- [job]
+
+
+def _required(problems, table, section, key, example):
+    """The value of a required key, or ``_BAD`` with a message showing an example."""
+    if key not in table:
+        problems.append(f"[{section}].{key} is required, e.g. {key} = {example}")
+        return _BAD
+    return table[key]
+
+
+def _job_name(problems, t):
+    """``[job].name``: a short identifier that is safe inside a path."""
+    value = _required(problems, t, "job", "name", '"orbit"')
+    if value is _BAD:
+        return _BAD
+    if not isinstance(value, str):
+        problems.append(f"[job].name must be a string, not {_type_name(value)} {value!r}")
+        return _BAD
+    if not NAME_PATTERN.match(value) or len(value) > MAX_NAME_LENGTH:
+        problems.append(
+            f"[job].name = {value!r}: use 1..{MAX_NAME_LENGTH} letters, digits, '.', '_' or '-', "
+            "starting with a letter or digit (it becomes part of output paths)"
+        )
+        return _BAD
+    return value
+
+
+def _job_frames(problems, t):
+    """``[job].frames`` as a sorted list of ints."""
+    value = _required(problems, t, "job", "frames", '"1-48"')
+    if value is _BAD:
+        return _BAD
+    try:
+        return parse_frames(value)
+    except ValueError as exc:
+        problems.append(f"[job].frames: {exc}")
+        return _BAD
+
+
+def _job_priority(problems, t):
+    """``[job].priority``, default 50; higher-priority jobs' tiles are taken first."""
+    value = t.get("priority", DEFAULT_PRIORITY)
+    return _check_int(problems, "[job].priority", value, MIN_PRIORITY, MAX_PRIORITY)
+
+
+def _job_output(problems, t):
+    """``[job].output``: a path template with only {name} and {frame}, no extension."""
+    value = t.get("output", DEFAULT_OUTPUT)
+    if not isinstance(value, str) or not value.strip():
+        problems.append(f"[job].output must be a non-empty string, not {value!r}")
+        return _BAD
+    try:
+        fields = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
+        unknown = sorted({f for f in fields if f not in OUTPUT_FIELDS})
+        if unknown:
+            problems.append(f"[job].output = {value!r}: unknown field(s) {unknown}; use {{name}} and {{frame}}")
+            return _BAD
+        value.format(name="x", frame=1)
+    except (ValueError, KeyError, IndexError) as exc:
+        problems.append(f"[job].output = {value!r} is not a valid template: {exc}")
+        return _BAD
+    if value.lower().endswith(OUTPUT_EXTENSIONS):
+        problems.append(f"[job].output = {value!r}: give the base path without extension; .exr and .png are added")
+        return _BAD
+    return value
+
+
+# --------------------------------------------------------------------------- [scene]
+
+
+def _scene_meshes(problems, t, base_dir):
+    """``[scene].mesh``: one path or a list, resolved against the job file's directory."""
+    value = _required(problems, t, "scene", "mesh", '"teapot.obj"')
+    if value is _BAD:
+        return _BAD
+    items = value if isinstance(value, list) else [value]
+    if not items or not all(isinstance(x, str) and x.strip() for x in items):
+        problems.append(f"[scene].mesh must be a path or a non-empty array of paths, not {value!r}")
+        return _BAD
+    if len(items) > MAX_MESHES:
+        problems.append(f"[scene].mesh lists {len(items)} files; at most {MAX_MESHES} (MAX_MESHES)")
+        return _BAD
+    paths, ok = [], True
+    for item in items:
+        path = (base_dir / item).resolve()
+        if not path.is_file():
+            problems.append(f"[scene].mesh: file not found: {item!r} (looked for {path})")
+            ok = False
+        paths.append(path)
+    return paths if ok else _BAD
+
+
+# --------------------------------------------------------------------------- [render]
+
+
+def _render_ao_radius(problems, where, value):
+    """A positive radius in scene units; inf (float or "inf") means sky light."""
+    if value == "inf" or (isinstance(value, float) and value == math.inf):
+        return math.inf
+    if isinstance(value, float) and math.isnan(value):
+        problems.append(f'{where} = nan: use a positive number of scene units, or "inf" for sky light')
+        return _BAD
+    return _check_number(problems, where, value, lo=0.0, lo_open=True)
+
+
+def _render_albedo(problems, where, value):
+    """"materials" (each material's Kd) or one grey value in [0, 1]."""
+    if value == "materials":
+        return value
+    if isinstance(value, str):
+        problems.append(f'{where} = {value!r}: use "materials" or a number in [0, 1]')
+        return _BAD
+    return _check_number(problems, where, value, lo=0.0, hi=1.0)
+
+
+RENDER_CHECKS = {
+    "width": lambda p, w, v: _check_int(p, w, v, 1, MAX_WIDTH, "MAX_WIDTH"),
+    "height": lambda p, w, v: _check_int(p, w, v, 1, MAX_HEIGHT, "MAX_HEIGHT"),
+    "supersampling": lambda p, w, v: _check_int(p, w, v, 1, MAX_SUPERSAMPLING, "MAX_SUPERSAMPLING"),
+    "tile": lambda p, w, v: _check_int(p, w, v, 1, MAX_TILE, "MAX_TILE"),
+    "samples": lambda p, w, v: _check_int(p, w, v, 1, MAX_SAMPLES, "MAX_SAMPLES"),
+    "sampler": lambda p, w, v: _check_choice(p, w, v, sampler_names()),
+    "ao_radius": _render_ao_radius,
+    "albedo": _render_albedo,
+    "background": lambda p, w, v: _check_vec3(p, w, v, nonnegative=True),
+    "seed": lambda p, w, v: _check_int(p, w, v, 0, MAX_SEED, "MAX_SEED"),
+    "traversal": lambda p, w, v: _check_choice(p, w, v, TRAVERSALS),
+}
+
+
+def _render_settings(problems, t):
+    """``[render]`` into :class:`RenderSettings`; absent keys take its defaults."""
+    values, ok = {}, True
+    for key, default in _render_defaults().items():
+        if key not in t:
+            values[key] = default
+            continue
+        check = RENDER_CHECKS.get(key)
+        value = check(problems, f"[render].{key}", t[key]) if check else t[key]
+        ok = ok and value is not _BAD
+        values[key] = value
+    return RenderSettings(**values) if ok else _BAD
+
+
+def _check_tiling(problems, render) -> None:
+    """Tile count per frame and one tile's subpixel buffer within their caps."""
+    count = _ceil_div(render.width, render.tile) * _ceil_div(render.height, render.tile)
+    if count > MAX_TILES_PER_FRAME:
+        problems.append(
+            f"[render].tile = {render.tile} splits a {render.width}x{render.height} frame into {count} tiles; "
+            f"at most {MAX_TILES_PER_FRAME} (MAX_TILES_PER_FRAME): use a larger tile"
+        )
+    k = render.supersampling
+    sub = min(render.tile, render.width) * min(render.tile, render.height) * k * k
+    if sub > MAX_TILE_SUBPIXELS:
+        problems.append(
+            f"[render].tile = {render.tile} with supersampling {k} gives {sub} subpixels per tile; "
+            f"at most {MAX_TILE_SUBPIXELS} (MAX_TILE_SUBPIXELS): use a smaller tile"
+        )
+
+
+def _ceil_div(a: int, b: int) -> int:
+    """ceil(a / b) for positive ints."""
+    return -(-a // b)
+
+
+# --------------------------------------------------------------------------- [bvh]
+
+
+def _bvh_settings(problems, t):
+    """``[bvh]``: builder name from the registry and the bin count."""
+    builder = _check_choice(problems, "[bvh].builder", t.get("builder", DEFAULT_BUILDER), builder_names())
+    bins = _check_int(problems, "[bvh].bins", t.get("bins", DEFAULT_BINS), MIN_BINS, MAX_BINS, "MAX_BINS")
+    if _BAD in (builder, bins):
+        return _BAD
+    return {"builder": builder, "bins": bins}
+
+
+# --------------------------------------------------------------------------- [camera]
+
+
+def _camera_track(problems, t):
+    """``[camera]`` into a :class:`CameraTrack`."""
+    fov = _check_number(problems, "[camera].fov", t.get("fov", _camera_default("fov")),
+                        lo=0.0, hi=180.0, lo_open=True, hi_open=True)
+    up = _check_vec3(problems, "[camera].up", list(t.get("up", _camera_default("up"))))
+    if up is not _BAD and not any(up):
+        problems.append("[camera].up must not be the zero vector")
+        up = _BAD
+    interpolation = _check_choice(
+        problems, "[camera].interpolation", t.get("interpolation", DEFAULT_INTERPOLATION), INTERPOLATIONS
+    )
+    keys = _camera_keys(problems, t)
+    if _BAD in (fov, up, interpolation, keys):
+        return _BAD
+    return CameraTrack(keys=keys, fov=fov, up=up, interpolation=interpolation)
+
+
+def _camera_keys(problems, t):
+    """``[camera].keys``: an array of {frame, position, look_at} tables, distinct frames."""
+    example = "[{ frame = 1, position = [0.0, 110.0, 220.0], look_at = [5.0, 35.0, 0.0] }]"
+    value = _required(problems, t, "camera", "keys", example)
+    if value is _BAD:
+        return _BAD
+    if not isinstance(value, list) or not value:
+        problems.append(f"[camera].keys must be a non-empty array of tables, e.g. keys = {example}")
+        return _BAD
+    if len(value) > MAX_CAMERA_KEYS:
+        problems.append(f"[camera].keys has {len(value)} keys; at most {MAX_CAMERA_KEYS} (MAX_CAMERA_KEYS)")
+        return _BAD
+    keys = [_camera_key(problems, i, item) for i, item in enumerate(value)]
+    if _BAD in keys:
+        return _BAD
+    frames = [k.frame for k in keys]
+    dupes = sorted({f for f in frames if frames.count(f) > 1})
+    if dupes:
+        problems.append(f"[camera].keys: more than one key on frame(s) {dupes}")
+        return _BAD
+    return tuple(keys)
+
+
+def _camera_key(problems, i, item):
+    """One key table, or ``_BAD``."""
+    where = f"[camera].keys[{i}]"
+    if not isinstance(item, dict):
+        problems.append(f"{where} must be a table like {{ frame = 1, position = [...], look_at = [...] }}")
+        return _BAD
+    _unknown_keys(problems, item, CAMERA_KEY_KEYS, f"{where}.")
+    missing = [k for k in CAMERA_KEY_KEYS if k not in item]
+    for k in missing:
+        problems.append(f"{where}.{k} is required")
+    if missing:
+        return _BAD
+    frame = _check_int(problems, f"{where}.frame", item["frame"], -MAX_FRAME_NUMBER, MAX_FRAME_NUMBER)
+    position = _check_vec3(problems, f"{where}.position", item["position"])
+    look_at = _check_vec3(problems, f"{where}.look_at", item["look_at"])
+    if _BAD in (frame, position, look_at):
+        return _BAD
+    return CameraKey(frame=frame, position=position, look_at=look_at)
+
+
+def _check_frames_in_span(problems, frames, track) -> None:
+    """Every rendered frame inside the keys' span, with a usable camera on it."""
+    first, last = track.span
+    outside = [f for f in frames if not first <= f <= last]
+    if outside:
+        problems.append(
+            f"[job].frames: {_frame_list(outside)} outside the camera keys' span {first}..{last}; "
+            "add camera keys or shorten the frame range"
+        )
+        return
+    degenerate = []
+    for frame in frames:
+        reason = camera_problem(track.camera_at(frame))
+        if reason:
+            degenerate.append((frame, reason))
+    for frame, reason in degenerate[:MAX_REPORTED_FRAMES]:
+        problems.append(f"[camera] on frame {frame}: {reason}")
+    if len(degenerate) > MAX_REPORTED_FRAMES:
+        problems.append(f"[camera]: {len(degenerate) - MAX_REPORTED_FRAMES} more frames with a degenerate camera")
+
+
+def camera_problem(camera: Camera):
+    """Why ``camera`` has no well-defined basis (a message), or None when it is fine."""
+    p = [float(x) for x in camera.position]
+    look = [float(x) for x in camera.look_at]
+    f = [a - b for a, b in zip(look, p)]
+    f_len = math.sqrt(sum(x * x for x in f))
+    if f_len == 0.0 or not math.isfinite(f_len):
+        return f"position {tuple(p)} equals look_at, so there is no view direction"
+    up = [float(x) for x in camera.up]
+    cross = [f[1] * up[2] - f[2] * up[1], f[2] * up[0] - f[0] * up[2], f[0] * up[1] - f[1] * up[0]]
+    up_len = math.sqrt(sum(x * x for x in up))
+    if math.sqrt(sum(x * x for x in cross)) <= MIN_UP_SINE * f_len * up_len:
+        return f"up {tuple(up)} is parallel to the view direction; pick another up vector"
+    if not 0.0 < float(camera.fov) < 180.0:
+        return f"fov {camera.fov} is outside (0, 180)"
+    return None
+
+
+def _frame_list(frames) -> str:
+    """'frames 49, 50' or 'frames 49, 50, 51, ... (12 frames)'."""
+    shown = ", ".join(str(f) for f in frames[:MAX_REPORTED_FRAMES])
+    more = f", ... ({len(frames)} frames)" if len(frames) > MAX_REPORTED_FRAMES else ""
+    return f"frame{'s' if len(frames) > 1 else ''} {shown}{more} {'are' if len(frames) > 1 else 'is'}"
+
+
+# --------------------------------------------------------------------------- output paths
+
+
+def _check_output_paths(problems, template, name, frames, root: Path) -> None:
+    """Every frame's output inside ``root`` after resolution, one distinct file per frame."""
+    rels = [template.format(name=name, frame=f) for f in frames]
+    if len(set(rels)) != len(rels):
+        problems.append(
+            f"[job].output = {template!r} gives the same file for several frames; include {{frame}}"
+        )
+        return
+    absolute = [r for r in rels if os.path.isabs(r) or Path(r).drive]
+    if absolute:
+        problems.append(f"[job].output = {template!r} is absolute; output paths are relative to the output root {root}")
+        return
+    if Path(rels[0]).name in ("", ".", ".."):
+        problems.append(f"[job].output = {template!r} must end in a file name")
+        return
+    parents = {}
+    for rel in rels:  # resolve each distinct directory once: symlinks count, not just ".."
+        parent = str(Path(rel).parent)
+        if parent not in parents:
+            parents[parent] = (root / parent).resolve()
+    escaping = sorted(p for p, resolved in parents.items() if not resolved.is_relative_to(root))
+    if escaping:
+        problems.append(
+            f"[job].output = {template!r} leaves the output root {root} (via {escaping[0]!r}); "
+            "output paths must stay inside --out-root"
+        )
