@@ -1,0 +1,289 @@
+"""The BVH builders, by name: ``sweep``, ``binned`` and ``median``, all one triangle per leaf.
+
+``build_bvh(triangles, builder="sweep", bins=32) -> FlatBVH`` builds the seed's flat
+depth-first layout (see :mod:`rayfarm.bvh_cache.layout`).
+
+Builders
+--------
+``sweep``
+    The seed's SAH: at every node, every split position between the centroid-sorted
+    triangles on each of the three axes is costed, ``area(L) * |L| + area(R) * |R|``,
+    and the cheapest is taken. Parameters: none.
+``binned``
+    Binned SAH (Wald 2007): the centroid range of the node is cut into ``bins``
+    equal bins per axis and only the ``bins - 1`` planes between them are costed.
+    Parameters: ``bins`` (2..256, default 32).
+``median``
+    Object median on the longest axis of the centroid bounds: the baseline for the
+    seed's "~1.5x speedup on Sibenik". Parameters: none.
+
+All three run as compiled code (``build.cl``) on the OpenCL CPU device (PoCL).
+The centroid is the centre of the triangle's box (:func:`sah.box_centroids`).
+A node whose triangles all share one centroid cannot be separated by any split
+plane; it is split in the middle of its index range, so 100,000 coincident
+triangles give a balanced tree, not a chain.
+
+How the build runs
+------------------
+With one triangle per leaf a range of n triangles is exactly a subtree of 2n - 1
+nodes, so each child's node index follows from the partition alone. A wave of
+tasks (disjoint ranges) runs as one kernel launch, one work-item per range; each
+work-item splits its range and builds every child smaller than ``cutoff`` to the
+end, emitting bigger children as the next wave. The first waves split the top of
+the tree, later ones fill both cores with independent subtrees. Ranges are
+disjoint, so the tree does not depend on the order work-items run in.
+
+``sweep`` and ``median`` keep three index arrays, sorted once by centroid per axis
+(numpy, stable: ties by index); a split stably partitions the other two, so every
+range stays sorted on every axis (O(n) per level). ``binned`` partitions one index
+array in place. Node boxes are the exact float32 unions computed in each node's
+pass. ``reference.reference_build`` is the float64 numpy statement of the same rules.
+"""
+
+import dataclasses
+import pathlib
+import threading
+import time
+
+import numpy as np
+
+from rayfarm.bvh_cache.layout import NODE_DTYPE, empty_nodes, opencl_defines
+from rayfarm.bvh_cache.sah import box_centroids, sah_cost, tree_depth, triangle_boxes
+from rayfarm.errors import DeviceError, SceneError
+
+DEFAULT_BINS = 32
+MIN_BINS, MAX_BINS = 2, 256
+# Explicit stack per work-item: the smaller child is always built first, so the
+# stack holds at most log2(n) + 1 entries; 64 covers any n that fits in memory.
+STACK_ENTRIES = 64
+# Ranges at least this big (or n / WAVE_SPLIT, if larger) are run as their own
+# task in the next wave instead of inside their parent's work-item.
+MIN_CUTOFF = 2048
+WAVE_SPLIT = 256
+
+_SOURCE = pathlib.Path(__file__).with_name("build.cl")
+# One build at a time per process: a build already uses every core, and the
+# kernel objects (their arguments) are shared.
+_build_lock = threading.Lock()
+_kernels = {}
+
+
+@dataclasses.dataclass
+class FlatBVH:
+    """A built BVH in the seed's flat layout.
+
+    ``nodes``: NODE_DTYPE, depth first, 2n - 1 nodes. ``tri_order``: int32 (n,),
+    leaf j holds input triangle ``tri_order[j]``.
+    """
+
+    nodes: np.ndarray
+    tri_order: np.ndarray
+    builder: str
+    params: dict
+    build_seconds: float
+
+    @property
+    def triangle_count(self) -> int:
+        """Triangles (= leaves) in the tree."""
+        return len(self.tri_order)
+
+    def sah_cost(self) -> float:
+        """SAH cost, C_trav = C_isect = 1, normalised by the root's area."""
+        return sah_cost(self.nodes)
+
+    def depth(self) -> int:
+        """Edges on the longest root-to-leaf path."""
+        return tree_depth(self.nodes)
+
+    def sorted_triangles(self, triangles) -> np.ndarray:
+        """The input triangles in leaf order: what the traversal indexes."""
+        return np.asarray(triangles)[self.tri_order]
+
+
+# ------------------------------------------------------------------ validation
+
+
+def _check_triangles(triangles) -> np.ndarray:
+    """float32 (n, 3, 3), finite, non-empty; else a SceneError saying what is wrong."""
+    tris = np.asarray(triangles)
+    if tris.ndim != 3 or tris.shape[1:] != (3, 3):
+        raise SceneError(f"BVH build needs an (n, 3, 3) triangle array, got shape {tris.shape}")
+    if len(tris) == 0:
+        raise SceneError("BVH build got 0 triangles: the mesh is empty")
+    if len(tris) > np.iinfo(np.int32).max // 2:
+        raise SceneError(f"{len(tris)} triangles is more than one flat BVH can index")
+    tris = np.ascontiguousarray(tris, dtype=np.float32)
+    bad = ~np.isfinite(tris).all(axis=(1, 2))
+    if bad.any():
+        raise SceneError(
+            f"BVH build: {int(bad.sum())} triangle(s) have NaN/Inf vertices "
+            f"(first is triangle {int(np.argmax(bad))})"
+        )
+    return tris
+
+
+def _check_bins(bins) -> int:
+    if not isinstance(bins, (int, np.integer)) or not MIN_BINS <= bins <= MAX_BINS:
+        raise ValueError(f"bins must be an integer in {MIN_BINS}..{MAX_BINS}, got {bins!r}")
+    return int(bins)
+
+
+# ---------------------------------------------------------------------- OpenCL
+
+
+def _build_device():
+    """PoCL's CPU device (the build is CPU code), else whatever get_device picks."""
+    from rayfarm.kernels.device import get_device, list_devices
+
+    import pyopencl as cl
+
+    for dev in list_devices():
+        if "portable computing language" in dev.platform.name.lower() and dev.type & cl.device_type.CPU:
+            return dev
+    return get_device()
+
+
+def _program(bins: int):
+    """The build program for this bins value (built once per process per device)."""
+    from rayfarm.kernels.device import build_program
+
+    device = _build_device()
+    if "cl_khr_fp64" not in device.extensions:
+        raise DeviceError(f"BVH build needs double precision (cl_khr_fp64), which {device.name} lacks")
+    source = (
+        opencl_defines()
+        + f"#define RF_BINS {bins}\n#define RF_STACK {STACK_ENTRIES}\n"
+        + _SOURCE.read_text()
+    )
+    return device, build_program(device, source)
+
+
+def _kernel(program, name):
+    """The kernel object for ``name``, made once per program."""
+    import pyopencl as cl
+
+    key = (id(program), name)
+    if key not in _kernels:
+        _kernels[key] = (program, cl.Kernel(program, name))  # keep program alive with it
+    return _kernels[key][1]
+
+
+def _run_waves(queue, kernel, fixed_args, n, cutoff):
+    """Launch waves of tasks until no range is left; returns the number of waves."""
+    import pyopencl as cl
+
+    ctx = queue.context
+    mf = cl.mem_flags
+    tasks = np.array([[0, n, 0, 0]], dtype=np.int32)
+    count = np.zeros(1, dtype=np.int32)
+    count_buf = cl.Buffer(ctx, mf.READ_WRITE, 4)
+    waves = 0
+    while len(tasks):
+        waves += 1
+        task_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tasks)
+        out = np.empty((2 * len(tasks), 4), dtype=np.int32)
+        out_buf = cl.Buffer(ctx, mf.READ_WRITE, out.nbytes)
+        cl.enqueue_copy(queue, count_buf, np.zeros(1, dtype=np.int32))
+        kernel(queue, (len(tasks),), (1,), *fixed_args[0], task_buf, out_buf, count_buf, *fixed_args[1])
+        cl.enqueue_copy(queue, count, count_buf)
+        cl.enqueue_copy(queue, out, out_buf)
+        # order of the next wave is irrelevant to the result (disjoint ranges); sort
+        # anyway so big tasks start first and the launch is reproducible
+        tasks = out[: int(count[0])]
+        tasks = tasks[np.lexsort((tasks[:, 0], tasks[:, 0] - tasks[:, 1]))]
+    return waves
+
+
+def _cutoff(n: int) -> int:
+    return max(MIN_CUTOFF, n // WAVE_SPLIT)
+
+
+def _build_cl(tris: np.ndarray, builder: str, bins: int):
+    """Run one builder's kernels: returns (nodes, tri_order, waves)."""
+    import pyopencl as cl
+
+    from rayfarm.kernels.device import get_queue
+
+    n = len(tris)
+    lo, hi = triangle_boxes(tris)
+    tbox = np.ascontiguousarray(np.concatenate([lo, hi], axis=1), dtype=np.float32)
+    cents = np.ascontiguousarray(box_centroids(lo, hi))
+    device, program = _program(bins if builder == "binned" else DEFAULT_BINS)
+    queue = get_queue(device)
+    ctx = queue.context
+    mf = cl.mem_flags
+
+    def buf(array, flags=mf.READ_WRITE):
+        return cl.Buffer(ctx, flags | mf.COPY_HOST_PTR, hostbuf=array)
+
+    nodes = empty_nodes(n)
+    tri_order = np.empty(n, dtype=np.int32)
+    nodes_buf = cl.Buffer(ctx, mf.WRITE_ONLY, nodes.nbytes)
+    order_buf = cl.Buffer(ctx, mf.WRITE_ONLY, tri_order.nbytes)
+    tbox_buf = buf(tbox, mf.READ_ONLY)
+    cent_buf = buf(cents, mf.READ_ONLY)
+    if builder == "binned":
+        idx_buf = buf(np.arange(n, dtype=np.int32))
+        kernel = _kernel(program, "build_binned")
+        fixed = ([tbox_buf, cent_buf, idx_buf, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
+    else:
+        idx = np.stack([np.argsort(cents[:, a], kind="stable") for a in range(3)]).astype(np.int32)
+        idx_buf = buf(idx)
+        tmp_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+        flag_buf = cl.Buffer(ctx, mf.READ_WRITE, n)
+        scratch_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * n)
+        kernel = _kernel(program, "build_sorted")
+        mode = 1 if builder == "median" else 0
+        fixed = (
+            [tbox_buf, cent_buf, idx_buf, tmp_buf, flag_buf, scratch_buf, nodes_buf, order_buf],
+            [np.int32(n), np.int32(_cutoff(n)), np.int32(mode)],
+        )
+    waves = _run_waves(queue, kernel, fixed, n, _cutoff(n))
+    cl.enqueue_copy(queue, nodes, nodes_buf)
+    cl.enqueue_copy(queue, tri_order, order_buf)
+    queue.finish()
+    return nodes, tri_order, waves
+
+
+# ---------------------------------------------------------------------- registry
+
+
+@dataclasses.dataclass(frozen=True)
+class Builder:
+    """A named builder: what it is and which parameters it takes."""
+
+    name: str
+    summary: str
+    takes_bins: bool
+
+    def params(self, bins: int) -> dict:
+        """The parameters that change this builder's tree (part of the cache key)."""
+        return {"bins": bins} if self.takes_bins else {}
+
+
+BUILDERS = {
+    "sweep": Builder("sweep", "full-sweep SAH over every split on 3 axes (the seed's)", False),
+    "binned": Builder("binned", "binned SAH, Wald 2007", True),
+    "median": Builder("median", "object median on the longest centroid axis", False),
+}
+
+
+def build_bvh(triangles, builder: str = "sweep", bins: int = DEFAULT_BINS) -> FlatBVH:
+    """Build a flat BVH over ``triangles`` (n, 3, 3) with the named builder.
+
+    ``build_seconds`` covers the host-side preparation (boxes, centroid sorts) and
+    every kernel wave; the one-time OpenCL program compile is excluded (it is done
+    before the clock starts, once per process).
+    """
+    if builder not in BUILDERS:
+        raise ValueError(f"unknown BVH builder {builder!r}; choose one of {', '.join(BUILDERS)}")
+    spec = BUILDERS[builder]
+    bins = _check_bins(bins) if spec.takes_bins else DEFAULT_BINS
+    tris = _check_triangles(triangles)
+    _program(bins)  # compile outside the timed region
+    with _build_lock:
+        start = time.perf_counter()
+        nodes, tri_order, _ = _build_cl(tris, builder, bins)
+        seconds = time.perf_counter() - start
+    assert nodes.dtype == NODE_DTYPE
+    return FlatBVH(nodes, tri_order, builder, spec.params(bins), seconds)
