@@ -1,0 +1,187 @@
+"""The ``rayfarm devices`` and ``rayfarm render-still`` subcommands.
+
+``render-still`` renders one frame in-process, tile by tile through the same
+:func:`~rayfarm.kernels.render.render_tile` the farm uses, then box-downsamples
+and writes one EXR or PNG. The camera comes from ``--position/--look-at`` or from
+a named entry of a cameras TOML (``--camera NAME --cameras FILE``, the format of
+``shared/scenes/cameras.toml``, whose mesh paths are relative to the folder that
+holds ``scenes/``). A camera entry's ``mesh`` and ``ao_radius`` are used unless
+SCENE and ``--radius`` are given.
+"""
+
+import math
+import os
+import tomllib
+from pathlib import Path
+
+from rayfarm.errors import JobSpecError, SceneError
+from rayfarm.kernels.settings import RenderSettings, Tile
+
+DEFAULTS = RenderSettings()
+
+
+def register(subparsers) -> None:
+    """Add ``devices`` and ``render-still`` to the CLI."""
+    dev = subparsers.add_parser("devices", help="list OpenCL devices (index | platform | name | CUs)")
+    dev.set_defaults(func=cmd_devices)
+
+    p = subparsers.add_parser("render-still", help="render one still image in-process")
+    p.add_argument("scene", nargs="*", help="mesh file(s); default: the --camera entry's mesh")
+    p.add_argument("--camera", help="camera name in --cameras FILE")
+    p.add_argument("--cameras", help="cameras TOML (format of shared/scenes/cameras.toml)")
+    p.add_argument("--position", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    p.add_argument("--look-at", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    p.add_argument("--up", type=float, nargs=3, metavar=("X", "Y", "Z"))
+    p.add_argument("--fov", type=float, help="vertical field of view, degrees")
+    p.add_argument("--width", type=int, default=DEFAULTS.width)
+    p.add_argument("--height", type=int, default=DEFAULTS.height)
+    p.add_argument("--supersampling", type=int, default=DEFAULTS.supersampling)
+    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help="AO samples per subpixel")
+    p.add_argument("--sampler", default=DEFAULTS.sampler, help="ring | ring-jittered | cosine | uniform | fibonacci")
+    p.add_argument("--radius", type=float, help="AO radius in scene units (inf = sky light)")
+    p.add_argument("--albedo", help="one grey value for everything (default: material Kd)")
+    p.add_argument("--background", type=float, nargs=3, metavar=("R", "G", "B"), default=DEFAULTS.background)
+    p.add_argument("--seed", type=int, default=DEFAULTS.seed)
+    p.add_argument("--frame", type=int, default=0, help="frame number (feeds the random hash)")
+    p.add_argument("--tile", type=int, default=DEFAULTS.tile, help="tile edge in output pixels")
+    p.add_argument("--traversal", default=DEFAULTS.traversal, help="closest-hit traversal: ordered | skip")
+    p.add_argument("--device", help="OpenCL device index or name substring (default: PoCL CPU)")
+    p.add_argument("--builder", default="sweep", help="BVH builder: sweep | binned | median")
+    p.add_argument("-o", "--output", required=True, help="OUT.exr or OUT.png")
+    p.set_defaults(func=cmd_render_still)
+
+
+def cmd_devices(args) -> int:
+    """Print one line per OpenCL device, marking the default."""
+    from rayfarm.kernels import device as devmod
+
+    default = devmod.get_device(None)
+    for i, dev in enumerate(devmod.list_devices()):
+        mark = "*" if dev.int_ptr == default.int_ptr else " "
+        print(f"{mark} {i}: {devmod.describe(dev)}")
+    return 0
+
+
+def load_camera_entry(cameras_file, name: str) -> dict:
+    """The named entry of a cameras TOML, with ``mesh`` resolved to an absolute path."""
+    path = Path(cameras_file)
+    try:
+        table = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise JobSpecError(f"cannot read cameras file {path}: {exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise JobSpecError(f"cameras file {path} is not valid TOML: {exc}") from exc
+    if name not in table:
+        raise JobSpecError(f"camera {name!r} is not in {path}; it has: {', '.join(table) or 'nothing'}")
+    entry = dict(table[name])
+    missing = [k for k in ("position", "look_at") if k not in entry]
+    if missing:
+        raise JobSpecError(f"camera {name!r} in {path} lacks {', '.join(missing)}")
+    if "mesh" in entry:
+        # mesh paths are relative to the folder that holds scenes/, i.e. two up
+        entry["mesh"] = str((path.resolve().parent.parent / entry["mesh"]).resolve())
+    return entry
+
+
+def _camera_and_entry(args):
+    """(Camera, camera entry or {}) from --camera/--cameras or --position/--look-at."""
+    from rayfarm.scene.camera import Camera
+
+    entry = {}
+    if args.camera:
+        if not args.cameras:
+            raise JobSpecError("--camera NAME needs --cameras FILE (e.g. ../shared/scenes/cameras.toml)")
+        entry = load_camera_entry(args.cameras, args.camera)
+    position = args.position or entry.get("position")
+    look_at = args.look_at or entry.get("look_at")
+    if position is None or look_at is None:
+        raise JobSpecError("give --camera NAME --cameras FILE, or --position X Y Z and --look-at X Y Z")
+    up = args.up or entry.get("up", (0.0, 1.0, 0.0))
+    fov = args.fov if args.fov is not None else entry.get("fov", 50.0)
+    camera = Camera(tuple(map(float, position)), tuple(map(float, look_at)), tuple(map(float, up)), float(fov))
+    _check_camera(camera)
+    return camera, entry
+
+
+def _check_camera(camera) -> None:
+    """Reject cameras the convention cannot build a frame for."""
+    import numpy as np
+
+    f = np.subtract(camera.look_at, camera.position)
+    if not np.all(np.isfinite(f)) or np.linalg.norm(f) == 0:
+        raise JobSpecError("camera position and look_at must be finite and distinct")
+    if np.linalg.norm(np.cross(f / np.linalg.norm(f), camera.up)) < 1e-6:
+        raise JobSpecError("camera up is parallel to the view direction; pick another --up")
+    if not 0.0 < camera.fov < 180.0:
+        raise JobSpecError(f"fov must be in (0, 180) degrees, got {camera.fov}")
+
+
+def _settings(args, entry) -> RenderSettings:
+    """RenderSettings from the flags (radius falls back to the camera entry's ao_radius)."""
+    radius = args.radius if args.radius is not None else entry.get("ao_radius", math.inf)
+    albedo = "materials"
+    if args.albedo is not None and args.albedo != "materials":
+        try:
+            albedo = float(args.albedo)
+        except ValueError:
+            raise JobSpecError(f"--albedo must be a number or 'materials', got {args.albedo!r}") from None
+    return RenderSettings(
+        width=args.width, height=args.height, supersampling=args.supersampling, tile=args.tile,
+        samples=args.samples, sampler=args.sampler, ao_radius=float(radius), albedo=albedo,
+        background=tuple(args.background), seed=args.seed, traversal=args.traversal,
+    )
+
+
+def tiles_of(settings):
+    """The frame's tiles, row by row, of edge ``settings.tile`` (the last ones smaller)."""
+    edge = max(1, settings.tile)
+    for y0 in range(0, settings.height, edge):
+        for x0 in range(0, settings.width, edge):
+            yield Tile(x0, y0, min(edge, settings.width - x0), min(edge, settings.height - y0))
+
+
+def render_frame(scene, camera, settings, frame=0):
+    """Render every tile and assemble the supersampled frame: ((H·k, W·k, 4), stats list)."""
+    import numpy as np
+
+    from rayfarm.kernels.render import render_tile
+
+    k = settings.supersampling
+    image = np.empty((settings.height * k, settings.width * k, 4), dtype=np.float32)
+    stats = []
+    for tile in tiles_of(settings):
+        rgba, st = render_tile(scene, camera, settings, tile, frame)
+        image[tile.y0 * k:(tile.y0 + tile.h) * k, tile.x0 * k:(tile.x0 + tile.w) * k] = rgba
+        stats.append(st)
+    return image, stats
+
+
+def cmd_render_still(args) -> int:
+    """Load, build, upload, render, downsample, write; print one summary line."""
+    from rayfarm.bvh_cache.builders import BUILDERS, build_bvh
+    from rayfarm.kernels import device as devmod
+    from rayfarm.kernels.render import check_settings, upload_scene
+    from rayfarm.kernels.stillio import check_output_path, write_still
+    from rayfarm.scene.mesh import load_mesh
+    from rayfarm.scheduler.downsample import box_downsample
+
+    output = check_output_path(args.output)
+    camera, entry = _camera_and_entry(args)
+    settings = _settings(args, entry)
+    check_settings(settings)
+    if args.builder not in BUILDERS:
+        raise JobSpecError(f"unknown BVH builder {args.builder!r}; choose one of {', '.join(BUILDERS)}")
+    meshes = args.scene or ([entry["mesh"]] if "mesh" in entry else [])
+    if not meshes:
+        raise SceneError("no scene given: pass a mesh file, or --camera NAME whose entry names a mesh")
+    mesh = load_mesh(meshes if len(meshes) > 1 else meshes[0])
+    bvh = build_bvh(mesh.triangles, args.builder)
+    scene = upload_scene(devmod.get_device(args.device or os.environ.get("RAYFARM_DEVICE")), mesh, bvh)
+    image, stats = render_frame(scene, camera, settings, args.frame)
+    write_still(box_downsample(image, settings.supersampling), output)
+    seconds = sum(s.seconds for s in stats)
+    rays = sum(s.rays for s in stats)
+    print(f"{output}: {settings.width}x{settings.height} k={settings.supersampling}, "
+          f"{len(mesh.triangles)} triangles, {rays} rays in {seconds:.2f} s "
+          f"({rays / max(seconds, 1e-9) / 1e6:.2f} Mrays/s), {stats[0].samples_per_hit} AO samples/hit")
+    return 0

@@ -1,0 +1,233 @@
+/* intersect.cl: rays, the slab test, the watertight triangle test, and both
+ * traversals of the seed's flat BVH (layout defines come from layout.py).
+ *
+ * Traversal A (the seed's): stackless, in array order; a box miss skips the
+ * subtree by node_count and advances the leaf counter by (node_count + 1) / 2.
+ * Traversal B (ordered): near child first by the split axis stored in `extra`,
+ * with a small stack sized at build time to the tree's depth (RF_STACK_SIZE).
+ *
+ * Closest hits break ties in t by the smaller leaf index, so both traversals
+ * return the same (t, leaf) for every ray, whatever order they visit leaves in.
+ */
+
+/* No contraction of a*b - c*d into fma: the watertight edge functions of two
+ * triangles sharing an edge must be exact negatives of each other. */
+#pragma OPENCL FP_CONTRACT OFF
+
+/* Compile-time check that the struct mirrors NODE_DTYPE (negative array size
+ * is a compile error). */
+typedef char rf_check_node_bytes[(sizeof(rf_node) == RF_NODE_BYTES) ? 1 : -1];
+typedef char rf_check_triangle_floats[(RF_TRIANGLE_FLOATS == 12) ? 1 : -1];
+
+/* 1 + 2*gamma(3) with gamma(n) = n*eps / (1 - n*eps), eps = 2^-24: the
+ * factor that makes a float32 slab exit distance conservative (pbrt-v4). */
+#define RF_SLAB_FAR_SCALE 1.0000003576278687f
+
+#define RF_NO_HIT 0xffffffffu
+
+typedef struct {
+    float3 o;       /* origin */
+    float3 d;       /* direction (need not be unit) */
+    float3 inv_d;   /* 1 / d with IEEE 1/+-0 = +-inf */
+    int3 neg;       /* -1 where d < 0 (sign bit set): near plane is bmax there */
+    int kx, ky, kz; /* watertight test: kz = axis of largest |d| */
+    float sx, sy, sz;
+} rf_ray;
+
+/* Component k (0, 1, 2) of v without private-array indexing. */
+inline float rf_pick(float3 v, int k)
+{
+    return k == 0 ? v.x : (k == 1 ? v.y : v.z);
+}
+
+/* Precompute everything per ray the two tests need (WBW 2013, section 3). */
+inline rf_ray rf_make_ray(float3 o, float3 d)
+{
+    rf_ray r;
+    r.o = o;
+    r.d = d;
+    r.inv_d = (float3)(1.0f) / d;
+    r.neg = signbit(d);
+    float3 ad = fabs(d);
+    int kz = (ad.x >= ad.y) ? ((ad.x >= ad.z) ? 0 : 2) : ((ad.y >= ad.z) ? 1 : 2);
+    int kx = (kz + 1) % 3;
+    int ky = (kx + 1) % 3;
+    if (rf_pick(d, kz) < 0.0f) { /* keep the winding of the sheared triangle */
+        int tmp = kx; kx = ky; ky = tmp;
+    }
+    r.kx = kx; r.ky = ky; r.kz = kz;
+    float dz = rf_pick(d, kz);
+    r.sx = rf_pick(d, kx) / dz;
+    r.sy = rf_pick(d, ky) / dz;
+    r.sz = 1.0f / dz;
+    return r;
+}
+
+/* Node i as two float4 loads: (bmin, node_count bits), (bmax, extra bits). */
+inline void rf_load_node(__global const float4* nodes, uint i, float4* lo, float4* hi)
+{
+    *lo = nodes[2u * i];
+    *hi = nodes[2u * i + 1u];
+}
+
+/* Slab test against [0, tmax]. The near plane per axis is chosen by the sign of
+ * d, so a ray lying in a face plane gives (0 * inf) = NaN on that axis only, and
+ * fmax/fmin (which return the non-NaN operand) drop that axis: the ray counts
+ * as inside the slab, which is the conservative answer. The exit distance is
+ * scaled by 1 + 2 gamma(3) so rounding never culls a box the ray touches. */
+inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
+{
+    float3 near_p = select(lo.xyz, hi.xyz, r->neg);
+    float3 far_p = select(hi.xyz, lo.xyz, r->neg);
+    float3 tn3 = (near_p - r->o) * r->inv_d;
+    float3 tf3 = (far_p - r->o) * r->inv_d;
+    float tn = fmax(fmax(tn3.x, tn3.y), fmax(tn3.z, 0.0f));
+    float tf = fmin(fmin(tf3.x, tf3.y), tf3.z) * RF_SLAB_FAR_SCALE;
+    tf = fmin(tf, tmax);
+    return tn <= tf;
+}
+
+/* Watertight ray/triangle test (Woop, Benthin, Wald, JCGT 2013). Returns 1 and
+ * t when the ray hits triangle `leaf` with 0 < t <= tmax. Edge functions that
+ * are exactly 0 count as inside for both neighbours, so nothing slips through. */
+inline int rf_triangle(__global const float4* tris, uint leaf, const rf_ray* r, float tmax,
+                       float* t_out, float3* uvw_out)
+{
+    float3 A = tris[3u * leaf].xyz - r->o;
+    float3 B = tris[3u * leaf + 1u].xyz - r->o;
+    float3 C = tris[3u * leaf + 2u].xyz - r->o;
+    float Akz = rf_pick(A, r->kz), Bkz = rf_pick(B, r->kz), Ckz = rf_pick(C, r->kz);
+    float Ax = rf_pick(A, r->kx) - r->sx * Akz;
+    float Ay = rf_pick(A, r->ky) - r->sy * Akz;
+    float Bx = rf_pick(B, r->kx) - r->sx * Bkz;
+    float By = rf_pick(B, r->ky) - r->sy * Bkz;
+    float Cx = rf_pick(C, r->kx) - r->sx * Ckz;
+    float Cy = rf_pick(C, r->ky) - r->sy * Ckz;
+    float U = Cx * By - Cy * Bx;
+    float V = Ax * Cy - Ay * Cx;
+    float W = Bx * Ay - By * Ax;
+    if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f))
+        return 0;
+    float det = U + V + W;
+    if (det == 0.0f)
+        return 0;
+    float T = U * (r->sz * Akz) + V * (r->sz * Bkz) + W * (r->sz * Ckz);
+    float t = T / det;
+    if (!(t > 0.0f) || !(t <= tmax))
+        return 0;
+    *t_out = t;
+    *uvw_out = (float3)(U, V, W) / det;
+    return 1;
+}
+
+/* Keep (t, leaf) if it is nearer, or equally near with a smaller leaf index. */
+inline void rf_take_if_nearer(float t, uint leaf, float* best_t, uint* best_leaf)
+{
+    if (t < *best_t || (t == *best_t && leaf < *best_leaf)) {
+        *best_t = t;
+        *best_leaf = leaf;
+    }
+}
+
+/* Traversal A, any hit: stops at the first triangle hit with t <= tmax. */
+inline int rf_any_hit_skip(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                           const rf_ray* r, float tmax)
+{
+    uint i = 0u, leaf = 0u;
+    float t;
+    float3 uvw;
+    while (i < n_nodes) {
+        float4 lo, hi;
+        rf_load_node(nodes, i, &lo, &hi);
+        uint count = as_uint(lo.w);
+        if (rf_slab(lo, hi, r, tmax)) {
+            if (count == 1u) {
+                if (rf_triangle(tris, leaf, r, tmax, &t, &uvw))
+                    return 1;
+                leaf += 1u;
+            }
+            i += 1u;
+        } else {
+            i += count;
+            leaf += (count + 1u) / 2u;
+        }
+    }
+    return 0;
+}
+
+/* Traversal A, closest hit: the same walk, shrinking tmax as hits are found. */
+inline uint rf_closest_skip(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                            const rf_ray* r, float* best_t)
+{
+    uint i = 0u, leaf = 0u, best_leaf = RF_NO_HIT;
+    float t;
+    float3 uvw;
+    while (i < n_nodes) {
+        float4 lo, hi;
+        rf_load_node(nodes, i, &lo, &hi);
+        uint count = as_uint(lo.w);
+        if (rf_slab(lo, hi, r, *best_t)) {
+            if (count == 1u) {
+                if (rf_triangle(tris, leaf, r, *best_t, &t, &uvw))
+                    rf_take_if_nearer(t, leaf, best_t, &best_leaf);
+                leaf += 1u;
+            }
+            i += 1u;
+        } else {
+            i += count;
+            leaf += (count + 1u) / 2u;
+        }
+    }
+    return best_leaf;
+}
+
+/* Traversal B, closest hit: near child first by the split axis and the sign of
+ * d along it; a leaf's triangle index is its `extra` word. */
+inline uint rf_closest_ordered(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                               const rf_ray* r, float* best_t)
+{
+    uint stack[RF_STACK_SIZE];
+    int sp = 0;
+    uint best_leaf = RF_NO_HIT;
+    float t;
+    float3 uvw;
+    if (n_nodes == 0u)
+        return best_leaf;
+    stack[sp++] = 0u;
+    while (sp > 0) {
+        uint i = stack[--sp];
+        float4 lo, hi;
+        rf_load_node(nodes, i, &lo, &hi);
+        if (!rf_slab(lo, hi, r, *best_t))
+            continue;
+        uint extra = as_uint(hi.w);
+        if (as_uint(lo.w) == 1u) {
+            if (rf_triangle(tris, extra, r, *best_t, &t, &uvw))
+                rf_take_if_nearer(t, extra, best_t, &best_leaf);
+            continue;
+        }
+        uint left = i + 1u;
+        uint right = left + as_uint(nodes[2u * left].w);
+        /* the left child holds the lower side of the split: a ray going down
+         * the axis meets the right child first */
+        if (rf_pick(r->d, (int)extra) < 0.0f) {
+            stack[sp++] = left;
+            stack[sp++] = right;
+        } else {
+            stack[sp++] = right;
+            stack[sp++] = left;
+        }
+    }
+    return best_leaf;
+}
+
+/* The closest-hit traversal picked at build time (settings.traversal). */
+inline uint rf_closest(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                       const rf_ray* r, float* best_t)
+{
+#if RF_CLOSEST_ORDERED
+    return rf_closest_ordered(nodes, tris, n_nodes, r, best_t);
+#else
+    return rf_closest_skip(nodes, tris, n_nodes, r, best_t);
+#endif
+}

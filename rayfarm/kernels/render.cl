@@ -1,0 +1,234 @@
+/* render.cl: camera rays, robust AO ray origins, shading, and the kernels.
+ *
+ * Prepended by render.py: the layout defines (layout.py), the build switches
+ * (RF_SAMPLER, RF_CLOSEST_ORDERED, RF_STACK_SIZE, RF_RADIUS_FINITE, RF_GREY_ALBEDO),
+ * intersect.cl and samplers.cl.
+ *
+ * Kernels:
+ *   render_tile      one work-item per subpixel of a tile: the farm's path.
+ *   closest_hit_rays ray queries for tests and benchmarks (same traversal code).
+ *   any_hit_rays     any-hit queries (traversal A), origin.w = tmax.
+ *   export_rays      the exact primary and AO rays render_tile traces.
+ *   sample_dirs      sampler directions for given normals and pixel keys.
+ */
+
+/* Camera and frame geometry, passed as one struct-free set of float4s:
+ * cam_o = position, cam_f = forward, cam_r = r * tan(fov/2) * W/H,
+ * cam_u = u * tan(fov/2) (see rayfarm/scene/camera.py and docs/camera.md). */
+
+/* Primary ray through the centre of subpixel (X, Y) of a (WS x HS) subpixel frame. */
+inline float3 rf_camera_dir(float4 cam_f, float4 cam_r, float4 cam_u, uint X, uint Y, uint WS, uint HS)
+{
+    float s = ((float)X + 0.5f) / (float)WS;
+    float t = ((float)Y + 0.5f) / (float)HS;
+    float3 d = cam_f.xyz + (2.0f * s - 1.0f) * cam_r.xyz + (1.0f - 2.0f * t) * cam_u.xyz;
+    return normalize(d);
+}
+
+/* Move p off its surface along n by a number of float ulps that grows with |p|
+ * (Waechter & Binder, Ray Tracing Gems ch. 6): no scene-dependent epsilon. */
+inline float3 rf_offset_ray(float3 p, float3 n)
+{
+    const float origin = 1.0f / 32.0f;
+    const float float_scale = 1.0f / 65536.0f;
+    const float int_scale = 256.0f;
+    int3 of_i = convert_int3(int_scale * n);
+    float3 p_i = as_float3(as_int3(p) + select(of_i, -of_i, p < 0.0f));
+    return select(p_i, p + float_scale * n, fabs(p) < origin);
+}
+
+/* Hit point from barycentrics (more exact than o + t d) and the unit geometric
+ * normal facing the incoming ray. */
+inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d, float3* p, float3* n)
+{
+    float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
+    *p = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
+    float3 ng = normalize(cross(v1 - v0, v2 - v0));
+    *n = dot(ng, d) > 0.0f ? -ng : ng;
+}
+
+/* Barycentrics of the closest hit, recomputed once after traversal. */
+inline float3 rf_hit_uvw(__global const float4* tris, uint leaf, const rf_ray* r)
+{
+    float t;
+    float3 uvw = (float3)(1.0f / 3.0f);
+    rf_triangle(tris, leaf, r, INFINITY, &t, &uvw);
+    return uvw;
+}
+
+inline float rf_ao_tmax(float radius)
+{
+#if RF_RADIUS_FINITE
+    return radius;
+#else
+    return INFINITY;
+#endif
+}
+
+/* World direction of local sample (x, y, z) in the frame (b1, b2, n). */
+inline float3 rf_to_world(float4 s, float3 b1, float3 b2, float3 n)
+{
+    return s.x * b1 + s.y * b2 + s.z * n;
+}
+
+/* Ambient occlusion at p (offset origin o) with normal n: the sampler's estimator. */
+inline float rf_ambient_occlusion(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                                  float3 o, float3 n, uint key, uint n_samples,
+                                  __global const float* cells, float radius)
+{
+    float3 b1, b2;
+    rf_tangent_frame(n, &b1, &b2);
+    float tmax = rf_ao_tmax(radius);
+    float acc = 0.0f;
+    for (uint i = 0u; i < n_samples; ++i) {
+        float4 s = rf_sample(i, n_samples, key, cells);
+        rf_ray ray = rf_make_ray(o, rf_to_world(s, b1, b2, n));
+        int occluded = rf_any_hit_skip(nodes, tris, n_nodes, &ray, tmax);
+#if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
+        acc += occluded ? s.w : 0.0f;
+#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
+        acc += occluded ? 0.0f : s.w;
+#else
+        acc += occluded ? 0.0f : 1.0f;
+#endif
+    }
+#if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
+    return fmax(0.0f, 1.0f - acc);
+#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
+    return acc;
+#else
+    return acc / (float)n_samples;
+#endif
+}
+
+inline float3 rf_albedo(__global const float4* albedo, uint leaf, float grey)
+{
+#if RF_GREY_ALBEDO
+    return (float3)(grey);
+#else
+    return albedo[leaf].xyz;
+#endif
+}
+
+/* One subpixel per work-item. (x0s, y0s) is the tile origin and (ws, hs) its
+ * size, both in subpixels; (WS, HS) is the whole frame in subpixels; k is the
+ * supersampling factor. out is (hs, ws) float4, hit is (hs, ws) bytes. */
+__kernel void render_tile(__global const float4* nodes, __global const float4* tris,
+                          __global const float4* albedo, const uint n_nodes,
+                          __global const float* cells, const uint n_samples,
+                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
+                          const uint x0s, const uint y0s, const uint ws, const uint hs,
+                          const uint WS, const uint HS, const uint k,
+                          const uint seed, const uint frame, const float radius, const float grey,
+                          const float4 background, __global float4* out, __global uchar* hit)
+{
+    uint i = get_global_id(0), j = get_global_id(1);
+    if (i >= ws || j >= hs)
+        return;
+    uint X = x0s + i, Y = y0s + j;
+    rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS));
+    float best_t = INFINITY;
+    uint leaf = rf_closest(nodes, tris, n_nodes, &ray, &best_t);
+    uint idx = j * ws + i;
+    if (leaf == RF_NO_HIT) {
+        out[idx] = (float4)(background.xyz, 1.0f);
+        hit[idx] = 0;
+        return;
+    }
+    float3 p, n;
+    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &n);
+    uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
+    float ao = rf_ambient_occlusion(nodes, tris, n_nodes, rf_offset_ray(p, n), n, key, n_samples, cells, radius);
+    out[idx] = (float4)(rf_albedo(albedo, leaf, grey) * ao, 1.0f);
+    hit[idx] = 1;
+}
+
+/* Closest hit of arbitrary rays: t (INFINITY on a miss) and leaf (RF_NO_HIT). */
+__kernel void closest_hit_rays(__global const float4* nodes, __global const float4* tris, const uint n_nodes,
+                               __global const float4* origins, __global const float4* dirs, const uint n_rays,
+                               __global float* t_out, __global uint* leaf_out)
+{
+    uint g = get_global_id(0);
+    if (g >= n_rays)
+        return;
+    rf_ray ray = rf_make_ray(origins[g].xyz, dirs[g].xyz);
+    float best_t = INFINITY;
+    leaf_out[g] = rf_closest(nodes, tris, n_nodes, &ray, &best_t);
+    t_out[g] = best_t;
+}
+
+/* Any hit in (0, origins.w] by traversal A: 1 if occluded. */
+__kernel void any_hit_rays(__global const float4* nodes, __global const float4* tris, const uint n_nodes,
+                           __global const float4* origins, __global const float4* dirs, const uint n_rays,
+                           __global uchar* hit_out)
+{
+    uint g = get_global_id(0);
+    if (g >= n_rays)
+        return;
+    rf_ray ray = rf_make_ray(origins[g].xyz, dirs[g].xyz);
+    hit_out[g] = (uchar)rf_any_hit_skip(nodes, tris, n_nodes, &ray, origins[g].w);
+}
+
+/* The rays render_tile traces for one tile: primary (origin, dir) per subpixel
+ * and, for subpixels that hit, n_samples AO rays (origin with w = tmax, dir);
+ * AO slots of missing subpixels get w = -1. */
+__kernel void export_rays(__global const float4* nodes, __global const float4* tris, const uint n_nodes,
+                          __global const float* cells, const uint n_samples,
+                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
+                          const uint x0s, const uint y0s, const uint ws, const uint hs,
+                          const uint WS, const uint HS, const uint k,
+                          const uint seed, const uint frame, const float radius,
+                          __global float4* prim_dir, __global float4* ao_orig, __global float4* ao_dir)
+{
+    uint i = get_global_id(0), j = get_global_id(1);
+    if (i >= ws || j >= hs)
+        return;
+    uint X = x0s + i, Y = y0s + j;
+    uint idx = j * ws + i;
+    rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS));
+    prim_dir[idx] = (float4)(ray.d, 0.0f);
+    float best_t = INFINITY;
+    uint leaf = rf_closest(nodes, tris, n_nodes, &ray, &best_t);
+    if (leaf == RF_NO_HIT) {
+        for (uint s = 0u; s < n_samples; ++s) {
+            ao_orig[idx * n_samples + s] = (float4)(0.0f, 0.0f, 0.0f, -1.0f);
+            ao_dir[idx * n_samples + s] = (float4)(0.0f, 0.0f, 1.0f, 0.0f);
+        }
+        return;
+    }
+    float3 p, n, b1, b2;
+    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &n);
+    float3 o = rf_offset_ray(p, n);
+    rf_tangent_frame(n, &b1, &b2);
+    uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
+    for (uint s = 0u; s < n_samples; ++s) {
+        float4 smp = rf_sample(s, n_samples, key, cells);
+        ao_orig[idx * n_samples + s] = (float4)(o, rf_ao_tmax(radius));
+        ao_dir[idx * n_samples + s] = (float4)(rf_to_world(smp, b1, b2, n), 0.0f);
+    }
+}
+
+/* Sampler output for normals[g] and pixel keys keys[g]: n_samples (dir, weight). */
+__kernel void sample_dirs(__global const float4* normals, __global const uint* keys, const uint n_items,
+                          __global const float* cells, const uint n_samples, __global float4* out)
+{
+    uint g = get_global_id(0);
+    if (g >= n_items)
+        return;
+    float3 n = normals[g].xyz, b1, b2;
+    rf_tangent_frame(n, &b1, &b2);
+    for (uint s = 0u; s < n_samples; ++s) {
+        float4 smp = rf_sample(s, n_samples, keys[g], cells);
+        out[g * n_samples + s] = (float4)(rf_to_world(smp, b1, b2, n), smp.w);
+    }
+}
+
+/* Pixel keys for (seed, frame, px, py, sub) rows: lets tests check the hash. */
+__kernel void pixel_keys(__global const uint* rows, const uint n_rows, __global uint* out)
+{
+    uint g = get_global_id(0);
+    if (g >= n_rows)
+        return;
+    __global const uint* r = rows + 5u * g;
+    out[g] = rf_pixel_key(r[0], r[1], r[2], r[3], r[4]);
+}

@@ -1,0 +1,441 @@
+"""Rendering one tile with OpenCL: scene upload, kernel specialisation, ray queries.
+
+* :func:`upload_scene` puts one scene's flat BVH, leaf-ordered triangles and
+  per-leaf albedo on the device once; the farm reuses the :class:`SceneBuffers`
+  for every tile.
+* :func:`render_tile` renders a tile's (h·k)×(w·k) subpixels (the seed's
+  "render too large, then shrink" layout) and returns float32 RGBA and
+  :class:`TileStats`.
+* Kernels are specialised with ``#define``s to what a scene and its settings
+  need (sampler, closest-hit traversal, finite radius, grey albedo, stack depth),
+  and built once per (device, source, options) by :func:`device.build_program`.
+* :func:`closest_hit`, :func:`any_hit`, :func:`export_rays` and
+  :func:`sample_directions` run the same device code on given rays, for the
+  tests (against float64 references) and the benchmark (against Embree).
+"""
+
+import math
+import pathlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rayfarm.bvh_cache import layout
+from rayfarm.errors import JobSpecError, SceneError
+from rayfarm.kernels import device as devmod
+from rayfarm.kernels import samplers
+
+KERNEL_DIR = pathlib.Path(__file__).resolve().parent
+KERNEL_FILES = ("intersect.cl", "samplers.cl", "render.cl")
+BUILD_OPTIONS = ("-cl-std=CL1.2",)
+TRAVERSALS = {"ordered": 1, "skip": 0}  # closest-hit traversal: B (ordered) or A (skip)
+NO_HIT = 0xFFFFFFFF
+
+_kernels = {}
+_cell_buffers = {}
+
+
+def _cl():
+    import pyopencl as cl
+
+    return cl
+
+
+@dataclass
+class TileStats:
+    """What one tile cost: rays traced by kind and wall seconds (enqueue to readback)."""
+
+    primary_rays: int
+    ao_rays: int
+    seconds: float
+    samples_per_hit: int
+
+    @property
+    def rays(self) -> int:
+        """All rays traced."""
+        return self.primary_rays + self.ao_rays
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict."""
+        return dict(self.__dict__)
+
+
+@dataclass
+class SceneBuffers:
+    """One scene on one device: buffers uploaded once and the facts kernels need."""
+
+    device: object
+    context: object
+    queue: object
+    nodes: object  # cl.Buffer of NODE_DTYPE (2 float4 per node)
+    triangles: object  # cl.Buffer of leaf-ordered packed triangles (3 float4 each)
+    albedo: object  # cl.Buffer of float4 per leaf (material Kd)
+    n_nodes: int
+    n_triangles: int
+    stack_size: int  # traversal B's stack: tree depth + 2
+    tri_order: np.ndarray  # leaf j holds input triangle tri_order[j]
+    bounds: tuple  # (bmin, bmax) of the root
+
+
+# ------------------------------------------------------------------ upload
+
+
+def _resolve_queue(device_or_queue):
+    """(device, context, queue) from a Device, a CommandQueue, a spec string or None."""
+    cl = _cl()
+    if isinstance(device_or_queue, cl.CommandQueue):
+        return device_or_queue.device, device_or_queue.context, device_or_queue
+    dev = device_or_queue if isinstance(device_or_queue, cl.Device) else devmod.get_device(device_or_queue)
+    return dev, devmod.get_context(dev), devmod.get_queue(dev)
+
+
+def tree_depth(nodes: np.ndarray) -> int:
+    """Edges on the longest root-to-leaf path of a flat BVH (0 for one leaf)."""
+    count = nodes["node_count"].astype(np.int64)
+    if len(count) == 0:
+        return 0
+    frontier = np.array([0], dtype=np.int64)
+    depth = -1
+    while len(frontier):
+        depth += 1
+        inner = frontier[count[frontier] > 1]
+        left = inner + 1
+        frontier = np.concatenate([left, left + count[left]])
+    return depth
+
+
+def _check_bvh(nodes: np.ndarray, tri_order: np.ndarray, n_triangles: int):
+    """Reject a BVH that does not match the mesh or the flat layout."""
+    n = n_triangles
+    if nodes.dtype != layout.NODE_DTYPE:
+        raise SceneError(f"BVH nodes have dtype {nodes.dtype}, expected layout.NODE_DTYPE")
+    if len(nodes) != max(2 * n - 1, 0) or len(tri_order) != n:
+        raise SceneError(f"BVH has {len(nodes)} nodes / {len(tri_order)} leaves for {n} triangles; rebuild it")
+    if n and int(nodes["node_count"][0]) != len(nodes):
+        raise SceneError("BVH root node_count does not cover the array; the cache entry is corrupt, rebuild it")
+    leaves = nodes["node_count"] == 1
+    if n and (np.count_nonzero(leaves) != n or int(nodes["extra"][leaves].max()) >= n):
+        raise SceneError("BVH leaves do not index the triangle array; rebuild it")
+
+
+def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
+    """float32 (n, 4) Kd per leaf-ordered triangle; white without materials."""
+    materials = getattr(mesh, "materials", None) or []
+    n = len(tri_order)
+    out = np.ones((n, 4), dtype=np.float32)
+    if materials:
+        kd = np.array([m.kd for m in materials], dtype=np.float32).reshape(-1, 3)
+        index = np.asarray(mesh.material_index, dtype=np.int64)[tri_order]
+        out[:, :3] = kd[index]
+    return out
+
+
+def upload_scene(device_or_queue, mesh, bvh) -> SceneBuffers:
+    """Upload a mesh and its flat BVH once; the buffers serve every tile of the scene."""
+    cl = _cl()
+    dev, ctx, queue = _resolve_queue(device_or_queue)
+    triangles = np.asarray(mesh.triangles, dtype=np.float32).reshape(-1, 3, 3)
+    nodes = np.ascontiguousarray(bvh.nodes)
+    tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
+    if len(triangles) == 0:
+        raise SceneError("the scene has no triangles to render")
+    _check_bvh(nodes, tri_order, len(triangles))
+    packed = layout.pack_triangles(triangles[tri_order])
+    flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+    return SceneBuffers(
+        device=dev,
+        context=ctx,
+        queue=queue,
+        nodes=cl.Buffer(ctx, flags, hostbuf=nodes),
+        triangles=cl.Buffer(ctx, flags, hostbuf=packed),
+        albedo=cl.Buffer(ctx, flags, hostbuf=_leaf_albedo(mesh, tri_order)),
+        n_nodes=len(nodes),
+        n_triangles=len(triangles),
+        stack_size=tree_depth(nodes) + 2,
+        tri_order=tri_order,
+        bounds=(tuple(map(float, nodes["bmin"][0])), tuple(map(float, nodes["bmax"][0]))),
+    )
+
+
+# ----------------------------------------------------------------- programs
+
+
+def _grey_albedo(settings):
+    """The one grey value when the user set ``albedo``, else None (use materials)."""
+    if settings.albedo in (None, "materials"):
+        return None
+    try:
+        return float(settings.albedo)
+    except (TypeError, ValueError):
+        raise JobSpecError(f"albedo must be 'materials' or a number, got {settings.albedo!r}") from None
+
+
+def kernel_source(sampler="ring", traversal="ordered", radius_finite=False, grey=False, stack_size=64) -> str:
+    """The full OpenCL source for one specialisation: defines + the three .cl files."""
+    if traversal not in TRAVERSALS:
+        raise JobSpecError(f"unknown traversal {traversal!r}; choose one of {', '.join(TRAVERSALS)}")
+    switches = [
+        f"#define RF_CLOSEST_ORDERED {TRAVERSALS[traversal]}",
+        f"#define RF_STACK_SIZE {int(stack_size)}",
+        f"#define RF_RADIUS_FINITE {int(bool(radius_finite))}",
+        f"#define RF_GREY_ALBEDO {int(bool(grey))}",
+    ]
+    parts = [layout.opencl_defines(), samplers.opencl_defines(sampler), "\n".join(switches) + "\n"]
+    parts += [(KERNEL_DIR / name).read_text() for name in KERNEL_FILES]
+    return "\n".join(parts)
+
+
+def _kernel(scene: SceneBuffers, name: str, sampler="cosine", traversal="ordered", radius_finite=False, grey=False):
+    """The kernel ``name`` of the specialisation, built once and kept."""
+    source = kernel_source(sampler, traversal, radius_finite, grey, scene.stack_size)
+    program = devmod.build_program(scene.device, source, BUILD_OPTIONS)
+    key = (id(program), name)
+    if key not in _kernels:
+        _kernels[key] = (program, getattr(program, name))  # keep program alive with its kernel
+    return _kernels[key][1]
+
+
+def _cells_buffer(context, sampler: str, samples: int):
+    """The sampler's ring cell table on the device (a dummy for other samplers)."""
+    cl = _cl()
+    key = (context.int_ptr, samplers.get_sampler(sampler).name, int(samples))
+    if key not in _cell_buffers:
+        table = samplers.cell_table(sampler, samples)
+        _cell_buffers[key] = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=table)
+    return _cell_buffers[key]
+
+
+# -------------------------------------------------------------------- tiles
+
+
+def camera_vectors(camera, width: int, height: int):
+    """float32 (o, f, r·tan·W/H, u·tan) as float4s for the kernels."""
+    f, r, u = camera.basis()
+    h = math.tan(math.radians(camera.fov) / 2.0)
+    vecs = [np.asarray(camera.position, dtype=np.float64), f, r * h * (width / height), u * h]
+    return [np.array([*v, 0.0], dtype=np.float32) for v in vecs]
+
+
+def check_settings(settings):
+    """Raise :class:`JobSpecError` listing every bad render setting."""
+    problems = []
+    for name in ("width", "height", "supersampling", "samples"):
+        value = getattr(settings, name)
+        if not isinstance(value, (int, np.integer)) or value < 1:
+            problems.append(f"{name} must be a positive integer, got {value!r}")
+    if settings.sampler not in samplers.SAMPLERS:
+        problems.append(f"unknown sampler {settings.sampler!r}; choose one of {', '.join(samplers.SAMPLERS)}")
+    if settings.traversal not in TRAVERSALS:
+        problems.append(f"unknown traversal {settings.traversal!r}; choose one of {', '.join(TRAVERSALS)}")
+    radius = settings.ao_radius
+    if not isinstance(radius, (int, float)) or math.isnan(radius) or radius <= 0:
+        problems.append(f"ao_radius must be > 0 (or inf), got {radius!r}")
+    if len(tuple(settings.background)) != 3:
+        problems.append(f"background must be 3 numbers, got {settings.background!r}")
+    if problems:
+        raise JobSpecError(problems, source="render settings")
+    _grey_albedo(settings)
+
+
+def _check_tile(settings, tile):
+    """A tile must be non-empty and inside the frame."""
+    if tile.w < 1 or tile.h < 1 or tile.x0 < 0 or tile.y0 < 0:
+        raise JobSpecError(f"tile {tile} is empty or has a negative origin")
+    if tile.x0 + tile.w > settings.width or tile.y0 + tile.h > settings.height:
+        raise JobSpecError(f"tile {tile} lies outside the {settings.width}x{settings.height} frame")
+
+
+def _frame_args(scene, camera, settings, tile, frame):
+    """The camera/tile/sampling arguments render_tile and export_rays share."""
+    k = settings.supersampling
+    cam = camera_vectors(camera, settings.width, settings.height)
+    n = np.uint32
+    return [
+        _cells_buffer(scene.context, settings.sampler, settings.samples),
+        n(samplers.samples_used(settings.sampler, settings.samples)),
+        *cam,
+        n(tile.x0 * k), n(tile.y0 * k), n(tile.w * k), n(tile.h * k),
+        n(settings.width * k), n(settings.height * k), n(k),
+        n(settings.seed % 2**32), n(frame % 2**32),
+        np.float32(settings.ao_radius if math.isfinite(settings.ao_radius) else 0.0),
+    ]
+
+
+def _specialisation(settings):
+    """Keyword arguments for :func:`_kernel` from render settings."""
+    return dict(
+        sampler=settings.sampler,
+        traversal=settings.traversal,
+        radius_finite=math.isfinite(settings.ao_radius),
+        grey=_grey_albedo(settings) is not None,
+    )
+
+
+def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
+    """Render one tile: float32 RGBA (h·k, w·k, 4) of subpixels and :class:`TileStats`.
+
+    Subpixel values depend only on (camera, settings, frame, subpixel position):
+    the same pixel is bit-identical whichever tile renders it.
+    """
+    cl = _cl()
+    check_settings(settings)
+    _check_tile(settings, tile)
+    k = settings.supersampling
+    ws, hs = tile.w * k, tile.h * k
+    start = time.perf_counter()
+    kernel = _kernel(scene, "render_tile", **_specialisation(settings))
+    rgba = np.empty((hs, ws, 4), dtype=np.float32)
+    hits = np.empty((hs, ws), dtype=np.uint8)
+    out_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, rgba.nbytes)
+    hit_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, hits.nbytes)
+    grey = _grey_albedo(settings)
+    background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
+    args = [scene.nodes, scene.triangles, scene.albedo, np.uint32(scene.n_nodes)]
+    args += _frame_args(scene, camera, settings, tile, frame)
+    args += [np.float32(1.0 if grey is None else grey), background, out_buf, hit_buf]
+    kernel(scene.queue, (ws, hs), None, *args)
+    cl.enqueue_copy(scene.queue, rgba, out_buf)
+    cl.enqueue_copy(scene.queue, hits, hit_buf)
+    scene.queue.finish()
+    used = samplers.samples_used(settings.sampler, settings.samples)
+    stats = TileStats(
+        primary_rays=ws * hs,
+        ao_rays=int(np.count_nonzero(hits)) * used,
+        seconds=time.perf_counter() - start,
+        samples_per_hit=used,
+    )
+    return rgba, stats
+
+
+# --------------------------------------------------------------- ray queries
+
+
+def _float4(a, w=0.0):
+    """(n, 3) or (n, 4) → contiguous float32 (n, 4); w fills a missing 4th column."""
+    a = np.asarray(a, dtype=np.float32)
+    if a.shape[-1] == 4:
+        return np.ascontiguousarray(a)
+    out = np.empty((len(a), 4), dtype=np.float32)
+    out[:, :3] = a
+    out[:, 3] = w
+    return out
+
+
+def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered"):
+    """Closest hits: (t float32, leaf uint32, input triangle int64 or -1) per ray."""
+    cl = _cl()
+    o, d = _float4(origins), _float4(dirs)
+    n = len(o)
+    t = np.empty(n, dtype=np.float32)
+    leaf = np.empty(n, dtype=np.uint32)
+    mf = cl.mem_flags
+    o_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o)
+    d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
+    t_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(t.nbytes, 4))
+    l_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(leaf.nbytes, 4))
+    kernel = _kernel(scene, "closest_hit_rays", traversal=traversal)
+    kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
+           o_buf, d_buf, np.uint32(n), t_buf, l_buf)
+    cl.enqueue_copy(scene.queue, t, t_buf)
+    cl.enqueue_copy(scene.queue, leaf, l_buf)
+    scene.queue.finish()
+    tri = np.where(leaf == NO_HIT, -1, scene.tri_order[np.minimum(leaf, scene.n_triangles - 1)])
+    return t, leaf, tri
+
+
+def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf):
+    """Any hit in (0, tmax] by traversal A: bool per ray. ``origins`` (n, 4) carry tmax in w."""
+    cl = _cl()
+    o = _float4(origins)
+    if np.asarray(origins).shape[-1] == 3:
+        o[:, 3] = np.broadcast_to(np.asarray(tmax, dtype=np.float32), (len(o),))
+    d = _float4(dirs)
+    n = len(o)
+    hit = np.empty(n, dtype=np.uint8)
+    mf = cl.mem_flags
+    o_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o)
+    d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
+    h_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(hit.nbytes, 4))
+    kernel = _kernel(scene, "any_hit_rays")
+    kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
+           o_buf, d_buf, np.uint32(n), h_buf)
+    cl.enqueue_copy(scene.queue, hit, h_buf)
+    scene.queue.finish()
+    return hit.astype(bool)
+
+
+def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
+    """The exact rays render_tile traces for a tile.
+
+    Returns dict: ``primary_origin`` (3,), ``primary_dir`` (m, 3), ``ao_origin``
+    (q, 3), ``ao_dir`` (q, 3), ``ao_tmax`` (q,) for the subpixels that hit.
+    """
+    cl = _cl()
+    check_settings(settings)
+    _check_tile(settings, tile)
+    k = settings.supersampling
+    ws, hs = tile.w * k, tile.h * k
+    used = samplers.samples_used(settings.sampler, settings.samples)
+    prim = np.empty((ws * hs, 4), dtype=np.float32)
+    ao_o = np.empty((ws * hs * used, 4), dtype=np.float32)
+    ao_d = np.empty((ws * hs * used, 4), dtype=np.float32)
+    mf = cl.mem_flags
+    bufs = [cl.Buffer(scene.context, mf.WRITE_ONLY, a.nbytes) for a in (prim, ao_o, ao_d)]
+    spec = _specialisation(settings)
+    spec.pop("grey")
+    kernel = _kernel(scene, "export_rays", **spec)
+    args = [scene.nodes, scene.triangles, np.uint32(scene.n_nodes)]
+    args += _frame_args(scene, camera, settings, tile, frame) + bufs
+    kernel(scene.queue, (ws, hs), None, *args)
+    for host, buf in zip((prim, ao_o, ao_d), bufs):
+        cl.enqueue_copy(scene.queue, host, buf)
+    scene.queue.finish()
+    keep = ao_o[:, 3] >= 0
+    return {
+        "primary_origin": np.asarray(camera.position, dtype=np.float32),
+        "primary_dir": prim[:, :3].copy(),
+        "ao_origin": ao_o[keep, :3].copy(),
+        "ao_dir": ao_d[keep, :3].copy(),
+        "ao_tmax": ao_o[keep, 3].copy(),
+    }
+
+
+def sample_directions(scene_or_device, sampler: str, samples: int, normals, keys):
+    """Device sampler output: world (dir, weight) float32 (items, n_used, 4)."""
+    cl = _cl()
+    if isinstance(scene_or_device, SceneBuffers):
+        dev, ctx, queue = scene_or_device.device, scene_or_device.context, scene_or_device.queue
+    else:
+        dev, ctx, queue = _resolve_queue(scene_or_device)
+    normals = _float4(normals)
+    keys = np.ascontiguousarray(keys, dtype=np.uint32)
+    used = samplers.samples_used(sampler, samples)
+    out = np.empty((len(normals), used, 4), dtype=np.float32)
+    mf = cl.mem_flags
+    n_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=normals)
+    k_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=keys)
+    o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
+    source = kernel_source(sampler=sampler)
+    program = devmod.build_program(dev, source, BUILD_OPTIONS)
+    program.sample_dirs(queue, (len(normals),), None, n_buf, k_buf, np.uint32(len(normals)),
+                        _cells_buffer(ctx, sampler, samples), np.uint32(used), o_buf)
+    cl.enqueue_copy(queue, out, o_buf)
+    queue.finish()
+    return out
+
+
+def device_pixel_keys(device_spec, rows):
+    """Device rf_pixel_key for (n, 5) uint32 rows (seed, frame, px, py, sub)."""
+    cl = _cl()
+    dev, ctx, queue = _resolve_queue(device_spec)
+    rows = np.ascontiguousarray(rows, dtype=np.uint32)
+    out = np.empty(len(rows), dtype=np.uint32)
+    mf = cl.mem_flags
+    r_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=rows)
+    o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
+    program = devmod.build_program(dev, kernel_source(sampler="cosine"), BUILD_OPTIONS)
+    program.pixel_keys(queue, (len(rows),), None, r_buf, np.uint32(len(rows)), o_buf)
+    cl.enqueue_copy(queue, out, o_buf)
+    queue.finish()
+    return out

@@ -1,0 +1,102 @@
+/* samplers.cl: the counter-based RNG, the tangent frame, and the AO samplers.
+ *
+ * The float64 numpy reference of every function here is rayfarm/kernels/samplers.py;
+ * the sampler ids (RF_SAMPLER_*) are defined there and passed in as #defines.
+ *
+ * Each sampler returns a direction in the local frame (z = normal) and a weight.
+ * Estimators (see samplers.py for why):
+ *   ring, ring-jittered: AO = 1 - sum of the weights of occluded directions
+ *                        (the weights are cells' cosine measures, summing to 1);
+ *   cosine, fibonacci:   AO = unoccluded count / N;
+ *   uniform:             AO = sum over unoccluded directions of 2 cos(theta) / N.
+ */
+
+#define RF_TWO_PI 6.283185307179586f
+/* fractional part of the golden ratio, for the spherical-Fibonacci azimuths */
+#define RF_GOLDEN_FRAC 0.6180339887498949f
+
+/* lowbias32 (C. Wellons): a full-avalanche 32-bit integer hash. */
+inline uint rf_mix(uint x)
+{
+    x ^= x >> 16;
+    x *= 0x7feb352du;
+    x ^= x >> 15;
+    x *= 0x846ca68bu;
+    x ^= x >> 16;
+    return x;
+}
+
+/* The key of one subpixel: a hash of (seed, frame, pixel x, y, subpixel). No
+ * state is carried between pixels, so a value never depends on its tile. */
+inline uint rf_pixel_key(uint seed, uint frame, uint px, uint py, uint sub)
+{
+    uint h = rf_mix(seed ^ 0x9e3779b9u);
+    h = rf_mix(h ^ frame);
+    h = rf_mix(h ^ px);
+    h = rf_mix(h ^ py);
+    h = rf_mix(h ^ sub);
+    return h;
+}
+
+/* Uniform float in [0, 1) for (key, sample, dimension): top 24 bits of a hash. */
+inline float rf_uniform(uint key, uint sample, uint dim)
+{
+    uint h = rf_mix(key ^ rf_mix(sample * 4u + dim + 0x632be5abu));
+    return (float)(h >> 8) * 0x1.0p-24f;
+}
+
+/* Orthonormal basis around unit n, robust for every n (Duff et al., JCGT 2017). */
+inline void rf_tangent_frame(float3 n, float3* b1, float3* b2)
+{
+    float sign = copysign(1.0f, n.z);
+    float a = -1.0f / (sign + n.z);
+    float b = n.x * n.y * a;
+    *b1 = (float3)(1.0f + sign * n.x * n.x * a, sign * b, -sign * n.x);
+    *b2 = (float3)(b, sign + n.y * n.y * a, -n.y);
+}
+
+/* Local direction from the unit square by the cosine-weighted disk map. */
+inline float3 rf_cosine_map(float u1, float u2)
+{
+    float r = sqrt(u1);
+    float phi = RF_TWO_PI * u2;
+    return (float3)(r * cos(phi), r * sin(phi), sqrt(fmax(0.0f, 1.0f - u1)));
+}
+
+/* Sample i of n for the sampler picked at build time (RF_SAMPLER). `cells` holds
+ * the ring layout, 8 floats per cell: z_lo, z_hi, phi_lo, dphi, weight, dir.xyz. */
+inline float4 rf_sample(uint i, uint n, uint key, __global const float* cells)
+{
+#if RF_SAMPLER == RF_SAMPLER_RING
+    __global const float* c = cells + 8u * i;
+    return (float4)(c[5], c[6], c[7], c[4]);
+#elif RF_SAMPLER == RF_SAMPLER_RING_JITTERED
+    __global const float* c = cells + 8u * i;
+    /* cosine-distributed within the cell: z^2 uniform on [z_lo^2, z_hi^2] */
+    float z2lo = c[0] * c[0], z2hi = c[1] * c[1];
+    float z = sqrt(z2lo + rf_uniform(key, i, 0u) * (z2hi - z2lo));
+    float rotation = rf_uniform(key, 0xffffffffu, 0u);  /* one per pixel */
+    float phi = c[2] + rf_uniform(key, i, 1u) * c[3] + RF_TWO_PI * rotation;
+    float s = sqrt(fmax(0.0f, 1.0f - z * z));
+    return (float4)(s * cos(phi), s * sin(phi), z, c[4]);
+#elif RF_SAMPLER == RF_SAMPLER_COSINE
+    return (float4)(rf_cosine_map(rf_uniform(key, i, 0u), rf_uniform(key, i, 1u)), 1.0f / (float)n);
+#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
+    float z = 1.0f - rf_uniform(key, i, 0u);
+    float s = sqrt(fmax(0.0f, 1.0f - z * z));
+    float phi = RF_TWO_PI * rf_uniform(key, i, 1u);
+    return (float4)(s * cos(phi), s * sin(phi), z, 2.0f * z / (float)n);
+#elif RF_SAMPLER == RF_SAMPLER_FIBONACCI
+    /* a rank-1 (Fibonacci) lattice on the square, randomly shifted per pixel
+     * (Cranley-Patterson), mapped to the cosine hemisphere */
+    float shift1 = rf_uniform(key, 0xffffffffu, 0u);
+    float shift2 = rf_uniform(key, 0xffffffffu, 1u);
+    float u1 = ((float)i + 0.5f) / (float)n + shift1;
+    float u2 = (float)i * RF_GOLDEN_FRAC + shift2;
+    u1 -= floor(u1);
+    u2 -= floor(u2);
+    return (float4)(rf_cosine_map(u1, u2), 1.0f / (float)n);
+#else
+#error "unknown RF_SAMPLER"
+#endif
+}
