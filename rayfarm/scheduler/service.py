@@ -1,0 +1,214 @@
+"""The scheduler: expand submitted jobs, reclaim expired leases, assemble frames.
+
+One :meth:`Scheduler.step` does each duty once; :meth:`Scheduler.run` loops it. Any
+number of schedulers may run against one Redis: expansion is one WATCH/MULTI
+transaction per job, XAUTOCLAIM hands an expired lease to one scheduler only, a
+ready frame is announced once on a stream read by one consumer group, and a
+per-frame SET NX claim plus the "written" set make each frame written once.
+
+A frame is assembled as soon as its last tile lands (the store that completes it
+announces it), not at the end of the job.
+"""
+
+import logging
+import os
+import socket
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from rayfarm import queue as q
+from rayfarm.errors import CacheIntegrityError, RayfarmError
+from rayfarm.kernels.settings import RenderSettings
+from rayfarm.scheduler.tileresult import decode_tile
+from rayfarm.scheduler.tiling import split_tiles
+
+log = logging.getLogger("rayfarm.scheduler")
+
+# How long non-holders of a job's BVH leave its tiles to workers that hold it, when
+# the last build time is not known.
+DEFAULT_AFFINITY_S = 2.0
+MAX_AFFINITY_S = 30.0
+
+
+def tile_payloads(frames, settings: RenderSettings) -> list:
+    """The queue payload of every tile of every frame, frame by frame."""
+    tiles = split_tiles(settings.width, settings.height, settings.tile)
+    return [
+        {"frame": int(f), "index": i, "x0": t.x0, "y0": t.y0, "w": t.w, "h": t.h}
+        for f in frames
+        for i, t in enumerate(tiles)
+    ]
+
+
+def assemble_frame(settings: RenderSettings, tiles: list, blobs: list) -> np.ndarray:
+    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled)."""
+    frame = np.zeros((settings.height, settings.width, 4), dtype=np.float32)
+    for tile, blob in zip(tiles, blobs):
+        pixels, _ = decode_tile(blob)
+        if pixels.shape[:2] != (tile.h, tile.w):
+            raise CacheIntegrityError(f"tile at ({tile.x0},{tile.y0}) is {pixels.shape[:2]}, expected {(tile.h, tile.w)}")
+        frame[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels
+    return frame
+
+
+def default_write_frame(rgba, base_path, metadata):
+    """Write EXR + PNG with the output module (imported late: OpenImageIO is heavy)."""
+    from rayfarm.scheduler.output import write_frame
+
+    return write_frame(rgba, base_path, metadata)
+
+
+def output_base(meta: dict, frame: int, out_root) -> Path:
+    """Where ``frame`` of the job goes under this scheduler's ``out_root``."""
+    from rayfarm.scene.jobspec import Job
+
+    job = Job.from_dict(meta["spec"]).with_out_root(out_root)
+    return Path(job.output_base(frame))
+
+
+class Scheduler:
+    """One scheduler process's duties against one Redis database."""
+
+    def __init__(self, client, out_root=".", clock=time.time, lease_s=q.DEFAULT_LEASE_S,
+                 write_frame=default_write_frame, scheduler_id=None, reclaim_every_s=None):
+        self.farm = q.FarmQueue(client, clock)
+        self.clock = clock
+        self.out_root = Path(out_root).resolve()
+        self.lease_s = float(lease_s)
+        self.write_frame = write_frame
+        self.id = scheduler_id or f"sched-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        self.reclaim_every_s = reclaim_every_s if reclaim_every_s is not None else self.lease_s / 4
+        self._last_reclaim = -1e18
+        self._meta = {}
+        self.written = []  # (job, frame, paths) written by this scheduler
+
+    def meta(self, job_id: str) -> dict:
+        """The job's (immutable) metadata, cached."""
+        if job_id not in self._meta:
+            self._meta[job_id] = self.farm.job(job_id)
+        return self._meta[job_id]
+
+    def step(self) -> int:
+        """Do each duty once; return how many things happened (0 = idle)."""
+        n = self.expand_submitted()
+        now = self.clock()
+        if now - self._last_reclaim >= self.reclaim_every_s:
+            self._last_reclaim = now
+            n += self.reclaim()
+        n += self.assemble_ready()
+        n += self.settle_finished()
+        return n
+
+    def run(self, until=None, poll_s=0.05, sleep=time.sleep) -> None:
+        """Loop :meth:`step` until ``until()`` is true (forever if None)."""
+        while until is None or not until():
+            if self.step() == 0:
+                sleep(poll_s)
+
+    # duties ---------------------------------------------------------------------
+
+    def expand_submitted(self) -> int:
+        """Turn submitted jobs into queued tiles (one transaction per job)."""
+        n = 0
+        for entry_id, job_id in self.farm.take_submitted(self.id):
+            try:
+                meta = self.farm.job(job_id)
+            except RayfarmError:
+                self.farm.r.xack(q.submitted_stream(), q.SCHEDULERS_GROUP, entry_id)
+                continue
+            settings = RenderSettings.from_dict(meta["settings"])
+            payloads = tile_payloads(meta["frames"], settings)
+            extra = self.affinity(meta)
+            extra["queued_at"] = self.clock()
+            if self.farm.expand(job_id, entry_id, payloads, extra):
+                log.info("expanded %s into %d tiles", job_id, len(payloads))
+                n += 1
+        return n
+
+    def affinity(self, meta: dict) -> dict:
+        """Affinity fields for a job: its BVH key and until when only holders take tiles.
+
+        Only set when a live worker already holds the key; otherwise anyone starts.
+        """
+        key, build_s = self.farm.known_bvh_key(meta["bvh_field"])
+        if key is None:
+            return {"bvh_key": None, "affinity_until": 0.0}
+        holders = [w for w in self.farm.workers() if key in (w.get("bvh_keys") or [])]
+        if not holders:
+            return {"bvh_key": key, "affinity_until": 0.0}
+        delay = min(build_s if build_s else DEFAULT_AFFINITY_S, MAX_AFFINITY_S)
+        return {"bvh_key": key, "affinity_until": self.clock() + delay}
+
+    def reclaim(self) -> int:
+        """Requeue (or dead-letter) tiles whose worker's lease expired."""
+        n = 0
+        for job_id in self.farm.active_jobs():
+            meta = self.meta(job_id)
+            requeued, dead = self.farm.reclaim_expired(job_id, self.lease_s, int(meta.get("max_attempts", 3)))
+            if requeued or dead:
+                log.warning("%s: %d expired lease(s) requeued, %d tile(s) dead", job_id, requeued, dead)
+            n += requeued + dead
+        return n
+
+    def assemble_ready(self) -> int:
+        """Assemble and write every frame whose last tile has landed."""
+        n = 0
+        for ready in self.farm.take_ready_frames(self.id):
+            n += self.assemble_one(ready)
+        return n
+
+    def assemble_one(self, ready) -> int:
+        """Assemble, write and record one frame, exactly once across schedulers."""
+        state = self.farm.state(ready.job_id)
+        if state in (None, q.CANCELLED) or self.farm.frame_written(ready.job_id, ready.frame):
+            self.farm.release_ready(ready)
+            return 0
+        if not self.farm.claim_frame(ready.job_id, ready.frame, self.id):
+            return 0  # another scheduler is on it; its entry stays pending until it finishes
+        t0 = time.perf_counter()
+        meta = self.meta(ready.job_id)
+        settings = RenderSettings.from_dict(meta["settings"])
+        tiles = split_tiles(settings.width, settings.height, settings.tile)
+        tile_ids = [q.tile_id(ready.frame, i) for i in range(len(tiles))]
+        blobs = self.farm.tile_results(ready.job_id, tile_ids)
+        rgba = assemble_frame(settings, tiles, blobs)
+        base = output_base(meta, ready.frame, self.out_root)
+        metadata = self.frame_metadata(meta, ready.frame)
+        paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
+        seconds = time.perf_counter() - t0
+        if self.farm.mark_written(ready, tile_ids, paths, seconds):
+            self.written.append((ready.job_id, ready.frame, paths))
+            return 1
+        return 0
+
+    def frame_metadata(self, meta: dict, frame: int) -> dict:
+        """What goes in the EXR header: job, frame, settings, camera, farm timings."""
+        prog = self.farm.progress(meta["id"])
+        return {
+            "rayfarm:job": meta["id"],
+            "rayfarm:name": meta["name"],
+            "rayfarm:frame": frame,
+            "rayfarm:settings": q.encode(meta["settings"]),
+            "rayfarm:camera": q.encode(meta["cameras"][str(frame)]),
+            "rayfarm:bvh": q.encode(meta["bvh"]),
+            "rayfarm:scene": meta["scene"],
+            "rayfarm:job_render_seconds_so_far": prog["render_seconds"],
+        }
+
+    def settle_finished(self) -> int:
+        """Mark jobs done (every frame written) or incomplete (the rest blocked by dead tiles)."""
+        n = 0
+        for job_id in self.farm.active_jobs():
+            p = self.farm.progress(job_id)
+            if p["state"] != q.QUEUED:
+                continue
+            if p["frames_done"] == p["frames_total"]:
+                n += self.farm.settle(job_id, q.DONE)
+            elif p["dead"] and p["queued"] == 0 and p["running"] == 0:
+                dead_frames = {rec["tile"]["frame"] for rec in self.farm.dead_tiles(job_id).values()}
+                if p["frames_done"] + len(dead_frames) == p["frames_total"]:
+                    n += self.farm.settle(job_id, q.INCOMPLETE)
+        return n

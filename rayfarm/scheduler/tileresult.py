@@ -1,0 +1,71 @@
+"""The tile result blob: one finished tile as it travels through Redis.
+
+Layout (the one definition): ``MAGIC`` (4 bytes), a little-endian uint32 header
+length, a JSON header ``{"v", "h", "w", "channels", "dtype", "sha256", "stats"}``,
+then the zlib-compressed float32 pixels, row-major ``(h, w, 4)``.
+
+The pixels are the tile *after* box-downsampling (output resolution). Tile edges
+fall on output pixels, so downsampling per tile gives the same floats as
+downsampling the whole frame, and it sends k^2 times fewer bytes. The raw size is
+capped (:data:`MAX_RAW_BYTES`) and decompression never inflates past it.
+"""
+
+import hashlib
+import json
+import struct
+import zlib
+
+import numpy as np
+
+from rayfarm.errors import CacheIntegrityError
+
+MAGIC = b"RFT1"
+VERSION = 1
+CHANNELS = 4
+DTYPE = "<f4"
+# 4096 x 4096 RGBA float32: a whole 4K frame as one tile is the largest allowed.
+MAX_RAW_BYTES = 4096 * 4096 * CHANNELS * 4
+ZLIB_LEVEL = 1  # float noise barely compresses; level 1 is ~5x faster than 6 for ~the same size
+
+
+def encode_tile(rgba: np.ndarray, stats: dict) -> bytes:
+    """The blob for one downsampled tile (float32 ``(h, w, 4)``) and its stats."""
+    if rgba.ndim != 3 or rgba.shape[2] != CHANNELS:
+        raise ValueError(f"tile must be (h, w, {CHANNELS}), got {rgba.shape}")
+    raw = np.ascontiguousarray(rgba, dtype=DTYPE).tobytes()
+    if len(raw) > MAX_RAW_BYTES:
+        raise ValueError(f"tile of {len(raw)} bytes exceeds the {MAX_RAW_BYTES}-byte cap")
+    header = {
+        "v": VERSION,
+        "h": int(rgba.shape[0]),
+        "w": int(rgba.shape[1]),
+        "channels": CHANNELS,
+        "dtype": DTYPE,
+        "sha256": hashlib.sha256(raw).hexdigest(),
+        "stats": stats,
+    }
+    head = json.dumps(header, separators=(",", ":")).encode()
+    return MAGIC + struct.pack("<I", len(head)) + head + zlib.compress(raw, ZLIB_LEVEL)
+
+
+def decode_tile(blob: bytes):
+    """(float32 ``(h, w, 4)``, header) from a blob; CacheIntegrityError if it is damaged."""
+    if blob is None or blob[:4] != MAGIC or len(blob) < 8:
+        raise CacheIntegrityError("tile result is missing or not a rayfarm tile blob")
+    (head_len,) = struct.unpack("<I", blob[4:8])
+    try:
+        header = json.loads(blob[8 : 8 + head_len])
+        expected = header["h"] * header["w"] * header["channels"] * 4
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CacheIntegrityError(f"tile result header is unreadable: {exc}") from exc
+    if expected > MAX_RAW_BYTES:
+        raise CacheIntegrityError(f"tile result claims {expected} bytes, over the cap")
+    inflater = zlib.decompressobj()
+    try:
+        raw = inflater.decompress(blob[8 + head_len :], expected + 1)
+    except zlib.error as exc:
+        raise CacheIntegrityError(f"tile result does not decompress: {exc}") from exc
+    if len(raw) != expected or hashlib.sha256(raw).hexdigest() != header["sha256"]:
+        raise CacheIntegrityError("tile result failed its hash check")
+    pixels = np.frombuffer(raw, dtype=DTYPE).reshape(header["h"], header["w"], header["channels"])
+    return pixels.astype(np.float32, copy=False), header

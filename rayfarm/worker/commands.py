@@ -1,0 +1,50 @@
+"""``rayfarm worker``: run one worker against a Redis URL until stopped.
+
+SIGTERM (and Ctrl-C) stop it at the next tile boundary: the tile being rendered is
+finished and stored, a tile claimed but not started is handed back, then it exits 0.
+"""
+
+import logging
+import signal
+
+from rayfarm import queue as q
+
+
+def register(subparsers) -> None:
+    """Add the ``worker`` subcommand."""
+    p = subparsers.add_parser("worker", help="render tiles from a Redis queue until stopped")
+    p.add_argument("--redis", required=True, metavar="URL", help="redis://, rediss:// or unix:// URL")
+    p.add_argument("--device", default=None, metavar="D", help="OpenCL device index or name (default PoCL CPU)")
+    p.add_argument("--cache-dir", default=None, metavar="DIR", help="BVH disk cache (default ~/.cache/rayfarm)")
+    p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S",
+                   help=f"lease seconds; heartbeat every lease/3 (default {q.DEFAULT_LEASE_S:g})")
+    p.add_argument("--id", default=None, help="worker id (default host-pid-random)")
+    p.set_defaults(func=run)
+
+
+def install_stop_handlers(stop) -> None:
+    """SIGTERM / SIGINT set ``stop``: the loop exits at the next tile boundary."""
+    def handler(signum, _frame):
+        logging.getLogger("rayfarm.worker").info("signal %d: stopping after this tile", signum)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+def run(args) -> int:
+    """Connect, build the renderer, loop until a signal."""
+    import threading
+
+    from rayfarm.redisconn import connect
+    from rayfarm.worker.loop import Worker
+    from rayfarm.worker.renderer import OpenCLRenderer
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    client = connect(args.redis)
+    renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client)
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop)
+    worker.run()
+    return 0
