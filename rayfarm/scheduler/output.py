@@ -170,8 +170,12 @@ def _json_safe(value):
 
 
 def _temp_path(final: Path) -> Path:
-    """A hidden, unique temp name in the same directory, keeping the extension for OIIO."""
-    return final.with_name(f".{final.stem}.{uuid.uuid4().hex[:12]}.tmp{final.suffix}")
+    """A hidden, unique temp name in the same directory, keeping the extension for OIIO.
+
+    The stem is shortened so that the temp name stays within the 255-byte name limit
+    whenever the final name does.
+    """
+    return final.with_name(f".{final.stem[:200]}.{uuid.uuid4().hex[:12]}.tmp{final.suffix}")
 
 
 def _write_image(path: Path, pixels: np.ndarray, pixel_type, attributes: dict, extra: dict) -> None:
@@ -247,5 +251,5 @@ def _remove_quietly(path: Path) -> None:
     """Delete a temp file if it is still there."""
     try:
         os.unlink(path)
-    except FileNotFoundError:
+    except OSError:  # already gone, or never creatable: the original error matters
         pass
