@@ -537,7 +537,7 @@ def _camera_track(problems, t):
     """``[camera]`` into a :class:`CameraTrack`."""
     fov = _check_number(problems, "[camera].fov", t.get("fov", _camera_default("fov")),
                         lo=0.0, hi=180.0, lo_open=True, hi_open=True)
-    up = _check_vec3(problems, "[camera].up", list(t.get("up", _camera_default("up"))))
+    up = _check_vec3(problems, "[camera].up", t.get("up", list(_camera_default("up"))))
     if up is not _BAD and not any(up):
         problems.append("[camera].up must not be the zero vector")
         up = _BAD

@@ -107,13 +107,17 @@ def decode_srgb8(codes) -> np.ndarray:
 
 
 def metadata_attributes(metadata: dict) -> dict:
-    """``rayfarm:<key>`` -> string for each entry; non-strings become JSON."""
+    """``rayfarm:<key>`` -> string for each entry; non-strings become JSON.
+
+    A key that already starts with ``rayfarm:`` is used as it is (not prefixed twice).
+    """
     attributes = {}
     for key, value in metadata.items():
         if not isinstance(key, str) or not _METADATA_KEY.match(key):
             raise ValueError(f"metadata key {key!r} must match {_METADATA_KEY.pattern}")
         text = value if isinstance(value, str) else json.dumps(_json_safe(value), sort_keys=True)
-        attributes[METADATA_PREFIX + key] = text
+        name = key if key.startswith(METADATA_PREFIX) else METADATA_PREFIX + key
+        attributes[name] = text
     return attributes
 
 

@@ -245,6 +245,7 @@ def test_unknown_keys_at_every_level(scene_dir, mutate, fragment):
         ("scene", "mesh", [], "[scene].mesh must be a path"),
         ("camera", "fov", "wide", "[camera].fov must be a number"),
         ("camera", "up", [0, 1], "[camera].up must be an array of 3 numbers"),
+        ("camera", "up", "xyz", "[camera].up must be an array of 3 numbers"),
         ("camera", "keys", {"frame": 1}, "[camera].keys must be a non-empty array"),
         ("camera", "keys", [], "[camera].keys must be a non-empty array"),
         ("camera", "keys", [5], "[camera].keys[0] must be a table"),

@@ -104,6 +104,12 @@ def test_metadata_is_in_both_headers(tmp_path):
     assert _raw_oiio(exr)[0].get_string_attribute("compression") == "zip"
 
 
+def test_prefixed_keys_are_not_prefixed_twice(tmp_path):
+    exr, _ = write_frame(_image(), tmp_path / "frame", {"rayfarm:job": "a", "seconds": 2})
+    names = {p.name for p in _raw_oiio(exr)[0].extra_attribs}
+    assert {"rayfarm:job", "rayfarm:seconds"} <= names and not any(n.startswith("rayfarm:rayfarm:") for n in names)
+
+
 def test_bad_metadata_key_is_refused_before_writing(tmp_path):
     with pytest.raises(ValueError):
         write_frame(_image(), tmp_path / "frame", {"bad key!": 1})
