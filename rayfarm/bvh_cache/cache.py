@@ -1,0 +1,309 @@
+"""The BVH cache: build each (geometry, builder, parameters) once anywhere in the farm.
+
+``BVHCache.get(triangles, builder, bins, upload)`` returns a ready-to-trace BVH and a
+:class:`CacheEvent` saying where it came from. Tiers, fastest first:
+
+1. **memory** (:mod:`.memory_tier`): what ``upload(bvh)`` returned (device buffers
+   already on the OpenCL device), LRU, bounded in bytes;
+2. **disk** (:mod:`.disk_tier`): ``--cache-dir``, bounded, LRU, atomic writes;
+3. **redis** (:mod:`.redis_tier`): shared by every worker of the farm, chunked,
+   capped, optional (``shared_tier=False`` or no client).
+
+A miss everywhere builds, at most once per key across the farm: the first worker
+takes the Redis build lock and builds; the others poll for its result
+(``"waited"``). A waiter builds locally anyway when waiting would clearly take
+longer than building (:func:`should_build_locally`): when its own estimated build
+time is below one poll interval, or when it has already waited ``WAIT_FACTOR``
+times its own estimate (the holder is slow, stuck, or dead and its lock not yet
+expired). Results found in a slower tier are copied into the faster ones.
+
+Every entry carries its sha256 and is checked on load, in every tier. A corrupt or
+truncated entry is logged as a warning with its key, discarded from that tier, and
+the next tier (or a build) supplies the BVH; a bad entry is never traced.
+
+The key (:func:`bvh_key`) is the sha256 of the triangle bytes, the builder name,
+its parameters as canonical JSON, and the layout version: change any of them and
+the key changes; two jobs with the same scene and settings share one.
+"""
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from rayfarm.bvh_cache.disk_tier import DiskTier
+from rayfarm.bvh_cache.entry import decode_entry, encode_entry
+from rayfarm.bvh_cache.layout import LAYOUT_VERSION, TRIANGLE_BYTES
+from rayfarm.bvh_cache.memory_tier import MemoryTier
+from rayfarm.bvh_cache.redis_tier import DEFAULT_LOCK_TTL_S, RedisTier
+from rayfarm.errors import CacheIntegrityError
+
+log = logging.getLogger(__name__)
+
+TIERS = ("memory", "disk", "redis", "built", "waited")
+DEFAULT_MEMORY_BYTES = 2 * 2**30
+DEFAULT_DISK_BYTES = 8 * 2**30
+POLL_S = 0.02  # how often a waiter looks for the builder's result
+WAIT_FACTOR = 2.0  # give up waiting after this many of our own build estimates
+# Seconds per triangle for each builder on one 2-core machine, before the cache has
+# timed a build of its own (measured on Sibenik / Conference; see docs/BENCHMARKS.md).
+# Only used to decide whether waiting for another worker beats building.
+DEFAULT_SECONDS_PER_TRIANGLE = {"sweep": 4e-6, "binned": 1.5e-6, "median": 1e-6}
+
+
+def key_params(builder: str, bins: int) -> dict:
+    """The parameters that change ``builder``'s tree: only these are in the key."""
+    from rayfarm.bvh_cache.builders import BUILDERS
+
+    spec = BUILDERS.get(builder)
+    if spec is None:
+        raise ValueError(f"unknown BVH builder {builder!r}; choose one of {', '.join(BUILDERS)}")
+    return spec.params(bins)
+
+
+def bvh_key(triangles, builder: str, params: dict, layout_version: int = LAYOUT_VERSION) -> str:
+    """sha256 hex of triangle bytes + builder + canonical JSON params + layout version."""
+    tris = np.ascontiguousarray(triangles, dtype="<f4")
+    h = hashlib.sha256()
+    h.update(b"rayfarm-bvh-key\0")
+    h.update(f"{tris.shape}\0".encode())
+    h.update(tris.tobytes())
+    h.update(b"\0" + builder.encode() + b"\0")
+    h.update(json.dumps(params, sort_keys=True, separators=(",", ":")).encode())
+    h.update(f"\0layout={int(layout_version)}".encode())
+    return h.hexdigest()
+
+
+@dataclass(frozen=True)
+class CacheEvent:
+    """What one ``get`` did: the tier that answered and the seconds it spent."""
+
+    tier: str  # one of TIERS
+    key: str
+    seconds: float  # from the call to ready-to-trace
+    build_seconds: float = 0.0
+    wait_seconds: float = 0.0
+    discarded: tuple = ()  # tiers where a corrupt entry was found and dropped
+
+    def counters(self) -> dict:
+        """This event as counter increments (the names of :meth:`BVHCache.counters`)."""
+        out = {"builds": 1 if self.tier == "built" else 0, "build_seconds": self.build_seconds,
+               "wait_seconds": self.wait_seconds, "corrupt_discarded": len(self.discarded)}
+        for tier in ("memory", "disk", "redis", "waited"):
+            out[f"hits_{tier}"] = 1 if self.tier == tier else 0
+        return out
+
+
+def should_build_locally(waited_s: float, local_estimate_s: float, poll_s: float = POLL_S,
+                         wait_factor: float = WAIT_FACTOR) -> bool:
+    """Whether a waiter should stop waiting for another worker's build and build itself.
+
+    Building wins clearly when it takes less than one poll (tiny meshes), or when we
+    have already waited ``wait_factor`` times what our own build would take: a
+    healthy holder started no earlier than the lock, so it is slower than us, stuck,
+    or dead with its lock not yet expired.
+    """
+    return local_estimate_s <= poll_s or waited_s >= wait_factor * local_estimate_s
+
+
+def _default_make_bvh(**fields):
+    from rayfarm.bvh_cache.builders import FlatBVH
+
+    return FlatBVH(**fields)
+
+
+def _default_build(triangles, builder, bins):
+    from rayfarm.bvh_cache.builders import build_bvh
+
+    return build_bvh(triangles, builder, bins)
+
+
+@dataclass
+class _Counters:
+    values: dict = field(default_factory=lambda: {
+        "builds": 0, "hits_memory": 0, "hits_disk": 0, "hits_redis": 0, "hits_waited": 0,
+        "build_seconds": 0.0, "wait_seconds": 0.0, "corrupt_discarded": 0})
+
+    def add(self, event: CacheEvent) -> None:
+        for name, value in event.counters().items():
+            self.values[name] += value
+
+
+class BVHCache:
+    """The three-tier BVH cache of one worker (see the module docstring).
+
+    ``redis_client`` enables the shared tier unless ``shared_tier`` is False.
+    ``clock`` and ``sleep`` are injected so waiting and timeouts are testable
+    without sleeping; ``build`` and ``make_bvh`` default to the real builders.
+    """
+
+    def __init__(self, memory_bytes=DEFAULT_MEMORY_BYTES, cache_dir=None, redis_client=None, shared_tier=True,
+                 clock=time.monotonic, sleep=time.sleep, disk_bytes=DEFAULT_DISK_BYTES,
+                 lock_ttl_s=DEFAULT_LOCK_TTL_S, redis_max_entry_bytes=None, redis_chunk_bytes=None,
+                 poll_s=POLL_S, wait_factor=WAIT_FACTOR, estimate_build_seconds=None, build=None, make_bvh=None,
+                 redis=None):
+        redis_client = redis_client if redis_client is not None else redis  # ``redis=``: the worker's spelling
+        self.memory = MemoryTier(memory_bytes)
+        self.disk = DiskTier(cache_dir, disk_bytes)
+        self.redis = None
+        if redis_client is not None and shared_tier:
+            kwargs = {"lock_ttl_s": lock_ttl_s}
+            if redis_max_entry_bytes is not None:
+                kwargs["max_entry_bytes"] = redis_max_entry_bytes
+            if redis_chunk_bytes is not None:
+                kwargs["chunk_bytes"] = redis_chunk_bytes
+            self.redis = RedisTier(redis_client, **kwargs)
+        self.clock, self.sleep = clock, sleep
+        self.poll_s, self.wait_factor = float(poll_s), float(wait_factor)
+        self._estimate = estimate_build_seconds
+        self._build = build or _default_build
+        self._make_bvh = make_bvh or _default_make_bvh
+        self._seconds_per_triangle = dict(DEFAULT_SECONDS_PER_TRIANGLE)
+        self._counters = _Counters()
+
+    # public -------------------------------------------------------------------
+
+    def get(self, triangles, builder="sweep", bins=32, upload=None, key=None):
+        """``(value, CacheEvent)``: the BVH for these triangles and settings, ready to trace.
+
+        ``value`` is ``upload(bvh)`` when ``upload`` is given (what the memory tier
+        keeps), else the FlatBVH. ``key`` may be passed when already known
+        (it saves hashing the triangles again).
+        """
+        start = self.clock()
+        tris = np.ascontiguousarray(triangles, dtype=np.float32)
+        key = key or bvh_key(tris, builder, key_params(builder, bins))
+        value = self.memory.get(key)
+        if value is not None:
+            return value, self._record(CacheEvent("memory", key, self.clock() - start))
+        discarded = []
+        bvh = self._from_disk(key, len(tris), discarded)
+        tier, build_s, wait_s = "disk", 0.0, 0.0
+        if bvh is None:
+            bvh, tier, build_s, wait_s = self._from_farm(key, tris, builder, bins, discarded)
+            self._store_disk(key, bvh, len(tris))
+        value = upload(bvh) if upload is not None else bvh
+        self.memory.put(key, value, self._resident_bytes(bvh, len(tris)))
+        event = CacheEvent(tier, key, self.clock() - start, build_s, wait_s, tuple(discarded))
+        return value, self._record(event)
+
+    def held_keys(self) -> list:
+        """Every key this worker holds in memory or on disk (for tile affinity)."""
+        return sorted(set(self.memory.keys()) | set(self.disk.keys()))
+
+    def held_keys_by_tier(self) -> dict:
+        """``{"memory": [...], "disk": [...]}``."""
+        return {"memory": sorted(self.memory.keys()), "disk": sorted(self.disk.keys())}
+
+    def counters(self) -> dict:
+        """Builds, hits per tier, build and wait seconds, corrupt entries dropped (since start)."""
+        return dict(self._counters.values)
+
+    def estimate_build_seconds(self, n_triangles: int, builder: str) -> float:
+        """How long building would take here: injected, else learned from our own builds."""
+        if self._estimate is not None:
+            return float(self._estimate(n_triangles, builder))
+        return self._seconds_per_triangle.get(builder, 4e-6) * n_triangles
+
+    # tiers --------------------------------------------------------------------
+
+    def _record(self, event: CacheEvent) -> CacheEvent:
+        self._counters.add(event)
+        return event
+
+    @staticmethod
+    def _resident_bytes(bvh, n_triangles: int) -> int:
+        """Bytes a ready BVH pins: nodes, leaf order and the packed triangle buffer."""
+        return int(bvh.nodes.nbytes + np.asarray(bvh.tri_order).nbytes + n_triangles * TRIANGLE_BYTES)
+
+    def _decode(self, data, key, n_triangles, tier, discarded):
+        """Decode an entry from ``tier``; a corrupt one is logged, dropped and reported as None."""
+        try:
+            return decode_entry(data, key, n_triangles, self._make_bvh)
+        except CacheIntegrityError as exc:
+            log.warning("BVH cache: discarding corrupt %s entry %s: %s", tier, key, exc)
+            discarded.append(tier)
+            (self.disk if tier == "disk" else self.redis).discard(key)
+            return None
+
+    def _from_disk(self, key, n_triangles, discarded):
+        data = self.disk.load(key)
+        return None if data is None else self._decode(data, key, n_triangles, "disk", discarded)
+
+    def _store_disk(self, key, bvh, n_triangles) -> None:
+        try:
+            if not self.disk.store(key, encode_entry(key, bvh, n_triangles)):
+                log.info("BVH cache: entry %s is larger than the disk bound; not kept on disk", key)
+        except OSError as exc:  # a full or read-only disk costs speed, not correctness
+            log.warning("BVH cache: cannot write disk entry %s: %s", key, exc)
+
+    def _from_redis(self, key, n_triangles, discarded):
+        try:
+            data = self.redis.load(key)
+        except CacheIntegrityError as exc:
+            log.warning("BVH cache: discarding corrupt redis entry %s: %s", key, exc)
+            discarded.append("redis")
+            self.redis.discard(key)
+            return None
+        return None if data is None else self._decode(data, key, n_triangles, "redis", discarded)
+
+    def _build_timed(self, tris, builder, bins):
+        bvh = self._build(tris, builder, bins)
+        if bvh.build_seconds > 0 and len(tris) >= 1000:  # tiny builds say nothing about the rate
+            self._seconds_per_triangle[builder] = bvh.build_seconds / len(tris)
+        return bvh
+
+    def _publish(self, key, bvh, n_triangles, only_if_absent=False) -> None:
+        if not self.redis.store(key, encode_entry(key, bvh, n_triangles), only_if_absent=only_if_absent):
+            if not only_if_absent:
+                log.info("BVH cache: entry %s is over the Redis size cap; not shared", key)
+
+    def _from_farm(self, key, tris, builder, bins, discarded):
+        """Redis, else one build across the farm: ``(bvh, tier, build_s, wait_s)``."""
+        n = len(tris)
+        if self.redis is None:
+            t0 = self.clock()
+            bvh = self._build_timed(tris, builder, bins)
+            return bvh, "built", self.clock() - t0, 0.0
+        bvh = self._from_redis(key, n, discarded)
+        if bvh is not None:
+            return bvh, "redis", 0.0, 0.0
+        local_estimate = self.estimate_build_seconds(n, builder)
+        wait_start, polled = self.clock(), False
+        while True:
+            token = self.redis.try_lock(key, estimate_s=local_estimate)
+            if token is not None:
+                return self._build_under_lock(key, tris, builder, bins, token, wait_start, polled, discarded)
+            bvh = self._from_redis(key, n, discarded)
+            waited = self.clock() - wait_start
+            if bvh is not None:
+                return bvh, "waited", 0.0, waited
+            if should_build_locally(waited, local_estimate, self.poll_s, self.wait_factor):
+                log.info("BVH cache: waited %.2fs for %s; building locally (estimate %.2fs)",
+                         waited, key, local_estimate)
+                t0 = self.clock()
+                bvh = self._build_timed(tris, builder, bins)
+                self._publish(key, bvh, n, only_if_absent=True)
+                return bvh, "built", self.clock() - t0, waited
+            self.sleep(self.poll_s)
+            polled = True
+
+    def _build_under_lock(self, key, tris, builder, bins, token, wait_start, polled, discarded):
+        """We hold the lock: check Redis once more (a build may have just landed), else build."""
+        n = len(tris)
+        waited = self.clock() - wait_start if polled else 0.0
+        try:
+            bvh = self._from_redis(key, n, discarded)
+            if bvh is not None:
+                return bvh, ("waited" if polled else "redis"), 0.0, waited
+            t0 = self.clock()
+            with self.redis.keep_alive(key, token):
+                bvh = self._build_timed(tris, builder, bins)
+            build_s = self.clock() - t0
+            self._publish(key, bvh, n)
+            return bvh, "built", build_s, waited
+        finally:
+            self.redis.release(key, token)

@@ -1,0 +1,161 @@
+"""Tier 2: BVH entries as files under the local cache directory, bounded, LRU.
+
+Layout: ``<cache_dir>/bvh/<key>.rfbvh``, one :mod:`~rayfarm.bvh_cache.entry` blob
+per file. The default directory is ``$XDG_CACHE_HOME/rayfarm``, else
+``~/.cache/rayfarm`` (the XDG base-directory rule: an unset, empty or relative
+``XDG_CACHE_HOME`` is ignored).
+
+* **Atomic writes**: a temp file in the same directory, fsync, then ``os.replace``;
+  a crash leaves either the old state or the whole entry, never a torn one (and a
+  torn one would still fail its hash).
+* **LRU by a time we maintain**: each hit sets the file's mtime to now (atime is
+  unreliable: most mounts are ``noatime``/``relatime``); eviction removes the
+  oldest mtimes first until the directory is within ``max_bytes``.
+* **Fast load**: one ``read_bytes``; decoding is ``np.frombuffer`` (see entry.py).
+* Several processes may share a directory: every file operation tolerates the
+  file vanishing under it (another process evicted it).
+"""
+
+import os
+import pathlib
+import re
+import tempfile
+import time
+
+SUFFIX = ".rfbvh"
+_KEY_RE = re.compile(r"^[0-9a-f]{64}$")
+# Temp files older than this are a crashed writer's leftovers and are removed.
+STALE_TEMP_S = 3600.0
+
+
+def default_cache_dir() -> pathlib.Path:
+    """``$XDG_CACHE_HOME/rayfarm`` if set to an absolute path, else ``~/.cache/rayfarm``."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    base = pathlib.Path(xdg) if xdg and os.path.isabs(xdg) else pathlib.Path.home() / ".cache"
+    return base / "rayfarm"
+
+
+def check_key(key: str) -> str:
+    """A cache key is 64 lowercase hex digits (it becomes a file name)."""
+    if not isinstance(key, str) or not _KEY_RE.match(key):
+        raise ValueError(f"not a BVH cache key: {key!r}")
+    return key
+
+
+class DiskTier:
+    """BVH entry files in ``cache_dir/bvh``, at most ``max_bytes`` in total."""
+
+    def __init__(self, cache_dir=None, max_bytes: int = 4 * 2**30, clock=time.time):
+        self.root = pathlib.Path(cache_dir) if cache_dir is not None else default_cache_dir()
+        self.dir = self.root / "bvh"
+        self.max_bytes = int(max_bytes)
+        self.clock = clock
+
+    def path(self, key: str) -> pathlib.Path:
+        """Where ``key``'s entry lives."""
+        return self.dir / (check_key(key) + SUFFIX)
+
+    def load(self, key: str):
+        """The entry's bytes (and mark it used now), or None if absent."""
+        path = self.path(key)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        self._touch(path)
+        return data
+
+    def _touch(self, path) -> None:
+        now = self.clock()
+        try:
+            os.utime(path, (now, now))
+        except FileNotFoundError:
+            pass
+
+    def store(self, key: str, data: bytes) -> bool:
+        """Write the entry atomically, then evict to the bound. False if larger than the bound."""
+        if len(data) > self.max_bytes:
+            return False
+        self.dir.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=self.dir)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path(key))
+        except BaseException:
+            _unlink(pathlib.Path(tmp))
+            raise
+        self._touch(self.path(key))
+        self.evict(keep=key)
+        return True
+
+    def discard(self, key: str) -> None:
+        """Remove ``key``'s entry if present."""
+        _unlink(self.path(key))
+
+    def entries(self) -> list:
+        """``(key, bytes, last_used)`` for every entry, least recently used first."""
+        out = []
+        if not self.dir.is_dir():
+            return out
+        for path in self.dir.iterdir():
+            if path.suffix != SUFFIX or not _KEY_RE.match(path.stem):
+                continue
+            try:
+                st = path.stat()
+            except FileNotFoundError:
+                continue
+            out.append((path.stem, st.st_size, st.st_mtime))
+        out.sort(key=lambda e: (e[2], e[0]))
+        return out
+
+    def keys(self) -> list:
+        """Keys held on disk, least recently used first."""
+        return [k for k, _, _ in self.entries()]
+
+    def nbytes(self) -> int:
+        """Bytes held on disk."""
+        return sum(size for _, size, _ in self.entries())
+
+    def evict(self, keep: str = None) -> list:
+        """Remove least recently used entries (never ``keep``) until within the bound."""
+        self._remove_stale_temps()
+        entries = self.entries()
+        total = sum(size for _, size, _ in entries)
+        removed = []
+        for key, size, _ in entries:
+            if total <= self.max_bytes:
+                break
+            if key == keep:
+                continue
+            _unlink(self.path(key))
+            total -= size
+            removed.append(key)
+        return removed
+
+    def _remove_stale_temps(self) -> None:
+        if not self.dir.is_dir():
+            return
+        cutoff = time.time() - STALE_TEMP_S
+        for path in self.dir.glob(".*.tmp"):
+            try:
+                if path.stat().st_mtime < cutoff:
+                    _unlink(path)
+            except FileNotFoundError:
+                pass
+
+    def clear(self) -> int:
+        """Remove every entry; return how many."""
+        keys = self.keys()
+        for key in keys:
+            _unlink(self.path(key))
+        return len(keys)
+
+
+def _unlink(path: pathlib.Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
