@@ -30,6 +30,8 @@ log = logging.getLogger("rayfarm.scheduler")
 # How long non-holders of a job's BVH leave its tiles to workers that hold it, when
 # the last build time is not known.
 DEFAULT_AFFINITY_S = 2.0
+# Bounds on the window: at least a few worker polls and heartbeats, at most half a minute.
+MIN_AFFINITY_S = 0.5
 MAX_AFFINITY_S = 30.0
 
 
@@ -139,7 +141,7 @@ class Scheduler:
         holders = [w for w in self.farm.workers() if key in (w.get("bvh_keys") or [])]
         if not holders:
             return {"bvh_key": key, "affinity_until": 0.0}
-        delay = min(build_s if build_s else DEFAULT_AFFINITY_S, MAX_AFFINITY_S)
+        delay = min(max(build_s if build_s else DEFAULT_AFFINITY_S, MIN_AFFINITY_S), MAX_AFFINITY_S)
         return {"bvh_key": key, "affinity_until": self.clock() + delay}
 
     def reclaim(self) -> int:
