@@ -49,6 +49,8 @@ MAX_SEED = 2**32 - 1  # the seed feeds a 32-bit counter-based hash
 MAX_MESHES = 64  # mesh files per scene
 MAX_NAME_LENGTH = 64
 MAX_CAMERA_KEYS = 10_000
+MAX_NAME_BYTES = 255  # one path component, the usual filesystem limit (NAME_MAX)
+MAX_PATH_BYTES = 4096  # a whole output path (PATH_MAX)
 
 DEFAULT_OUTPUT = "out/{name}/frame_{frame:04d}"
 DEFAULT_PRIORITY = 50
@@ -401,20 +403,23 @@ def _job_output(problems, t):
     """``[job].output``: a path template with only {name} and {frame}, no extension."""
     value = t.get("output", DEFAULT_OUTPUT)
     if not isinstance(value, str) or not value.strip():
-        problems.append(f"[job].output must be a non-empty string, not {value!r}")
+        problems.append(f"[job].output must be a non-empty string, not {_short(value)}")
         return _BAD
     try:
-        fields = [f for _, f, _, _ in string.Formatter().parse(value) if f is not None]
-        unknown = sorted({f for f in fields if f not in OUTPUT_FIELDS})
+        parsed = [(f, spec) for _, f, spec, _ in string.Formatter().parse(value) if f is not None]
+        unknown = sorted({f for f, _ in parsed if f not in OUTPUT_FIELDS})
         if unknown:
-            problems.append(f"[job].output = {value!r}: unknown field(s) {unknown}; use {{name}} and {{frame}}")
+            problems.append(f"[job].output = {_short(value)}: unknown field(s) {unknown}; use {{name}} and {{frame}}")
+            return _BAD
+        if any(re.search(r"\d{3,}", spec or "") for _, spec in parsed):  # "{frame:999999999d}"
+            problems.append(f"[job].output = {_short(value)}: a field width of 100 or more is not a file name")
             return _BAD
         value.format(name="x", frame=1)
     except (ValueError, KeyError, IndexError) as exc:
-        problems.append(f"[job].output = {value!r} is not a valid template: {exc}")
+        problems.append(f"[job].output = {_short(value)} is not a valid template: {exc}")
         return _BAD
     if value.lower().endswith(OUTPUT_EXTENSIONS):
-        problems.append(f"[job].output = {value!r}: give the base path without extension; .exr and .png are added")
+        problems.append(f"[job].output = {_short(value)}: give the base path without extension; .exr and .png are added")
         return _BAD
     return value
 
@@ -436,7 +441,12 @@ def _scene_meshes(problems, t, base_dir):
         return _BAD
     paths, ok = [], True
     for item in items:
-        path = (base_dir / item).resolve()
+        try:
+            path = (base_dir / item).resolve()
+        except (OSError, ValueError) as exc:  # e.g. an embedded NUL byte
+            problems.append(f"[scene].mesh: {item!r} is not a usable path: {exc}")
+            ok = False
+            continue
         if not path.is_file():
             problems.append(f"[scene].mesh: file not found: {item!r} (looked for {path})")
             ok = False
@@ -647,15 +657,25 @@ def _check_output_paths(problems, template, name, frames, root: Path) -> None:
     rels = [template.format(name=name, frame=f) for f in frames]
     if len(set(rels)) != len(rels):
         problems.append(
-            f"[job].output = {template!r} gives the same file for several frames; include {{frame}}"
+            f"[job].output = {_short(template)} gives the same file for several frames; include {{frame}}"
         )
         return
     absolute = [r for r in rels if os.path.isabs(r) or Path(r).drive]
     if absolute:
-        problems.append(f"[job].output = {template!r} is absolute; output paths are relative to the output root {root}")
+        problems.append(f"[job].output = {_short(template)} is absolute; output paths are relative to the output root {root}")
         return
     if Path(rels[0]).name in ("", ".", ".."):
-        problems.append(f"[job].output = {template!r} must end in a file name")
+        problems.append(f"[job].output = {_short(template)} must end in a file name")
+        return
+    if root.exists() and not root.is_dir():
+        problems.append(f"the output root {root} is not a directory")
+        return
+    too_long = [r for r in (rels[0], rels[-1]) if _path_too_long(root / r)]
+    if too_long:
+        problems.append(
+            f"[job].output = {_short(template)} gives a path too long for the filesystem: {_short(too_long[0])} "
+            f"(at most {MAX_NAME_BYTES} bytes per name with its extension, {MAX_PATH_BYTES} in all)"
+        )
         return
     parents = {}
     for rel in rels:  # resolve each distinct directory once: symlinks count, not just ".."
@@ -665,6 +685,22 @@ def _check_output_paths(problems, template, name, frames, root: Path) -> None:
     escaping = sorted(p for p, resolved in parents.items() if not resolved.is_relative_to(root))
     if escaping:
         problems.append(
-            f"[job].output = {template!r} leaves the output root {root} (via {escaping[0]!r}); "
+            f"[job].output = {_short(template)} leaves the output root {root} (via {escaping[0]!r}); "
             "output paths must stay inside --out-root"
         )
+
+
+def _path_too_long(base: Path) -> bool:
+    """Whether ``base`` + the longest extension breaks the name or path length limit."""
+    longest_ext = max(len(e) for e in OUTPUT_EXTENSIONS)
+    parts = list(base.parts)
+    parts[-1] += "x" * longest_ext
+    if any(len(p.encode("utf-8")) > MAX_NAME_BYTES for p in parts):
+        return True
+    return len(str(base).encode("utf-8")) + longest_ext > MAX_PATH_BYTES
+
+
+def _short(value, limit=80) -> str:
+    """repr of ``value``, cut in the middle when long, for one-line messages."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit // 2]}...{text[-limit // 2:]}"

@@ -489,10 +489,28 @@ def test_many_degenerate_frames_are_summarised(scene_dir):
         ("out/{frame", "not a valid template"),
         ("out/{frame}/..", "must end in a file name"),
         ("", "non-empty string"),
+        ("out/{frame:999999999d}", "field width"),
+        ("out/" + "x" * 252 + "{frame}", "too long for the filesystem"),  # 252 + 1 + 4 > 255
+        ("out/" + "a/" * 2100 + "{frame}", "too long for the filesystem"),
     ],
 )
 def test_bad_output_templates(scene_dir, template, fragment):
     one_problem(with_(minimal(), "job", "output", template), scene_dir, fragment)
+
+
+def test_output_root_that_is_a_file(scene_dir):
+    (scene_dir / "afile").write_text("x")
+    with pytest.raises(JobSpecError, match="is not a directory"):
+        parse_job(minimal(), base_dir=scene_dir, out_root=scene_dir / "afile")
+
+
+def test_nul_byte_in_a_mesh_path(scene_dir):
+    one_problem(with_(minimal(), "scene", "mesh", "tea\x00pot.obj"), scene_dir, "not a usable path")
+
+
+def test_longest_allowed_name(scene_dir):
+    job = parse_job(with_(minimal(), "job", "output", "x" * 250 + "{frame}"), base_dir=scene_dir, out_root=scene_dir)
+    assert len(job.output_base(1).name + ".exr") == 255
 
 
 def test_dotdot_that_stays_inside_is_fine(scene_dir):
