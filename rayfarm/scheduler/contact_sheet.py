@@ -28,6 +28,20 @@ def contact_sheet_path(job) -> Path:
     return job.output_base(job.frames[0]).parent / CONTACT_SHEET_NAME.format(name=job.name)
 
 
+def write_job_contact_sheet(job, outputs) -> Path:
+    """The contact sheet of a finished job from its written files (the ``.png`` ones, by frame).
+
+    ``outputs`` is what the frame writers returned (paths or strings, any order). Returns
+    the sheet's path, or None when no PNG was written.
+    """
+    order = {str(job.output_base(f)) + ".png": i for i, f in enumerate(job.frames)}
+    pngs = [Path(p) for p in outputs if str(p).endswith(".png")]
+    pngs.sort(key=lambda p: (order.get(str(p.resolve()), len(order)), str(p)))  # by frame, not by name
+    if not pngs:
+        return None
+    return write_contact_sheet(pngs, contact_sheet_path(job))
+
+
 def write_contact_sheet(
     frame_pngs,
     out_path,

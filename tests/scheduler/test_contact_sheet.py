@@ -116,3 +116,23 @@ def test_sheet_path_is_beside_the_frames(tmp_path):
             "camera": {"keys": [{"frame": 1, "position": [0, 0, 5], "look_at": [0, 0, 0]}]}}
     job = parse_job(spec, base_dir=tmp_path, out_root=tmp_path)
     assert contact_sheet_path(job) == tmp_path.resolve() / "out" / "orbit" / "orbit_contact_sheet.png"
+
+
+def test_job_sheet_orders_frames_by_frame_number(tmp_path):
+    from rayfarm.scene.jobspec import parse_job
+    from rayfarm.scheduler.contact_sheet import write_job_contact_sheet
+    from rayfarm.scheduler.output import write_frame
+
+    (tmp_path / "m.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    spec = {"job": {"name": "j", "frames": [2, 10, 9]}, "scene": {"mesh": "m.obj"},
+            "camera": {"keys": [{"frame": f, "position": [0, 0, 5], "look_at": [0, 0, 0]} for f in (2, 10)]}}
+    job = parse_job(spec, base_dir=tmp_path, out_root=tmp_path)
+    outputs = []
+    for f, grey in ((10, 1.0), (2, 0.0), (9, 0.5)):  # written out of order; "10" sorts before "2" as text
+        rgba = np.full((4, 4, 4), grey, np.float32)
+        outputs += [str(p) for p in write_frame(rgba, job.output_base(f), {})]
+    sheet = write_job_contact_sheet(job, outputs)
+    assert sheet == contact_sheet_path(job)
+    _, px = _read_rgb(sheet)
+    # frames 2, 9, 10 left to right: linear 0, 0.5, 1 -> codes 0, 188, 255
+    assert [int(px[4, 4 + i * 8, 0]) for i in range(3)] == [0, 188, 255]
