@@ -113,9 +113,16 @@ class Job:
     source: str = "job spec"
 
     def output_base(self, frame: int) -> Path:
-        """Where ``frame`` is written, resolved under ``out_root``, without extension."""
-        rel = self.output_template.format(name=self.name, frame=frame)
-        return (Path(self.out_root) / rel).resolve()
+        """Where ``frame`` is written, resolved under ``out_root``, without extension.
+
+        Re-checked here too: a symlink made inside the root after validation must not
+        redirect a frame outside it.
+        """
+        root = Path(self.out_root).resolve()
+        base = (root / self.output_template.format(name=self.name, frame=frame)).resolve()
+        if not base.parent.is_relative_to(root):
+            raise JobSpecError([f"frame {frame}'s output {base} is outside the output root {root}"], source=self.source)
+        return base
 
     def camera_at(self, frame) -> Camera:
         """The camera on ``frame``."""
@@ -133,6 +140,8 @@ class Job:
     def with_out_root(self, out_root) -> "Job":
         """This job writing under another output root; re-checks that outputs stay inside."""
         root = Path(out_root).resolve()
+        if root == Path(self.out_root):
+            return self  # validated against this root already
         problems = []
         _check_output_paths(problems, self.output_template, self.name, self.frames, root)
         if problems:

@@ -529,6 +529,17 @@ def test_symlink_out_of_the_root_is_rejected(tmp_path):
         parse_job(spec, base_dir=tmp_path, out_root=root)
 
 
+def test_symlink_made_after_validation_is_caught_when_writing(tmp_path):
+    root, outside = tmp_path / "root", tmp_path / "outside"
+    root.mkdir()
+    outside.mkdir()
+    (tmp_path / "teapot.obj").write_text(TRIANGLE_OBJ)
+    job = parse_job(with_(minimal(), "job", "output", "late/{frame}"), base_dir=tmp_path, out_root=root)
+    os.symlink(outside, root / "late")
+    with pytest.raises(JobSpecError, match="outside the output root"):
+        job.output_base(1)
+
+
 def test_single_frame_needs_no_frame_field(scene_dir):
     spec = with_(minimal(), "job", "output", "stills/{name}")
     spec["job"]["frames"] = [2]
