@@ -294,7 +294,10 @@ __kernel void build_binned(__global const float *tbox,
                 counts[a][k] += 1;
             }
         }
-        // sweep the bin planes: plane p puts bins [0, p) left
+        // sweep the bin planes: plane p puts bins [0, p) left. Only planes right
+        // after a non-empty bin are costed: the planes across a run of empty bins
+        // all have the same boxes and counts, so the same cost, and the tie-break
+        // (smallest p) picks the first of them anyway. Small nodes skip most planes.
         double bcost = INFINITY;
         int bdist = INT_MAX, baxis = 3, bp = INT_MAX;
         for (int a = 0; a < 3; ++a) {
@@ -302,6 +305,7 @@ __kernel void build_binned(__global const float *tbox,
             box_t l = box_empty();
             int nl = 0;
             for (int p = 1; p < RF_BINS; ++p) {
+                if (counts[a][p - 1] == 0) continue;
                 box_grow(&l, bins[a][p - 1]);
                 nl += counts[a][p - 1];
                 left_area[p] = box_area(l);
@@ -309,9 +313,10 @@ __kernel void build_binned(__global const float *tbox,
             }
             box_t r = box_empty();
             for (int p = RF_BINS - 1; p >= 1; --p) {
-                box_grow(&r, bins[a][p]);
+                if (counts[a][p] > 0) box_grow(&r, bins[a][p]);
+                if (counts[a][p - 1] == 0) continue;
                 int nlp = left_count[p];
-                if (nlp == 0 || nlp == n) continue;
+                if (nlp == n) continue;
                 double cost = left_area[p] * (double)nlp + box_area(r) * (double)(n - nlp);
                 int dist = abs(2 * nlp - n);
                 if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {

@@ -194,11 +194,13 @@ def _slab_batch(lo, hi, o, d, tmax):
     return (tnear <= tfar) & (tfar >= 0.0) & (tnear <= tmax)
 
 
-def traverse_flat_batch(nodes, tris_sorted, origins, dirs):
+def traverse_flat_batch(nodes, tris_sorted, origins, dirs, counts=False):
     """:func:`traverse_flat` for many rays at once: every ray steps in lock step.
 
     The same walk and skip rule, one node per ray per step, so the result equals
     :func:`traverse_flat` ray for ray; the loop runs once per step of the longest walk.
+    With ``counts=True`` it also returns, per ray, the box tests and the triangle
+    tests the walk made: the traversal work a tree costs (used by the benchmark).
     """
     o, d = _as_rays(origins, dirs)
     count = nodes["node_count"].astype(np.int64)
@@ -210,13 +212,17 @@ def traverse_flat_batch(nodes, tris_sorted, origins, dirs):
     tri = np.zeros(m, dtype=np.int64)
     best = np.full(m, -1, dtype=np.int64)
     best_t = np.full(m, np.inf)
+    box_tests = np.zeros(m, dtype=np.int64)
+    tri_tests = np.zeros(m, dtype=np.int64)
     live = np.arange(m)
     while live.size:
         node = i[live]
         hit = _slab_batch(lo[node], hi[node], o[live], d[live], best_t[live])
         leaf = hit & (count[node] == 1)
+        box_tests[live] += 1
         if leaf.any():
             r = live[leaf]
+            tri_tests[r] += 1
             k = tri[r]
             t = _moller_trumbore(o[r], d[r], v0[k], e1[k], e2[k])
             closer = t < best_t[r]
@@ -226,6 +232,8 @@ def traverse_flat_batch(nodes, tris_sorted, origins, dirs):
         i[live] = node + skip
         tri[live] += np.where(hit, leaf.astype(np.int64), (skip + 1) // 2)
         live = live[i[live] < len(count)]
+    if counts:
+        return best, best_t, box_tests, tri_tests
     return best, best_t
 
 
