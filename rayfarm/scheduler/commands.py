@@ -254,7 +254,7 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
         "mrays_per_s": round(p["rays"] / seconds / 1e6, 3) if seconds > 0 else 0.0,
         "dead_tiles": p["dead"],
         "bvh_builds": int(bvh.get("builds", 0)),
-        "bvh": {k: (int(v) if k.startswith(("builds", "hits_")) else round(v, 3)) for k, v in sorted(bvh.items())},
+        "bvh": {k: (round(v, 3) if k.endswith("_seconds") else int(v)) for k, v in sorted(bvh.items())},
         "workers": [
             {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)),
              **{k: w.get(k, 0) for k in ("bvh_builds", "bvh_build_seconds", "bvh_wait_seconds",

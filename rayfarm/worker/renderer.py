@@ -23,6 +23,8 @@ def counters_from_event(event) -> dict:
     """builds / hits_<tier> / build_seconds / wait_seconds from a BVH cache event."""
     if event is None:
         return {}
+    if hasattr(event, "counters"):
+        return dict(event.counters())
     get = event.get if isinstance(event, dict) else (lambda name, default=None: getattr(event, name, default))
     tier = get("tier") or get("source")
     counters = {"builds": 0, "build_seconds": float(get("build_seconds", 0.0) or 0.0),
@@ -70,9 +72,8 @@ class OpenCLRenderer:
         if cache is not None:
             value, event = cache.get(mesh.triangles, builder, bins, upload=lambda bvh: upload_scene(self.queue, mesh, bvh))
             counters = counters_from_event(event)
-            key = getattr(event, "key", None) or (event.get("key") if isinstance(event, dict) else None)
-            handle = getattr(value, "buffers", value)
-            return Prepared(handle, key, counters, counters.get("build_seconds") or None)
+            key = getattr(event, "key", None)
+            return Prepared(value, key, counters, counters.get("build_seconds") or None)
         from rayfarm.bvh_cache.builders import build_bvh
 
         t0 = time.perf_counter()

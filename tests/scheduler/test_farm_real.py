@@ -1,0 +1,131 @@
+"""The farm with the real parts: OpenCL render_tile on PoCL, the BVH cache, EXR/PNG
+files through OpenImageIO. The files must equal a single-process render of the
+same frames (render_tile of the whole frame + box_downsample), bit for bit, for any
+tile size and worker count."""
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rayfarm import queue as q
+from rayfarm.scheduler.service import Scheduler
+from rayfarm.scheduler.submit import submit_job
+from tests.conftest import EXAMPLES, REPO
+from tests.scheduler.farm_helpers import connect
+
+MESH = EXAMPLES / "cornell-box" / "CornellBox-Original.obj"
+
+JOB_TOML = """
+[job]
+name = "real"
+frames = "1-3"
+output = "out/{{name}}/frame_{{frame:04d}}"
+
+[scene]
+mesh = "{mesh}"
+
+[render]
+width = 40
+height = 28
+supersampling = 2
+tile = {tile}
+samples = 4
+sampler = "cosine"
+ao_radius = 0.5
+
+[camera]
+fov = 45.0
+interpolation = "linear"
+keys = [
+  {{ frame = 1, position = [-0.3, 1.0, 3.4], look_at = [0.0, 1.0, 0.0] }},
+  {{ frame = 3, position = [0.3, 1.0, 3.4], look_at = [0.0, 1.0, 0.0] }},
+]
+"""
+
+
+def _write_job(tmp_path: Path, tile: int) -> Path:
+    path = tmp_path / f"real-{tile}.toml"
+    path.write_text(JOB_TOML.format(mesh=MESH.as_posix(), tile=tile))
+    return path
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """frame -> float32 (H, W, 4): whole-frame render_tile + box_downsample, in this process."""
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.kernels.render import render_tile, upload_scene
+    from rayfarm.kernels.settings import Tile
+    from rayfarm.scene.jobspec import load_job
+    from rayfarm.scene.mesh import load_mesh
+    from rayfarm.scheduler.downsample import box_downsample
+
+    job = load_job(_write_job(tmp_path_factory.mktemp("ref"), 4096))
+    mesh = load_mesh(job.mesh_paths)
+    scene = upload_scene(None, mesh, build_bvh(mesh.triangles, job.bvh["builder"], job.bvh["bins"]))
+    s = job.render
+    out = {}
+    for f in job.frames:
+        rgba, _ = render_tile(scene, job.camera_at(f), s, Tile(0, 0, s.width, s.height), frame=f)
+        out[f] = box_downsample(rgba, s.supersampling)
+    return out
+
+
+def _check_files(out_root: Path, reference: dict):
+    from rayfarm.scheduler.output import encode_srgb8, read_exr, read_png
+
+    for f, ref in reference.items():
+        base = out_root / "out" / "real" / f"frame_{f:04d}"
+        exr = read_exr(base.with_suffix(".exr"))
+        assert exr.dtype == np.float32 and np.array_equal(exr, ref), f"frame {f} EXR differs"
+        assert np.array_equal(read_png(base.with_suffix(".png")), encode_srgb8(ref)), f"frame {f} PNG differs"
+
+
+def test_three_frame_job_files_equal_single_process_render(redis_url, tmp_path, reference):
+    from rayfarm.scene.jobspec import load_job
+    from rayfarm.worker.loop import Worker
+    from rayfarm.worker.renderer import OpenCLRenderer
+
+    client = connect(redis_url)
+    farm = q.FarmQueue(client)
+    job_id = submit_job(farm, load_job(_write_job(tmp_path, 16), out_root=tmp_path))
+    worker = Worker(connect(redis_url), OpenCLRenderer(cache_dir=tmp_path / "cache", redis_client=client),
+                    worker_id="real-w", poll_s=0.01)
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    sched = Scheduler(client, out_root=tmp_path)
+    try:
+        deadline = time.monotonic() + 120
+        while farm.state(job_id) not in q.SETTLED_STATES and time.monotonic() < deadline:
+            if sched.step() == 0:
+                time.sleep(0.02)
+    finally:
+        worker.stop.set()
+        thread.join(30)
+    p = farm.progress(job_id)
+    assert p["state"] == q.DONE, p
+    assert p["rays"] >= 3 * 40 * 28 * 4  # at least the primary rays
+    _check_files(tmp_path, reference)
+
+
+@pytest.mark.parametrize("tile,workers", [(16, 1), (64, 2), (4096, 1)])
+def test_render_command_is_invariant_to_tiles_and_workers(tmp_path, reference, tile, workers):
+    job = _write_job(tmp_path, tile)
+    cmd = [sys.executable, "-m", "rayfarm.cli", "render", str(job), "--workers", str(workers),
+           "--out-root", str(tmp_path), "--json", "--cache-dir", str(tmp_path / "cache")]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    for key in ("job", "frames", "tiles", "seconds", "rays", "mrays_per_s", "dead_tiles", "bvh_builds", "outputs"):
+        assert key in summary
+    per_frame = -(-40 // tile) * -(-28 // tile)
+    assert (summary["frames"], summary["tiles"], summary["dead_tiles"]) == (3, 3 * per_frame, 0)
+    assert 1 <= summary["bvh_builds"] <= workers
+    assert len(summary["outputs"]) == 6 and all(Path(p).exists() for p in summary["outputs"])
+    assert "frames 3/3" in proc.stderr  # the progress bar
+    _check_files(tmp_path, reference)
