@@ -187,9 +187,14 @@ def kernel_source(sampler="ring", traversal="ordered", radius_finite=False, grey
 
 
 def _kernel(scene: SceneBuffers, name: str, sampler="cosine", traversal="ordered", radius_finite=False, grey=False):
-    """The kernel ``name`` of the specialisation, built once and kept."""
-    source = kernel_source(sampler, traversal, radius_finite, grey, scene.stack_size)
-    program = devmod.build_program(scene.device, source, BUILD_OPTIONS)
+    """The kernel ``name`` of the scene's specialisation, built once and kept."""
+    return _kernel_on(scene.device, name, sampler, traversal, radius_finite, grey, scene.stack_size)
+
+
+def _kernel_on(device, name, sampler="cosine", traversal="ordered", radius_finite=False, grey=False, stack_size=64):
+    """The kernel ``name`` for a device and specialisation, built once and kept."""
+    source = kernel_source(sampler, traversal, radius_finite, grey, stack_size)
+    program = devmod.build_program(device, source, BUILD_OPTIONS)
     key = (id(program), name)
     if key not in _kernels:
         _kernels[key] = (program, getattr(program, name))  # keep program alive with its kernel
@@ -416,9 +421,7 @@ def sample_directions(scene_or_device, sampler: str, samples: int, normals, keys
     n_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=normals)
     k_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=keys)
     o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    source = kernel_source(sampler=sampler)
-    program = devmod.build_program(dev, source, BUILD_OPTIONS)
-    program.sample_dirs(queue, (len(normals),), None, n_buf, k_buf, np.uint32(len(normals)),
+    _kernel_on(dev, "sample_dirs", sampler=sampler)(queue, (len(normals),), None, n_buf, k_buf, np.uint32(len(normals)),
                         _cells_buffer(ctx, sampler, samples), np.uint32(used), o_buf)
     cl.enqueue_copy(queue, out, o_buf)
     queue.finish()
@@ -434,8 +437,7 @@ def device_pixel_keys(device_spec, rows):
     mf = cl.mem_flags
     r_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=rows)
     o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    program = devmod.build_program(dev, kernel_source(sampler="cosine"), BUILD_OPTIONS)
-    program.pixel_keys(queue, (len(rows),), None, r_buf, np.uint32(len(rows)), o_buf)
+    _kernel_on(dev, "pixel_keys")(queue, (len(rows),), None, r_buf, np.uint32(len(rows)), o_buf)
     cl.enqueue_copy(queue, out, o_buf)
     queue.finish()
     return out

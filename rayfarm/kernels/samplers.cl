@@ -48,7 +48,9 @@ inline float rf_uniform(uint key, uint sample, uint dim)
 /* Orthonormal basis around unit n, robust for every n (Duff et al., JCGT 2017). */
 inline void rf_tangent_frame(float3 n, float3* b1, float3* b2)
 {
-    float sign = copysign(1.0f, n.z);
+    /* n.z + 0 turns -0 into +0: the frame depends on the normal's value, not on
+     * the sign of a zero from the cross product */
+    float sign = copysign(1.0f, n.z + 0.0f);
     float a = -1.0f / (sign + n.z);
     float b = n.x * n.y * a;
     *b1 = (float3)(1.0f + sign * n.x * n.x * a, sign * b, -sign * n.x);

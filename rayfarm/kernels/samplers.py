@@ -216,7 +216,7 @@ def local_directions(name: str, requested: int, key):
 def tangent_frame(n):
     """(b1, b2) around unit normal(s) n, float64 (Duff et al. 2017; mirror of rf_tangent_frame)."""
     n = np.asarray(n, dtype=np.float64)
-    sign = np.where(np.signbit(n[..., 2]), -1.0, 1.0)
+    sign = np.where(np.signbit(n[..., 2] + 0.0), -1.0, 1.0)  # -0 counts as +0, as on the device
     a = -1.0 / (sign + n[..., 2])
     b = n[..., 0] * n[..., 1] * a
     b1 = np.stack([1.0 + sign * n[..., 0] ** 2 * a, sign * b, -sign * n[..., 0]], axis=-1)
