@@ -307,6 +307,12 @@ def _render_with(args, job, mesh, url: str) -> int:
     bar.close(p)
     summary = render_summary(farm, job_id, seconds, workers)
     _report(farm, job_id, summary)
+    if summary["state"] == q.DONE:  # the frames as one grid of thumbnails, beside them
+        from rayfarm.scheduler.contact_sheet import write_job_contact_sheet
+
+        sheet = write_job_contact_sheet(job, summary["outputs"])
+        if sheet:
+            print(f"rayfarm: contact sheet: {sheet}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     return 0 if summary["state"] == q.DONE else 1
