@@ -179,10 +179,13 @@ def walk_heatmap(boxes_sweep, boxes_median, path):
         x = np.sqrt(a / top)[..., None]  # sqrt: the cheap regions stay readable
         return np.concatenate([x, x**2, 0.3 * (1 - x)], axis=-1)
 
-    h, w = boxes_sweep.shape
+    zoom = 2  # each ray is a 2x2 block, so the picture is readable at 160x120 rays
+    a = np.repeat(np.repeat(colour(boxes_sweep), zoom, 0), zoom, 1)
+    b = np.repeat(np.repeat(colour(boxes_median), zoom, 0), zoom, 1)
+    h, w, _ = a.shape
     img = np.ones((h + 30, 2 * w + 10, 3), np.float32)
-    img[30:, :w] = colour(boxes_sweep)
-    img[30:, w + 10 :] = colour(boxes_median)
+    img[30:, :w] = a
+    img[30:, w + 10 :] = b
     labels = [
         (4, 20, f"sweep: {boxes_sweep.mean():.0f} box tests/ray", 13),
         (w + 14, 20, f"median: {boxes_median.mean():.0f} box tests/ray", 13),
@@ -205,7 +208,7 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{os.cpu_count()} CPUs (nproc), {model}"
+    return f"nproc {len(os.sched_getaffinity(0))}, {model}"
 
 
 def table(rows) -> str:
@@ -354,6 +357,24 @@ seed's flat walk (no near-child ordering, skip by `node_count`, t-culling), floa
 traversal, primary rays of the cameras.toml camera at 160x120:
 
 {walk}
+
+Notes:
+- The machine is shared by several concurrent sessions, so single cells move between runs
+  (the 1M soup's binned build measured 1.1 s in one run and 2.6 s in another); the
+  Embree column is measured in the same run for that reason. Targets were met in every run.
+- Where the time goes (1M soup, binned, a quiet moment): about 0.85 s in the kernel
+  waves (9 waves: the first splits the root on one core, later waves run up to 256
+  independent subtrees on both cores) and 0.3 s on the host (triangle boxes, buffer
+  copies, reading back 64 MB of nodes). sweep/median add three stable argsorts (~0.1 s
+  each at 1M). The kernels follow index arrays into the box array, so deep in the tree
+  the cost is memory access, not arithmetic.
+- Tiny scenes (Cornell box, 36 triangles) cost ~0.2-0.6 ms, a fixed launch and copy
+  overhead, which is why they are several times Embree's 0.1 ms.
+- Box tests per ray fall 2.2x (Sibenik) and 3.1x (Conference) from median to sweep,
+  while the leaf triangle tests stay equal (t-culling stops both at the same surfaces);
+  that is more than the seed's "~1.5x" render speedup on Sibenik, which also includes
+  shading and whatever split the seed had before. The render-time comparison itself is
+  the renderer's benchmark (section Rendering).
 
 ![build time / Embree](bvh_build_ratios.png)
 
