@@ -280,3 +280,32 @@ def test_checks_catch_broken_trees():
     tri, t = traverse_flat_batch(nodes, bvh.sorted_triangles(tris), o, d)
     with pytest.raises(AssertionError):
         assert_same_hits(tri, t, tri_b, t_b, tris, bvh.tri_order)
+
+
+@requires_shared
+@pytest.mark.parametrize("path", ["scenes/sibenik/sibenik.obj", "scenes/conference/conference.ply"])
+def test_big_scene_walk_agrees_with_embree_on_3000_rays(path):
+    """Thousands of rays on the big scenes, against Embree (float32, independent code).
+
+    Brute force in float64 would cost minutes here, so Embree is the reference. Its
+    float32 t differs from our float64 t by up to 4.1e-4 relative (measured, rays
+    starting close to a surface); where it reports another triangle, the two t agree
+    to 2.4e-5 (coplanar overlapping triangles and shared edges). Bounds: 1e-3, 1e-4.
+    """
+    from rayfarm.scene.mesh import load_mesh
+    from tests.bvh_cache.test_reference import _embree_closest
+
+    tris = load_mesh(SHARED / path).triangles
+    o, d = _scene_rays(tris, 3000, seed=5)
+    etri, et = _embree_closest(tris, o, d)
+    for builder in ("sweep", "binned"):
+        bvh = build_bvh(tris, builder)
+        tri, t = traverse_flat_batch(bvh.nodes, bvh.sorted_triangles(tris), o, d)
+        ours = np.where(tri >= 0, bvh.tri_order[np.maximum(tri, 0)], -1)
+        assert np.array_equal(ours >= 0, etri >= 0)
+        both = ours >= 0
+        assert both.sum() > 2000
+        rel = np.abs(t[both] - et[both]) / t[both]
+        assert rel.max() < 1e-3
+        other = ours[both] != etri[both]
+        assert np.all(rel[other] < 1e-4) and other.mean() < 0.02
