@@ -25,10 +25,26 @@ inline float3 rf_camera_dir(float4 cam_f, float4 cam_r, float4 cam_u, uint X, ui
     return normalize(d);
 }
 
-/* Move p off its surface along n by a number of float ulps that grows with |p|
- * (Waechter & Binder, Ray Tracing Gems ch. 6): no scene-dependent epsilon. */
-inline float3 rf_offset_ray(float3 p, float3 n)
+/* gamma(n) = n eps / (1 - n eps), eps = 2^-24: pbrt-v4's rounding-error factor. */
+#define RF_GAMMA(n) (((float)(n) * 0x1.0p-24f) / (1.0f - (float)(n) * 0x1.0p-24f))
+
+/* AO ray origin for hit point p = u v0 + v v1 + w v2 with unit normal n facing
+ * the ray. Two steps, neither with a scene-dependent epsilon:
+ * 1. push p along n past its rounding-error box, gamma(k) * (|u v0| + |v v1| +
+ *    |w v2|) per axis (pbrt-v4, "Bounding intersection point error"). The bound
+ *    scales with the vertices, so a huge triangle far from the hit point is
+ *    covered. pbrt uses k = 7 and also rejects hits with t inside the t error
+ *    bound; we skip that check in the AO loop (it costs every triangle test), so
+ *    k must also cover the watertight test's own t rounding, ~ eps |v - o|:
+ *    k = 16 still self-hits on a 2e6-wide plane, 32 and 64 never did in 3.7e7
+ *    rays (tests/kernels/test_render.py); we take 64 (offset 3.8e-6 |v|);
+ * 2. step a further 256*|n| ulps per coordinate away from the surface
+ *    (Waechter & Binder, Ray Tracing Gems ch. 6), or 2^-16 n near the origin,
+ *    which also covers the rounding of the AO ray's own t. */
+inline float3 rf_offset_ray(float3 p, float3 p_abs, float3 n)
 {
+    float dist = dot(fabs(n), RF_GAMMA(64) * p_abs);
+    p = p + dist * n;
     const float origin = 1.0f / 32.0f;
     const float float_scale = 1.0f / 65536.0f;
     const float int_scale = 256.0f;
@@ -37,12 +53,14 @@ inline float3 rf_offset_ray(float3 p, float3 n)
     return select(p_i, p + float_scale * n, fabs(p) < origin);
 }
 
-/* Hit point from barycentrics (more exact than o + t d) and the unit geometric
- * normal facing the incoming ray. */
-inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d, float3* p, float3* n)
+/* Hit point from barycentrics (more exact than o + t d), the magnitudes that
+ * bound its rounding error, and the unit geometric normal facing the ray. */
+inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d,
+                       float3* p, float3* p_abs, float3* n)
 {
     float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
     *p = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
+    *p_abs = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2);
     float3 ng = normalize(cross(v1 - v0, v2 - v0));
     *n = dot(ng, d) > 0.0f ? -ng : ng;
 }
@@ -135,10 +153,11 @@ __kernel void render_tile(__global const float4* nodes, __global const float4* t
         hit[idx] = 0;
         return;
     }
-    float3 p, n;
-    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &n);
+    float3 p, p_abs, n;
+    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &p_abs, &n);
     uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
-    float ao = rf_ambient_occlusion(nodes, tris, n_nodes, rf_offset_ray(p, n), n, key, n_samples, cells, radius);
+    float ao = rf_ambient_occlusion(nodes, tris, n_nodes, rf_offset_ray(p, p_abs, n), n, key, n_samples, cells,
+                                    radius);
     out[idx] = (float4)(rf_albedo(albedo, leaf, grey) * ao, 1.0f);
     hit[idx] = 1;
 }
@@ -196,9 +215,9 @@ __kernel void export_rays(__global const float4* nodes, __global const float4* t
         }
         return;
     }
-    float3 p, n, b1, b2;
-    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &n);
-    float3 o = rf_offset_ray(p, n);
+    float3 p, p_abs, n, b1, b2;
+    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &p_abs, &n);
+    float3 o = rf_offset_ray(p, p_abs, n);
     rf_tangent_frame(n, &b1, &b2);
     uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
     for (uint s = 0u; s < n_samples; ++s) {

@@ -1,0 +1,192 @@
+"""render_tile and render-still: traversals agree, tiles do not matter, the still
+matches a float64 numpy render, AO origins never self-intersect, programs compile once."""
+
+import math
+
+import numpy as np
+import pytest
+
+from rayfarm.cli import main
+from rayfarm.errors import JobSpecError
+from rayfarm.kernels import device as devmod
+from rayfarm.kernels import render
+from rayfarm.kernels.commands import render_frame
+from rayfarm.kernels.reference import reference_pixels
+from rayfarm.kernels.settings import RenderSettings, Tile
+from rayfarm.scene.camera import Camera
+from rayfarm.scheduler.downsample import box_downsample
+from tests.conftest import EXAMPLES, SCENES, requires_shared
+from tests.kernels import _scenes
+
+CORNELL = EXAMPLES / "cornell-box" / "CornellBox-Original.obj"
+CORNELL_CAMERA = Camera((0.0, 1.0, 3.4), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0), 45.0)
+
+
+@pytest.fixture(scope="module")
+def cornell():
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.scene.mesh import load_mesh
+
+    mesh = load_mesh(CORNELL)
+    return mesh, render.upload_scene(None, mesh, build_bvh(mesh.triangles))
+
+
+def _tiles(xs, ys):
+    return [Tile(x0, y0, x1 - x0, y1 - y0) for y0, y1 in zip(ys, ys[1:]) for x0, x1 in zip(xs, xs[1:])]
+
+
+def _assemble(scene, camera, settings, tiles):
+    k = settings.supersampling
+    image = np.full((settings.height * k, settings.width * k, 4), np.nan, dtype=np.float32)
+    for t in tiles:
+        rgba, _ = render.render_tile(scene, camera, settings, t)
+        image[t.y0 * k:(t.y0 + t.h) * k, t.x0 * k:(t.x0 + t.w) * k] = rgba
+    return image
+
+
+@pytest.mark.parametrize("sampler", ["ring-jittered", "cosine", "fibonacci"])
+def test_tile_split_invariance(cornell, sampler):
+    _, scene = cornell
+    settings = RenderSettings(width=37, height=23, supersampling=2, samples=12, sampler=sampler, ao_radius=0.5)
+    whole = _assemble(scene, CORNELL_CAMERA, settings, [Tile(0, 0, 37, 23)])
+    split = _assemble(scene, CORNELL_CAMERA, settings, _tiles([0, 5, 6, 17, 37], [0, 3, 11, 23]))
+    assert whole.tobytes() == split.tobytes()
+
+
+def test_traversals_a_and_b_give_the_same_image(cornell):
+    _, scene = cornell
+    for sampler in ("cosine", "ring"):
+        settings = RenderSettings(width=40, height=30, supersampling=1, samples=8, sampler=sampler, ao_radius=0.5)
+        a = _assemble(scene, CORNELL_CAMERA, RenderSettings(**{**settings.__dict__, "traversal": "skip"}),
+                      [Tile(0, 0, 40, 30)])
+        b = _assemble(scene, CORNELL_CAMERA, settings, [Tile(0, 0, 40, 30)])
+        assert a.tobytes() == b.tobytes()
+
+
+@requires_shared
+def test_traversals_agree_on_a_shared_scene():
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.scene.mesh import load_mesh
+
+    mesh = load_mesh(SCENES / "teapot" / "teapot.obj")
+    scene = render.upload_scene(None, mesh, build_bvh(mesh.triangles))
+    camera = Camera((0.0, 110.0, 220.0), (5.0, 35.0, 0.0), (0.0, 1.0, 0.0), 50.0)
+    base = dict(width=48, height=32, supersampling=1, samples=4, sampler="cosine", ao_radius=10.0)
+    a = _assemble(scene, camera, RenderSettings(**base, traversal="skip"), [Tile(0, 0, 48, 32)])
+    b = _assemble(scene, camera, RenderSettings(**base, traversal="ordered"), [Tile(0, 0, 48, 32)])
+    assert a.tobytes() == b.tobytes()
+    assert np.count_nonzero(a[..., 0] > 0) > 100
+
+
+def test_box_downsample_is_the_subpixel_mean():
+    rng = np.random.default_rng(3)
+    for k in (1, 2, 3, 4):
+        img = rng.random((5 * k, 7 * k, 4)).astype(np.float32)
+        out = box_downsample(img, k)
+        for y in range(5):
+            for x in range(7):
+                block = img[y * k:(y + 1) * k, x * k:(x + 1) * k].astype(np.float64)
+                assert np.allclose(out[y, x], block.reshape(-1, 4).mean(axis=0), rtol=0, atol=1e-7)
+    with pytest.raises(ValueError):
+        box_downsample(np.zeros((5, 4, 4)), 2)
+
+
+PIXELS = [(3, 16), (16, 28), (16, 3), (10, 20), (22, 22), (28, 10)]
+
+
+def test_render_still_matches_float64_reference(cornell, tmp_path):
+    """render-still of the Cornell box vs the float64 numpy render of a few pixels."""
+    from rayfarm.scheduler.output import read_exr
+
+    mesh, _ = cornell
+    out = tmp_path / "cornell.exr"
+    args = ["render-still", str(CORNELL), "--position", "0", "1", "3.4", "--look-at", "0", "1", "0", "--fov", "45",
+            "--width", "32", "--height", "32", "--supersampling", "2", "--samples", "256", "--sampler", "cosine",
+            "--radius", "0.5", "--seed", "11", "-o", str(out)]
+    assert main(args) == 0
+    image = read_exr(out)
+    kd = np.array([m.kd for m in mesh.materials])[mesh.material_index]
+    settings = RenderSettings(width=32, height=32, supersampling=2, samples=256, sampler="cosine", ao_radius=0.5,
+                              seed=11)
+    same_seed = reference_pixels(mesh.triangles, kd, CORNELL_CAMERA, settings, PIXELS)
+    got = np.array([image[py, px, :3] for px, py in PIXELS], dtype=np.float64)
+    # same directions, float64 geometry: only rays grazing an edge may differ
+    assert np.allclose(got, same_seed, atol=0.01), np.c_[got, same_seed]
+    # an independent sample (another seed): within 4 standard errors of the pixel mean
+    other = reference_pixels(mesh.triangles, kd, CORNELL_CAMERA,
+                             RenderSettings(**{**settings.__dict__, "seed": 12345}), PIXELS)
+    se = np.sqrt(0.25 / (256 * 4)) * np.sqrt(2)  # binomial variance <= 1/4, 4 subpixels, two estimates
+    assert np.all(np.abs(got - other) <= 4 * se + 1e-3)
+
+
+@pytest.mark.parametrize("scale,offset", [(1e-4, 0.0), (1e-2, 1e3), (1.0, 0.0), (1.0, 1e5), (1e4, 0.0), (1e3, 1e6)])
+def test_ao_origins_never_self_intersect(scale, offset):
+    """An open tilted plane at any scale and distance from the origin: AO exactly 1."""
+    rng = np.random.default_rng(int(math.log10(scale) + 10))
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    normal = q[:, 0] if q[1, 0] > 0 else -q[:, 0]
+    u, v = q[:, 1], q[:, 2]
+    c = np.full(3, offset)
+    h = 100.0 * scale
+    corners = [c + h * (a * u + b * v) for a, b in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    scene = _scenes.upload(_scenes.soup(_scenes.quad(*corners)))
+    camera = Camera(tuple(c + scale * (normal + 0.3 * u)), tuple(c), (0.0, 0.0, 1.0), 60.0)
+    for sampler in ("ring", "cosine"):
+        settings = RenderSettings(width=24, height=24, supersampling=1, samples=64, sampler=sampler, albedo=1.0)
+        rgba, stats = render.render_tile(scene, camera, settings, Tile(0, 0, 24, 24))
+        assert stats.ao_rays == 24 * 24 * stats.samples_per_hit
+        assert np.all(rgba[..., 0] == 1.0), f"self-intersection at scale {scale}, offset {offset} ({sampler})"
+
+
+def test_program_is_compiled_once(cornell):
+    _, scene = cornell
+    settings = RenderSettings(width=8, height=8, supersampling=1, samples=4, sampler="cosine")
+    render.render_tile(scene, CORNELL_CAMERA, settings, Tile(0, 0, 4, 4))
+    before = len(devmod._programs)
+    for t in _tiles([0, 4, 8], [0, 4, 8]):
+        render.render_tile(scene, CORNELL_CAMERA, settings, t)
+    assert len(devmod._programs) == before
+
+
+def test_stats_count_rays(cornell):
+    _, scene = cornell
+    settings = RenderSettings(width=20, height=20, supersampling=2, samples=32, sampler="ring", ao_radius=0.5)
+    rgba, stats = render.render_tile(scene, CORNELL_CAMERA, settings, Tile(2, 3, 10, 7))
+    assert rgba.shape == (14, 20, 4) and rgba.dtype == np.float32
+    assert stats.primary_rays == 14 * 20
+    assert stats.samples_per_hit == 23  # 32 requested -> 3 rings of 12 + 8 + 3
+    assert stats.ao_rays % 23 == 0 and 0 < stats.ao_rays <= 14 * 20 * 23
+    assert stats.seconds > 0
+
+
+def test_bad_settings_and_tiles_are_jobspec_errors(cornell):
+    _, scene = cornell
+    with pytest.raises(JobSpecError, match="outside"):
+        render.render_tile(scene, CORNELL_CAMERA, RenderSettings(width=8, height=8), Tile(4, 4, 5, 4))
+    with pytest.raises(JobSpecError, match="sampler"):
+        render.render_tile(scene, CORNELL_CAMERA, RenderSettings(sampler="nope"), Tile(0, 0, 4, 4))
+    with pytest.raises(JobSpecError, match="ao_radius"):
+        render.render_tile(scene, CORNELL_CAMERA, RenderSettings(ao_radius=-1.0), Tile(0, 0, 4, 4))
+
+
+def test_render_still_errors(tmp_path, capsys):
+    out = tmp_path / "x.png"
+    assert main(["render-still", str(CORNELL), "--position", "0", "1", "3", "--look-at", "0", "1", "3",
+                 "-o", str(out)]) == 2
+    assert main(["render-still", str(tmp_path / "missing.obj"), "--position", "0", "1", "3", "--look-at", "0", "1",
+                 "0", "-o", str(out)]) == 3
+    assert main(["render-still", "--camera", "nope", "--cameras", str(tmp_path / "none.toml"), "-o", str(out)]) == 2
+    assert main(["render-still", str(CORNELL), "--position", "0", "1", "3", "--look-at", "0", "1", "0",
+                 "-o", str(tmp_path / "x.jpg")]) == 2
+    assert not out.exists()
+
+
+@requires_shared
+def test_render_still_with_named_camera(tmp_path):
+    from rayfarm.scheduler.output import read_png
+
+    out = tmp_path / "cb.png"
+    assert main(["render-still", "--camera", "cornell-box", "--cameras", str(SCENES / "cameras.toml"),
+                 "--width", "24", "--height", "24", "--samples", "8", "-o", str(out)]) == 0
+    img = read_png(out)
+    assert img.shape[:2] == (24, 24) and img[..., :3].max() > 0
