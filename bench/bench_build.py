@@ -360,16 +360,17 @@ traversal, primary rays of the cameras.toml camera at 160x120:
 
 Notes:
 - The machine is shared by several concurrent sessions, so single cells move between runs
-  (the 1M soup's binned build measured 1.1 s in one run and 2.6 s in another); the
-  Embree column is measured in the same run for that reason. Targets were met in every run.
+  (across four runs on 2026-12-14 the 1M soup's binned build measured 1.05 to 2.6 s,
+  Embree's Sibenik build 0.09 to 0.16 s); the Embree column is measured in the same run
+  for that reason. Every target was met in every run.
 - Where the time goes (1M soup, binned, a quiet moment): about 0.85 s in the kernel
   waves (9 waves: the first splits the root on one core, later waves run up to 256
   independent subtrees on both cores) and 0.3 s on the host (triangle boxes, buffer
   copies, reading back 64 MB of nodes). sweep/median add three stable argsorts (~0.1 s
   each at 1M). The kernels follow index arrays into the box array, so deep in the tree
   the cost is memory access, not arithmetic.
-- Tiny scenes (Cornell box, 36 triangles) cost ~0.2-0.6 ms, a fixed launch and copy
-  overhead, which is why they are several times Embree's 0.1 ms.
+- Tiny scenes (Cornell box, 36 triangles) take 0.15 to 0.6 ms across runs: a fixed
+  kernel-launch and copy overhead, hence 1.3 to 4x Embree's 0.1 ms there.
 - Box tests per ray fall 2.2x (Sibenik) and 3.1x (Conference) from median to sweep,
   while the leaf triangle tests stay equal (t-culling stops both at the same surfaces);
   that is more than the seed's "~1.5x" render speedup on Sibenik, which also includes
