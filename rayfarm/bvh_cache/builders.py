@@ -245,6 +245,19 @@ def _build_cl(tris: np.ndarray, builder: str, bins: int):
     return nodes, tri_order, waves
 
 
+_warmed = set()
+
+
+def _warm_up(builder: str, bins: int) -> None:
+    """Compile the program and launch its kernel once on 3 triangles (once per process)."""
+    key = ("binned", bins) if builder == "binned" else ("sorted", 0)
+    if key in _warmed:
+        return
+    tiny = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], np.float32) + np.arange(3, dtype=np.float32)[:, None, None]
+    _build_cl(tiny, builder, bins)
+    _warmed.add(key)
+
+
 # ---------------------------------------------------------------------- registry
 
 
@@ -272,16 +285,17 @@ def build_bvh(triangles, builder: str = "sweep", bins: int = DEFAULT_BINS) -> Fl
     """Build a flat BVH over ``triangles`` (n, 3, 3) with the named builder.
 
     ``build_seconds`` covers the host-side preparation (boxes, centroid sorts) and
-    every kernel wave; the one-time OpenCL program compile is excluded (it is done
-    before the clock starts, once per process).
+    every kernel wave; the one-time OpenCL program compile and PoCL's first-launch
+    JIT (~0.5 s and ~0.15 s on a cold cache) are paid by :func:`_warm_up` before the
+    clock starts, once per process.
     """
     if builder not in BUILDERS:
         raise ValueError(f"unknown BVH builder {builder!r}; choose one of {', '.join(BUILDERS)}")
     spec = BUILDERS[builder]
     bins = _check_bins(bins) if spec.takes_bins else DEFAULT_BINS
     tris = _check_triangles(triangles)
-    _program(bins)  # compile outside the timed region
     with _build_lock:
+        _warm_up(builder, bins)
         start = time.perf_counter()
         nodes, tri_order, _ = _build_cl(tris, builder, bins)
         seconds = time.perf_counter() - start

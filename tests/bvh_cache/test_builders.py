@@ -37,7 +37,7 @@ def _manifest_meshes():
     return [m["path"] for m in json.loads(path.read_text())["meshes"]]
 
 
-def assert_same_hits(tri_bvh, t_bvh, tri_brute, t_brute, tris_input, tri_order):
+def assert_same_hits(tri_bvh, t_bvh, tri_brute, t_brute, tri_order):
     """Same triangle unless tied; t equal within float64 tolerance.
 
     Both sides use the same float64 Möller–Trumbore, so the same triangle gives the
@@ -208,7 +208,7 @@ def test_traversal_matches_brute_force_random_mesh(builder):
     o, d = random_rays(3000, flat.min(0), flat.max(0), seed=12)
     tri_b, t_b = brute_closest_hit(tris, o, d)
     tri, t = traverse_flat_batch(bvh.nodes, bvh.sorted_triangles(tris), o, d)
-    same, tied = assert_same_hits(tri, t, tri_b, t_b, tris, bvh.tri_order)
+    same, tied = assert_same_hits(tri, t, tri_b, t_b, bvh.tri_order)
     assert same > 1000  # the rays really hit things
 
 
@@ -247,7 +247,7 @@ def test_shared_scene_trees(path):
         bvh = build_bvh(tris, builder)
         check_structure(bvh.nodes, bvh.tri_order, tris)
         tri, t = traverse_flat_batch(bvh.nodes, bvh.sorted_triangles(tris), o, d)
-        assert_same_hits(tri, t, tri_b, t_b, tris, bvh.tri_order)
+        assert_same_hits(tri, t, tri_b, t_b, bvh.tri_order)
         costs[builder] = bvh.sah_cost()
     assert costs["sweep"] <= costs["binned"] * 1.01, costs
     assert costs["binned"] <= costs["median"], costs
@@ -279,7 +279,7 @@ def test_checks_catch_broken_trees():
     tri_b, t_b = brute_closest_hit(tris, o, d)
     tri, t = traverse_flat_batch(nodes, bvh.sorted_triangles(tris), o, d)
     with pytest.raises(AssertionError):
-        assert_same_hits(tri, t, tri_b, t_b, tris, bvh.tri_order)
+        assert_same_hits(tri, t, tri_b, t_b, bvh.tri_order)
 
 
 @requires_shared
