@@ -29,7 +29,9 @@ the key changes; two jobs with the same scene and settings share one.
 import hashlib
 import json
 import logging
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -109,6 +111,19 @@ def should_build_locally(waited_s: float, local_estimate_s: float, poll_s: float
     return local_estimate_s <= poll_s or waited_s >= wait_factor * local_estimate_s
 
 
+_writer = None
+_writer_lock = threading.Lock()
+
+
+def _disk_writer() -> ThreadPoolExecutor:
+    """The process's one background disk writer (started once: a thread start is not free)."""
+    global _writer
+    with _writer_lock:
+        if _writer is None:
+            _writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bvh-disk")
+        return _writer
+
+
 def _default_make_bvh(**fields):
     from rayfarm.bvh_cache.builders import FlatBVH
 
@@ -163,6 +178,7 @@ class BVHCache:
         self._make_bvh = make_bvh or _default_make_bvh
         self._seconds_per_triangle = dict(DEFAULT_SECONDS_PER_TRIANGLE)
         self._counters = _Counters()
+        self._futures, self._pending, self._writes_lock = [], {}, threading.Lock()
 
     # public -------------------------------------------------------------------
 
@@ -183,8 +199,8 @@ class BVHCache:
         bvh = self._from_disk(key, len(tris), discarded)
         tier, build_s, wait_s = "disk", 0.0, 0.0
         if bvh is None:
-            bvh, tier, build_s, wait_s = self._from_farm(key, tris, builder, bins, discarded)
-            self._store_disk(key, bvh, len(tris))
+            bvh, data, tier, build_s, wait_s = self._from_farm(key, tris, builder, bins, discarded)
+            self._store_disk(key, data)
         value = upload(bvh) if upload is not None else bvh
         self.memory.put(key, value, self._resident_bytes(bvh, len(tris)))
         event = CacheEvent(tier, key, self.clock() - start, build_s, wait_s, tuple(discarded))
@@ -192,10 +208,12 @@ class BVHCache:
 
     def held_keys(self) -> list:
         """Every key this worker holds in memory or on disk (for tile affinity)."""
-        return sorted(set(self.memory.keys()) | set(self.disk.keys()))
+        by_tier = self.held_keys_by_tier()
+        return sorted(set(by_tier["memory"]) | set(by_tier["disk"]))
 
     def held_keys_by_tier(self) -> dict:
-        """``{"memory": [...], "disk": [...]}``."""
+        """``{"memory": [...], "disk": [...]}`` (after the pending disk writes land)."""
+        self.flush()
         return {"memory": sorted(self.memory.keys()), "disk": sorted(self.disk.keys())}
 
     def counters(self) -> dict:
@@ -230,64 +248,93 @@ class BVHCache:
             return None
 
     def _from_disk(self, key, n_triangles, discarded):
-        data = self.disk.load(key)
+        with self._writes_lock:
+            data = self._pending.get(key)  # written by us a moment ago, still on its way
+        if data is None:
+            data = self.disk.load(key)
         return None if data is None else self._decode(data, key, n_triangles, "disk", discarded)
 
-    def _store_disk(self, key, bvh, n_triangles) -> None:
+    def _store_disk(self, key, data: bytes) -> None:
+        """Keep the entry bytes on disk, in the background (see :meth:`flush`).
+
+        The BVH is ready to trace before its disk copy exists: writing a few MiB costs
+        about as much as the rest of a Redis hit, and nothing waits on it.
+        """
+        with self._writes_lock:
+            self._pending[key] = data  # readable by _from_disk until the file exists
+            self._futures.append(_disk_writer().submit(self._write_disk, key, data))
+
+    def _write_disk(self, key, data: bytes) -> None:
         try:
-            if not self.disk.store(key, encode_entry(key, bvh, n_triangles)):
+            if not self.disk.store(key, data):
                 log.info("BVH cache: entry %s is larger than the disk bound; not kept on disk", key)
         except OSError as exc:  # a full or read-only disk costs speed, not correctness
             log.warning("BVH cache: cannot write disk entry %s: %s", key, exc)
+        finally:
+            with self._writes_lock:
+                if self._pending.get(key) is data:
+                    del self._pending[key]
+
+    def flush(self) -> None:
+        """Wait until every disk write started so far has finished."""
+        with self._writes_lock:
+            futures, self._futures = self._futures, []
+        for future in futures:
+            future.result()
 
     def _from_redis(self, key, n_triangles, discarded):
+        """``(bvh, entry bytes)`` from the shared tier, or ``(None, None)``."""
         try:
             data = self.redis.load(key)
         except CacheIntegrityError as exc:
             log.warning("BVH cache: discarding corrupt redis entry %s: %s", key, exc)
             discarded.append("redis")
             self.redis.discard(key)
-            return None
-        return None if data is None else self._decode(data, key, n_triangles, "redis", discarded)
+            return None, None
+        if data is None:
+            return None, None
+        bvh = self._decode(data, key, n_triangles, "redis", discarded)
+        return (bvh, data) if bvh is not None else (None, None)
 
-    def _build_timed(self, tris, builder, bins):
+    def _build_timed(self, key, tris, builder, bins):
+        """Build, learn the rate, and encode the entry once: ``(bvh, entry bytes)``."""
         bvh = self._build(tris, builder, bins)
         if bvh.build_seconds > 0 and len(tris) >= 1000:  # tiny builds say nothing about the rate
             self._seconds_per_triangle[builder] = bvh.build_seconds / len(tris)
-        return bvh
+        return bvh, encode_entry(key, bvh, len(tris))
 
-    def _publish(self, key, bvh, n_triangles, only_if_absent=False) -> None:
-        if not self.redis.store(key, encode_entry(key, bvh, n_triangles), only_if_absent=only_if_absent):
+    def _publish(self, key, data, only_if_absent=False) -> None:
+        if not self.redis.store(key, data, only_if_absent=only_if_absent):
             if not only_if_absent:
                 log.info("BVH cache: entry %s is over the Redis size cap; not shared", key)
 
     def _from_farm(self, key, tris, builder, bins, discarded):
-        """Redis, else one build across the farm: ``(bvh, tier, build_s, wait_s)``."""
+        """Redis, else one build across the farm: ``(bvh, entry bytes, tier, build_s, wait_s)``."""
         n = len(tris)
         if self.redis is None:
             t0 = self.clock()
-            bvh = self._build_timed(tris, builder, bins)
-            return bvh, "built", self.clock() - t0, 0.0
-        bvh = self._from_redis(key, n, discarded)
+            bvh, data = self._build_timed(key, tris, builder, bins)
+            return bvh, data, "built", self.clock() - t0, 0.0
+        bvh, data = self._from_redis(key, n, discarded)
         if bvh is not None:
-            return bvh, "redis", 0.0, 0.0
+            return bvh, data, "redis", 0.0, 0.0
         local_estimate = self.estimate_build_seconds(n, builder)
         wait_start, polled = self.clock(), False
         while True:
             token = self.redis.try_lock(key, estimate_s=local_estimate)
             if token is not None:
                 return self._build_under_lock(key, tris, builder, bins, token, wait_start, polled, discarded)
-            bvh = self._from_redis(key, n, discarded)
+            bvh, data = self._from_redis(key, n, discarded)
             waited = self.clock() - wait_start
             if bvh is not None:
-                return bvh, "waited", 0.0, waited
+                return bvh, data, "waited", 0.0, waited
             if should_build_locally(waited, local_estimate, self.poll_s, self.wait_factor):
                 log.info("BVH cache: waited %.2fs for %s; building locally (estimate %.2fs)",
                          waited, key, local_estimate)
                 t0 = self.clock()
-                bvh = self._build_timed(tris, builder, bins)
-                self._publish(key, bvh, n, only_if_absent=True)
-                return bvh, "built", self.clock() - t0, waited
+                bvh, data = self._build_timed(key, tris, builder, bins)
+                self._publish(key, data, only_if_absent=True)
+                return bvh, data, "built", self.clock() - t0, waited
             self.sleep(self.poll_s)
             polled = True
 
@@ -296,14 +343,14 @@ class BVHCache:
         n = len(tris)
         waited = self.clock() - wait_start if polled else 0.0
         try:
-            bvh = self._from_redis(key, n, discarded)
+            bvh, data = self._from_redis(key, n, discarded)
             if bvh is not None:
-                return bvh, ("waited" if polled else "redis"), 0.0, waited
+                return bvh, data, ("waited" if polled else "redis"), 0.0, waited
             t0 = self.clock()
             with self.redis.keep_alive(key, token):
-                bvh = self._build_timed(tris, builder, bins)
+                bvh, data = self._build_timed(key, tris, builder, bins)
             build_s = self.clock() - t0
-            self._publish(key, bvh, n)
-            return bvh, "built", build_s, waited
+            self._publish(key, data)
+            return bvh, data, "built", build_s, waited
         finally:
             self.redis.release(key, token)

@@ -5,9 +5,11 @@ per file. The default directory is ``$XDG_CACHE_HOME/rayfarm``, else
 ``~/.cache/rayfarm`` (the XDG base-directory rule: an unset, empty or relative
 ``XDG_CACHE_HOME`` is ignored).
 
-* **Atomic writes**: a temp file in the same directory, fsync, then ``os.replace``;
-  a crash leaves either the old state or the whole entry, never a torn one (and a
-  torn one would still fail its hash).
+* **Atomic writes**: a temp file in the same directory, then ``os.replace``; a
+  crashed process leaves either no entry or the whole entry, never a torn one. There
+  is no fsync: after a power loss a renamed file could still hold garbage, but every
+  load checks the entry's sha256, so such a file is discarded and rebuilt, and not
+  paying for an fsync keeps a Redis hit (which writes the local copy) fast.
 * **LRU by a time we maintain**: each hit sets the file's mtime to now (atime is
   unreliable: most mounts are ``noatime``/``relatime``); eviction removes the
   oldest mtimes first until the directory is within ``max_bytes``.
@@ -81,8 +83,6 @@ class DiskTier:
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
             os.replace(tmp, self.path(key))
         except BaseException:
             _unlink(pathlib.Path(tmp))

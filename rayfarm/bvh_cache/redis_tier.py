@@ -27,7 +27,10 @@ import time
 from rayfarm import queue
 from rayfarm.errors import CacheIntegrityError
 
-DEFAULT_CHUNK_BYTES = 4 * 2**20
+DEFAULT_CHUNK_BYTES = 8 * 2**20
+# redis-py reads replies in socket_read_size pieces (64 KiB by default); for
+# multi-MiB chunks 1 MiB reads are ~3x faster (5 MiB: 9 ms -> 3 ms on loopback).
+BULK_READ_BYTES = 2**20
 DEFAULT_MAX_ENTRY_BYTES = 256 * 2**20
 DEFAULT_LOCK_TTL_S = 10.0
 
@@ -47,12 +50,29 @@ return 0
 """
 
 
+def bulk_client(client):
+    """A client to the same server as ``client`` that reads big replies in 1 MiB pieces.
+
+    Falls back to ``client`` itself when its pool cannot be cloned (e.g. a cluster client).
+    """
+    import redis
+
+    pool = getattr(client, "connection_pool", None)
+    try:
+        kwargs = dict(pool.connection_kwargs)
+        kwargs["socket_read_size"] = BULK_READ_BYTES
+        return redis.Redis(connection_pool=redis.ConnectionPool(connection_class=pool.connection_class, **kwargs))
+    except (AttributeError, TypeError):
+        return client
+
+
 class RedisTier:
     """Chunked, verified BVH entries and the build lock in one Redis database."""
 
     def __init__(self, client, chunk_bytes=DEFAULT_CHUNK_BYTES, max_entry_bytes=DEFAULT_MAX_ENTRY_BYTES,
                  lock_ttl_s=DEFAULT_LOCK_TTL_S):
         self.r = client
+        self.bulk = bulk_client(client)  # chunk reads only; everything else uses ``client``
         self.chunk_bytes = int(chunk_bytes)
         self.max_entry_bytes = int(max_entry_bytes)
         self.lock_ttl_s = float(lock_ttl_s)
@@ -89,7 +109,7 @@ class RedisTier:
             n, nbytes = int(meta["chunks"]), int(meta["nbytes"])
         except (ValueError, KeyError, TypeError):
             raise CacheIntegrityError(f"Redis BVH entry {key[:16]}: unreadable meta") from None
-        chunks = self.r.hmget(name, [f"c{i}" for i in range(n)]) if n > 0 else []
+        chunks = self.bulk.hmget(name, [f"c{i}" for i in range(n)]) if n > 0 else []
         for i, chunk in enumerate(chunks):
             if chunk is None:
                 raise CacheIntegrityError(f"Redis BVH entry {key[:16]}: chunk {i} of {n} is missing")

@@ -94,6 +94,7 @@ def test_second_get_builds_nothing_and_another_builder_builds_once(tmp_path, cli
 def test_restarted_cache_reuses_its_disk(tmp_path, mesh):
     cache, build = make_cache(tmp_path)
     built, _ = cache.get(mesh, "median")
+    cache.flush()  # the disk copy is written in the background
     restarted, build2 = make_cache(tmp_path)  # same directory, new process state
     loaded, event = restarted.get(mesh, "median")
     assert event.tier == "disk" and build2.calls == [] and restarted.counters()["hits_disk"] == 1
@@ -143,6 +144,7 @@ def _entry_path(cache, key):
 def test_corrupt_disk_entry_is_discarded_and_rebuilt(tmp_path, mesh, caplog, damage):
     cache, _ = make_cache(tmp_path)
     good, event = cache.get(mesh, "sweep")
+    cache.flush()
     path = _entry_path(cache, event.key)
     data = bytearray(path.read_bytes())
     if damage == "truncate":
@@ -156,6 +158,7 @@ def test_corrupt_disk_entry_is_discarded_and_rebuilt(tmp_path, mesh, caplog, dam
     restarted, build = make_cache(tmp_path)
     with caplog.at_level(logging.WARNING, logger="rayfarm.bvh_cache.cache"):
         again, e2 = restarted.get(mesh, "sweep")
+    restarted.flush()
     assert e2.tier == "built" and build.calls == ["sweep"] and e2.discarded == ("disk",)
     assert any(event.key in r.getMessage() and r.levelno == logging.WARNING for r in caplog.records)
     assert_same_tree(again, good)
@@ -225,6 +228,7 @@ def test_disk_bound_is_respected_in_lru_order(tmp_path):
     for m in meshes[:3]:
         now[0] += 10
         keys.append(cache.get(m, "median")[1].key)
+        cache.flush()
     entry_bytes = max(size for _, size, _ in cache.disk.entries())
     cache.disk.max_bytes = 3 * entry_bytes + 100
     now[0] += 10
@@ -232,6 +236,7 @@ def test_disk_bound_is_respected_in_lru_order(tmp_path):
     assert cache.get(meshes[0], "median")[1].tier == "disk"  # touch 0: now 1 is the LRU
     now[0] += 10
     keys.append(cache.get(meshes[3], "median")[1].key)
+    cache.flush()
     held = cache.disk.keys()
     assert keys[1] not in held and set(held) == {keys[0], keys[2], keys[3]}
     assert cache.disk.nbytes() <= cache.disk.max_bytes
@@ -241,6 +246,7 @@ def test_disk_bound_is_respected_in_lru_order(tmp_path):
 def test_redis_size_cap_keeps_big_entries_local(tmp_path, client, mesh):
     cache, _ = make_cache(tmp_path, "a", client=client, redis_max_entry_bytes=1000)
     _, event = cache.get(mesh, "median")
+    cache.flush()
     assert event.tier == "built" and not client.exists(queue.bvh_entry_key(event.key))
     assert make_cache(tmp_path, "a")[0].get(mesh, "median")[1].tier == "disk"
 

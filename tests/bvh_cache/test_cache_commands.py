@@ -15,6 +15,7 @@ def populated(tmp_path, redis_url):
     client = redis.Redis.from_url(redis_url)
     cache = BVHCache(cache_dir=tmp_path / "c", redis_client=client)
     keys = [cache.get(random_mesh(200, seed=s), "median")[1].key for s in (1, 2)]
+    cache.flush()
     yield tmp_path / "c", redis_url, sorted(keys), client
     client.close()
 

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import pytest
 import redis
 
 from rayfarm import queue
@@ -19,6 +20,24 @@ from tests.bvh_cache.cache_worker import random_mesh
 from tests.conftest import REPO
 
 TIMEOUT_S = 120
+# These tests run for seconds. On a machine Redis shared by several developers'
+# concurrent test runs, the conftest DB (15) is flushed by the others mid-test, which
+# wipes locks and entries; a DB of our own keeps the result about this code.
+PRIVATE_DB = 13
+
+
+@pytest.fixture
+def farm_url(redis_url):
+    """``redis_url``, moved to a private DB when it is the machine's redis-server."""
+    if not redis_url.startswith("redis://"):
+        yield redis_url
+        return
+    url = redis_url.rsplit("/", 1)[0] + f"/{PRIVATE_DB}"
+    client = redis.Redis.from_url(url)
+    client.flushdb()
+    yield url
+    client.flushdb()
+    client.close()
 
 
 def start_worker(redis_url, cache_dir, *extra):
@@ -33,16 +52,16 @@ def result(proc):
     return json.loads(out.strip().splitlines()[-1])
 
 
-def test_four_workers_on_a_new_scene_build_once(redis_url, tmp_path):
+def test_four_workers_on_a_new_scene_build_once(farm_url, tmp_path):
     """The build takes 1.5 s; all four start together; exactly one builds, three wait."""
-    procs = [start_worker(redis_url, tmp_path / f"w{i}", "--build-sleep", 1.5, "--estimate", 5.0, "--seed", 21)
+    procs = [start_worker(farm_url, tmp_path / f"w{i}", "--build-sleep", 1.5, "--estimate", 5.0, "--seed", 21)
              for i in range(4)]
     results = [result(p) for p in procs]
     assert sum(r["counters"]["builds"] for r in results) == 1
-    assert sorted(r["tier"] for r in results) == ["built", "waited", "waited", "waited"] or (
-        # a worker that started after the result landed finds it in Redis directly
-        sorted(r["tier"] for r in results).count("built") == 1
-    )
+    tiers = sorted(r["tier"] for r in results)
+    # the others waited on the lock, or (started after the result landed) found it in Redis
+    assert tiers.count("built") == 1 and set(tiers) - {"built"} <= {"waited", "redis"}
+    assert "waited" in tiers  # with a 1.5 s build, somebody really waited
     assert len({r["digest"] for r in results}) == 1
 
 
@@ -55,20 +74,20 @@ def _wait_for(predicate, timeout_s=60.0):
     return False
 
 
-def test_a_killed_builder_does_not_block_the_others_past_the_ttl(redis_url, tmp_path):
+def test_a_killed_builder_does_not_block_the_others_past_the_ttl(farm_url, tmp_path):
     """SIGKILL the lock holder mid-build; the waiters take over once its TTL runs out.
 
     The waiters never build on their own (wait factor 1e9), so finishing at all proves
     the dead holder's lock expired; the holder's build would have taken an hour.
     """
     ttl = 3.0
-    client = redis.Redis.from_url(redis_url)
+    client = redis.Redis.from_url(farm_url)
     key = bvh_key(random_mesh(300, 5), "median", {})
     lock = queue.bvh_lock_key(key)
-    holder = start_worker(redis_url, tmp_path / "dead", "--build-sleep", 3600, "--ttl", ttl, "--seed", 5)
+    holder = start_worker(farm_url, tmp_path / "dead", "--build-sleep", 3600, "--ttl", ttl, "--seed", 5)
     try:
         assert _wait_for(lambda: client.exists(lock)), "the holder never took the lock"
-        waiters = [start_worker(redis_url, tmp_path / f"w{i}", "--ttl", ttl, "--wait-factor", 1e9, "--seed", 5)
+        waiters = [start_worker(farm_url, tmp_path / f"w{i}", "--ttl", ttl, "--wait-factor", 1e9, "--seed", 5)
                    for i in range(2)]
         time.sleep(1.0)  # let the waiters find the lock held
         os.kill(holder.pid, signal.SIGKILL)
