@@ -267,7 +267,8 @@ return 1
 
 # Mark a frame written, once: record outputs, drop its tile results, count it.
 # KEYS: written set, job hash, outputs hash, frame tiles set, frames stream, claim key
-# ARGV: frame, outputs JSON, frames-stream entry id, group, frame seconds, then tile keys
+# ARGV: frame, outputs JSON, frames-stream entry id, group, frame seconds, of which writing
+#       the files, then tile keys
 # Returns 1 if this call marked it, 0 if it was already written.
 MARK_WRITTEN = """
 redis.call('XACK', KEYS[5], ARGV[4], ARGV[3])
@@ -277,8 +278,9 @@ if redis.call('SADD', KEYS[1], ARGV[1]) == 0 then return 0 end
 redis.call('HSET', KEYS[3], ARGV[1], ARGV[2])
 redis.call('HINCRBY', KEYS[2], 'frames_done', 1)
 redis.call('HINCRBYFLOAT', KEYS[2], 'assemble_seconds', ARGV[5])
+redis.call('HINCRBYFLOAT', KEYS[2], 'write_seconds', ARGV[6])
 redis.call('DEL', KEYS[4])
-for i = 6, #ARGV do redis.call('DEL', ARGV[i]) end
+for i = 7, #ARGV do redis.call('DEL', ARGV[i]) end
 return 1
 """
 
@@ -634,7 +636,8 @@ class FarmQueue:
         """The stored result blobs of ``tile_ids`` (None where missing)."""
         return self.r.mget([tile_result_key(job_id, t) for t in tile_ids])
 
-    def mark_written(self, ready: ReadyFrame, tile_ids: list, outputs: list, seconds: float) -> bool:
+    def mark_written(self, ready: ReadyFrame, tile_ids: list, outputs: list, seconds: float,
+                     write_seconds: float = 0.0) -> bool:
         """Record a written frame once and delete its tile results."""
         job_id, frame = ready.job_id, ready.frame
         keys = [
@@ -645,7 +648,7 @@ class FarmQueue:
             frames_stream(),
             frame_claim_key(job_id, frame),
         ]
-        args = [frame, encode(outputs), ready.entry_id, ASSEMBLERS_GROUP, float(seconds)]
+        args = [frame, encode(outputs), ready.entry_id, ASSEMBLERS_GROUP, float(seconds), float(write_seconds)]
         args += [tile_result_key(job_id, t) for t in tile_ids]
         return bool(self._mark_written(keys=keys, args=args))
 
@@ -709,11 +712,12 @@ class FarmQueue:
         """Counts for one job: frames and tiles done, queued, running, dead; rays; BVH."""
         pipe = self.r.pipeline(transaction=False)
         pipe.hmget(job_key(job_id), ["state", "frames_total", "tiles_total", "frames_done", "tiles_done", "rays",
-                                     "render_seconds", "assemble_seconds", "submitted_at", "name"])
+                                     "render_seconds", "assemble_seconds", "submitted_at", "name",
+                                     "write_seconds"])
         pipe.xlen(tiles_stream(job_id))
         pipe.hlen(dead_key(job_id))
         pipe.hgetall(job_bvh_key(job_id))
-        (state, frames_total, tiles_total, frames_done, tiles_done, rays, rsec, asec, t0, name), length, dead, bvh = (
+        (state, frames_total, tiles_total, frames_done, tiles_done, rays, rsec, asec, t0, name, wsec), length, dead, bvh = (
             pipe.execute()
         )
         try:
@@ -734,6 +738,7 @@ class FarmQueue:
             "rays": int(rays or 0),
             "render_seconds": float(rsec or 0.0),
             "assemble_seconds": float(asec or 0.0),
+            "write_seconds": float(wsec or 0.0),
             "submitted_at": float(t0 or 0.0),
             "bvh": {text(k): float(v) for k, v in bvh.items()},
         }

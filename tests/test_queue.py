@@ -99,9 +99,9 @@ def test_expired_lease_is_requeued_and_a_heartbeat_keeps_it(redis_url):
     job_id = _queued_job(farm, tiles=2)
     dead_worker = farm.claim(job_id, "dead")
     live_worker = farm.claim(job_id, "live")
-    lease = 0.3
-    for _ in range(3):  # the live worker beats every lease/3; the dead one never does
-        time.sleep(lease / 3 + 0.02)
+    lease = 1.0
+    for _ in range(5):  # the live worker beats every lease/4; the dead one never does
+        time.sleep(lease / 4 + 0.01)
         assert farm.extend(live_worker, "live")
     assert farm.reclaim_expired(job_id, lease, max_attempts=3) == (1, 0)
     again = farm.claim(job_id, "other")

@@ -306,7 +306,7 @@ def _render_with(args, job, mesh, url: str) -> int:
         workers = [w for w in farm.workers()]
     bar.close(p)
     summary = render_summary(farm, job_id, seconds, workers)
-    _report(farm, job_id, summary)
+    _report(farm, job_id, summary, embedded=not args.redis)
     if summary["state"] == q.DONE:  # the frames as one grid of thumbnails, beside them
         from rayfarm.scheduler.contact_sheet import write_job_contact_sheet
 
@@ -332,7 +332,7 @@ def _drive(farm, sched, job_id, bar, procs, log_dir: Path) -> dict:
             raise RayfarmError(f"every worker exited before job {job_id} finished; worker-0 log:\n{tail}")
 
 
-def _report(farm, job_id: str, summary: dict) -> None:
+def _report(farm, job_id: str, summary: dict, embedded: bool) -> None:
     """Where the frames are, or which tiles died and why (stderr)."""
     outputs = summary["outputs"]
     if outputs:
@@ -340,7 +340,8 @@ def _report(farm, job_id: str, summary: dict) -> None:
         print(f"rayfarm: {summary['frames']} frame(s) written to {', '.join(folders)}", file=sys.stderr)
     if summary["state"] != q.DONE:
         dead = farm.dead_tiles(job_id)
+        again = "run `rayfarm render` again" if embedded else f"run `rayfarm retry {job_id} --redis URL`"
         print(f"rayfarm: error: job {job_id} is {summary['state']}: {len(dead)} tile(s) dead-lettered; "
-              f"fix the cause and run `rayfarm retry {job_id} --redis URL`", file=sys.stderr)
+              f"fix the cause and {again}", file=sys.stderr)
         for tid, rec in list(dead.items())[:5]:
             print(f"  tile {tid}: {rec['error']}", file=sys.stderr)

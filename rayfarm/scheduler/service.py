@@ -179,9 +179,11 @@ class Scheduler:
         rgba = assemble_frame(settings, tiles, blobs)
         base = output_base(meta, ready.frame, self.out_root)
         metadata = self.frame_metadata(meta, ready.frame)
+        t1 = time.perf_counter()
         paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
+        write_seconds = time.perf_counter() - t1
         seconds = time.perf_counter() - t0
-        if self.farm.mark_written(ready, tile_ids, paths, seconds):
+        if self.farm.mark_written(ready, tile_ids, paths, seconds, write_seconds):
             self.written.append((ready.job_id, ready.frame, paths))
             return 1
         return 0

@@ -98,7 +98,7 @@ class Worker:
         self._jobs = []
         self._jobs_at = -1e18
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
-                         "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0}
+                         "busy_seconds": 0.0, "filter_seconds": 0.0, "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0}
         self.state = "starting"
         self._downsample = downsample
 
@@ -113,6 +113,7 @@ class Worker:
         done = 0
         try:
             while not self.stop.is_set():
+                t0 = time.perf_counter()
                 claim = self.next_claim()
                 if claim is None:
                     self.state = "idle"
@@ -121,6 +122,8 @@ class Worker:
                     self.sleep(self.poll_s)
                     continue
                 self.process(claim)
+                # Claim to acknowledgement; minus render_seconds it is the farm's cost per tile.
+                self.counters["busy_seconds"] += time.perf_counter() - t0
                 idle_since = self.clock()
                 done += 1
                 if max_tiles is not None and done >= max_tiles:
@@ -214,7 +217,10 @@ class Worker:
             raise ValueError(f"renderer returned {tuple(rgba.shape)} for a tile needing {expected}")
         stats = stats_dict(stats)
         stats["seconds"] = seconds
-        blob = encode_tile(self.downsample(rgba, k), stats)
+        t1 = time.perf_counter()
+        filtered = self.downsample(rgba, k)
+        self.counters["filter_seconds"] += time.perf_counter() - t1
+        blob = encode_tile(filtered, stats)
         return blob, int(stats.get("rays", 0) or 0), seconds
 
     def downsample(self, rgba, k):
