@@ -31,6 +31,7 @@ typedef struct {
     float3 inv_d;   /* 1 / d with IEEE 1/+-0 = +-inf */
     int3 neg;       /* -1 where d < 0 (sign bit set): near plane is bmax there */
     int kx, ky, kz; /* watertight test: kz = axis of largest |d| */
+    int perm;       /* (kx, ky, kz) as one of six swizzles, see rf_permute */
     float sx, sy, sz;
 } rf_ray;
 
@@ -56,6 +57,7 @@ inline rf_ray rf_make_ray(float3 o, float3 d)
         int tmp = kx; kx = ky; ky = tmp;
     }
     r.kx = kx; r.ky = ky; r.kz = kz;
+    r.perm = kz * 2 + (kx == (kz + 1) % 3 ? 0 : 1);
     float dz = rf_pick(d, kz);
     r.sx = rf_pick(d, kx) / dz;
     r.sy = rf_pick(d, ky) / dz;
@@ -87,36 +89,49 @@ inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
     return tn <= tf;
 }
 
+/* (v[kx], v[ky], v[kz]) by a branch on the ray's constant permutation id: one
+ * constant swizzle instead of nine runtime component selects per vertex. */
+inline float3 rf_permute(float3 v, int perm)
+{
+    switch (perm) {
+    case 0: return v.yzx;  /* kz = 0, kx = 1, ky = 2 */
+    case 1: return v.zyx;  /* kz = 0, kx = 2, ky = 1 */
+    case 2: return v.zxy;  /* kz = 1, kx = 2, ky = 0 */
+    case 3: return v.xzy;  /* kz = 1, kx = 0, ky = 2 */
+    case 4: return v.xyz;  /* kz = 2, kx = 0, ky = 1 */
+    default: return v.yxz; /* kz = 2, kx = 1, ky = 0 */
+    }
+}
+
 /* Watertight ray/triangle test (Woop, Benthin, Wald, JCGT 2013). Returns 1 and
  * t when the ray hits triangle `leaf` with 0 < t <= tmax. Edge functions that
- * are exactly 0 count as inside for both neighbours, so nothing slips through. */
+ * are exactly 0 count as inside for both neighbours, so nothing slips through.
+ * The three vertices are processed as lanes of float3s (X, Y, Z = sheared x, y,
+ * z of A, B, C); each lane's rounding is the paper's scalar rounding. */
 inline int rf_triangle(__global const float4* tris, uint leaf, const rf_ray* r, float tmax,
                        float* t_out, float3* uvw_out)
 {
-    float3 A = tris[3u * leaf].xyz - r->o;
-    float3 B = tris[3u * leaf + 1u].xyz - r->o;
-    float3 C = tris[3u * leaf + 2u].xyz - r->o;
-    float Akz = rf_pick(A, r->kz), Bkz = rf_pick(B, r->kz), Ckz = rf_pick(C, r->kz);
-    float Ax = rf_pick(A, r->kx) - r->sx * Akz;
-    float Ay = rf_pick(A, r->ky) - r->sy * Akz;
-    float Bx = rf_pick(B, r->kx) - r->sx * Bkz;
-    float By = rf_pick(B, r->ky) - r->sy * Bkz;
-    float Cx = rf_pick(C, r->kx) - r->sx * Ckz;
-    float Cy = rf_pick(C, r->ky) - r->sy * Ckz;
-    float U = Cx * By - Cy * Bx;
-    float V = Ax * Cy - Ay * Cx;
-    float W = Bx * Ay - By * Ax;
-    if ((U < 0.0f || V < 0.0f || W < 0.0f) && (U > 0.0f || V > 0.0f || W > 0.0f))
+    float3 A = rf_permute(tris[3u * leaf].xyz - r->o, r->perm);
+    float3 B = rf_permute(tris[3u * leaf + 1u].xyz - r->o, r->perm);
+    float3 C = rf_permute(tris[3u * leaf + 2u].xyz - r->o, r->perm);
+    float3 Zr = (float3)(A.z, B.z, C.z);
+    float3 X = (float3)(A.x, B.x, C.x) - r->sx * Zr;
+    float3 Y = (float3)(A.y, B.y, C.y) - r->sy * Zr;
+    /* (U, V, W) = (Cx By - Cy Bx, Ax Cy - Ay Cx, Bx Ay - By Ax) */
+    float3 uvw = X.zxy * Y.yzx - Y.zxy * X.yzx;
+    int3 neg = uvw < 0.0f, pos = uvw > 0.0f;
+    if (any(neg) && any(pos))
         return 0;
-    float det = U + V + W;
+    float det = uvw.x + uvw.y + uvw.z;
     if (det == 0.0f)
         return 0;
-    float T = U * (r->sz * Akz) + V * (r->sz * Bkz) + W * (r->sz * Ckz);
+    float3 Z = r->sz * Zr;
+    float T = uvw.x * Z.x + uvw.y * Z.y + uvw.z * Z.z;
     float t = T / det;
     if (!(t > 0.0f) || !(t <= tmax))
         return 0;
     *t_out = t;
-    *uvw_out = (float3)(U, V, W) / det;
+    *uvw_out = uvw / det;
     return 1;
 }
 
@@ -181,44 +196,150 @@ inline uint rf_closest_skip(__global const float4* nodes, __global const float4*
     return best_leaf;
 }
 
-/* Traversal B, closest hit: near child first by the split axis and the sign of
- * d along it; a leaf's triangle index is its `extra` word. */
+/* Slab test that also returns the entry distance (for ordering and culling). */
+inline int rf_slab_t(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t_enter)
+{
+    float3 near_p = select(lo.xyz, hi.xyz, r->neg);
+    float3 far_p = select(hi.xyz, lo.xyz, r->neg);
+    float3 tn3 = (near_p - r->o) * r->inv_d;
+    float3 tf3 = (far_p - r->o) * r->inv_d;
+    float tn = fmax(fmax(tn3.x, tn3.y), fmax(tn3.z, 0.0f));
+    float tf = fmin(fmin(tf3.x, tf3.y), tf3.z) * RF_SLAB_FAR_SCALE;
+    tf = fmin(tf, tmax);
+    *t_enter = tn;
+    return tn <= tf;
+}
+
+/* Traversal B, closest hit: at an inner node both children's boxes are tested;
+ * if both are hit, the near one by the split axis (`extra`) and the sign of d
+ * along it is visited first and the far one is pushed with its entry distance,
+ * so it is skipped on pop once a nearer hit is known. A leaf's triangle index is
+ * its `extra` word. The stack holds at most one entry per tree level. */
 inline uint rf_closest_ordered(__global const float4* nodes, __global const float4* tris, uint n_nodes,
                                const rf_ray* r, float* best_t)
 {
     uint stack[RF_STACK_SIZE];
+    float stack_t[RF_STACK_SIZE];
     int sp = 0;
     uint best_leaf = RF_NO_HIT;
-    float t;
+    float t, t_enter;
     float3 uvw;
     if (n_nodes == 0u)
         return best_leaf;
-    stack[sp++] = 0u;
-    while (sp > 0) {
-        uint i = stack[--sp];
-        float4 lo, hi;
-        rf_load_node(nodes, i, &lo, &hi);
-        if (!rf_slab(lo, hi, r, *best_t))
-            continue;
-        uint extra = as_uint(hi.w);
+    uint i = 0u;
+    float4 lo, hi;
+    rf_load_node(nodes, i, &lo, &hi);
+    if (!rf_slab_t(lo, hi, r, *best_t, &t_enter))
+        return best_leaf;
+    for (;;) {
+        int descended = 0;
         if (as_uint(lo.w) == 1u) {
-            if (rf_triangle(tris, extra, r, *best_t, &t, &uvw))
-                rf_take_if_nearer(t, extra, best_t, &best_leaf);
+            uint leaf = as_uint(hi.w);
+            if (rf_triangle(tris, leaf, r, *best_t, &t, &uvw))
+                rf_take_if_nearer(t, leaf, best_t, &best_leaf);
+        } else {
+            uint left = i + 1u;
+            float4 llo, lhi, rlo, rhi;
+            rf_load_node(nodes, left, &llo, &lhi);
+            uint right = left + as_uint(llo.w);
+            rf_load_node(nodes, right, &rlo, &rhi);
+            float tl, tr;
+            int hit_l = rf_slab_t(llo, lhi, r, *best_t, &tl);
+            int hit_r = rf_slab_t(rlo, rhi, r, *best_t, &tr);
+            /* the left child holds the lower side of the split: a ray going
+             * down the axis meets the right child first */
+            int right_first = rf_pick(r->d, (int)as_uint(hi.w)) < 0.0f;
+            if (hit_l && hit_r) {
+                if (right_first) {
+                    stack[sp] = left; stack_t[sp] = tl; ++sp;
+                    i = right; lo = rlo; hi = rhi;
+                } else {
+                    stack[sp] = right; stack_t[sp] = tr; ++sp;
+                    i = left; lo = llo; hi = lhi;
+                }
+                descended = 1;
+            } else if (hit_l) {
+                i = left; lo = llo; hi = lhi;
+                descended = 1;
+            } else if (hit_r) {
+                i = right; lo = rlo; hi = rhi;
+                descended = 1;
+            }
+        }
+        if (descended)
+            continue;
+        /* pop the next subtree that may still hold a nearer hit */
+        for (;;) {
+            if (sp == 0)
+                return best_leaf;
+            --sp;
+            if (stack_t[sp] <= *best_t)
+                break;
+        }
+        i = stack[sp];
+        rf_load_node(nodes, i, &lo, &hi);
+    }
+}
+
+/* Traversal B for any hit (benchmarks only: the renderer's AO uses A): the
+ * same near-first walk, stopping at the first triangle hit with t <= tmax. */
+inline int rf_any_hit_ordered(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                              const rf_ray* r, float tmax)
+{
+    uint stack[RF_STACK_SIZE];
+    int sp = 0;
+    float t, tl, tr;
+    float3 uvw;
+    if (n_nodes == 0u)
+        return 0;
+    uint i = 0u;
+    float4 lo, hi;
+    rf_load_node(nodes, i, &lo, &hi);
+    if (!rf_slab_t(lo, hi, r, tmax, &t))
+        return 0;
+    for (;;) {
+        if (as_uint(lo.w) == 1u) {
+            if (rf_triangle(tris, as_uint(hi.w), r, tmax, &t, &uvw))
+                return 1;
+        } else {
+            uint left = i + 1u;
+            float4 llo, lhi, rlo, rhi;
+            rf_load_node(nodes, left, &llo, &lhi);
+            uint right = left + as_uint(llo.w);
+            rf_load_node(nodes, right, &rlo, &rhi);
+            int hit_l = rf_slab_t(llo, lhi, r, tmax, &tl);
+            int hit_r = rf_slab_t(rlo, rhi, r, tmax, &tr);
+            int right_first = rf_pick(r->d, (int)as_uint(hi.w)) < 0.0f;
+            if (hit_l && hit_r) {
+                stack[sp++] = right_first ? left : right;
+                i = right_first ? right : left;
+            } else if (hit_l || hit_r) {
+                i = hit_l ? left : right;
+            } else {
+                if (sp == 0)
+                    return 0;
+                i = stack[--sp];
+            }
+            rf_load_node(nodes, i, &lo, &hi);
             continue;
         }
-        uint left = i + 1u;
-        uint right = left + as_uint(nodes[2u * left].w);
-        /* the left child holds the lower side of the split: a ray going down
-         * the axis meets the right child first */
-        if (rf_pick(r->d, (int)extra) < 0.0f) {
-            stack[sp++] = left;
-            stack[sp++] = right;
-        } else {
-            stack[sp++] = right;
-            stack[sp++] = left;
-        }
+        if (sp == 0)
+            return 0;
+        i = stack[--sp];
+        rf_load_node(nodes, i, &lo, &hi);
     }
-    return best_leaf;
+}
+
+/* The any-hit traversal of any_hit_rays: A (the seed's skip) unless a benchmark
+ * builds with RF_ANY_ORDERED. */
+inline int rf_any_hit(__global const float4* nodes, __global const float4* tris, uint n_nodes,
+                      const rf_ray* r, float tmax)
+{
+#if RF_ANY_ORDERED
+    return rf_any_hit_ordered(nodes, tris, n_nodes, r, tmax);
+#else
+    return rf_any_hit_skip(nodes, tris, n_nodes, r, tmax);
+#endif
 }
 
 /* The closest-hit traversal picked at build time (settings.traversal). */

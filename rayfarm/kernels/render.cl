@@ -7,7 +7,7 @@
  * Kernels:
  *   render_tile      one work-item per subpixel of a tile: the farm's path.
  *   closest_hit_rays ray queries for tests and benchmarks (same traversal code).
- *   any_hit_rays     any-hit queries (traversal A), origin.w = tmax.
+ *   any_hit_rays     any-hit queries (A; B with RF_ANY_ORDERED), origin.w = tmax.
  *   export_rays      the exact primary and AO rays render_tile traces.
  *   sample_dirs      sampler directions for given normals and pixel keys.
  */
@@ -185,7 +185,7 @@ __kernel void any_hit_rays(__global const float4* nodes, __global const float4* 
     if (g >= n_rays)
         return;
     rf_ray ray = rf_make_ray(origins[g].xyz, dirs[g].xyz);
-    hit_out[g] = (uchar)rf_any_hit_skip(nodes, tris, n_nodes, &ray, origins[g].w);
+    hit_out[g] = (uchar)rf_any_hit(nodes, tris, n_nodes, &ray, origins[g].w);
 }
 
 /* The rays render_tile traces for one tile: primary (origin, dir) per subpixel

@@ -171,12 +171,15 @@ def _grey_albedo(settings):
         raise JobSpecError(f"albedo must be 'materials' or a number, got {settings.albedo!r}") from None
 
 
-def kernel_source(sampler="ring", traversal="ordered", radius_finite=False, grey=False, stack_size=64) -> str:
+def kernel_source(sampler="ring", traversal="ordered", radius_finite=False, grey=False, stack_size=64,
+                  any_traversal="skip") -> str:
     """The full OpenCL source for one specialisation: defines + the three .cl files."""
-    if traversal not in TRAVERSALS:
-        raise JobSpecError(f"unknown traversal {traversal!r}; choose one of {', '.join(TRAVERSALS)}")
+    for name in (traversal, any_traversal):
+        if name not in TRAVERSALS:
+            raise JobSpecError(f"unknown traversal {name!r}; choose one of {', '.join(TRAVERSALS)}")
     switches = [
         f"#define RF_CLOSEST_ORDERED {TRAVERSALS[traversal]}",
+        f"#define RF_ANY_ORDERED {TRAVERSALS[any_traversal]}",
         f"#define RF_STACK_SIZE {int(stack_size)}",
         f"#define RF_RADIUS_FINITE {int(bool(radius_finite))}",
         f"#define RF_GREY_ALBEDO {int(bool(grey))}",
@@ -186,14 +189,16 @@ def kernel_source(sampler="ring", traversal="ordered", radius_finite=False, grey
     return "\n".join(parts)
 
 
-def _kernel(scene: SceneBuffers, name: str, sampler="cosine", traversal="ordered", radius_finite=False, grey=False):
+def _kernel(scene: SceneBuffers, name: str, sampler="cosine", traversal="ordered", radius_finite=False, grey=False,
+            any_traversal="skip"):
     """The kernel ``name`` of the scene's specialisation, built once and kept."""
-    return _kernel_on(scene.device, name, sampler, traversal, radius_finite, grey, scene.stack_size)
+    return _kernel_on(scene.device, name, sampler, traversal, radius_finite, grey, scene.stack_size, any_traversal)
 
 
-def _kernel_on(device, name, sampler="cosine", traversal="ordered", radius_finite=False, grey=False, stack_size=64):
+def _kernel_on(device, name, sampler="cosine", traversal="ordered", radius_finite=False, grey=False, stack_size=64,
+               any_traversal="skip"):
     """The kernel ``name`` for a device and specialisation, built once and kept."""
-    source = kernel_source(sampler, traversal, radius_finite, grey, stack_size)
+    source = kernel_source(sampler, traversal, radius_finite, grey, stack_size, any_traversal)
     program = devmod.build_program(device, source, BUILD_OPTIONS)
     key = (id(program), name)
     if key not in _kernels:
@@ -349,8 +354,11 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered"):
     return t, leaf, tri
 
 
-def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf):
-    """Any hit in (0, tmax] by traversal A: bool per ray. ``origins`` (n, 4) carry tmax in w."""
+def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip"):
+    """Any hit in (0, tmax]: bool per ray, by traversal A (``skip``, the renderer's) or B.
+
+    ``origins`` given as (n, 4) carry tmax in w.
+    """
     cl = _cl()
     o = _float4(origins)
     if np.asarray(origins).shape[-1] == 3:
@@ -362,7 +370,7 @@ def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf):
     o_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o)
     d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
     h_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(hit.nbytes, 4))
-    kernel = _kernel(scene, "any_hit_rays")
+    kernel = _kernel(scene, "any_hit_rays", any_traversal=traversal)
     kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
            o_buf, d_buf, np.uint32(n), h_buf)
     cl.enqueue_copy(scene.queue, hit, h_buf)

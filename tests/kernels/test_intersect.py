@@ -123,11 +123,12 @@ def check_any(scene, tris64, o, d, rng):
     """Device any hit (traversal A) agrees with brute force for random tmax."""
     extent = float(np.ptp(tris64.reshape(-1, 3), axis=0).max())
     tmax = rng.uniform(0.0, 1.5 * extent, len(o)).astype(np.float32).astype(np.float64)
-    dev = render.any_hit(scene, o, d, tmax)
     ref = brute_any_hit(tris64, o, d, tmax)
-    for i in np.nonzero(dev != ref)[0]:
-        assert _ambiguous_any(tris64, o[i], d[i], tmax[i]), f"any-hit disagrees on ray {i}"
-    assert np.count_nonzero(dev != ref) <= len(o) // 100
+    for traversal in ("skip", "ordered"):
+        dev = render.any_hit(scene, o, d, tmax, traversal)
+        for i in np.nonzero(dev != ref)[0]:
+            assert _ambiguous_any(tris64, o[i], d[i], tmax[i]), f"any-hit ({traversal}) disagrees on ray {i}"
+        assert np.count_nonzero(dev != ref) <= len(o) // 100
     assert np.count_nonzero(ref) > len(o) // 10, "test rays should hit often"
 
 
@@ -194,8 +195,9 @@ def test_axis_parallel_rays_in_a_cube():
         t, leaf, _ = render.closest_hit(scene, o, d, traversal)
         assert np.all(leaf != render.NO_HIT), "an axis-parallel ray slipped out of the closed cube"
         assert np.array_equal(t, expect.astype(np.float32))
-    assert render.any_hit(scene, o, d, np.inf).all()
-    assert not render.any_hit(scene, o, d, expect * 0.999).any()
+    for traversal in ("skip", "ordered"):
+        assert render.any_hit(scene, o, d, np.inf, traversal).all()
+        assert not render.any_hit(scene, o, d, expect * 0.999, traversal).any()
 
 
 def test_watertight_sphere_million_rays():
