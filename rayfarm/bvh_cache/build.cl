@@ -233,17 +233,123 @@ __kernel void build_sorted(__global const float *tbox,     // n_tris * 6: lo xyz
 // binned SAH (Wald 2007) over one index array, partitioned in place.
 // ---------------------------------------------------------------------------
 
+typedef struct {
+    box_t box[3][RF_BINS];
+    int count[3][RF_BINS];
+} bins_t;
+
 inline int bin_of(double c, double cmin, double scale)
 {
     int b = (int)((c - cmin) * scale);
     return b < RF_BINS - 1 ? b : RF_BINS - 1;
 }
 
-__kernel void build_binned(__global const float *tbox,
-                           __global const double *cents,
+// Pass 1: the node box and, per axis, the centroid minimum and the bin scale
+// (0 where all centroids share one coordinate: that axis cannot be split).
+inline box_t binned_bounds(__global const float *tbox, __global const double *cents,
+                           __global const int *idx, int s, int e,
+                           double *cmin, double *scale)
+{
+    box_t b = box_empty();
+    double cmax[3] = {-INFINITY, -INFINITY, -INFINITY};
+    for (int a = 0; a < 3; ++a) cmin[a] = INFINITY;
+    for (int j = s; j < e; ++j) {
+        int t = idx[j];
+        box_grow(&b, tri_box(tbox, t));
+        for (int a = 0; a < 3; ++a) {
+            double c = cent(cents, t, a);
+            cmin[a] = fmin(cmin[a], c);
+            cmax[a] = fmax(cmax[a], c);
+        }
+    }
+    for (int a = 0; a < 3; ++a) {
+        double ext = cmax[a] - cmin[a];
+        scale[a] = ext > 0.0 ? (double)RF_BINS / ext : 0.0;
+    }
+    return b;
+}
+
+// Pass 2: bin every triangle's box on every splittable axis.
+inline void binned_fill(bins_t *bins, __global const float *tbox, __global const double *cents,
+                        __global const int *idx, int s, int e,
+                        const double *cmin, const double *scale)
+{
+    for (int a = 0; a < 3; ++a)
+        for (int k = 0; k < RF_BINS; ++k) { bins->box[a][k] = box_empty(); bins->count[a][k] = 0; }
+    for (int j = s; j < e; ++j) {
+        int t = idx[j];
+        box_t tb = tri_box(tbox, t);
+        for (int a = 0; a < 3; ++a) {
+            if (scale[a] == 0.0) continue;
+            int k = bin_of(cent(cents, t, a), cmin[a], scale[a]);
+            box_grow(&bins->box[a][k], tb);
+            bins->count[a][k] += 1;
+        }
+    }
+}
+
+// Cost the planes between bins; plane p puts bins [0, p) left. Returns the best
+// plane and sets *axis, or returns 0 when no plane has triangles on both sides.
+// Only planes right after a non-empty bin are costed: the planes across a run of
+// empty bins all have the same boxes and counts, so the same cost, and the
+// tie-break (smallest p) picks the first of them anyway.
+inline int binned_choose(const bins_t *bins, const double *scale, int n, int *axis)
+{
+    double left_area[RF_BINS];
+    int left_count[RF_BINS];
+    double bcost = INFINITY;
+    int bdist = INT_MAX, baxis = 3, bp = INT_MAX;
+    for (int a = 0; a < 3; ++a) {
+        if (scale[a] == 0.0) continue;
+        box_t l = box_empty();
+        int nl = 0;
+        for (int p = 1; p < RF_BINS; ++p) {
+            if (bins->count[a][p - 1] == 0) continue;
+            box_grow(&l, bins->box[a][p - 1]);
+            nl += bins->count[a][p - 1];
+            left_area[p] = box_area(l);
+            left_count[p] = nl;
+        }
+        box_t r = box_empty();
+        for (int p = RF_BINS - 1; p >= 1; --p) {
+            if (bins->count[a][p] > 0) box_grow(&r, bins->box[a][p]);
+            if (bins->count[a][p - 1] == 0) continue;
+            int nlp = left_count[p];
+            if (nlp == n) continue;
+            double cost = left_area[p] * (double)nlp + box_area(r) * (double)(n - nlp);
+            int dist = abs(2 * nlp - n);
+            if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {
+                bcost = cost; bdist = dist; baxis = a; bp = p;
+            }
+        }
+    }
+    *axis = baxis;
+    return baxis == 3 ? 0 : bp;
+}
+
+// Pass 3: in-place partition, left = centroids in bins below the plane. Returns nl.
+inline int binned_partition(__global const double *cents, __global int *idx, int s, int e,
+                            int axis, int plane, double cmin, double scale)
+{
+    int i = s, j = e - 1;
+    while (i <= j) {
+        int t = idx[i];
+        if (bin_of(cent(cents, t, axis), cmin, scale) < plane) {
+            ++i;
+        } else {
+            idx[i] = idx[j];
+            idx[j] = t;
+            --j;
+        }
+    }
+    return i - s;
+}
+
+__kernel void build_binned(__global const float *tbox,     // n_tris * 6: lo xyz, hi xyz
+                           __global const double *cents,   // n_tris * 3
                            __global int *idx,              // n_tris
-                           __global rf_node *nodes,
-                           __global int *tri_order,
+                           __global rf_node *nodes,        // 2 n_tris - 1
+                           __global int *tri_order,        // n_tris
                            __global const int4 *tasks,
                            __global int4 *out_tasks,
                            __global volatile int *out_count,
@@ -257,94 +363,24 @@ __kernel void build_binned(__global const float *tbox,
         return;
     }
     stack[sp++] = first;
-    box_t bins[3][RF_BINS];
-    int counts[3][RF_BINS];
-    double left_area[RF_BINS];
-    int left_count[RF_BINS];
+    bins_t bins;
     while (sp > 0) {
         int4 task = stack[--sp];
         int s = task.x, e = task.y, ni = task.z, n = e - s;
-        // pass 1: node box and centroid bounds
-        box_t b = box_empty();
-        double cmin[3] = {INFINITY, INFINITY, INFINITY};
-        double cmax[3] = {-INFINITY, -INFINITY, -INFINITY};
-        for (int j = s; j < e; ++j) {
-            int t = idx[j];
-            box_grow(&b, tri_box(tbox, t));
-            for (int a = 0; a < 3; ++a) {
-                double c = cent(cents, t, a);
-                cmin[a] = fmin(cmin[a], c);
-                cmax[a] = fmax(cmax[a], c);
-            }
-        }
-        double scale[3];
-        for (int a = 0; a < 3; ++a) {
-            double ext = cmax[a] - cmin[a];
-            scale[a] = ext > 0.0 ? (double)RF_BINS / ext : 0.0;
-            for (int k = 0; k < RF_BINS; ++k) { bins[a][k] = box_empty(); counts[a][k] = 0; }
-        }
-        // pass 2: bin every triangle on every axis with a nonzero centroid extent
-        for (int j = s; j < e; ++j) {
-            int t = idx[j];
-            box_t tb = tri_box(tbox, t);
-            for (int a = 0; a < 3; ++a) {
-                if (scale[a] == 0.0) continue;
-                int k = bin_of(cent(cents, t, a), cmin[a], scale[a]);
-                box_grow(&bins[a][k], tb);
-                counts[a][k] += 1;
-            }
-        }
-        // sweep the bin planes: plane p puts bins [0, p) left. Only planes right
-        // after a non-empty bin are costed: the planes across a run of empty bins
-        // all have the same boxes and counts, so the same cost, and the tie-break
-        // (smallest p) picks the first of them anyway. Small nodes skip most planes.
-        double bcost = INFINITY;
-        int bdist = INT_MAX, baxis = 3, bp = INT_MAX;
-        for (int a = 0; a < 3; ++a) {
-            if (scale[a] == 0.0) continue;
-            box_t l = box_empty();
-            int nl = 0;
-            for (int p = 1; p < RF_BINS; ++p) {
-                if (counts[a][p - 1] == 0) continue;
-                box_grow(&l, bins[a][p - 1]);
-                nl += counts[a][p - 1];
-                left_area[p] = box_area(l);
-                left_count[p] = nl;
-            }
-            box_t r = box_empty();
-            for (int p = RF_BINS - 1; p >= 1; --p) {
-                if (counts[a][p] > 0) box_grow(&r, bins[a][p]);
-                if (counts[a][p - 1] == 0) continue;
-                int nlp = left_count[p];
-                if (nlp == n) continue;
-                double cost = left_area[p] * (double)nlp + box_area(r) * (double)(n - nlp);
-                int dist = abs(2 * nlp - n);
-                if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {
-                    bcost = cost; bdist = dist; baxis = a; bp = p;
-                }
-            }
-        }
+        double cmin[3], scale[3];
+        box_t b = binned_bounds(tbox, cents, idx, s, e, cmin, scale);
+        binned_fill(&bins, tbox, cents, idx, s, e, cmin, scale);
+        int axis;
+        int plane = binned_choose(&bins, scale, n, &axis);
         int nl;
-        if (baxis == 3) {
-            // identical centroids (or no plane separates them): split in the middle
+        if (plane == 0) {
+            // identical centroids (no plane separates them): split in the middle
+            axis = 0;
             nl = n / 2;
-            baxis = 0;
         } else {
-            // pass 3: in-place partition, left = bins below the plane
-            int i = s, j = e - 1;
-            while (i <= j) {
-                int t = idx[i];
-                if (bin_of(cent(cents, t, baxis), cmin[baxis], scale[baxis]) < bp) {
-                    ++i;
-                } else {
-                    idx[i] = idx[j];
-                    idx[j] = t;
-                    --j;
-                }
-            }
-            nl = i - s;
+            nl = binned_partition(cents, idx, s, e, axis, plane, cmin[axis], scale[axis]);
         }
-        write_inner(nodes, ni, n, b, baxis);
+        write_inner(nodes, ni, n, b, axis);
         push_children(stack, &sp, s, e, nl, ni, task.w, cutoff, out_tasks, out_count,
                       nodes, tri_order, tbox, idx);
     }
