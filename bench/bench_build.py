@@ -360,8 +360,8 @@ traversal, primary rays of the cameras.toml camera at 160x120:
 
 Notes:
 - The machine is shared by several concurrent sessions, so single cells move between runs
-  (across four runs on 2026-12-14 the 1M soup's binned build measured 1.05 to 2.6 s,
-  Embree's Sibenik build 0.09 to 0.16 s); the Embree column is measured in the same run
+  (across five runs on 2026-12-14 the 1M soup's binned build measured 1.05 to 2.6 s,
+  Embree's Sibenik build 0.09 to 0.165 s); the Embree column is measured in the same run
   for that reason. Every target was met in every run.
 - Where the time goes (1M soup, binned, a quiet moment): about 0.85 s in the kernel
   waves (9 waves: the first splits the root on one core, later waves run up to 256
