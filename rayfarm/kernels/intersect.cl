@@ -72,21 +72,42 @@ inline void rf_load_node(__global const float4* nodes, uint i, float4* lo, float
     *hi = nodes[2u * i + 1u];
 }
 
-/* Slab test against [0, tmax]. The near plane per axis is chosen by the sign of
- * d, so a ray lying in a face plane gives (0 * inf) = NaN on that axis only, and
- * fmax/fmin (which return the non-NaN operand) drop that axis: the ray counts
- * as inside the slab, which is the conservative answer. The exit distance is
- * scaled by 1 + 2 gamma(3) so rounding never culls a box the ray touches. */
+/* PoCL 6 does not inline the fmin/fmax/select/any builtins (each is a call in
+ * the generated code), so the hot loops use plain comparisons, which compile
+ * to inline compares and blends. rf_max_nan(a, b) keeps a when b is NaN (the
+ * comparison is false), which is the fmax semantics the slab test relies on;
+ * a is never NaN where it is used. */
+inline float rf_max_nan(float a, float b) { return b > a ? b : a; }
+inline float rf_min_nan(float a, float b) { return b < a ? b : a; }
+
+/* Slab test against [0, tmax], returning the entry distance too. The near plane
+ * per axis is chosen by the sign of d, so a ray lying in a face plane gives
+ * (0 * inf) = NaN on that axis only, and the NaN-ignoring min/max drop that
+ * axis: the ray counts as inside the slab, which is the conservative answer.
+ * The exit distance is scaled by 1 + 2 gamma(3) so rounding never culls a box
+ * the ray touches. */
+inline int rf_slab_t(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t_enter)
+{
+    float nx = r->neg.x ? hi.x : lo.x, fx = r->neg.x ? lo.x : hi.x;
+    float ny = r->neg.y ? hi.y : lo.y, fy = r->neg.y ? lo.y : hi.y;
+    float nz = r->neg.z ? hi.z : lo.z, fz = r->neg.z ? lo.z : hi.z;
+    float tn = 0.0f;
+    tn = rf_max_nan(tn, (nx - r->o.x) * r->inv_d.x);
+    tn = rf_max_nan(tn, (ny - r->o.y) * r->inv_d.y);
+    tn = rf_max_nan(tn, (nz - r->o.z) * r->inv_d.z);
+    float tf = INFINITY;
+    tf = rf_min_nan(tf, (fx - r->o.x) * r->inv_d.x);
+    tf = rf_min_nan(tf, (fy - r->o.y) * r->inv_d.y);
+    tf = rf_min_nan(tf, (fz - r->o.z) * r->inv_d.z);
+    tf = rf_min_nan(tmax, tf * RF_SLAB_FAR_SCALE);
+    *t_enter = tn;
+    return tn <= tf;
+}
+
 inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
 {
-    float3 near_p = select(lo.xyz, hi.xyz, r->neg);
-    float3 far_p = select(hi.xyz, lo.xyz, r->neg);
-    float3 tn3 = (near_p - r->o) * r->inv_d;
-    float3 tf3 = (far_p - r->o) * r->inv_d;
-    float tn = fmax(fmax(tn3.x, tn3.y), fmax(tn3.z, 0.0f));
-    float tf = fmin(fmin(tf3.x, tf3.y), tf3.z) * RF_SLAB_FAR_SCALE;
-    tf = fmin(tf, tmax);
-    return tn <= tf;
+    float t_enter;
+    return rf_slab_t(lo, hi, r, tmax, &t_enter);
 }
 
 /* (v[kx], v[ky], v[kz]) by a branch on the ray's constant permutation id: one
@@ -119,8 +140,7 @@ inline int rf_triangle(__global const float4* tris, uint leaf, const rf_ray* r, 
     float3 Y = (float3)(A.y, B.y, C.y) - r->sy * Zr;
     /* (U, V, W) = (Cx By - Cy Bx, Ax Cy - Ay Cx, Bx Ay - By Ax) */
     float3 uvw = X.zxy * Y.yzx - Y.zxy * X.yzx;
-    int3 neg = uvw < 0.0f, pos = uvw > 0.0f;
-    if (any(neg) && any(pos))
+    if ((uvw.x < 0.0f || uvw.y < 0.0f || uvw.z < 0.0f) && (uvw.x > 0.0f || uvw.y > 0.0f || uvw.z > 0.0f))
         return 0;
     float det = uvw.x + uvw.y + uvw.z;
     if (det == 0.0f)
@@ -194,20 +214,6 @@ inline uint rf_closest_skip(__global const float4* nodes, __global const float4*
         }
     }
     return best_leaf;
-}
-
-/* Slab test that also returns the entry distance (for ordering and culling). */
-inline int rf_slab_t(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t_enter)
-{
-    float3 near_p = select(lo.xyz, hi.xyz, r->neg);
-    float3 far_p = select(hi.xyz, lo.xyz, r->neg);
-    float3 tn3 = (near_p - r->o) * r->inv_d;
-    float3 tf3 = (far_p - r->o) * r->inv_d;
-    float tn = fmax(fmax(tn3.x, tn3.y), fmax(tn3.z, 0.0f));
-    float tf = fmin(fmin(tf3.x, tf3.y), tf3.z) * RF_SLAB_FAR_SCALE;
-    tf = fmin(tf, tmax);
-    *t_enter = tn;
-    return tn <= tf;
 }
 
 /* Traversal B, closest hit: at an inner node both children's boxes are tested;

@@ -1,0 +1,273 @@
+"""Ray throughput of the OpenCL traversals against Embree on the identical rays.
+
+For Sibenik and Conference with the standard cameras (shared/scenes/cameras.toml):
+
+* primary rays: the camera rays of a W×H frame, exported from the device
+  (``render.export_rays``), traced for the closest hit by traversal B (ordered)
+  and A (the seed's skip), and by Embree ``run(..., output=1)``;
+* AO rays: the cosine-sampler rays render_tile traces from those hits (camera's
+  ``ao_radius``), traced for any hit by A and B, and by Embree ``OCCLUDED``.
+
+Both sides run on every core: PoCL's pthread device uses one thread per core;
+embreex traces single rays in a Cython loop that releases the GIL, so the rays
+are split across one Python thread per core. Each number is the best of
+``REPEATS`` runs of the kernel alone (buffers already on the device; PoCL's CPU
+"device" memory is host memory, so this excludes only a memcpy). Also timed:
+render_tile on the whole frame (camera + AO rays together). Writes
+docs/render_<scene>.png (the measured view) and the "Rendering" section of
+docs/BENCHMARKS.md.
+
+Usage: .venv/bin/python bench/bench_render.py [--width 640 --height 360 --samples 8]
+"""
+
+import argparse
+import datetime
+import os
+import pathlib
+import platform
+import sys
+import threading
+import time
+import tomllib
+
+import numpy as np
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+SHARED = pathlib.Path(os.environ.get("RAYFARM_SHARED", REPO.parent / "shared"))
+DOCS = REPO / "docs"
+REPEATS = 3
+SCENE_NAMES = ("sibenik", "conference")
+
+
+def cpu_model() -> str:
+    """The CPU model line of /proc/cpuinfo."""
+    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+        if line.startswith("model name"):
+            return line.split(":", 1)[1].strip()
+    return platform.processor()
+
+
+def best_of(fn, repeats=REPEATS) -> float:
+    """Smallest wall time of ``repeats`` calls of fn (after one warm-up call)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+class DeviceRays:
+    """Rays already on the device and a function that traces them with one kernel."""
+
+    def __init__(self, scene, origins, dirs):
+        import pyopencl as cl
+
+        from rayfarm.kernels import render
+
+        self.scene, self.n = scene, len(dirs)
+        mf = cl.mem_flags
+        self.o = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=render._float4(origins))
+        self.d = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=render._float4(dirs))
+        self.t = cl.Buffer(scene.context, mf.READ_WRITE, 4 * self.n)
+        self.leaf = cl.Buffer(scene.context, mf.READ_WRITE, 4 * self.n)
+
+    def closest(self, traversal):
+        """Callable tracing every ray for the closest hit with ``traversal``."""
+        from rayfarm.kernels import render
+
+        k = render._kernel(self.scene, "closest_hit_rays", traversal=traversal)
+        s = self.scene
+        args = (s.nodes, s.triangles, np.uint32(s.n_nodes), self.o, self.d, np.uint32(self.n), self.t, self.leaf)
+
+        def run():
+            k(s.queue, (self.n,), None, *args)
+            s.queue.finish()
+
+        return run
+
+    def any(self, traversal):
+        """Callable tracing every ray for any hit with ``traversal`` (tmax in origin.w)."""
+        from rayfarm.kernels import render
+
+        k = render._kernel(self.scene, "any_hit_rays", any_traversal=traversal)
+        s = self.scene
+        args = (s.nodes, s.triangles, np.uint32(s.n_nodes), self.o, self.d, np.uint32(self.n), self.t)
+
+        def run():
+            k(s.queue, (self.n,), None, *args)
+            s.queue.finish()
+
+        return run
+
+
+def embree_scene(triangles):
+    """An embreex scene over the float32 triangles (built at the first query)."""
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, np.ascontiguousarray(triangles, dtype=np.float32))
+    scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32))  # build now, not in the timing
+    return scene
+
+
+def embree_run(scene, origins, dirs, threads, query, dists=None):
+    """Trace with embreex on ``threads`` Python threads (its loop releases the GIL)."""
+    n = len(dirs)
+    bounds = np.linspace(0, n, threads + 1).astype(int)
+    results = [None] * threads
+
+    def work(i):
+        sl = slice(bounds[i], bounds[i + 1])
+        kw = {"dists": dists[sl]} if dists is not None else {}
+        if query == "INTERSECT":
+            results[i] = scene.run(origins[sl], dirs[sl], output=1, **kw)["primID"]
+        else:
+            results[i] = scene.run(origins[sl], dirs[sl], query="OCCLUDED", **kw)
+
+    pool = [threading.Thread(target=work, args=(i,)) for i in range(threads)]
+    for th in pool:
+        th.start()
+    for th in pool:
+        th.join()
+    return np.concatenate(results)
+
+
+def bench_scene(name, entry, args, threads):
+    """Measure one scene; return a dict of numbers."""
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.kernels import render
+    from rayfarm.kernels.commands import render_frame
+    from rayfarm.kernels.settings import RenderSettings, Tile
+    from rayfarm.kernels.stillio import write_still
+    from rayfarm.scene.camera import Camera
+    from rayfarm.scene.mesh import load_mesh
+
+    mesh = load_mesh(SHARED / entry["mesh"])
+    bvh = build_bvh(mesh.triangles, "sweep")
+    scene = render.upload_scene(None, mesh, bvh)
+    camera = Camera(tuple(entry["position"]), tuple(entry["look_at"]), tuple(entry["up"]), float(entry["fov"]))
+    settings = RenderSettings(width=args.width, height=args.height, supersampling=1, samples=args.samples,
+                              sampler="cosine", ao_radius=float(entry["ao_radius"]), albedo=1.0, tile=args.width)
+    frame = Tile(0, 0, args.width, args.height)
+    rays = render.export_rays(scene, camera, settings, frame)
+    prim_d = rays["primary_dir"]
+    prim_o = np.ascontiguousarray(np.broadcast_to(rays["primary_origin"], prim_d.shape), dtype=np.float32)
+    ao_o, ao_d, ao_t = rays["ao_origin"], rays["ao_dir"], rays["ao_tmax"]
+    out = {"scene": name, "triangles": len(mesh.triangles), "primary": len(prim_d), "ao": len(ao_d),
+           "depth": scene.stack_size - 2}
+
+    prim = DeviceRays(scene, prim_o, prim_d)
+    ao = DeviceRays(scene, np.c_[ao_o, ao_t], ao_d)
+    for tr, key in (("ordered", "B"), ("skip", "A")):
+        out[f"prim_{key}"] = len(prim_d) / best_of(prim.closest(tr))
+        out[f"ao_{key}"] = len(ao_d) / best_of(ao.any(tr))
+
+    emb = embree_scene(mesh.triangles)
+    out["prim_embree"] = len(prim_d) / best_of(lambda: embree_run(emb, prim_o, prim_d, threads, "INTERSECT"))
+    out["ao_embree"] = len(ao_d) / best_of(lambda: embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t))
+    out["prim_embree_1t"] = len(prim_d) / best_of(lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT"), 1)
+    out["ao_embree_1t"] = len(ao_d) / best_of(lambda: embree_run(emb, ao_o, ao_d, 1, "OCCLUDED", ao_t), 1)
+
+    # the same answers on the same rays (sanity, not a test)
+    _, _, tri = render.closest_hit(scene, prim_o, prim_d)
+    out["prim_agree"] = float(np.mean(tri == embree_run(emb, prim_o, prim_d, threads, "INTERSECT")))
+    occluded = render.any_hit(scene, np.c_[ao_o, ao_t], ao_d)
+    out["ao_agree"] = float(np.mean(occluded == (embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t) >= 0)))
+
+    # the farm's path: render_tile on the whole frame (camera + AO rays in one kernel)
+    for tr, key in (("ordered", "B"), ("skip", "A")):
+        s = RenderSettings(**{**settings.__dict__, "traversal": tr})
+        stats = []
+        out[f"tile_{key}"] = 0.0
+        seconds = best_of(lambda: stats.append(render.render_tile(scene, camera, s, frame)[1]), 2)
+        out[f"tile_{key}"] = stats[-1].rays / seconds
+
+    image, _ = render_frame(scene, camera, RenderSettings(**{**settings.__dict__, "samples": 32,
+                                                             "albedo": "materials", "tile": 64}))
+    write_still(image, DOCS / f"render_{name}.png")
+    return out
+
+
+def table(rows, args, threads) -> str:
+    """The markdown section for docs/BENCHMARKS.md."""
+    now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    cmd = f".venv/bin/python bench/bench_render.py --width {args.width} --height {args.height} --samples {args.samples}"
+    lines = [
+        "## Rendering",
+        "",
+        f"Command: `{cmd}`, {now}, nproc {os.cpu_count()}, {cpu_model()}.",
+        "",
+        f"Mrays/s, best of {REPEATS}. Primary: the {args.width}×{args.height} camera rays of the standard view "
+        f"(closest hit). AO: the {args.samples} cosine-sampler rays per hit that render_tile traces, with the "
+        f"camera's `ao_radius` (any hit). Rays exported from the device (`render.export_rays`) and traced by both "
+        f"sides unchanged. Threads: PoCL pthread device, {threads} threads; Embree (embreex single-ray `run`, "
+        f"which releases the GIL) on {threads} Python threads, and on 1 thread for reference. BVH: `sweep`, one "
+        "triangle per leaf. `render_tile` = the farm's kernel on the whole frame (primary + AO, traversal as "
+        "named, AO always A). Agree = fraction of rays where our hit (triangle / occluded) equals Embree's.",
+        "",
+        "| scene | tris | depth | rays prim / AO | B prim | A prim | Embree prim (1t) | B/Embree prim | "
+        "A/Embree prim | B/A prim | A AO | B AO | Embree AO (1t) | A/Embree AO | B/Embree AO | A/B AO | "
+        "render_tile B / A | agree prim / AO |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    m = 1e6
+    for r in rows:
+        lines.append(
+            f"| {r['scene']} | {r['triangles']:,} | {r['depth']} | {r['primary']:,} / {r['ao']:,} "
+            f"| {r['prim_B'] / m:.2f} | {r['prim_A'] / m:.2f} | {r['prim_embree'] / m:.2f} ({r['prim_embree_1t'] / m:.2f}) "
+            f"| {r['prim_B'] / r['prim_embree']:.2f} | {r['prim_A'] / r['prim_embree']:.2f} "
+            f"| {r['prim_B'] / r['prim_A']:.2f} "
+            f"| {r['ao_A'] / m:.2f} | {r['ao_B'] / m:.2f} | {r['ao_embree'] / m:.2f} ({r['ao_embree_1t'] / m:.2f}) "
+            f"| {r['ao_A'] / r['ao_embree']:.2f} | {r['ao_B'] / r['ao_embree']:.2f} | {r['ao_A'] / r['ao_B']:.2f} "
+            f"| {r['tile_B'] / m:.2f} / {r['tile_A'] / m:.2f} | {r['prim_agree']:.4f} / {r['ao_agree']:.4f} |"
+        )
+    lines += ["", "Views measured: " + ", ".join(f"`docs/render_{r['scene']}.png`" for r in rows) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def update_benchmarks(section: str) -> None:
+    """Replace (or append) the "## Rendering" section of docs/BENCHMARKS.md, keeping the rest."""
+    path = DOCS / "BENCHMARKS.md"
+    text = path.read_text() if path.exists() else "# rayfarm benchmarks\n\n"
+    start = text.find("## Rendering\n")
+    if start < 0:
+        text = text.rstrip("\n") + "\n\n" + section
+    else:
+        end = text.find("\n## ", start + 1)
+        notes_at = text.find("### Rendering notes", start)
+        # keep the hand-written notes below the generated table
+        keep = "" if notes_at < 0 or (0 <= end < notes_at) else text[notes_at:end if end >= 0 else len(text)]
+        tail = "" if end < 0 else text[end:]
+        text = text[:start] + section + ("\n" + keep.rstrip("\n") + "\n" if keep else "") + tail
+    path.write_text(text)
+
+
+def main() -> int:
+    """Run both scenes, print the table, update the docs."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=360)
+    parser.add_argument("--samples", type=int, default=8)
+    parser.add_argument("--scenes", nargs="*", default=list(SCENE_NAMES))
+    parser.add_argument("--no-docs", action="store_true", help="print only")
+    args = parser.parse_args()
+    cameras = tomllib.loads((SHARED / "scenes" / "cameras.toml").read_text())
+    threads = os.cpu_count()
+    rows = []
+    for name in args.scenes:
+        rows.append(bench_scene(name, cameras[name], args, threads))
+        print({k: (round(v / 1e6, 3) if isinstance(v, float) and v > 1e3 else v) for k, v in rows[-1].items()},
+              flush=True)
+    section = table(rows, args, threads)
+    print(section)
+    if not args.no_docs:
+        update_benchmarks(section)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
