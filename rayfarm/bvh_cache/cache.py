@@ -182,17 +182,21 @@ class BVHCache:
 
     # public -------------------------------------------------------------------
 
-    def get(self, triangles, builder="sweep", bins=32, upload=None, key=None):
+    def get(self, triangles, builder="sweep", bins=32, upload=None, key=None, upload_key=None):
         """``(value, CacheEvent)``: the BVH for these triangles and settings, ready to trace.
 
         ``value`` is ``upload(bvh)`` when ``upload`` is given (what the memory tier
-        keeps), else the FlatBVH. ``key`` may be passed when already known
-        (it saves hashing the triangles again).
+        keeps), else the FlatBVH. ``key`` may be passed when already known (it
+        saves hashing the triangles again). ``upload_key`` names whatever else the
+        uploaded value depends on: device buffers that hold per-triangle colours
+        depend on the materials, which the BVH key does not cover, so pass e.g. the
+        mesh's ``content_hash()``; the memory tier then keys on both.
         """
         start = self.clock()
         tris = np.ascontiguousarray(triangles, dtype=np.float32)
         key = key or bvh_key(tris, builder, key_params(builder, bins))
-        value = self.memory.get(key)
+        memory_key = (key, upload_key)
+        value = self.memory.get(memory_key)
         if value is not None:
             return value, self._record(CacheEvent("memory", key, self.clock() - start))
         discarded = []
@@ -202,7 +206,7 @@ class BVHCache:
             bvh, data, tier, build_s, wait_s = self._from_farm(key, tris, builder, bins, discarded)
             self._store_disk(key, data)
         value = upload(bvh) if upload is not None else bvh
-        self.memory.put(key, value, self._resident_bytes(bvh, len(tris)))
+        self.memory.put(memory_key, value, self._resident_bytes(bvh, len(tris)))
         event = CacheEvent(tier, key, self.clock() - start, build_s, wait_s, tuple(discarded))
         return value, self._record(event)
 
@@ -214,7 +218,7 @@ class BVHCache:
     def held_keys_by_tier(self) -> dict:
         """``{"memory": [...], "disk": [...]}`` (after the pending disk writes land)."""
         self.flush()
-        return {"memory": sorted(self.memory.keys()), "disk": sorted(self.disk.keys())}
+        return {"memory": sorted({key for key, _ in self.memory.keys()}), "disk": sorted(self.disk.keys())}
 
     def counters(self) -> dict:
         """Builds, hits per tier, build and wait seconds, corrupt entries dropped (since start)."""

@@ -131,6 +131,9 @@ def test_upload_value_is_what_memory_keeps(tmp_path, mesh):
     v1, _ = cache.get(mesh, "median", upload=upload)
     v2, e2 = cache.get(mesh, "median", upload=upload)
     assert v1 == v2 == ("device-buffers", 1) and e2.tier == "memory" and len(uploads) == 1
+    # same triangles, other materials: the BVH is shared, the uploaded buffers are not
+    v3, e3 = cache.get(mesh, "median", upload=upload, upload_key="other-materials")
+    assert v3 == ("device-buffers", 2) and e3.tier == "disk" and e3.key == e2.key
 
 
 # --- integrity -------------------------------------------------------------------
@@ -214,7 +217,8 @@ def test_memory_bound_is_respected_in_lru_order(tmp_path):
     k = [cache.get(m, "median")[1].key for m in meshes[:2]]
     cache.get(meshes[0], "median")  # 0 is now more recent than 1
     k.append(cache.get(meshes[2], "median")[1].key)  # evicts 1
-    assert cache.memory.keys() == [k[0], k[2]] and cache.memory.nbytes <= cache.memory.max_bytes
+    assert cache.held_keys_by_tier()["memory"] == sorted([k[0], k[2]])
+    assert cache.memory.nbytes <= cache.memory.max_bytes
     assert cache.get(meshes[1], "median")[1].tier == "disk"  # still on disk
     assert cache.get(meshes[2], "median")[1].tier == "memory"
 
@@ -240,7 +244,7 @@ def test_disk_bound_is_respected_in_lru_order(tmp_path):
     held = cache.disk.keys()
     assert keys[1] not in held and set(held) == {keys[0], keys[2], keys[3]}
     assert cache.disk.nbytes() <= cache.disk.max_bytes
-    assert cache.held_keys() == sorted(set(held) | set(cache.memory.keys()))
+    assert cache.held_keys() == sorted(set(held) | {k for k, _ in cache.memory.keys()})
 
 
 def test_redis_size_cap_keeps_big_entries_local(tmp_path, client, mesh):
