@@ -6,6 +6,8 @@ order equal a fresh build's byte for byte.
 """
 
 import logging
+import os
+import time
 
 import numpy as np
 import pytest
@@ -355,3 +357,42 @@ def test_estimate_learns_from_real_builds(tmp_path):
     big = random_mesh(5000, seed=2)
     bvh, _ = cache.get(big, "median")
     assert cache.estimate_build_seconds(10_000, "median") == pytest.approx(bvh.build_seconds / 5000 * 10_000)
+
+
+def test_unreadable_redis_meta_is_discarded(tmp_path, client, mesh, caplog):
+    first, _ = make_cache(tmp_path, "a", client=client)
+    _, event = first.get(mesh, "median")
+    client.hset(queue.bvh_entry_key(event.key), "meta", b"{not json")
+    fresh, build = make_cache(tmp_path, "b", client=client)
+    with caplog.at_level(logging.WARNING):
+        _, e2 = fresh.get(mesh, "median")
+    assert e2.tier == "built" and e2.discarded == ("redis",) and build.calls == ["median"]
+
+
+def test_stale_temp_files_are_swept(tmp_path):
+    from rayfarm.bvh_cache import disk_tier
+
+    disk = disk_tier.DiskTier(tmp_path, max_bytes=2**20)
+    disk.dir.mkdir(parents=True)
+    old, new = disk.dir / ".abc.123.tmp", disk.dir / ".def.456.tmp"
+    old.write_bytes(b"x" * 10)
+    new.write_bytes(b"y" * 10)
+    stale = old.stat().st_mtime - disk_tier.STALE_TEMP_S - 10
+    os.utime(old, (stale, stale))
+    disk.evict()
+    assert not old.exists() and new.exists()  # a live writer's temp file is left alone
+    assert disk.keys() == []  # temp files are never entries
+
+
+def test_lock_is_kept_alive_while_building(client):
+    """With a 1 s TTL, a 3 s build keeps its lock (refreshed every TTL/3); then it lapses."""
+    from rayfarm.bvh_cache.redis_tier import RedisTier
+
+    tier = RedisTier(client, lock_ttl_s=1.0)
+    key = "cd" * 32
+    token = tier.try_lock(key)
+    with tier.keep_alive(key, token):
+        time.sleep(3.0)
+        assert tier.lock_note(key)["owner"] == token
+    time.sleep(1.5)  # no refresher now: the TTL runs out
+    assert tier.lock_note(key) is None
