@@ -160,8 +160,10 @@ def _trimesh_material(geometry, index: int) -> Material:
         color = getattr(material, "diffuse", None)
     kd = WHITE
     if color is not None:
-        color = np.asarray(color, dtype=np.float64)[:3]
-        kd = tuple((color / 255.0 if color.max() > 1.0 else color).tolist())
+        color = np.asarray(color)
+        # trimesh keeps colours as uint8 0..255 (and sometimes floats 0..1)
+        scale = 255.0 if color.dtype.kind in "ui" else 1.0
+        kd = tuple(float(c) / scale for c in color.reshape(-1)[:3])
     image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
     texture = getattr(image, "filename", None) if image is not None else None
     return Material(name, kd, texture)

@@ -190,3 +190,14 @@ def test_gltf_node_transforms_are_applied(tmp_path):
     mesh = load_mesh(tmp_path / "s.glb")
     np.testing.assert_allclose(canonical(mesh.triangles), canonical([tri + [10, 20, 30], tri * 2]), atol=1e-6)
     assert len(mesh.materials) == 2
+
+
+def test_gltf_base_colour_becomes_kd(tmp_path):
+    tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=np.float64)
+    mesh = trimesh.Trimesh(tri, [[0, 1, 2]], process=False)
+    material = trimesh.visual.material.PBRMaterial(name="red", baseColorFactor=[255, 64, 0, 255])
+    mesh.visual = trimesh.visual.TextureVisuals(material=material)
+    mesh.export(tmp_path / "r.glb")
+    loaded = load_mesh(tmp_path / "r.glb")
+    assert [m.name for m in loaded.materials] == ["red"]
+    np.testing.assert_allclose(loaded.materials[0].kd, (1.0, 64 / 255, 0.0))
