@@ -12,10 +12,9 @@
 A miss everywhere builds, at most once per key across the farm: the first worker
 takes the Redis build lock and builds; the others poll for its result
 (``"waited"``). A waiter builds locally anyway when waiting would clearly take
-longer than building (:func:`should_build_locally`): when its own estimated build
-time is below one poll interval, or when it has already waited ``WAIT_FACTOR``
-times its own estimate (the holder is slow, stuck, or dead and its lock not yet
-expired). Results found in a slower tier are copied into the faster ones.
+longer than building (:func:`should_build_locally`): once it has waited
+``WAIT_FACTOR`` times its own estimated build time (the holder is slow, stuck, or
+dead and its lock not yet expired). Results found in a slower tier are copied into the faster ones.
 
 Every entry carries its sha256 and is checked on load, in every tier. A corrupt or
 truncated entry is logged as a warning with its key, discarded from that tier, and
@@ -51,9 +50,10 @@ DEFAULT_DISK_BYTES = 8 * 2**30
 POLL_S = 0.02  # how often a waiter looks for the builder's result
 WAIT_FACTOR = 2.0  # give up waiting after this many of our own build estimates
 # Seconds per triangle for each builder on one 2-core machine, before the cache has
-# timed a build of its own (measured on Sibenik / Conference; see docs/BENCHMARKS.md).
-# Only used to decide whether waiting for another worker beats building.
-DEFAULT_SECONDS_PER_TRIANGLE = {"sweep": 4e-6, "binned": 1.5e-6, "median": 1e-6}
+# timed a build of its own (build_bvh on Sibenik / Conference, quiet machine: sweep
+# 1.2, binned 1.6, median 0.5 us). Only used to decide how long waiting for another
+# worker's build beats building here.
+DEFAULT_SECONDS_PER_TRIANGLE = {"sweep": 1.2e-6, "binned": 1.6e-6, "median": 0.5e-6}
 
 
 def key_params(builder: str, bins: int) -> dict:
@@ -103,12 +103,13 @@ def should_build_locally(waited_s: float, local_estimate_s: float, poll_s: float
                          wait_factor: float = WAIT_FACTOR) -> bool:
     """Whether a waiter should stop waiting for another worker's build and build itself.
 
-    Building wins clearly when it takes less than one poll (tiny meshes), or when we
-    have already waited ``wait_factor`` times what our own build would take: a
-    healthy holder started no earlier than the lock, so it is slower than us, stuck,
-    or dead with its lock not yet expired.
+    Building wins clearly once we have waited ``wait_factor`` times what our own
+    build would take (at least one poll): the holder started before we began
+    waiting, so by then it is much slower than us, stuck, or dead with its lock not
+    yet expired. Before that, waiting costs at most the rest of its build plus a
+    transfer, and keeps the farm at one build per key, tiny meshes included.
     """
-    return local_estimate_s <= poll_s or waited_s >= wait_factor * local_estimate_s
+    return waited_s >= wait_factor * max(local_estimate_s, poll_s)
 
 
 _writer = None

@@ -261,7 +261,8 @@ def test_redis_size_cap_keeps_big_entries_local(tmp_path, client, mesh):
 
 
 def test_should_build_locally():
-    assert should_build_locally(0.0, 0.001, poll_s=0.02)  # tiny mesh: building beats one poll
+    assert not should_build_locally(0.0, 0.001, poll_s=0.02)  # tiny mesh: still one look first
+    assert should_build_locally(0.04, 0.001, poll_s=0.02)  # then 2 polls is plenty
     assert not should_build_locally(1.0, 5.0, poll_s=0.02)
     assert not should_build_locally(9.9, 5.0, poll_s=0.02, wait_factor=2.0)
     assert should_build_locally(10.0, 5.0, poll_s=0.02, wait_factor=2.0)
