@@ -36,8 +36,11 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 SHARED = pathlib.Path(os.environ.get("RAYFARM_SHARED", REPO.parent / "shared"))
 DOCS = REPO / "docs"
-REPEATS = 3
-SCENE_NAMES = ("sibenik", "conference")
+REPEATS = 5
+SCENE_NAMES = ("sibenik", "conference", "sibenik-mirrored")
+# Not a standard camera: Sibenik seen from the other end of the nave (x mirrored),
+# so that rays run against the BVH's array order (see the notes in BENCHMARKS.md).
+EXTRA_VIEWS = {"sibenik-mirrored": ("sibenik", {"position": [18.0, -11.0, 0.0]})}
 
 
 def cpu_model() -> str:
@@ -57,6 +60,20 @@ def best_of(fn, repeats=REPEATS) -> float:
         fn()
         times.append(time.perf_counter() - start)
     return min(times)
+
+
+def interleaved(runs, rounds=None) -> dict:
+    """Best seconds per variant over ``rounds`` rounds that run every variant once each."""
+    rounds = rounds or REPEATS
+    for _, fn in runs.values():
+        fn()  # warm-up: program build, first-launch JIT
+    best = {key: float("inf") for key in runs}
+    for _ in range(rounds):
+        for key, (_, fn) in runs.items():
+            start = time.perf_counter()
+            fn()
+            best[key] = min(best[key], time.perf_counter() - start)
+    return best
 
 
 class DeviceRays:
@@ -136,6 +153,52 @@ def embree_run(scene, origins, dirs, threads, query, dists=None):
     return np.concatenate(results)
 
 
+def embree_forked(triangles, origins, dirs, procs, query, dists=None, repeats=REPEATS) -> float:
+    """Best wall seconds of Embree on ``procs`` forked processes, one slice of rays each.
+
+    For when embreex's loop holds the GIL (its INTERSECT path with ``output=1`` does
+    not speed up on threads). Each child builds its own scene before the clock
+    starts; parent and children talk through pipes (no pickle).
+    """
+    bounds = np.linspace(0, len(dirs), procs + 1).astype(int)
+    children = []
+    for i in range(procs):
+        go_r, go_w = os.pipe()
+        done_r, done_w = os.pipe()
+        pid = os.fork()
+        if pid == 0:  # child: build, then trace its slice on every "go"
+            try:
+                scene = embree_scene(triangles)
+                sl = slice(bounds[i], bounds[i + 1])
+                kw = {} if dists is None else {"dists": dists[sl]}
+                os.write(done_w, b"r")
+                for _ in range(repeats + 1):
+                    os.read(go_r, 1)
+                    if query == "INTERSECT":
+                        scene.run(origins[sl], dirs[sl], output=1, **kw)
+                    else:
+                        scene.run(origins[sl], dirs[sl], query="OCCLUDED", **kw)
+                    os.write(done_w, b"d")
+            finally:
+                os._exit(0)
+        children.append((pid, go_w, done_r))
+    for _, _, done_r in children:
+        os.read(done_r, 1)
+    times = []
+    for _ in range(repeats + 1):  # the first round is a warm-up
+        start = time.perf_counter()
+        for _, go_w, _ in children:
+            os.write(go_w, b"g")
+        for _, _, done_r in children:
+            os.read(done_r, 1)
+        times.append(time.perf_counter() - start)
+    for pid, go_w, done_r in children:
+        os.waitpid(pid, 0)
+        os.close(go_w)
+        os.close(done_r)
+    return min(times[1:])
+
+
 def bench_scene(name, entry, args, threads):
     """Measure one scene; return a dict of numbers."""
     from rayfarm.bvh_cache.builders import build_bvh
@@ -162,15 +225,28 @@ def bench_scene(name, entry, args, threads):
 
     prim = DeviceRays(scene, prim_o, prim_d)
     ao = DeviceRays(scene, np.c_[ao_o, ao_t], ao_d)
-    for tr, key in (("ordered", "B"), ("skip", "A")):
-        out[f"prim_{key}"] = len(prim_d) / best_of(prim.closest(tr))
-        out[f"ao_{key}"] = len(ao_d) / best_of(ao.any(tr))
-
     emb = embree_scene(mesh.triangles)
-    out["prim_embree"] = len(prim_d) / best_of(lambda: embree_run(emb, prim_o, prim_d, threads, "INTERSECT"))
-    out["ao_embree"] = len(ao_d) / best_of(lambda: embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t))
-    out["prim_embree_1t"] = len(prim_d) / best_of(lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT"), 1)
-    out["ao_embree_1t"] = len(ao_d) / best_of(lambda: embree_run(emb, ao_o, ao_d, 1, "OCCLUDED", ao_t), 1)
+    runs = {
+        "prim_B": (len(prim_d), prim.closest("ordered")),
+        "prim_A": (len(prim_d), prim.closest("skip")),
+        "ao_A": (len(ao_d), ao.any("skip")),
+        "ao_B": (len(ao_d), ao.any("ordered")),
+        "prim_embree_threads": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, threads, "INTERSECT")),
+        "ao_embree_threads": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t)),
+        "prim_embree_1t": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT")),
+        "ao_embree_1t": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, 1, "OCCLUDED", ao_t)),
+    }
+    # interleaved rounds: a burst of load from other processes hits every variant alike
+    best = interleaved(runs)
+    for key, (count, _) in runs.items():
+        out[key] = count / best[key]
+    # Embree on all cores: the better of threads and forked processes
+    prim_procs = embree_forked(mesh.triangles, prim_o, prim_d, threads, "INTERSECT")
+    ao_procs = embree_forked(mesh.triangles, ao_o, ao_d, threads, "OCCLUDED", ao_t)
+    out["prim_embree"] = max(out["prim_embree_threads"], len(prim_d) / prim_procs)
+    out["ao_embree"] = max(out["ao_embree_threads"], len(ao_d) / ao_procs)
+    out["embree_how"] = ("threads" if out["prim_embree"] == out["prim_embree_threads"] else "processes",
+                         "threads" if out["ao_embree"] == out["ao_embree_threads"] else "processes")
 
     # the same answers on the same rays (sanity, not a test)
     _, _, tri = render.closest_hit(scene, prim_o, prim_d)
@@ -204,15 +280,16 @@ def table(rows, args, threads) -> str:
         f"Mrays/s, best of {REPEATS}. Primary: the {args.width}×{args.height} camera rays of the standard view "
         f"(closest hit). AO: the {args.samples} cosine-sampler rays per hit that render_tile traces, with the "
         f"camera's `ao_radius` (any hit). Rays exported from the device (`render.export_rays`) and traced by both "
-        f"sides unchanged. Threads: PoCL pthread device, {threads} threads; Embree (embreex single-ray `run`, "
-        f"which releases the GIL) on {threads} Python threads, and on 1 thread for reference. BVH: `sweep`, one "
+        f"sides unchanged. Threads: PoCL pthread device, {threads} threads; Embree (embreex single-ray `run`) on "
+        f"{threads} Python threads or {threads} forked processes, whichever was faster (named in the last column), "
+        f"and on 1 thread in parentheses. BVH: `sweep`, one "
         "triangle per leaf. `render_tile` = the farm's kernel on the whole frame (primary + AO, traversal as "
         "named, AO always A). Agree = fraction of rays where our hit (triangle / occluded) equals Embree's.",
         "",
         "| scene | tris | depth | rays prim / AO | B prim | A prim | Embree prim (1t) | B/Embree prim | "
         "A/Embree prim | B/A prim | A AO | B AO | Embree AO (1t) | A/Embree AO | B/Embree AO | A/B AO | "
-        "render_tile B / A | agree prim / AO |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "render_tile B / A | agree prim / AO | Embree on |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     m = 1e6
     for r in rows:
@@ -223,7 +300,8 @@ def table(rows, args, threads) -> str:
             f"| {r['prim_B'] / r['prim_A']:.2f} "
             f"| {r['ao_A'] / m:.2f} | {r['ao_B'] / m:.2f} | {r['ao_embree'] / m:.2f} ({r['ao_embree_1t'] / m:.2f}) "
             f"| {r['ao_A'] / r['ao_embree']:.2f} | {r['ao_B'] / r['ao_embree']:.2f} | {r['ao_A'] / r['ao_B']:.2f} "
-            f"| {r['tile_B'] / m:.2f} / {r['tile_A'] / m:.2f} | {r['prim_agree']:.4f} / {r['ao_agree']:.4f} |"
+            f"| {r['tile_B'] / m:.2f} / {r['tile_A'] / m:.2f} | {r['prim_agree']:.4f} / {r['ao_agree']:.4f} "
+            f"| {' / '.join(r['embree_how'])} |"
         )
     lines += ["", "Views measured: " + ", ".join(f"`docs/render_{r['scene']}.png`" for r in rows) + "."]
     return "\n".join(lines) + "\n"
@@ -256,6 +334,8 @@ def main() -> int:
     parser.add_argument("--no-docs", action="store_true", help="print only")
     args = parser.parse_args()
     cameras = tomllib.loads((SHARED / "scenes" / "cameras.toml").read_text())
+    for view, (base, changes) in EXTRA_VIEWS.items():
+        cameras[view] = {**cameras[base], **changes}
     threads = os.cpu_count()
     rows = []
     for name in args.scenes:
