@@ -13,8 +13,8 @@ A miss everywhere builds, at most once per key across the farm: the first worker
 takes the Redis build lock and builds; the others poll for its result
 (``"waited"``). A waiter builds locally anyway when waiting would clearly take
 longer than building (:func:`should_build_locally`): once it has waited
-``WAIT_FACTOR`` times its own estimated build time (the holder is slow, stuck, or
-dead and its lock not yet expired). Results found in a slower tier are copied into the faster ones.
+``WAIT_FACTOR`` times its own estimated build time plus ``WAIT_GRACE_S`` (the
+holder is slow, stuck, or dead and its lock not yet expired). Results found in a slower tier are copied into the faster ones.
 
 Every entry carries its sha256 and is checked on load, in every tier. A corrupt or
 truncated entry is logged as a warning with its key, discarded from that tier, and
@@ -48,7 +48,11 @@ TIERS = ("memory", "disk", "redis", "built", "waited")
 DEFAULT_MEMORY_BYTES = 2 * 2**30
 DEFAULT_DISK_BYTES = 8 * 2**30
 POLL_S = 0.02  # how often a waiter looks for the builder's result
-WAIT_FACTOR = 2.0  # give up waiting after this many of our own build estimates
+WAIT_FACTOR = 2.0  # give up waiting after this many of our own build estimates ...
+# ... plus this: a fresh holder also compiles its OpenCL build program and prepares
+# its input before the timed build starts (measured: a 15k-triangle job's second
+# worker gave up after 44 ms while the first was still starting, and built too).
+WAIT_GRACE_S = 1.0
 # Seconds per triangle for each builder on one 2-core machine, before the cache has
 # timed a build of its own (build_bvh on Sibenik / Conference, quiet machine: sweep
 # 1.2, binned 1.6, median 0.5 us). Only used to decide how long waiting for another
@@ -100,16 +104,17 @@ class CacheEvent:
 
 
 def should_build_locally(waited_s: float, local_estimate_s: float, poll_s: float = POLL_S,
-                         wait_factor: float = WAIT_FACTOR) -> bool:
+                         wait_factor: float = WAIT_FACTOR, grace_s: float = WAIT_GRACE_S) -> bool:
     """Whether a waiter should stop waiting for another worker's build and build itself.
 
     Building wins clearly once we have waited ``wait_factor`` times what our own
-    build would take (at least one poll): the holder started before we began
-    waiting, so by then it is much slower than us, stuck, or dead with its lock not
-    yet expired. Before that, waiting costs at most the rest of its build plus a
-    transfer, and keeps the farm at one build per key, tiny meshes included.
+    build would take (at least one poll) plus the holder's start-up ``grace_s``:
+    the holder started before we began waiting, so by then it is much slower than
+    us, stuck, or dead with its lock not yet expired. Before that, waiting costs at
+    most the rest of its build plus a transfer, and keeps the farm at one build per
+    key, tiny meshes included.
     """
-    return waited_s >= wait_factor * max(local_estimate_s, poll_s)
+    return waited_s >= wait_factor * max(local_estimate_s, poll_s) + grace_s
 
 
 _writer = None
@@ -159,8 +164,8 @@ class BVHCache:
     def __init__(self, memory_bytes=DEFAULT_MEMORY_BYTES, cache_dir=None, redis_client=None, shared_tier=True,
                  clock=time.monotonic, sleep=time.sleep, disk_bytes=DEFAULT_DISK_BYTES,
                  lock_ttl_s=DEFAULT_LOCK_TTL_S, redis_max_entry_bytes=None, redis_chunk_bytes=None,
-                 poll_s=POLL_S, wait_factor=WAIT_FACTOR, estimate_build_seconds=None, build=None, make_bvh=None,
-                 redis=None):
+                 poll_s=POLL_S, wait_factor=WAIT_FACTOR, wait_grace_s=WAIT_GRACE_S, estimate_build_seconds=None,
+                 build=None, make_bvh=None, redis=None):
         redis_client = redis_client if redis_client is not None else redis  # ``redis=``: the worker's spelling
         self.memory = MemoryTier(memory_bytes)
         self.disk = DiskTier(cache_dir, disk_bytes)
@@ -173,7 +178,7 @@ class BVHCache:
                 kwargs["chunk_bytes"] = redis_chunk_bytes
             self.redis = RedisTier(redis_client, **kwargs)
         self.clock, self.sleep = clock, sleep
-        self.poll_s, self.wait_factor = float(poll_s), float(wait_factor)
+        self.poll_s, self.wait_factor, self.wait_grace_s = float(poll_s), float(wait_factor), float(wait_grace_s)
         self._estimate = estimate_build_seconds
         self._build = build or _default_build
         self._make_bvh = make_bvh or _default_make_bvh
@@ -333,7 +338,7 @@ class BVHCache:
             waited = self.clock() - wait_start
             if bvh is not None:
                 return bvh, data, "waited", 0.0, waited
-            if should_build_locally(waited, local_estimate, self.poll_s, self.wait_factor):
+            if should_build_locally(waited, local_estimate, self.poll_s, self.wait_factor, self.wait_grace_s):
                 log.info("BVH cache: waited %.2fs for %s; building locally (estimate %.2fs)",
                          waited, key, local_estimate)
                 t0 = self.clock()

@@ -261,11 +261,12 @@ def test_redis_size_cap_keeps_big_entries_local(tmp_path, client, mesh):
 
 
 def test_should_build_locally():
-    assert not should_build_locally(0.0, 0.001, poll_s=0.02)  # tiny mesh: still one look first
-    assert should_build_locally(0.04, 0.001, poll_s=0.02)  # then 2 polls is plenty
-    assert not should_build_locally(1.0, 5.0, poll_s=0.02)
-    assert not should_build_locally(9.9, 5.0, poll_s=0.02, wait_factor=2.0)
-    assert should_build_locally(10.0, 5.0, poll_s=0.02, wait_factor=2.0)
+    # tiny mesh: two polls plus the holder's start-up grace
+    assert not should_build_locally(1.03, 0.001, poll_s=0.02, grace_s=1.0)
+    assert should_build_locally(1.04, 0.001, poll_s=0.02, grace_s=1.0)
+    assert not should_build_locally(1.0, 5.0, poll_s=0.02, grace_s=1.0)
+    assert not should_build_locally(10.9, 5.0, poll_s=0.02, wait_factor=2.0, grace_s=1.0)
+    assert should_build_locally(11.0, 5.0, poll_s=0.02, wait_factor=2.0, grace_s=1.0)
 
 
 class FakeTime:
@@ -307,15 +308,16 @@ def test_waiter_takes_the_holders_result(tmp_path, client, mesh):
 
 
 def test_waiter_builds_locally_when_waiting_clearly_loses(tmp_path, client, mesh):
-    """The holder never finishes (lock held, long TTL): after 2x our estimate we build."""
+    """The holder never finishes (lock held, long TTL): after 2x our estimate + grace we build."""
     t = FakeTime()
     cache, build = make_cache(tmp_path, "w", client=client, clock=t.clock, sleep=t.sleep,
-                              estimate_build_seconds=lambda n, b: 1.0, poll_s=0.25, wait_factor=2.0)
+                              estimate_build_seconds=lambda n, b: 1.0, poll_s=0.25, wait_factor=2.0,
+                              wait_grace_s=0.5)
     key = bvh_key(mesh, "median", {})
     client.set(queue.bvh_lock_key(key), "someone-else|{}", px=600_000)
     bvh, event = cache.get(mesh, "median")
     assert event.tier == "built" and build.calls == ["median"]
-    assert event.wait_seconds == pytest.approx(2.0) and t.sleeps == 8
+    assert event.wait_seconds == pytest.approx(2.5) and t.sleeps == 10
     assert client.exists(queue.bvh_entry_key(key))  # published for the others
     assert client.get(queue.bvh_lock_key(key)).startswith(b"someone-else")  # not ours to drop
 
