@@ -236,6 +236,11 @@ def bench_scene(name, entry, args, threads):
         "prim_embree_1t": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT")),
         "ao_embree_1t": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, 1, "OCCLUDED", ao_t)),
     }
+    # the farm's path: render_tile on the whole frame (camera + AO rays in one kernel)
+    for tr, key in (("ordered", "B"), ("skip", "A")):
+        s = RenderSettings(**{**settings.__dict__, "traversal": tr})
+        rays_traced = render.render_tile(scene, camera, s, frame)[1].rays
+        runs[f"tile_{key}"] = (rays_traced, lambda s=s: render.render_tile(scene, camera, s, frame))
     # interleaved rounds: a burst of load from other processes hits every variant alike
     best = interleaved(runs)
     for key, (count, _) in runs.items():
@@ -254,18 +259,34 @@ def bench_scene(name, entry, args, threads):
     occluded = render.any_hit(scene, np.c_[ao_o, ao_t], ao_d)
     out["ao_agree"] = float(np.mean(occluded == (embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t) >= 0)))
 
-    # the farm's path: render_tile on the whole frame (camera + AO rays in one kernel)
-    for tr, key in (("ordered", "B"), ("skip", "A")):
-        s = RenderSettings(**{**settings.__dict__, "traversal": tr})
-        stats = []
-        out[f"tile_{key}"] = 0.0
-        seconds = best_of(lambda: stats.append(render.render_tile(scene, camera, s, frame)[1]), 2)
-        out[f"tile_{key}"] = stats[-1].rays / seconds
-
     image, _ = render_frame(scene, camera, RenderSettings(**{**settings.__dict__, "samples": 32,
                                                              "albedo": "materials", "tile": 64}))
     write_still(image, DOCS / f"render_{name}.png")
     return out
+
+
+RING_COUNTS = (16, 64, 256)
+
+
+def ring_bias_table() -> str:
+    """Ring sampler bias (value - exact) on the analytic AO cases, beside the cosine
+    sampler's per-pixel standard deviation at the same number of directions."""
+    from rayfarm.kernels import samplers
+    from tests.kernels import _analytic, _scenes
+
+    head = " | ".join(f"ring bias @{samplers.samples_used('ring', n)} | cosine σ @{samplers.samples_used('ring', n)}"
+                      for n in RING_COUNTS)
+    lines = [f"| case | exact | {head} |", "|---|---|" + "---|---|" * len(RING_COUNTS)]
+    for case in _analytic.cases():
+        scene = _scenes.upload(_scenes.soup(case.triangles))
+        cells = []
+        for n in RING_COUNTS:
+            used = samplers.samples_used("ring", n)
+            ring = _analytic.render_case(case, "ring", n, scene)[0]
+            cosine = _analytic.render_case(case, "cosine", used, scene)
+            cells += [f"{ring - case.expected:+.4f}", f"{cosine.std(ddof=1):.4f}"]
+        lines.append(f"| {case.name} | {case.expected:.4f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def table(rows, args, threads) -> str:
@@ -304,6 +325,10 @@ def table(rows, args, threads) -> str:
             f"| {' / '.join(r['embree_how'])} |"
         )
     lines += ["", "Views measured: " + ", ".join(f"`docs/render_{r['scene']}.png`" for r in rows) + "."]
+    lines += ["", "Ring sampler bias on the analytic AO cases (tests/kernels/_analytic.py; 16×16 pixels at one "
+              "point, radius as in the case). The ring pattern is the same at every pixel, so its error does not "
+              "average out; the cosine sampler's σ (per-pixel standard deviation at the same direction count) is "
+              "the noise it trades the bias for.", "", ring_bias_table()]
     return "\n".join(lines) + "\n"
 
 
