@@ -16,6 +16,7 @@
 
 import math
 import pathlib
+import threading
 import time
 from dataclasses import dataclass
 
@@ -34,6 +35,9 @@ NO_HIT = 0xFFFFFFFF
 
 _kernels = {}
 _cell_buffers = {}
+# A pyopencl Kernel holds its arguments: setting them and enqueueing must not
+# interleave between threads that share the cached kernel objects.
+_launch_lock = threading.Lock()
 
 
 def _cl():
@@ -304,7 +308,8 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
     args = [scene.nodes, scene.triangles, scene.albedo, np.uint32(scene.n_nodes)]
     args += _frame_args(scene, camera, settings, tile, frame)
     args += [np.float32(1.0 if grey is None else grey), background, out_buf, hit_buf]
-    kernel(scene.queue, (ws, hs), None, *args)
+    with _launch_lock:
+        kernel(scene.queue, (ws, hs), None, *args)
     cl.enqueue_copy(scene.queue, rgba, out_buf)
     cl.enqueue_copy(scene.queue, hits, hit_buf)
     scene.queue.finish()
@@ -345,8 +350,9 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered"):
     t_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(t.nbytes, 4))
     l_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(leaf.nbytes, 4))
     kernel = _kernel(scene, "closest_hit_rays", traversal=traversal)
-    kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
-           o_buf, d_buf, np.uint32(n), t_buf, l_buf)
+    with _launch_lock:
+        kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
+               o_buf, d_buf, np.uint32(n), t_buf, l_buf)
     cl.enqueue_copy(scene.queue, t, t_buf)
     cl.enqueue_copy(scene.queue, leaf, l_buf)
     scene.queue.finish()
@@ -371,8 +377,9 @@ def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip"):
     d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
     h_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(hit.nbytes, 4))
     kernel = _kernel(scene, "any_hit_rays", any_traversal=traversal)
-    kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
-           o_buf, d_buf, np.uint32(n), h_buf)
+    with _launch_lock:
+        kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
+               o_buf, d_buf, np.uint32(n), h_buf)
     cl.enqueue_copy(scene.queue, hit, h_buf)
     scene.queue.finish()
     return hit.astype(bool)
@@ -400,7 +407,8 @@ def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
     kernel = _kernel(scene, "export_rays", **spec)
     args = [scene.nodes, scene.triangles, np.uint32(scene.n_nodes)]
     args += _frame_args(scene, camera, settings, tile, frame) + bufs
-    kernel(scene.queue, (ws, hs), None, *args)
+    with _launch_lock:
+        kernel(scene.queue, (ws, hs), None, *args)
     for host, buf in zip((prim, ao_o, ao_d), bufs):
         cl.enqueue_copy(scene.queue, host, buf)
     scene.queue.finish()
@@ -429,8 +437,10 @@ def sample_directions(scene_or_device, sampler: str, samples: int, normals, keys
     n_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=normals)
     k_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=keys)
     o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    _kernel_on(dev, "sample_dirs", sampler=sampler)(queue, (len(normals),), None, n_buf, k_buf, np.uint32(len(normals)),
-                        _cells_buffer(ctx, sampler, samples), np.uint32(used), o_buf)
+    kernel = _kernel_on(dev, "sample_dirs", sampler=sampler)
+    cells = _cells_buffer(ctx, sampler, samples)
+    with _launch_lock:
+        kernel(queue, (len(normals),), None, n_buf, k_buf, np.uint32(len(normals)), cells, np.uint32(used), o_buf)
     cl.enqueue_copy(queue, out, o_buf)
     queue.finish()
     return out
@@ -445,7 +455,9 @@ def device_pixel_keys(device_spec, rows):
     mf = cl.mem_flags
     r_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=rows)
     o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    _kernel_on(dev, "pixel_keys")(queue, (len(rows),), None, r_buf, np.uint32(len(rows)), o_buf)
+    kernel = _kernel_on(dev, "pixel_keys")
+    with _launch_lock:
+        kernel(queue, (len(rows),), None, r_buf, np.uint32(len(rows)), o_buf)
     cl.enqueue_copy(queue, out, o_buf)
     queue.finish()
     return out

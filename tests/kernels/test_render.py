@@ -10,7 +10,6 @@ from rayfarm.cli import main
 from rayfarm.errors import JobSpecError
 from rayfarm.kernels import device as devmod
 from rayfarm.kernels import render
-from rayfarm.kernels.commands import render_frame
 from rayfarm.kernels.reference import reference_pixels
 from rayfarm.kernels.settings import RenderSettings, Tile
 from rayfarm.scene.camera import Camera
