@@ -188,11 +188,13 @@ def targets_text(rows) -> str:
         lines.append(f"- {r['scene']}: disk hit {r['ratio_disk']:.1f}x faster than the sweep build (target 20x: "
                      f"{disk_ok}); Redis hit {r['ratio_redis']:.1f}x (target 5x: {redis_ok}).")
     lines += [
-        "- What bounds a disk hit: reading the entry is ~0.5 ms; the rest is the one sha256 pass that verifies",
-        "  it (68 bytes per triangle: 2n - 1 nodes of 32 B plus 4 B of leaf order). At this CPU's ~1.2 GB/s",
-        "  that is ~57 ns per triangle, while the sweep build takes ~1.1-1.3 us per triangle when the machine",
-        "  is quiet, so verification alone caps the ratio near 20x. The ratio moves with the load other",
-        "  processes put on the 2 shared cores (the build uses both, the hash one), from run to run.",
+        "- What bounds a disk hit: reading the entry is ~0.5 ms; the rest is mostly the sha256 pass that",
+        "  verifies it (68 bytes per triangle: 2n - 1 nodes of 32 B plus 4 B of leaf order). One core hashes",
+        "  ~1.2 GB/s here, ~57 ns per triangle, while the sweep build takes ~1.1-1.3 us per triangle when the",
+        "  machine is quiet, so verification alone caps a one-core ratio near 20x. The entry digest is a",
+        "  sha256 tree over 2 MiB segments hashed on two threads (5 MiB: 3.2 -> 2.2 ms, 22 MiB: 20 -> 12 ms",
+        "  measured alone), but a hit follows other work with cold caches and shares the 2 cores with",
+        "  other processes, so in this table it costs more than in isolation (Sibenik ~4 ms back to back).",
         "- A Redis hit adds the transfer (redis-py, 1 MiB socket reads) to the same hash; the disk copy it",
         "  leaves is written in the background, off the critical path.",
         "- `upload_scene` (packing the leaf-ordered triangles and the albedo, then the device copy) costs as",

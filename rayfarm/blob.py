@@ -3,18 +3,26 @@
 Meshes going through Redis and BVH cache entries on disk and in Redis use this
 format, so one reader checks them all. A blob is::
 
-    MAGIC (8 bytes) | sha256 of the rest (32 bytes) | header length (u64 LE) | header | arrays
+    MAGIC (8 bytes) | digest of the rest (32 bytes) | header length (u64 LE) | header | arrays
 
 The header is UTF-8 JSON: ``{"kind": ..., "meta": {...}, "arrays": [{"name", "dtype",
 "shape", "offset", "nbytes"}]}``. Arrays are raw little-endian bytes at 8-byte aligned
 offsets after the header, so loading is one ``np.frombuffer`` per array, with no
 per-element parsing. The digest covers the header and the arrays, so a flipped byte
 or a truncated blob anywhere is caught before anything is trusted. No pickle.
+
+The digest is a one-level sha256 tree: ``sha256(sha256(seg0) + sha256(seg1) + ...)``
+over 2 MiB segments. Segments hash on several threads at once (hashlib releases
+the GIL), which is most of what a BVH cache hit costs: one sha256 pass over a
+20 MiB entry is ~20 ms on one core here, ~12 ms on two.
 """
 
 import hashlib
 import json
+import os
 import struct
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -24,6 +32,30 @@ MAGIC = b"RFBLOB1\n"
 _DIGEST_BYTES = 32
 _PREFIX = len(MAGIC) + _DIGEST_BYTES + 8
 _ALIGN = 8
+SEGMENT_BYTES = 2 * 2**20
+_pool = None
+_pool_lock = threading.Lock()
+
+
+def _hash_pool() -> ThreadPoolExecutor:
+    """Threads for hashing segments in parallel (started once per process)."""
+    global _pool
+    with _pool_lock:
+        if _pool is None:
+            _pool = ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1), thread_name_prefix="blob-hash")
+        return _pool
+
+
+def digest(body) -> bytes:
+    """The blob digest of ``body`` (bytes or memoryview): sha256 over its segments' sha256s."""
+    view = memoryview(body)
+    starts = range(0, max(len(view), 1), SEGMENT_BYTES)
+
+    def seg(i):
+        return hashlib.sha256(view[i : i + SEGMENT_BYTES]).digest()
+
+    parts = list(_hash_pool().map(seg, starts)) if len(starts) > 1 else [seg(0)]
+    return hashlib.sha256(b"".join(parts)).digest()
 
 
 def _dtype_to_json(dtype: np.dtype):
@@ -84,7 +116,7 @@ def pack(kind: str, meta: dict, arrays: dict) -> bytes:
     header = json.dumps({"kind": kind, "meta": meta, "arrays": entries}, sort_keys=True).encode()
     header += b" " * ((-len(header)) % _ALIGN)  # keep arrays 8-byte aligned in the blob
     body = struct.pack("<Q", len(header)) + header + b"".join(chunks)
-    return MAGIC + hashlib.sha256(body).digest() + body
+    return MAGIC + digest(body) + body
 
 
 def unpack(blob, kind: str, what: str = "blob"):
@@ -99,7 +131,7 @@ def unpack(blob, kind: str, what: str = "blob"):
         raise CacheIntegrityError(f"{what}: not a rayfarm blob (bad magic or shorter than {_PREFIX} bytes)")
     expected = bytes(view[len(MAGIC) : len(MAGIC) + _DIGEST_BYTES])
     body = view[len(MAGIC) + _DIGEST_BYTES :]
-    if hashlib.sha256(body).digest() != expected:
+    if digest(body) != expected:
         raise CacheIntegrityError(f"{what}: sha256 mismatch ({len(view)} bytes): corrupt or truncated")
     try:
         (header_len,) = struct.unpack_from("<Q", body, 0)
