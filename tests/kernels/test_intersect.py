@@ -77,10 +77,11 @@ def random_rays(tris64, n, rng):
     return o.astype(np.float32).astype(np.float64), d.astype(np.float32).astype(np.float64)
 
 
-def check_closest(scene, tris64, o, d, traversal):
-    """Device closest hit agrees with brute force: same triangle unless tied, t close."""
+def check_closest(scene, tris64, o, d, traversal, reference=None):
+    """Device closest hit agrees with the reference (default: brute force): same
+    triangle unless tied, t close. ``reference`` is (input triangle or -1, t)."""
     t_dev, _, tri_dev = render.closest_hit(scene, o, d, traversal)
-    tri_ref, t_ref = brute_closest_hit(tris64, o, d)
+    tri_ref, t_ref = reference if reference is not None else brute_closest_hit(tris64, o, d)
     extent = float(np.ptp(tris64.reshape(-1, 3), axis=0).max())
     tol = 1e-5 * extent + 1e-5 * np.where(np.isfinite(t_ref), t_ref, 0)
     hit_ref, hit_dev = tri_ref >= 0, tri_dev >= 0
@@ -98,11 +99,15 @@ def check_closest(scene, tris64, o, d, traversal):
     assert np.all(np.abs(t_dev[same] - t_ref[same]) <= tol[same]), "t out of tolerance"
     other = both & (tri_dev != tri_ref)
     if np.any(other):
-        # the device's triangle must be hit (in float64) at the same t, or the ref hit grazes
+        # allowed: a tie (the device's triangle is hit in float64 at the same t), a
+        # reference hit that grazes its edge, or a device hit that grazes its own
+        # triangle's edge within float32 reach (tiny triangles far from the origin)
         with np.errstate(all="ignore"):
             u, v, w, t_own = _barycentric(tris64[tri_dev[other]], o[other], d[other])
         tie = (np.abs(t_own - t_ref[other]) <= tol[other]) & (np.minimum(np.minimum(u, v), w) > -BARY_EDGE)
-        assert np.all(tie | graze[other]), f"{np.count_nonzero(~(tie | graze[other]))} non-tied triangle mismatches"
+        dev_graze = _grazing(tris64, tri_dev[other], o[other], d[other]) & (t_own <= t_ref[other] + tol[other])
+        ok = tie | graze[other] | dev_graze
+        assert np.all(ok), f"{np.count_nonzero(~ok)} non-tied triangle mismatches"
     return np.count_nonzero(hit_ref)
 
 
@@ -172,6 +177,25 @@ def test_shared_scenes_against_brute_force(path):
     for traversal in ("ordered", "skip"):
         check_closest(scene, tris64, o, d, traversal)
     check_any(scene, tris64, o, d, rng)
+
+
+@requires_shared
+@pytest.mark.parametrize("path", ["scenes/sibenik/sibenik.obj", "scenes/conference/conference.ply"])
+def test_full_big_scenes_against_float64_flat_traversal(path):
+    """The whole scene (no subsampling) against the float64 walk of the same flat tree."""
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.bvh_cache.reference import traverse_flat_batch
+    from rayfarm.scene.mesh import load_mesh
+
+    mesh = load_mesh(SCENES.parent / path)
+    bvh = build_bvh(mesh.triangles)
+    scene = render.upload_scene(None, mesh, bvh)
+    tris64 = mesh.triangles.astype(np.float64)
+    o, d = random_rays(tris64, 1000, np.random.default_rng(len(path)))
+    leaf, t_ref = traverse_flat_batch(bvh.nodes, tris64[bvh.tri_order], o, d)
+    tri_ref = np.where(leaf >= 0, np.asarray(bvh.tri_order)[np.maximum(leaf, 0)], -1)
+    for traversal in ("ordered", "skip"):
+        assert check_closest(scene, tris64, o, d, traversal, (tri_ref, t_ref)) > 300
 
 
 def test_axis_parallel_rays_in_a_cube():
