@@ -79,8 +79,7 @@ def drive(client, job_id, sched, timeout_s=900):
     while farm.state(job_id) not in q.SETTLED_STATES:
         if time.perf_counter() > deadline:
             raise RuntimeError(f"job {job_id} did not finish: {farm.progress(job_id)}")
-        if sched.step() == 0:
-            time.sleep(0.005)
+        sched.step(block_s=0.05)
     return time.perf_counter() - t0
 
 
@@ -141,9 +140,10 @@ def farm_overhead(workers: int, frames: str, tmp: Path) -> dict:
     def delta(name):
         return sum(after[w][name] - before.get(w, {}).get(name, 0.0) for w in after)
 
-    render, filt = p["render_seconds"], delta("filter_seconds")
-    return {"workers": workers, "wall": wall, "render": render, "filter": filt,
-            "worker_overhead": delta("busy_seconds") - render - filt, "assembly": p["assemble_seconds"],
+    render = p["render_seconds"]
+    return {"workers": workers, "wall": wall, "render": render, "filter": delta("filter_seconds"),
+            "finish": delta("finish_seconds"),
+            "worker_overhead": delta("busy_seconds") - render, "assembly": p["assemble_seconds"],
             "write": p["write_seconds"], "tiles": p["tiles_done"], "rays": p["rays"]}
 
 
@@ -235,14 +235,14 @@ def overhead_table(anchor: dict, rows: list, frames: str) -> str:
         f"Anchor, same tiles in one process (render_tile + box filter, no farm): "
         f"{anchor['wall']:.2f} s wall, {anchor['render']:.2f} s in render_tile.",
         "",
-        "| workers | wall s | render s (sum) | box filter s | worker farm s | assembly s (of which write) "
-        "| farm share of render | same, with file writes | wall vs anchor |",
+        "| workers | wall s | render s (sum) | worker farm s | finisher s (filter + zlib + store) "
+        "| assembly s (of which write) | farm share of render | same, with file writes | wall vs anchor |",
         "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         farm = r["worker_overhead"] + r["assembly"] - r["write"]
-        lines.append(f"| {r['workers']} | {r['wall']:.2f} | {r['render']:.2f} | {r['filter']:.3f} | "
-                     f"{r['worker_overhead']:.3f} | {r['assembly']:.3f} ({r['write']:.3f}) | "
+        lines.append(f"| {r['workers']} | {r['wall']:.2f} | {r['render']:.2f} | {r['worker_overhead']:.3f} | "
+                     f"{r['filter'] + r['finish']:.3f} | {r['assembly']:.3f} ({r['write']:.3f}) | "
                      f"{100 * farm / r['render']:.1f} % | {100 * (farm + r['write']) / r['render']:.1f} % | "
                      f"{r['wall'] / anchor['wall']:.2f}x |")
     return "\n".join(lines)
@@ -293,11 +293,13 @@ def main(argv=None) -> int:
         "",
         "### Farm overhead",
         "",
-        "Worker farm s = time from claim to acknowledgement minus render_tile and the box filter (so: "
-        "claim, zlib, store script, ack). Assembly s = decode, place and write EXR + PNG; the farm share "
+        "Worker farm s = the render loop's time outside render_tile (taking the next claim, which the "
+        "finisher thread usually made already, and checking the job was not cancelled). The finisher "
+        "thread box-filters, compresses and stores each tile while the next one renders; its time is "
+        "off the critical path and shown for completeness (on a saturated CPU it still competes with "
+        "the render). Assembly s = decode, place and write EXR + PNG, on the scheduler; the farm share "
         "leaves out the file writes (a single-process render writes the same files) and the next column "
-        "puts them back. The box filter is the supersampling itself, done per tile on the workers. "
-        "Target: farm share <= 5 %.",
+        "puts them back. Target: farm share <= 5 %.",
         "",
         overhead_table(anchor, rows, args.frames),
         "",

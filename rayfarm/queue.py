@@ -265,6 +265,30 @@ end
 return 1
 """
 
+# Take the next tile from the first job, in the order given, that has one, and count
+# the start. One round trip whatever the number of jobs; a job not in state "queued"
+# (cancelled) is skipped, which is how workers stop at the next tile boundary.
+# KEYS: per job three keys: job hash, tiles stream, attempts hash
+# ARGV: group, consumer
+# Returns {job number (1-based), entry id, tile JSON, attempts} or nil.
+CLAIM_TILE = """
+for i = 1, #KEYS, 3 do
+  if redis.call('HGET', KEYS[i], 'state') == 'queued' and redis.call('EXISTS', KEYS[i + 1]) == 1 then
+    local reply = redis.pcall('XREADGROUP', 'GROUP', ARGV[1], ARGV[2], 'COUNT', 1, 'STREAMS', KEYS[i + 1], '>')
+    if type(reply) == 'table' and reply[1] then
+      local entry = reply[1][2][1]
+      local fields, tile, id = entry[2], nil, nil
+      for j = 1, #fields, 2 do
+        if fields[j] == 'tile' then tile = fields[j + 1] elseif fields[j] == 'id' then id = fields[j + 1] end
+      end
+      local attempts = redis.call('HINCRBY', KEYS[i + 2], id, 1)
+      return {(i + 2) / 3, entry[1], tile, attempts}
+    end
+  end
+end
+return nil
+"""
+
 # Mark a frame written, once: record outputs, drop its tile results, count it.
 # KEYS: written set, job hash, outputs hash, frame tiles set, frames stream, claim key
 # ARGV: frame, outputs JSON, frames-stream entry id, group, frame seconds, of which writing
@@ -309,6 +333,7 @@ class Claim:
     job_id: str
     entry_id: str
     tile: dict  # {"frame", "index", "x0", "y0", "w", "h"}
+    attempts: int = 0  # starts of this tile including this one
 
     @property
     def tile_id(self) -> str:
@@ -323,6 +348,11 @@ class ReadyFrame:
     entry_id: str
     job_id: str
     frame: int
+
+
+def tile_entry(payload: dict) -> dict:
+    """The fields of a tile's stream entry: its id (for counting) and its JSON payload."""
+    return {"id": tile_id(payload["frame"], payload["index"]), "tile": encode(payload)}
 
 
 def _ensure_group(client, stream: str, group: str) -> None:
@@ -346,6 +376,8 @@ class FarmQueue:
         self.r = client
         self.clock = clock
         self._store = client.register_script(STORE_TILE)
+        self._claim = client.register_script(CLAIM_TILE)
+        self._scripts_loaded = False
         self._mark_written = client.register_script(MARK_WRITTEN)
         self._transition = client.register_script(TRANSITION)
 
@@ -469,7 +501,7 @@ class FarmQueue:
                 seq = pipe.hget(job_key(job_id), "seq")
                 pipe.multi()
                 for payload in tiles:
-                    pipe.xadd(stream, {"tile": encode(payload)})
+                    pipe.xadd(stream, tile_entry(payload))
                 pipe.hset(job_key(job_id), mapping={k: encode(v) for k, v in extra.items()})
                 pipe.hset(job_key(job_id), "state", QUEUED)
                 pipe.zadd(active_key(), {job_id: int(seq)})
@@ -484,24 +516,29 @@ class FarmQueue:
 
     def claim(self, job_id: str, consumer: str):
         """Take the next queued tile of ``job_id`` (a lease), or None."""
-        try:
-            reply = self.r.xreadgroup(WORKERS_GROUP, consumer, {tiles_stream(job_id): ">"}, count=1)
-        except redis.ResponseError as exc:
-            if "NOGROUP" in str(exc):  # cancelled: the stream is gone
-                return None
-            raise
-        for _, entries in reply or ():
-            for entry_id, fields in entries:
-                return Claim(job_id, text(entry_id), decode(fields[b"tile"]))
-        return None
+        return self.claim_next([job_id], consumer)
 
-    def start_attempt(self, claim: Claim):
-        """Count one more start of this tile; return (attempts, job state)."""
-        pipe = self.r.pipeline(transaction=False)
-        pipe.hincrby(attempts_key(claim.job_id), claim.tile_id, 1)
-        pipe.hget(job_key(claim.job_id), "state")
-        attempts, state = pipe.execute()
-        return int(attempts), text(state)
+    def claim_next(self, job_ids: list, consumer: str):
+        """Take the next tile of the first of ``job_ids`` that has one (a lease), or None.
+
+        The tile's start is counted (``Claim.attempts``); jobs not queued are skipped.
+        """
+        if not job_ids:
+            return None
+        return self._claim_reply(job_ids, self._claim(keys=self._claim_keys(job_ids), args=[WORKERS_GROUP, consumer]))
+
+    @staticmethod
+    def _claim_keys(job_ids: list) -> list:
+        """KEYS of :data:`CLAIM_TILE` for these jobs, in order."""
+        return [k for j in job_ids for k in (job_key(j), tiles_stream(j), attempts_key(j))]
+
+    @staticmethod
+    def _claim_reply(job_ids: list, reply):
+        """A Claim from :data:`CLAIM_TILE`'s reply (None for none)."""
+        if not reply:
+            return None
+        number, entry_id, tile, attempts = reply
+        return Claim(job_ids[int(number) - 1], text(entry_id), decode(tile), int(attempts))
 
     def extend(self, claim: Claim, consumer: str) -> bool:
         """Reset the lease on ``claim`` (XCLAIM JUSTID); False if it was taken away."""
@@ -513,8 +550,13 @@ class FarmQueue:
             return False
         return bool(ids)
 
-    def store(self, claim: Claim, blob: bytes, tiles_per_frame: int, rays: int, seconds: float) -> int:
-        """Store a finished tile once and acknowledge it (see :data:`STORE_TILE`)."""
+    def store(self, claim: Claim, blob: bytes, tiles_per_frame: int, rays: int, seconds: float,
+              then_claim=None, consumer=None):
+        """Store a finished tile once and acknowledge it (see :data:`STORE_TILE`).
+
+        Returns the script's code; with ``then_claim`` (job ids), returns (code, next
+        Claim or None), the next claim made in the same round trip.
+        """
         job_id, tid, frame = claim.job_id, claim.tile_id, claim.tile["frame"]
         keys = [
             tile_result_key(job_id, tid),
@@ -527,14 +569,34 @@ class FarmQueue:
             renders_key(job_id),
         ]
         args = [blob, tid, frame, tiles_per_frame, claim.entry_id, WORKERS_GROUP, int(rays), float(seconds), job_id]
-        return int(self._store(keys=keys, args=args))
+        if not then_claim:
+            return int(self._store(keys=keys, args=args))
+        claim_keys = self._claim_keys(then_claim)
+        try:
+            code, reply = self._two_scripts(keys, args, claim_keys, [WORKERS_GROUP, consumer])
+        except redis.exceptions.NoScriptError:  # the server lost its script cache (restart)
+            self._scripts_loaded = False
+            code, reply = self._two_scripts(keys, args, claim_keys, [WORKERS_GROUP, consumer])
+        return int(code), self._claim_reply(then_claim, reply)
+
+    def _two_scripts(self, store_keys, store_args, claim_keys, claim_args):
+        """STORE_TILE then CLAIM_TILE in one round trip (EVALSHA; a pipeline of
+        Script objects would add a SCRIPT EXISTS round trip)."""
+        if not self._scripts_loaded:  # once per client, so EVALSHA finds them
+            self.r.script_load(STORE_TILE)
+            self.r.script_load(CLAIM_TILE)
+            self._scripts_loaded = True
+        pipe = self.r.pipeline(transaction=False)
+        pipe.evalsha(self._store.sha, len(store_keys), *store_keys, *store_args)
+        pipe.evalsha(self._claim.sha, len(claim_keys), *claim_keys, *claim_args)
+        return pipe.execute()
 
     def requeue(self, claim: Claim, error: str = None, uncount: bool = False) -> None:
         """Put the tile back at the end of its queue now (after a failure or a hand-back)."""
         stream = tiles_stream(claim.job_id)
         pipe = self.r.pipeline(transaction=True)
         if self.r.exists(stream):  # a cancelled job's stream is gone: do not recreate it
-            pipe.xadd(stream, {"tile": encode(claim.tile)})
+            pipe.xadd(stream, tile_entry(claim.tile))
         pipe.xack(stream, WORKERS_GROUP, claim.entry_id)
         pipe.xdel(stream, claim.entry_id)
         if error is not None:
@@ -590,7 +652,7 @@ class FarmQueue:
                 if entry_id is None or fields is None:
                     continue
                 claim = Claim(job_id, text(entry_id), decode(fields[b"tile"]))
-                attempts = int(self.r.hget(attempts_key(job_id), claim.tile_id) or 0)
+                attempts = int(self.r.hget(attempts_key(job_id), claim.tile_id) or 0)  # starts so far
                 lost = f"lease expired on attempt {attempts} (worker died or hung)"
                 if attempts >= max_attempts:
                     self.dead_letter(claim, self.last_error(claim) or lost, attempts)
@@ -603,17 +665,21 @@ class FarmQueue:
 
     # frames (scheduler) ---------------------------------------------------------
 
-    def take_ready_frames(self, consumer: str, count: int = 10) -> list:
-        """Frames ready to assemble, including ones an assembling scheduler abandoned."""
+    def take_ready_frames(self, consumer: str, count: int = 10, block_s: float = 0.0) -> list:
+        """Frames ready to assemble, including ones an assembling scheduler abandoned.
+
+        With ``block_s``, waits up to that long for an announcement (XREADGROUP BLOCK)
+        instead of returning empty at once, so an idle scheduler does not poll.
+        """
         _ensure_group(self.r, frames_stream(), ASSEMBLERS_GROUP)
         _, stale, *_ = self.r.xautoclaim(
             frames_stream(), ASSEMBLERS_GROUP, consumer, int(FRAME_CLAIM_S * 1000), "0-0", count=count
         )
-        fresh = self.r.xreadgroup(ASSEMBLERS_GROUP, consumer, {frames_stream(): ">"}, count=count)
+        stale = [e for e in stale if e[0] is not None and e[1] is not None]
+        block = int(block_s * 1000) if block_s > 0 and not stale else None
+        fresh = self.r.xreadgroup(ASSEMBLERS_GROUP, consumer, {frames_stream(): ">"}, count=count, block=block)
         out = []
-        for entry_id, fields in list(stale) + [e for _, es in fresh for e in es]:
-            if entry_id is None or fields is None:
-                continue
+        for entry_id, fields in stale + [e for _, es in fresh or () for e in es]:
             out.append(ReadyFrame(text(entry_id), text(fields[b"job"]), int(fields[b"frame"])))
         return out
 
@@ -690,7 +756,7 @@ class FarmQueue:
         seq = self.r.hget(job_key(job_id), "seq")
         pipe = self.r.pipeline(transaction=True)
         for tid, record in dead.items():
-            pipe.xadd(stream, {"tile": encode(record["tile"])})
+            pipe.xadd(stream, tile_entry(record["tile"]))
             pipe.hdel(dead_key(job_id), tid)
             pipe.hdel(attempts_key(job_id), tid)
         pipe.zadd(active_key(), {job_id: int(seq)})

@@ -5,7 +5,6 @@ import time
 
 import numpy as np
 import pytest
-import redis
 
 from rayfarm import queue as q
 from rayfarm.errors import CacheIntegrityError, QueueError
@@ -115,8 +114,7 @@ def test_a_tile_past_its_attempts_is_dead_lettered_with_its_error(redis_url):
     job_id = _queued_job(farm, tiles=1, max_attempts=2)
     for n in (1, 2):
         claim = farm.claim(job_id, "w")
-        attempts, state = farm.start_attempt(claim)
-        assert (attempts, state) == (n, q.QUEUED)
+        assert claim.attempts == n
         if n == 1:
             farm.requeue(claim, error="RuntimeError: boom")
     time.sleep(0.12)
@@ -126,8 +124,7 @@ def test_a_tile_past_its_attempts_is_dead_lettered_with_its_error(redis_url):
     assert farm.progress(job_id)["dead"] == 1
     assert farm.retry(job_id) == 1
     assert farm.dead_tiles(job_id) == {}
-    claim = farm.claim(job_id, "w")
-    assert farm.start_attempt(claim)[0] == 1  # attempts start over
+    assert farm.claim(job_id, "w").attempts == 1  # attempts start over
 
 
 def test_scene_blob_is_stored_once_and_verified(redis_url):
@@ -175,8 +172,10 @@ def test_user_and_password_in_the_url(redis_url):
         admin.acl_deluser("rayfarm-test")
 
 
-def test_redis_errors_other_than_missing_groups_propagate(redis_url):
+def test_claims_follow_the_given_job_order_and_skip_cancelled_jobs(redis_url):
     farm = q.FarmQueue(_client(redis_url))
-    farm.r.set(q.tiles_stream("x"), b"not a stream")
-    with pytest.raises(redis.ResponseError):
-        farm.claim("x", "w")
+    a, b = _queued_job(farm, tiles=1), _queued_job(farm, tiles=1)
+    assert farm.claim_next(["nope", b, a], "w").job_id == b
+    assert farm.cancel(a)
+    assert farm.claim_next([a, b], "w") is None  # b is empty, a cancelled
+

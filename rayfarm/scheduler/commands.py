@@ -321,8 +321,7 @@ def _render_with(args, job, mesh, url: str) -> int:
 def _drive(farm, sched, job_id, bar, procs, log_dir: Path) -> dict:
     """Run the scheduler until the job settles; fail if every worker has died."""
     while True:
-        if sched.step() == 0:
-            time.sleep(0.05)
+        sched.step(block_s=0.05)
         p = farm.progress(job_id)
         bar.update(p)
         if p["state"] in q.SETTLED_STATES:

@@ -93,22 +93,24 @@ class Scheduler:
             self._meta[job_id] = self.farm.job(job_id)
         return self._meta[job_id]
 
-    def step(self) -> int:
-        """Do each duty once; return how many things happened (0 = idle)."""
+    def step(self, block_s: float = 0.0) -> int:
+        """Do each duty once; return how many things happened (0 = idle).
+
+        ``block_s`` lets the wait for a ready frame block that long (no busy polling).
+        """
         n = self.expand_submitted()
         now = self.clock()
         if now - self._last_reclaim >= self.reclaim_every_s:
             self._last_reclaim = now
             n += self.reclaim()
-        n += self.assemble_ready()
+        n += self.assemble_ready(block_s)
         n += self.settle_finished()
         return n
 
-    def run(self, until=None, poll_s=0.05, sleep=time.sleep) -> None:
+    def run(self, until=None, poll_s=0.1) -> None:
         """Loop :meth:`step` until ``until()`` is true (forever if None)."""
         while until is None or not until():
-            if self.step() == 0:
-                sleep(poll_s)
+            self.step(block_s=poll_s)
 
     # duties ---------------------------------------------------------------------
 
@@ -155,10 +157,10 @@ class Scheduler:
             n += requeued + dead
         return n
 
-    def assemble_ready(self) -> int:
+    def assemble_ready(self, block_s: float = 0.0) -> int:
         """Assemble and write every frame whose last tile has landed."""
         n = 0
-        for ready in self.farm.take_ready_frames(self.id):
+        for ready in self.farm.take_ready_frames(self.id, block_s=block_s):
             n += self.assemble_one(ready)
         return n
 

@@ -14,11 +14,14 @@ queue protocol is tested on its own. A renderer has three methods:
 Jobs are tried in priority order (higher first, then submit order). A job whose
 BVH another live worker holds is left to the holders until ``affinity_until``.
 Tiles are box-downsampled here, before they travel: tile edges are on output
-pixels, so this equals downsampling the whole frame, with k^2 fewer bytes.
+pixels, so this equals downsampling the whole frame, with k^2 fewer bytes. The
+filter, compression and store run on a finisher thread while the next tile renders,
+so the farm's per-tile cost stays off the render's critical path.
 """
 
 import logging
 import os
+import queue
 import socket
 import threading
 import time
@@ -79,7 +82,9 @@ def default_worker_id() -> str:
 
 
 class Worker:
-    """One worker: a claim loop in the caller's thread, a heartbeat thread beside it."""
+    """One worker: claims and renders in the caller's thread; a finisher thread filters,
+    compresses and stores each rendered tile while the next one renders; a heartbeat
+    thread publishes state and extends the leases of every tile in hand."""
 
     def __init__(self, client, renderer, clock=time.time, sleep=time.sleep, worker_id=None,
                  lease_s=q.DEFAULT_LEASE_S, poll_s=0.05, stop=None, downsample=None):
@@ -93,12 +98,18 @@ class Worker:
         self.poll_s = poll_s
         self.stop = stop or threading.Event()
         self.current = None  # the Claim being rendered
+        self.held = {}  # entry id -> Claim: every tile leased to us (rendering or being stored)
+        self.prefetched = []  # claims the finisher took for the render loop (at most one)
         self.prepared = OrderedDict()  # bvh_field -> Prepared
         self.metas = {}
         self._jobs = []
         self._jobs_at = -1e18
+        self._lock = threading.Lock()  # counters and ``held`` are touched by three threads
+        self._jobs_lock = threading.Lock()
+        self._finish_q = queue.Queue(maxsize=1)  # rendered tiles waiting for the finisher
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
-                         "busy_seconds": 0.0, "filter_seconds": 0.0, "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0}
+                         "busy_seconds": 0.0, "filter_seconds": 0.0, "finish_seconds": 0.0,
+                         "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0}
         self.state = "starting"
         self._downsample = downsample
 
@@ -107,37 +118,64 @@ class Worker:
     def run(self, max_tiles=None, idle_exit_s=None) -> dict:
         """Work until stopped (or ``max_tiles`` done, or idle ``idle_exit_s``); return counters."""
         beat = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
+        finisher = threading.Thread(target=self._finish_loop, name="finisher", daemon=True)
         self.beat_now()
         beat.start()
+        finisher.start()
         idle_since = self.clock()
         done = 0
+        rendered = None  # the last rendered tile, handed to the finisher after the next claim
         try:
             while not self.stop.is_set():
                 t0 = time.perf_counter()
                 claim = self.next_claim()
+                if rendered is not None:
+                    # Hand off only now, so this claim's round trip does not queue behind
+                    # the store at the server.
+                    self._finish_q.put(rendered)
+                    rendered = None
                 if claim is None:
                     self.state = "idle"
                     if idle_exit_s is not None and self.clock() - idle_since >= idle_exit_s:
                         break
                     self.sleep(self.poll_s)
                     continue
-                self.process(claim)
-                # Claim to acknowledgement; minus render_seconds it is the farm's cost per tile.
-                self.counters["busy_seconds"] += time.perf_counter() - t0
+                rendered = self.process(claim)
+                # Claim to end of render on this thread; minus render time it is the farm's cost.
+                self.count(busy_seconds=time.perf_counter() - t0)
                 idle_since = self.clock()
                 done += 1
                 if max_tiles is not None and done >= max_tiles:
                     break
         finally:
-            self.stop.set()
+            self.stop.set()  # no more prefetching
+            if rendered is not None:
+                self._finish_q.put(rendered)
+            self._finish_q.put(None)  # the finisher stores what it holds, then ends
+            finisher.join()
+            for claim in self.prefetched:  # claimed but never started: hand them back
+                self.farm.requeue(claim, uncount=True)
+                self.release(claim)
+            self.prefetched = []
             beat.join(timeout=5)
             self.state = "stopped"
             self.beat_now(ttl_s=STOPPED_TTL_S)  # final counters stay visible a while
         return dict(self.counters)
 
+    def count(self, **increments) -> None:
+        """Add to the counters (thread-safe)."""
+        with self._lock:
+            for name, value in increments.items():
+                self.counters[name] = self.counters.get(name, 0) + value
+
     def jobs(self) -> list:
         """Active job metadata in the order to try: priority high first, then oldest."""
         now = self.clock()
+        with self._jobs_lock:  # the render loop and the finisher both ask
+            return self._refresh_jobs(now)
+
+    def _refresh_jobs(self, now) -> list:
+        """Re-read the active jobs at most every JOBS_REFRESH_S."""
         if now - self._jobs_at >= JOBS_REFRESH_S:
             self._jobs_at = now
             ids = self.farm.active_jobs()
@@ -158,58 +196,78 @@ class Worker:
             return True
         return key in set(self.held_keys())
 
-    def next_claim(self):
-        """The next tile to render, by priority and affinity; None if there is none."""
-        for meta in self.jobs():
-            if not self.may_take(meta):
-                continue
-            claim = self.farm.claim(meta["id"], self.id)
-            if claim is not None:
-                return claim
-        return None
+    def candidates(self) -> list:
+        """Ids of the jobs this worker may take tiles from now, in the order to try."""
+        return [m["id"] for m in self.jobs() if self.may_take(m)]
 
-    def process(self, claim) -> str:
-        """Render and store one claimed tile, or hand it back / requeue / dead-letter it."""
+    def next_claim(self):
+        """The next tile to render, by priority and affinity; None if there is none.
+
+        Usually the finisher already claimed it, in the same round trip as its last store.
+        """
+        with self._lock:
+            ready = self.prefetched.pop(0) if self.prefetched else None
+        if ready is not None:
+            # Claimed while the last tile rendered: check the job was not cancelled since.
+            if self.farm.state(ready.job_id) == q.QUEUED:
+                return ready
+            self.farm.drop(ready)
+            self.release(ready)
+        claim = self.farm.claim_next(self.candidates(), self.id)
+        if claim is not None:
+            with self._lock:
+                self.held[claim.entry_id] = claim
+        return claim
+
+    def release(self, claim) -> None:
+        """Forget a tile that is stored, requeued or dead (its lease is no longer ours)."""
+        with self._lock:
+            self.held.pop(claim.entry_id, None)
+
+    def process(self, claim):
+        """Render one claimed tile; return it for the finisher, or None if handed back / failed."""
         meta = self.metas.get(claim.job_id) or self.farm.job(claim.job_id)
-        attempts, state = self.farm.start_attempt(claim)
         max_attempts = int(meta.get("max_attempts", q.DEFAULT_MAX_ATTEMPTS))
-        if state != q.QUEUED:
-            self.farm.drop(claim)  # cancelled: stop at this tile boundary
-            return "dropped"
-        if attempts > max_attempts:
-            self.farm.dead_letter(claim, self.farm.last_error(claim) or "too many attempts", attempts - 1)
-            return "dead"
+        if claim.attempts > max_attempts:  # counted at claim time, from queued jobs only
+            self.farm.dead_letter(claim, self.farm.last_error(claim) or "too many attempts", claim.attempts - 1)
+            self.release(claim)
+            return None
         if self.stop.is_set():
             self.farm.requeue(claim, uncount=True)  # hand it back untouched
-            return "handed back"
+            self.release(claim)
+            return None
         self.current, self.state = claim, "rendering"
         try:
-            blob, rays, seconds = self.render_claim(meta, claim)
+            rgba, stats, seconds = self.render_claim(meta, claim)
         except Exception as exc:  # any failure of this tile: record it, retry or give up
-            err = error_text(exc, self.id)
-            log.warning("tile %s of %s failed (attempt %d/%d): %s", claim.tile_id, claim.job_id,
-                        attempts, max_attempts, err)
-            self.counters["tiles_failed"] += 1
-            if attempts >= max_attempts:
-                self.farm.dead_letter(claim, err, attempts)
-                return "dead"
-            self.farm.requeue(claim, error=err)
-            return "requeued"
+            self.fail(claim, meta, exc)
+            return None
         finally:
             self.current, self.state = None, "idle"
-        self.farm.store(claim, blob, int(meta["tiles_per_frame"]), rays, seconds)
-        self.counters["tiles_done"] += 1
-        self.counters["rays"] += rays
-        self.counters["render_seconds"] += seconds
-        return "stored"
+        return (claim, meta, rgba, stats, seconds)
+
+    def fail(self, claim, meta: dict, exc: BaseException) -> None:
+        """Record a failed tile: requeue it now, or dead-letter it on its last attempt."""
+        max_attempts = int(meta.get("max_attempts", q.DEFAULT_MAX_ATTEMPTS))
+        err = error_text(exc, self.id)
+        log.warning("tile %s of %s failed (attempt %d/%d): %s", claim.tile_id, claim.job_id,
+                    claim.attempts, max_attempts, err)
+        self.count(tiles_failed=1)
+        try:
+            if claim.attempts >= max_attempts:
+                self.farm.dead_letter(claim, err, claim.attempts)
+            else:
+                self.farm.requeue(claim, error=err)
+        finally:
+            self.release(claim)
 
     def render_claim(self, meta: dict, claim):
-        """(result blob, rays, render seconds) for one tile."""
+        """(supersampled rgba, stats dict, render seconds) for one tile."""
         prepared = self.prepare(meta)
         t = claim.tile
-        frame = int(t["frame"])
         t0 = time.perf_counter()
-        rgba, stats = self.renderer.render(prepared.handle, meta, frame, Tile(t["x0"], t["y0"], t["w"], t["h"]))
+        rgba, stats = self.renderer.render(prepared.handle, meta, int(t["frame"]),
+                                           Tile(t["x0"], t["y0"], t["w"], t["h"]))
         seconds = time.perf_counter() - t0
         k = int(meta["settings"]["supersampling"])
         expected = (t["h"] * k, t["w"] * k, 4)
@@ -217,11 +275,46 @@ class Worker:
             raise ValueError(f"renderer returned {tuple(rgba.shape)} for a tile needing {expected}")
         stats = stats_dict(stats)
         stats["seconds"] = seconds
+        return rgba, stats, seconds
+
+    def finish(self, claim, meta: dict, rgba, stats: dict, seconds: float) -> int:
+        """Box-filter, compress and store one rendered tile (on the finisher thread)."""
+        t0 = time.perf_counter()
+        filtered = self.downsample(rgba, int(meta["settings"]["supersampling"]))
         t1 = time.perf_counter()
-        filtered = self.downsample(rgba, k)
-        self.counters["filter_seconds"] += time.perf_counter() - t1
+        rays = int(stats.get("rays", 0) or 0)
         blob = encode_tile(filtered, stats)
-        return blob, int(stats.get("rays", 0) or 0), seconds
+        with self._lock:
+            prefetch = not self.prefetched and not self.stop.is_set()
+        then = self.candidates() if prefetch else None
+        code = self.farm.store(claim, blob, int(meta["tiles_per_frame"]), rays, seconds, then_claim=then,
+                               consumer=self.id)
+        if then:  # the next tile, claimed in the same round trip, for the render loop
+            code, nxt = code
+            if nxt is not None:
+                with self._lock:
+                    self.held[nxt.entry_id] = nxt
+                    self.prefetched.append(nxt)
+        self.count(tiles_done=1, rays=rays, render_seconds=seconds, filter_seconds=t1 - t0,
+                   finish_seconds=time.perf_counter() - t1)
+        return code
+
+    def _finish_loop(self) -> None:
+        """Store rendered tiles until the sentinel None arrives."""
+        while True:
+            item = self._finish_q.get()
+            if item is None:
+                return
+            claim, meta = item[0], item[1]
+            try:
+                self.finish(*item)
+            except Exception as exc:  # the tile failed after rendering (filter, Redis): retry it
+                try:
+                    self.fail(claim, meta, exc)
+                except Exception as exc2:  # Redis is gone: the lease expires and it is redelivered
+                    log.error("cannot record failure of tile %s: %s", claim.tile_id, exc2)
+            finally:
+                self.release(claim)
 
     def downsample(self, rgba, k):
         """The box filter (``rayfarm.scheduler.downsample`` unless one was injected)."""
@@ -245,12 +338,9 @@ class Worker:
         counters = dict(prepared.bvh_counters)
         if counters:
             self.farm.record_bvh(meta["id"], counters)
-            self.counters["bvh_builds"] += counters.get("builds", 0)
-            self.counters["bvh_build_seconds"] += counters.get("build_seconds", 0.0)
-            self.counters["bvh_wait_seconds"] += counters.get("wait_seconds", 0.0)
-            for name, value in counters.items():
-                if name.startswith("hits_"):
-                    self.counters["bvh_" + name] = self.counters.get("bvh_" + name, 0) + value
+            self.count(bvh_builds=counters.get("builds", 0), bvh_build_seconds=counters.get("build_seconds", 0.0),
+                       bvh_wait_seconds=counters.get("wait_seconds", 0.0),
+                       **{"bvh_" + n: v for n, v in counters.items() if n.startswith("hits_")})
         if prepared.bvh_key:
             self.farm.learn_bvh_key(field_, prepared.bvh_key, prepared.build_seconds)
         self.beat_now()  # publish the new key at once, for affinity
@@ -265,18 +355,22 @@ class Worker:
         return sorted(set(keys))
 
     def beat_now(self, ttl_s=None) -> None:
-        """Publish this worker's state and extend the lease on its current tile."""
-        claim = self.current
-        if claim is not None and not self.farm.extend(claim, self.id):
-            log.warning("lease on %s of %s was taken over; its result will be stored once anyway",
-                        claim.tile_id, claim.job_id)
+        """Publish this worker's state and extend the lease on every tile in hand."""
+        with self._lock:
+            in_hand = list(self.held.values())
+            counters = dict(self.counters)
+        for claim in in_hand:
+            if not self.farm.extend(claim, self.id):
+                log.warning("lease on %s of %s was taken over; its result will be stored once anyway",
+                            claim.tile_id, claim.job_id)
+        current = self.current
         fields = {
             "host": socket.gethostname(),
             "pid": os.getpid(),
             "state": self.state,
-            "current": f"{claim.job_id}/{claim.tile_id}" if claim else None,
+            "current": f"{current.job_id}/{current.tile_id}" if current else None,
             "bvh_keys": self.held_keys(),
-            **self.counters,
+            **counters,
         }
         self.farm.heartbeat(self.id, fields, ttl_s=ttl_s or self.heartbeat_s * q.WORKER_TTL_FACTOR)
 
