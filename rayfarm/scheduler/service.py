@@ -18,6 +18,7 @@ import uuid
 from pathlib import Path
 
 import numpy as np
+import redis
 
 from rayfarm import queue as q
 from rayfarm.errors import CacheIntegrityError, RayfarmError
@@ -33,6 +34,7 @@ DEFAULT_AFFINITY_S = 2.0
 # Bounds on the window: at least a few worker polls and heartbeats, at most half a minute.
 MIN_AFFINITY_S = 0.5
 MAX_AFFINITY_S = 30.0
+REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 
 
 def tile_payloads(frames, settings: RenderSettings) -> list:
@@ -110,7 +112,11 @@ class Scheduler:
     def run(self, until=None, poll_s=0.1) -> None:
         """Loop :meth:`step` until ``until()`` is true (forever if None)."""
         while until is None or not until():
-            self.step(block_s=poll_s)
+            try:
+                self.step(block_s=poll_s)
+            except (redis.ConnectionError, redis.TimeoutError) as exc:
+                log.warning("Redis unavailable (%s); retrying in %.0f s", exc, REDIS_RETRY_S)
+                time.sleep(REDIS_RETRY_S)
 
     # duties ---------------------------------------------------------------------
 

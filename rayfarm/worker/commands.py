@@ -5,15 +5,18 @@ finished and stored, a tile claimed but not started is handed back, then it exit
 """
 
 import logging
+import os
 import signal
 
 from rayfarm import queue as q
+from rayfarm.errors import QueueError
 
 
 def register(subparsers) -> None:
     """Add the ``worker`` subcommand."""
     p = subparsers.add_parser("worker", help="render tiles from a Redis queue until stopped")
-    p.add_argument("--redis", required=True, metavar="URL", help="redis://, rediss:// or unix:// URL")
+    p.add_argument("--redis", default=os.environ.get("RAYFARM_REDIS"), metavar="URL",
+                   help="redis://[user:pass@]host:port/db, rediss://... or unix:///path?db=0 (default $RAYFARM_REDIS)")
     p.add_argument("--device", default=None, metavar="D", help="OpenCL device index or name (default PoCL CPU)")
     p.add_argument("--cache-dir", default=None, metavar="DIR", help="BVH disk cache (default ~/.cache/rayfarm)")
     p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S",
@@ -41,6 +44,8 @@ def run(args) -> int:
     from rayfarm.worker.renderer import OpenCLRenderer
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    if not args.redis:
+        raise QueueError("no Redis given: pass --redis URL or set RAYFARM_REDIS")
     client = connect(args.redis)
     renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client)
     stop = threading.Event()

@@ -30,6 +30,8 @@ import uuid
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field, is_dataclass
 
+import redis
+
 from rayfarm import queue as q
 from rayfarm.kernels.settings import Tile
 from rayfarm.scheduler.tileresult import encode_tile
@@ -38,6 +40,7 @@ log = logging.getLogger("rayfarm.worker")
 
 PREPARED_KEEP = 4  # scenes kept prepared per worker (the BVH cache bounds bytes itself)
 JOBS_REFRESH_S = 0.5  # how often the list of active jobs is re-read
+REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 STOPPED_TTL_S = 300.0  # a stopped worker's last record stays in `status` this long
 
 
@@ -128,7 +131,13 @@ class Worker:
         try:
             while not self.stop.is_set():
                 t0 = time.perf_counter()
-                claim = self.next_claim()
+                try:
+                    claim = self.next_claim()
+                except (redis.ConnectionError, redis.TimeoutError) as exc:
+                    # Redis restarting: tiles in hand are redelivered if their leases lapse.
+                    log.warning("Redis unavailable (%s); retrying in %.0f s", exc, REDIS_RETRY_S)
+                    self.stop.wait(REDIS_RETRY_S)
+                    continue
                 if rendered is not None:
                     # Hand off only now, so this claim's round trip does not queue behind
                     # the store at the server.
