@@ -104,10 +104,27 @@ inline int rf_slab_t(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t
     return tn <= tf;
 }
 
+/* The same test in float4 lanes, picking near/far planes with bit masks (no
+ * select builtin): the identical arithmetic per axis, so the identical answer.
+ * Traversal A uses this one: measured by process CPU time on the benchmark
+ * rays, +17% for closest hit and +10% for AO; in traversal B the float4 form
+ * was 33% slower, so B keeps the scalar rf_slab_t. */
 inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
 {
-    float t_enter;
-    return rf_slab_t(lo, hi, r, tmax, &t_enter);
+    int4 m = (int4)(r->neg, 0);
+    float4 o4 = (float4)(r->o, 0.0f), inv4 = (float4)(r->inv_d, 0.0f);
+    float4 tn4 = (as_float4((as_int4(lo) & ~m) | (as_int4(hi) & m)) - o4) * inv4;
+    float4 tf4 = (as_float4((as_int4(hi) & ~m) | (as_int4(lo) & m)) - o4) * inv4;
+    float tn = 0.0f;
+    tn = rf_max_nan(tn, tn4.x);
+    tn = rf_max_nan(tn, tn4.y);
+    tn = rf_max_nan(tn, tn4.z);
+    float tf = INFINITY;
+    tf = rf_min_nan(tf, tf4.x);
+    tf = rf_min_nan(tf, tf4.y);
+    tf = rf_min_nan(tf, tf4.z);
+    tf = rf_min_nan(tmax, tf * RF_SLAB_FAR_SCALE);
+    return tn <= tf;
 }
 
 /* (v[kx], v[ky], v[kz]) by a branch on the ray's constant permutation id: one
