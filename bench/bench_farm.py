@@ -116,6 +116,7 @@ def farm_overhead(workers: int, frames: str, tmp: Path) -> dict:
     from rayfarm.scheduler.commands import spawn_workers, stop_workers
     from rayfarm.scene.mesh import load_mesh
 
+    tmp.mkdir(parents=True, exist_ok=True)
     with EmbeddedRedis(tmp / f"redis-{workers}") as server:
         client = connect(server.url)
         farm = q.FarmQueue(client)
@@ -270,13 +271,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", default="1,13", help="comma-separated orbit frames for the overhead run")
     ap.add_argument("--tiles", type=int, default=6000, help="tiles for the throughput run")
+    ap.add_argument("--repeats", type=int, default=2, help="overhead runs per worker count (all reported)")
     ap.add_argument("--no-docs", action="store_true", help="do not write docs/BENCHMARKS.md")
     args = ap.parse_args(argv)
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     with tempfile.TemporaryDirectory(prefix="bench-farm-") as tmpdir:
         tmp = Path(tmpdir)
         anchor = single_process_render(orbit_job(tmp, args.frames, "anchor"))
-        rows = [farm_overhead(n, args.frames, tmp) for n in (1, 2)]
+        rows = [farm_overhead(n, args.frames, tmp / f"run{i}") for i in range(args.repeats) for n in (1, 2)]
         servers = []
         with EmbeddedRedis(tmp / "redis-noop") as server:
             for n in (1, 2):
@@ -288,7 +290,8 @@ def main(argv=None) -> int:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
                             text=True).stdout.strip()
     body = "\n".join([
-        f"Command: `python bench/bench_farm.py --frames {args.frames} --tiles {args.tiles}` "
+        f"Command: `python bench/bench_farm.py --frames {args.frames} --tiles {args.tiles} "
+        f"--repeats {args.repeats}` "
         f"(commit {commit}), {date}, {machine()}.",
         "",
         "### Farm overhead",
@@ -302,6 +305,12 @@ def main(argv=None) -> int:
         "puts them back. Target: farm share <= 5 %.",
         "",
         overhead_table(anchor, rows, args.frames),
+        "",
+        "This 2-core machine is shared with four other sessions' builds and tests while it runs, so "
+        "expect tens of percent between runs (both runs per worker count are shown; the anchor is "
+        "measured in the same run). Two workers on two cores cannot beat one: PoCL already spreads one "
+        "worker's tile over both cores, and `rayfarm render` gives each of N local workers cores/N "
+        "threads (POCL_MAX_PTHREAD_COUNT).",
         "",
         "### Queue throughput",
         "",

@@ -203,7 +203,10 @@ def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, 
     """Start ``n`` ``rayfarm worker`` subprocesses; their logs go to ``log_dir``."""
     env = dict(os.environ)
     # Each PoCL CPU process uses every core by default; N of them would oversubscribe.
-    env.setdefault("POCL_CPU_MAX_CU_COUNT", str(max(1, (os.cpu_count() or 1) // max(n, 1))))
+    # (POCL_MAX_PTHREAD_COUNT for PoCL's "pthread" device, POCL_CPU_MAX_CU_COUNT for "cpu".)
+    share = str(max(1, (os.cpu_count() or 1) // max(n, 1)))
+    env.setdefault("POCL_MAX_PTHREAD_COUNT", share)
+    env.setdefault("POCL_CPU_MAX_CU_COUNT", share)
     procs = []
     for i in range(n):
         cmd = [sys.executable, "-m", "rayfarm.cli", "worker", "--redis", url, "--lease", str(lease_s)]

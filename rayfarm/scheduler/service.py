@@ -47,15 +47,20 @@ def tile_payloads(frames, settings: RenderSettings) -> list:
     ]
 
 
-def assemble_frame(settings: RenderSettings, tiles: list, blobs: list) -> np.ndarray:
-    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled)."""
+def assemble_frame(settings: RenderSettings, tiles: list, blobs: list):
+    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled),
+    and the summed tile stats (render seconds, rays)."""
     frame = np.zeros((settings.height, settings.width, 4), dtype=np.float32)
+    totals = {"seconds": 0.0, "rays": 0}
     for tile, blob in zip(tiles, blobs):
-        pixels, _ = decode_tile(blob)
+        pixels, header = decode_tile(blob)
         if pixels.shape[:2] != (tile.h, tile.w):
             raise CacheIntegrityError(f"tile at ({tile.x0},{tile.y0}) is {pixels.shape[:2]}, expected {(tile.h, tile.w)}")
         frame[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels
-    return frame
+        stats = header.get("stats") or {}
+        totals["seconds"] += float(stats.get("seconds", 0.0) or 0.0)
+        totals["rays"] += int(stats.get("rays", 0) or 0)
+    return frame, totals
 
 
 def default_write_frame(rgba, base_path, metadata):
@@ -184,9 +189,9 @@ class Scheduler:
         tiles = split_tiles(settings.width, settings.height, settings.tile)
         tile_ids = [q.tile_id(ready.frame, i) for i in range(len(tiles))]
         blobs = self.farm.tile_results(ready.job_id, tile_ids)
-        rgba = assemble_frame(settings, tiles, blobs)
+        rgba, totals = assemble_frame(settings, tiles, blobs)
         base = output_base(meta, ready.frame, self.out_root)
-        metadata = self.frame_metadata(meta, ready.frame)
+        metadata = self.frame_metadata(meta, ready.frame, totals, len(tiles))
         t1 = time.perf_counter()
         paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
         write_seconds = time.perf_counter() - t1
@@ -196,9 +201,8 @@ class Scheduler:
             return 1
         return 0
 
-    def frame_metadata(self, meta: dict, frame: int) -> dict:
-        """What goes in the EXR header: job, frame, settings, camera, farm timings."""
-        prog = self.farm.progress(meta["id"])
+    def frame_metadata(self, meta: dict, frame: int, totals: dict, n_tiles: int) -> dict:
+        """What goes in the EXR header: job, frame, settings, camera, this frame's timings."""
         return {
             "rayfarm:job": meta["id"],
             "rayfarm:name": meta["name"],
@@ -207,7 +211,9 @@ class Scheduler:
             "rayfarm:camera": q.encode(meta["cameras"][str(frame)]),
             "rayfarm:bvh": q.encode(meta["bvh"]),
             "rayfarm:scene": meta["scene"],
-            "rayfarm:job_render_seconds_so_far": prog["render_seconds"],
+            "rayfarm:tiles": n_tiles,
+            "rayfarm:render_seconds": round(totals["seconds"], 6),  # summed over tiles, all workers
+            "rayfarm:rays": totals["rays"],
         }
 
     def settle_finished(self) -> int:
@@ -219,6 +225,7 @@ class Scheduler:
                 continue
             if p["frames_done"] == p["frames_total"]:
                 n += self.farm.settle(job_id, q.DONE)
+                self._meta.pop(job_id, None)
             elif p["dead"] and p["queued"] == 0 and p["running"] == 0:
                 dead_frames = {rec["tile"]["frame"] for rec in self.farm.dead_tiles(job_id).values()}
                 if p["frames_done"] + len(dead_frames) == p["frames_total"]:

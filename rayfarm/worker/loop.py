@@ -188,6 +188,8 @@ class Worker:
         if now - self._jobs_at >= JOBS_REFRESH_S:
             self._jobs_at = now
             ids = self.farm.active_jobs()
+            for gone in set(self.metas) - set(ids):  # finished or cancelled: forget
+                del self.metas[gone]
             for job_id in ids:
                 if job_id not in self.metas:
                     try:

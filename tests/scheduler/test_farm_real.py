@@ -111,6 +111,12 @@ def test_three_frame_job_files_equal_single_process_render(redis_url, tmp_path, 
     assert p["state"] == q.DONE, p
     assert p["rays"] >= 3 * 40 * 28 * 4  # at least the primary rays
     _check_files(tmp_path, reference)
+    from rayfarm.scheduler.output import read_attributes
+
+    header = read_attributes(tmp_path / "out" / "real" / "frame_0002.exr")
+    assert json.loads(header["frame"]) == 2 and json.loads(header["tiles"]) == 6  # 40x28 in 16-px tiles
+    assert json.loads(header["rays"]) >= 40 * 28 * 4 and json.loads(header["render_seconds"]) > 0
+    assert json.loads(header["settings"])["samples"] == 4
 
 
 @pytest.mark.parametrize("tile,workers", [(16, 1), (64, 2), (4096, 1)])
