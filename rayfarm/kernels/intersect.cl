@@ -23,6 +23,15 @@ typedef char rf_check_triangle_floats[(RF_TRIANGLE_FLOATS == 12) ? 1 : -1];
  * factor that makes a float32 slab exit distance conservative (pbrt-v4). */
 #define RF_SLAB_FAR_SCALE 1.0000003576278687f
 
+/* Box culling compares a box's entry distance with the best hit so far. Both are
+ * rounded, differently: a flat box's computed entry can exceed the computed t of
+ * the very triangle it holds by a few ulps (seen on Conference: 2 ulps at
+ * t = 1554). Culling against tmax * (1 + 2^-16) keeps every triangle whose t ties
+ * or beats the best within 128 ulps, so A and B both return the lexicographic
+ * minimum (t, leaf) and give bit-identical images. The triangle test itself
+ * still uses the exact tmax. */
+#define RF_CULL_SCALE 1.0000152587890625f
+
 #define RF_NO_HIT 0xffffffffu
 
 typedef struct {
@@ -99,7 +108,7 @@ inline int rf_slab_t(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t
     tf = rf_min_nan(tf, (fx - r->o.x) * r->inv_d.x);
     tf = rf_min_nan(tf, (fy - r->o.y) * r->inv_d.y);
     tf = rf_min_nan(tf, (fz - r->o.z) * r->inv_d.z);
-    tf = rf_min_nan(tmax, tf * RF_SLAB_FAR_SCALE);
+    tf = rf_min_nan(tmax * RF_CULL_SCALE, tf * RF_SLAB_FAR_SCALE);
     *t_enter = tn;
     return tn <= tf;
 }
@@ -123,7 +132,7 @@ inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
     tf = rf_min_nan(tf, tf4.x);
     tf = rf_min_nan(tf, tf4.y);
     tf = rf_min_nan(tf, tf4.z);
-    tf = rf_min_nan(tmax, tf * RF_SLAB_FAR_SCALE);
+    tf = rf_min_nan(tmax * RF_CULL_SCALE, tf * RF_SLAB_FAR_SCALE);
     return tn <= tf;
 }
 
@@ -251,8 +260,8 @@ inline void rf_slab2(float4 llo, float4 lhi, float4 rlo, float4 rhi, const rf_ra
     nr = rf_max_nan(nr, tn8.s4); nr = rf_max_nan(nr, tn8.s5); nr = rf_max_nan(nr, tn8.s6);
     fl = rf_min_nan(fl, tf8.s0); fl = rf_min_nan(fl, tf8.s1); fl = rf_min_nan(fl, tf8.s2);
     fr = rf_min_nan(fr, tf8.s4); fr = rf_min_nan(fr, tf8.s5); fr = rf_min_nan(fr, tf8.s6);
-    fl = rf_min_nan(tmax, fl * RF_SLAB_FAR_SCALE);
-    fr = rf_min_nan(tmax, fr * RF_SLAB_FAR_SCALE);
+    fl = rf_min_nan(tmax * RF_CULL_SCALE, fl * RF_SLAB_FAR_SCALE);
+    fr = rf_min_nan(tmax * RF_CULL_SCALE, fr * RF_SLAB_FAR_SCALE);
     *t_l = nl;
     *t_r = nr;
     *hit_l = nl <= fl;
@@ -322,7 +331,7 @@ inline uint rf_closest_ordered(__global const float4* nodes, __global const floa
             if (sp == 0)
                 return best_leaf;
             --sp;
-            if (stack_t[sp] <= *best_t)
+            if (stack_t[sp] <= *best_t * RF_CULL_SCALE)
                 break;
         }
         i = stack[sp];

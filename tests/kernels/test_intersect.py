@@ -243,3 +243,28 @@ def test_watertight_sphere_million_rays():
         t, leaf, _ = render.closest_hit(scene, o, d, traversal)
         assert np.count_nonzero(leaf == render.NO_HIT) == 0, "rays slipped through the closed sphere"
     assert render.any_hit(scene, o, d, np.inf).all()
+
+
+@requires_shared
+@pytest.mark.parametrize("name", ["conference", "sibenik"])
+def test_traversals_identical_on_standard_camera_rays(name):
+    """A and B return the same (t, leaf) bit for bit on every camera ray of the standard view."""
+    import tomllib
+
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.kernels.settings import RenderSettings, Tile
+    from rayfarm.scene.camera import Camera
+    from rayfarm.scene.mesh import load_mesh
+
+    entry = tomllib.loads((SCENES / "cameras.toml").read_text())[name]
+    mesh = load_mesh(SCENES.parent / entry["mesh"])
+    scene = render.upload_scene(None, mesh, build_bvh(mesh.triangles))
+    camera = Camera(tuple(entry["position"]), tuple(entry["look_at"]), tuple(entry["up"]), entry["fov"])
+    settings = RenderSettings(width=320, height=180, supersampling=2, samples=1, sampler="cosine")
+    rays = render.export_rays(scene, camera, settings, Tile(0, 0, 320, 180))
+    d = rays["primary_dir"]
+    o = np.broadcast_to(rays["primary_origin"], d.shape)
+    t_a, leaf_a, _ = render.closest_hit(scene, o, d, "skip")
+    t_b, leaf_b, _ = render.closest_hit(scene, o, d, "ordered")
+    assert np.array_equal(leaf_a, leaf_b) and np.array_equal(t_a, t_b)
+    assert np.count_nonzero(leaf_a != render.NO_HIT) > len(d) // 2
