@@ -189,3 +189,19 @@ def test_render_still_with_named_camera(tmp_path):
                  "--width", "24", "--height", "24", "--samples", "8", "-o", str(out)]) == 0
     img = read_png(out)
     assert img.shape[:2] == (24, 24) and img[..., :3].max() > 0
+
+
+def test_devices_lists_the_default(capsys):
+    assert main(["devices"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("* 0:") or "\n* " in out
+
+
+def test_layout_mismatch_fails_the_build_with_its_log():
+    """The compile-time sizeof(rf_node) check: a wrong RF_NODE_BYTES cannot build."""
+    from rayfarm.errors import DeviceError
+
+    source = render.kernel_source().replace("#define RF_NODE_BYTES 32", "#define RF_NODE_BYTES 48")
+    assert source != render.kernel_source()
+    with pytest.raises(DeviceError, match="rf_check_node_bytes"):
+        devmod.build_program(devmod.get_device(None), source, render.BUILD_OPTIONS)
