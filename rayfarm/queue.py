@@ -718,6 +718,25 @@ class FarmQueue:
         args += [tile_result_key(job_id, t) for t in tile_ids]
         return bool(self._mark_written(keys=keys, args=args))
 
+    def rerender(self, ready: ReadyFrame, payloads: list) -> None:
+        """Queue damaged tiles of a ready frame again; the frame is announced again when
+        they are stored (their results and set members are removed first)."""
+        job_id, frame = ready.job_id, ready.frame
+        stream = tiles_stream(job_id)
+        pipe = self.r.pipeline(transaction=True)
+        for payload in payloads:
+            tid = tile_id(payload["frame"], payload["index"])
+            pipe.srem(frame_tiles_key(job_id, frame), tid)
+            pipe.delete(tile_result_key(job_id, tid))
+            pipe.hdel(stores_key(job_id), tid)
+            pipe.hdel(attempts_key(job_id), tid)
+            pipe.hincrby(job_key(job_id), "tiles_done", -1)
+            pipe.xadd(stream, tile_entry(payload))
+        pipe.delete(frame_claim_key(job_id, frame))
+        pipe.xack(frames_stream(), ASSEMBLERS_GROUP, ready.entry_id)
+        pipe.xdel(frames_stream(), ready.entry_id)
+        pipe.execute()
+
     def outputs(self, job_id: str) -> dict:
         """frame -> list of files written, for the frames written so far."""
         raw = self.r.hgetall(outputs_key(job_id))

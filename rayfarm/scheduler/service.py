@@ -37,30 +37,42 @@ MAX_AFFINITY_S = 30.0
 REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 
 
+def tile_payload(frame: int, index: int, tile) -> dict:
+    """The queue payload of one tile."""
+    return {"frame": int(frame), "index": index, "x0": tile.x0, "y0": tile.y0, "w": tile.w, "h": tile.h}
+
+
 def tile_payloads(frames, settings: RenderSettings) -> list:
     """The queue payload of every tile of every frame, frame by frame."""
     tiles = split_tiles(settings.width, settings.height, settings.tile)
-    return [
-        {"frame": int(f), "index": i, "x0": t.x0, "y0": t.y0, "w": t.w, "h": t.h}
-        for f in frames
-        for i, t in enumerate(tiles)
-    ]
+    return [tile_payload(f, i, t) for f in frames for i, t in enumerate(tiles)]
 
 
 def assemble_frame(settings: RenderSettings, tiles: list, blobs: list):
-    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled),
-    and the summed tile stats (render seconds, rays)."""
+    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled).
+
+    Returns (frame, totals, damaged): the summed tile stats (render seconds, rays) and
+    the indices of tiles whose blob is missing or fails its checks (never placed).
+    """
     frame = np.zeros((settings.height, settings.width, 4), dtype=np.float32)
     totals = {"seconds": 0.0, "rays": 0}
-    for tile, blob in zip(tiles, blobs):
-        pixels, header = decode_tile(blob)
+    damaged = []
+    for index, (tile, blob) in enumerate(zip(tiles, blobs)):
+        try:
+            pixels, header = decode_tile(blob)
+        except CacheIntegrityError as exc:
+            log.warning("tile %d at (%d,%d): %s; rendering it again", index, tile.x0, tile.y0, exc)
+            damaged.append(index)
+            continue
         if pixels.shape[:2] != (tile.h, tile.w):
-            raise CacheIntegrityError(f"tile at ({tile.x0},{tile.y0}) is {pixels.shape[:2]}, expected {(tile.h, tile.w)}")
+            log.warning("tile %d is %s, expected %s; rendering it again", index, pixels.shape[:2], (tile.h, tile.w))
+            damaged.append(index)
+            continue
         frame[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels
         stats = header.get("stats") or {}
         totals["seconds"] += float(stats.get("seconds", 0.0) or 0.0)
         totals["rays"] += int(stats.get("rays", 0) or 0)
-    return frame, totals
+    return frame, totals, damaged
 
 
 def default_write_frame(rgba, base_path, metadata):
@@ -189,7 +201,11 @@ class Scheduler:
         tiles = split_tiles(settings.width, settings.height, settings.tile)
         tile_ids = [q.tile_id(ready.frame, i) for i in range(len(tiles))]
         blobs = self.farm.tile_results(ready.job_id, tile_ids)
-        rgba, totals = assemble_frame(settings, tiles, blobs)
+        rgba, totals, damaged = assemble_frame(settings, tiles, blobs)
+        if damaged:  # never write a frame with a bad tile: render those again
+            payloads = [tile_payload(ready.frame, i, tiles[i]) for i in damaged]
+            self.farm.rerender(ready, payloads)
+            return 0
         base = output_base(meta, ready.frame, self.out_root)
         metadata = self.frame_metadata(meta, ready.frame, totals, len(tiles))
         t1 = time.perf_counter()

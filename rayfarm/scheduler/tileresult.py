@@ -23,8 +23,9 @@ MAGIC = b"RFT1"
 VERSION = 1
 CHANNELS = 4
 DTYPE = "<f4"
-# 4096 x 4096 RGBA float32: a whole 4K frame as one tile is the largest allowed.
-MAX_RAW_BYTES = 4096 * 4096 * CHANNELS * 4
+# 2048 x 2048 RGBA float32 (64 MiB): the job spec caps a tile at 2048^2 subpixels, so
+# no valid job's downsampled tile is larger; anything bigger is refused, never inflated.
+MAX_RAW_BYTES = 2048 * 2048 * CHANNELS * 4
 ZLIB_LEVEL = 1  # float noise barely compresses; level 1 is ~5x faster than 6 for ~the same size
 
 

@@ -4,6 +4,7 @@ poison tiles die and retry, cancel and priorities, bad specs, corrupt scene blob
 
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -17,6 +18,7 @@ from tests.scheduler.farm_helpers import (
     StandInRenderer,
     connect,
     make_job,
+    npy_writer,
     reference_downsample,
     run_farm,
     standin_reference,
@@ -88,8 +90,6 @@ def test_cancel_stops_the_job_at_a_tile_boundary(redis_url, tmp_path):
     Scheduler(connect(redis_url), out_root=tmp_path).step()  # expand
     renderer = StandInRenderer(delay_s=0.05)
     worker = Worker(connect(redis_url), renderer, worker_id="w", poll_s=0.01, downsample=reference_downsample)
-    import threading
-
     t = threading.Thread(target=worker.run, daemon=True)
     t.start()
     while farm.progress(job_id)["tiles_done"] < 2:
@@ -173,3 +173,22 @@ def test_affinity_leaves_a_scene_to_the_worker_holding_its_bvh(redis_url, tmp_pa
     later = Worker(connect(redis_url), StandInRenderer(), worker_id="later",
                    clock=lambda: meta["affinity_until"] + 0.01, downsample=reference_downsample)
     assert later.may_take(meta)  # after about one build time anyone helps
+
+
+def test_a_damaged_tile_result_is_rendered_again_never_written(redis_url, tmp_path):
+    farm, job_id, job = _submit(redis_url, tmp_path, frames="1")
+    sched = Scheduler(connect(redis_url), out_root=tmp_path, write_frame=npy_writer)
+    sched.step()
+    renderer = StandInRenderer()
+    worker = Worker(connect(redis_url), renderer, worker_id="w", poll_s=0.01, downsample=reference_downsample)
+    worker.run(max_tiles=6)
+    worker.stop.clear()
+    key = q.tile_result_key(job_id, "1:4")
+    blob = bytearray(farm.r.get(key))
+    blob[-5] ^= 0x10
+    farm.r.set(key, bytes(blob))
+    assert sched.step() >= 0 and not (tmp_path / "out" / "t" / "f_0001.npy").exists()
+    assert farm.progress(job_id)["queued"] == 1  # only the damaged tile
+    run_farm(redis_url, [job_id], [renderer], tmp_path)
+    assert np.array_equal(np.load(tmp_path / "out" / "t" / "f_0001.npy"), standin_reference(farm.job(job_id), 1))
+    assert sum(1 for r in renderer.rendered if (r[2], r[3]) == (8, 8)) == 2  # tile 4 rendered twice
