@@ -41,6 +41,7 @@ _launch_lock = threading.Lock()
 
 
 def _cl():
+    """pyopencl, imported on first use so that importing this module stays cheap."""
     import pyopencl as cl
 
     return cl

@@ -179,6 +179,7 @@ _GOLDEN_FRAC = 0.6180339887498949
 
 
 def _cosine_map(u1, u2):
+    """Unit square to the cosine-weighted hemisphere (mirror of rf_cosine_map)."""
     r = np.sqrt(u1)
     phi = 2.0 * np.pi * u2
     return np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u1))], axis=-1)
