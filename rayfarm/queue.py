@@ -839,11 +839,6 @@ class FarmQueue:
         pipe.zadd(workers_key(), {worker_id: now})
         pipe.execute()
 
-    def worker_gone(self, worker_id: str) -> None:
-        """Remove a worker that stopped cleanly."""
-        self.r.delete(worker_key(worker_id))
-        self.r.zrem(workers_key(), worker_id)
-
     def workers(self) -> list:
         """Live workers' heartbeat records (expired ones are pruned)."""
         out = []

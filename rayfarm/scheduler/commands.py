@@ -199,8 +199,9 @@ def format_status(jobs: list, workers: list) -> str:
 # --- render (everything on this machine) ------------------------------------------
 
 
-def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, lease_s=q.DEFAULT_LEASE_S) -> list:
-    """Start ``n`` ``rayfarm worker`` subprocesses; their logs go to ``log_dir``."""
+def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, lease_s=q.DEFAULT_LEASE_S,
+                  id_prefix=None) -> list:
+    """Start ``n`` ``rayfarm worker`` subprocesses (ids ``id_prefix-i``); logs go to ``log_dir``."""
     env = dict(os.environ)
     # Each PoCL CPU process uses every core by default; N of them would oversubscribe.
     # (POCL_MAX_PTHREAD_COUNT for PoCL's "pthread" device, POCL_CPU_MAX_CU_COUNT for "cpu".)
@@ -210,6 +211,8 @@ def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, 
     procs = []
     for i in range(n):
         cmd = [sys.executable, "-m", "rayfarm.cli", "worker", "--redis", url, "--lease", str(lease_s)]
+        if id_prefix:
+            cmd += ["--id", f"{id_prefix}-{i}"]
         if device is not None:
             cmd += ["--device", str(device)]
         if cache_dir is not None:
@@ -260,8 +263,8 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
         "bvh": {k: (round(v, 3) if k.endswith("_seconds") else int(v)) for k, v in sorted(bvh.items())},
         "workers": [
             {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)),
-             **{k: w.get(k, 0) for k in ("bvh_builds", "bvh_build_seconds", "bvh_wait_seconds",
-                                         "bvh_hits_memory", "bvh_hits_disk", "bvh_hits_redis")}}
+             # builds, hits per tier (memory/disk/redis/waited), build and wait seconds
+             **{k: w[k] for k in sorted(w) if k.startswith("bvh_") and k != "bvh_keys"}}
             for w in workers
         ],
         "outputs": outputs,
@@ -300,13 +303,14 @@ def _render_with(args, job, mesh, url: str) -> int:
     bar = ProgressBar()
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="rayfarm-workers-") as log_dir:
-        procs = spawn_workers(url, args.workers, Path(log_dir), args.device, args.cache_dir, args.lease)
+        prefix = f"render-{job_id}-{os.getpid()}"
+        procs = spawn_workers(url, args.workers, Path(log_dir), args.device, args.cache_dir, args.lease, prefix)
         try:
             p = _drive(farm, sched, job_id, bar, procs, Path(log_dir))
         finally:
             stop_workers(procs)
         seconds = time.monotonic() - t0
-        workers = [w for w in farm.workers()]
+        workers = [w for w in farm.workers() if w["id"].startswith(prefix + "-")]
     bar.close(p)
     summary = render_summary(farm, job_id, seconds, workers)
     _report(farm, job_id, summary, embedded=not args.redis)

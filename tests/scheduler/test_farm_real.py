@@ -132,6 +132,9 @@ def test_render_command_is_invariant_to_tiles_and_workers(tmp_path, reference, t
     per_frame = -(-40 // tile) * -(-28 // tile)
     assert (summary["frames"], summary["tiles"], summary["dead_tiles"]) == (3, 3 * per_frame, 0)
     assert 1 <= summary["bvh_builds"] <= workers
+    assert len(summary["workers"]) == workers  # per worker: its tiles and BVH counters
+    assert sum(w["tiles_done"] for w in summary["workers"]) == summary["tiles"]
+    assert sum(w["bvh_builds"] for w in summary["workers"]) == summary["bvh_builds"]
     assert len(summary["outputs"]) == 6 and all(Path(p).exists() for p in summary["outputs"])
     assert "frames 3/3" in proc.stderr  # the progress bar
     _check_files(tmp_path, reference)
