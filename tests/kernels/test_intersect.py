@@ -268,3 +268,14 @@ def test_traversals_identical_on_standard_camera_rays(name):
     t_b, leaf_b, _ = render.closest_hit(scene, o, d, "ordered")
     assert np.array_equal(leaf_a, leaf_b) and np.array_equal(t_a, t_b)
     assert np.count_nonzero(leaf_a != render.NO_HIT) > len(d) // 2
+
+
+def test_one_triangle_scene():
+    """The root is the only leaf: both traversals must still test it."""
+    scene = _scenes.upload(_scenes.soup([[(0, 0, 0), (1, 0, 0), (0, 1, 0)]]))
+    o = np.array([[0.2, 0.2, 1.0], [2.0, 2.0, 1.0]])
+    d = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    for traversal in ("ordered", "skip"):
+        t, _, tri = render.closest_hit(scene, o, d, traversal)
+        assert list(tri) == [0, -1] and t[0] == 1.0
+        assert list(render.any_hit(scene, o, d, np.inf, traversal)) == [True, False]
