@@ -289,6 +289,27 @@ def ring_bias_table() -> str:
     return "\n".join(lines) + "\n"
 
 
+ERROR_SAMPLES = 64
+
+
+def sampler_error_table() -> str:
+    """Per-pixel RMS error against the exact AO of every sampler at the same direction count."""
+    from rayfarm.kernels import samplers
+    from tests.kernels import _analytic, _scenes
+
+    names = list(samplers.SAMPLERS)
+    used = samplers.samples_used("ring", ERROR_SAMPLES)
+    lines = ["| case | exact | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
+    for case in _analytic.cases():
+        scene = _scenes.upload(_scenes.soup(case.triangles))
+        cells = []
+        for name in names:
+            ao = _analytic.render_case(case, name, used, scene)
+            cells.append(f"{np.sqrt(np.mean((ao - case.expected) ** 2)):.4f}")
+        lines.append(f"| {case.name} | {case.expected:.4f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def table(rows, args, threads) -> str:
     """The markdown section for docs/BENCHMARKS.md."""
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
@@ -328,7 +349,10 @@ def table(rows, args, threads) -> str:
     lines += ["", "Ring sampler bias on the analytic AO cases (tests/kernels/_analytic.py; 16×16 pixels at one "
               "point, radius as in the case). The ring pattern is the same at every pixel, so its error does not "
               "average out; the cosine sampler's σ (per-pixel standard deviation at the same direction count) is "
-              "the noise it trades the bias for.", "", ring_bias_table()]
+              "the noise it trades the bias for.", "", ring_bias_table(),
+              f"Per-pixel RMS error against the exact value, every sampler at {ERROR_SAMPLES} requested "
+              "directions (the ring layout's count for all, so each traces the same number of rays):", "",
+              sampler_error_table()]
     return "\n".join(lines) + "\n"
 
 
