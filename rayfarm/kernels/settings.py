@@ -16,7 +16,10 @@ class RenderSettings:
     supersampling: int = 2  # k: k*k subpixels per output pixel
     tile: int = 64  # tile edge in output pixels
     samples: int = 32  # AO samples per subpixel
-    sampler: str = "ring"  # ring | ring-jittered | cosine | uniform | fibonacci
+    # Default: fibonacci, unbiased and the lowest error on the analytic AO cases
+    # (docs/BENCHMARKS.md); "ring" is the seed's pattern, kept by name, but its error is
+    # a fixed bias that more pixels do not average out.
+    sampler: str = "fibonacci"  # ring | ring-jittered | cosine | uniform | fibonacci
     ao_radius: float = float("inf")  # scene units; inf = sky light
     albedo: object = "materials"  # "materials" or one grey value
     background: tuple = (0.0, 0.0, 0.0)

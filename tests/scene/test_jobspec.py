@@ -112,7 +112,7 @@ def test_minimal_spec_takes_the_documented_defaults(scene_dir):
     assert job.output_template == "out/{name}/frame_{frame:04d}"
     assert job.mesh_paths == [(scene_dir / "teapot.obj").resolve()]
     assert job.render == RenderSettings(
-        width=640, height=360, supersampling=2, tile=64, samples=32, sampler="ring",
+        width=640, height=360, supersampling=2, tile=64, samples=32, sampler="fibonacci",
         ao_radius=math.inf, albedo="materials", background=(0.0, 0.0, 0.0), seed=1, traversal="ordered",
     )
     assert job.bvh == {"builder": "sweep", "bins": 32}
