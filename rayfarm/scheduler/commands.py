@@ -167,12 +167,16 @@ def cmd_status(args) -> int:
 
 
 def _bvh_text(c: dict) -> str:
-    """``builds 1 (2.1s) hits m/d/r 3/0/1 wait 0.4s`` from BVH counters."""
-    g = lambda k: c.get(k, 0) or 0  # noqa: E731
-    return (f"bvh builds {int(g('builds') or g('bvh_builds'))} ({float(g('build_seconds') or g('bvh_build_seconds')):.1f}s) "
-            f"hits mem/disk/redis {int(g('hits_memory') or g('bvh_hits_memory'))}/"
-            f"{int(g('hits_disk') or g('bvh_hits_disk'))}/{int(g('hits_redis') or g('bvh_hits_redis'))} "
-            f"wait {float(g('wait_seconds') or g('bvh_wait_seconds')):.1f}s")
+    """``bvh builds 1 (2.10s) hits mem/disk/redis/waited 3/0/1/0 wait 0.40s`` from BVH counters.
+
+    Job counters are named ``builds``...; worker counters ``bvh_builds``...
+    """
+    def get(name):
+        return float(c.get(name, c.get("bvh_" + name, 0)) or 0)
+
+    hits = "/".join(str(int(get(f"hits_{t}"))) for t in ("memory", "disk", "redis", "waited"))
+    return (f"bvh builds {int(get('builds'))} ({get('build_seconds'):.2f}s) "
+            f"hits mem/disk/redis/waited {hits} wait {get('wait_seconds'):.2f}s")
 
 
 def format_status(jobs: list, workers: list) -> str:
@@ -191,7 +195,8 @@ def format_status(jobs: list, workers: list) -> str:
         lines.append(
             f"  {w['id']:<28} {w.get('state', '?'):<9} heartbeat {w['heartbeat_age_s']:.1f}s ago "
             f"tiles {int(w.get('tiles_done', 0))} current {w.get('current') or '-'}  "
-            f"{_bvh_text(w)} keys {w['bvh_keys']}"
+            f"{_bvh_text(w)} keys {w['bvh_keys']} "
+            f"({', '.join(f'{t} {n}' for t, n in sorted((w.get('bvh_keys_by_tier') or {}).items())) or '-'})"
         )
     return "\n".join(lines)
 

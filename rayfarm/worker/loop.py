@@ -381,6 +381,8 @@ class Worker:
             "state": self.state,
             "current": f"{current.job_id}/{current.tile_id}" if current else None,
             "bvh_keys": self.held_keys(),
+            "bvh_keys_by_tier": {tier: len(keys) for tier, keys in
+                                 getattr(self.renderer, "held_keys_by_tier", dict)().items()},
             **counters,
         }
         self.farm.heartbeat(self.id, fields, ttl_s=ttl_s or self.heartbeat_s * q.WORKER_TTL_FACTOR)

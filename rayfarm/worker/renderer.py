@@ -47,10 +47,14 @@ class OpenCLRenderer:
         settings = RenderSettings.from_dict(meta["settings"])
         return render_tile(handle, camera, settings, tile, frame=frame)
 
-    def held_keys(self) -> list:
-        """BVH keys in this worker's cache tiers (memory and disk), for affinity."""
+    def held_keys_by_tier(self) -> dict:
+        """{"memory": [...], "disk": [...]}: BVH keys in this worker's cache tiers."""
         try:
-            return list(self.cache.held_keys())
+            return {tier: list(keys) for tier, keys in self.cache.held_keys_by_tier().items()}
         except OSError as exc:  # a disk listing failure must not stop the heartbeat
             log.warning("cannot list held BVH keys: %s", exc)
-            return []
+            return {}
+
+    def held_keys(self) -> list:
+        """Every BVH key this worker holds (memory or disk), for affinity."""
+        return sorted({k for keys in self.held_keys_by_tier().values() for k in keys})

@@ -98,3 +98,31 @@ def test_sigterm_finishes_the_current_tile_and_exits(redis_url, tmp_path):
     assert p["running"] == 0 and p["queued"] == 18 - p["tiles_done"]  # nothing left leased
     [rec] = [w for w in farm.workers() if w["id"] == "w"]
     assert rec["state"] == "stopped"
+
+
+def test_a_tile_slower_than_its_lease_is_not_duplicated(redis_url, tmp_path):
+    """The heartbeat (every lease/3) keeps resetting the lease of a 1.5 s tile under a
+    0.9 s lease, so the scheduler's reclaim, run every 0.2 s, never takes it away."""
+    import threading
+
+    from rayfarm.worker.loop import Worker
+    from tests.scheduler.farm_helpers import StandInRenderer, reference_downsample
+
+    farm = q.FarmQueue(connect(redis_url))
+    job_id = submit_job(farm, make_job(tmp_path, frames="1", width=16, height=8, tile=8))  # 2 tiles
+    sched = Scheduler(connect(redis_url), out_root=tmp_path, lease_s=0.9, write_frame=npy_writer,
+                      reclaim_every_s=0.2)
+    worker = Worker(connect(redis_url), StandInRenderer(delay_s=1.5), worker_id="slow", lease_s=0.9,
+                    poll_s=0.01, downsample=reference_downsample)
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    try:
+        _wait_for(lambda: farm.state(job_id) in q.SETTLED_STATES, timeout_s=30, step=sched.step)
+    finally:
+        worker.stop.set()
+        thread.join(10)
+    assert farm.state(job_id) == q.DONE
+    attempts = {k.decode(): int(v) for k, v in farm.r.hgetall(q.attempts_key(job_id)).items()}
+    renders = {k.decode(): int(v) for k, v in farm.r.hgetall(q.renders_key(job_id)).items()}
+    assert attempts == renders == {"1:0": 1, "1:1": 1}
+    assert farm.r.hgetall(q.errors_key(job_id)) == {}  # no lease ever expired
