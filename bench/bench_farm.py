@@ -18,7 +18,6 @@ Writes its tables into the "Farm" section of docs/BENCHMARKS.md.
 
 import argparse
 import datetime
-import multiprocessing as mp
 import os
 import platform
 import socket
@@ -200,16 +199,14 @@ def throughput(url: str, workers: int, n_tiles: int, tmp: Path) -> dict:
     job_id = submit_job(farm, job)
     sched = Scheduler(client, out_root=tmp, write_frame=lambda rgba, base, meta: [])
     sched.step()  # expand before the clock starts
-    ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_noop_worker, args=(url, f"noop{i}")) for i in range(workers)]
-    for p in procs:
-        p.start()
+    # Worker processes via the command line (no multiprocessing: nothing is pickled).
+    procs = [subprocess.Popen([sys.executable, __file__, "--noop-worker", url, f"noop{i}"]) for i in range(workers)]
     # Start the clock at the first claim, so process start-up is not counted.
     while farm.progress(job_id)["tiles_done"] == 0 and farm.progress(job_id)["running"] == 0:
         time.sleep(0.001)
     wall = drive(client, job_id, sched)
     for p in procs:
-        p.join(30)
+        p.wait(30)
     tiles = farm.progress(job_id)["tiles_done"]
     client.flushdb()
     return {"workers": workers, "tiles": tiles, "wall": wall, "per_s": tiles / wall}
@@ -273,7 +270,11 @@ def main(argv=None) -> int:
     ap.add_argument("--tiles", type=int, default=6000, help="tiles for the throughput run")
     ap.add_argument("--repeats", type=int, default=2, help="overhead runs per worker count (all reported)")
     ap.add_argument("--no-docs", action="store_true", help="do not write docs/BENCHMARKS.md")
+    ap.add_argument("--noop-worker", nargs=2, metavar=("URL", "ID"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.noop_worker:
+        _noop_worker(*args.noop_worker)
+        return 0
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     with tempfile.TemporaryDirectory(prefix="bench-farm-") as tmpdir:
         tmp = Path(tmpdir)

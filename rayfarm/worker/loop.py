@@ -40,6 +40,11 @@ log = logging.getLogger("rayfarm.worker")
 
 PREPARED_KEEP = 4  # scenes kept prepared per worker (the BVH cache bounds bytes itself)
 JOBS_REFRESH_S = 0.5  # how often the list of active jobs is re-read
+# A prefetched claim older than this is re-checked for cancellation before it starts;
+# a younger one is as fresh as a claim made now (about one round trip).
+PREFETCH_RECHECK_S = 0.005
+# Tiles rendered faster than this are stored on the render thread (no hand-off).
+INLINE_FINISH_S = 0.002
 REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 STOPPED_TTL_S = 300.0  # a stopped worker's last record stays in `status` this long
 
@@ -102,7 +107,7 @@ class Worker:
         self.stop = stop or threading.Event()
         self.current = None  # the Claim being rendered
         self.held = {}  # entry id -> Claim: every tile leased to us (rendering or being stored)
-        self.prefetched = []  # claims the finisher took for the render loop (at most one)
+        self.prefetched = []  # (claim, perf_counter at claim) the finisher took for the render loop (<= 1)
         self.prepared = OrderedDict()  # bvh_field -> Prepared
         self.metas = {}
         self._jobs = []
@@ -110,6 +115,7 @@ class Worker:
         self._lock = threading.Lock()  # counters and ``held`` are touched by three threads
         self._jobs_lock = threading.Lock()
         self._finish_q = queue.Queue(maxsize=1)  # rendered tiles waiting for the finisher
+        self._finisher_busy = False
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
                          "busy_seconds": 0.0, "filter_seconds": 0.0, "finish_seconds": 0.0,
                          "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0}
@@ -150,6 +156,8 @@ class Worker:
                     self.sleep(self.poll_s)
                     continue
                 rendered = self.process(claim)
+                if rendered is not None and self._finish_inline(rendered):
+                    rendered = None
                 # Claim to end of render on this thread; minus render time it is the farm's cost.
                 self.count(busy_seconds=time.perf_counter() - t0)
                 idle_since = self.clock()
@@ -162,7 +170,7 @@ class Worker:
                 self._finish_q.put(rendered)
             self._finish_q.put(None)  # the finisher stores what it holds, then ends
             finisher.join()
-            for claim in self.prefetched:  # claimed but never started: hand them back
+            for claim, _ in self.prefetched:  # claimed but never started: hand them back
                 self.farm.requeue(claim, uncount=True)
                 self.release(claim)
             self.prefetched = []
@@ -217,10 +225,12 @@ class Worker:
         Usually the finisher already claimed it, in the same round trip as its last store.
         """
         with self._lock:
-            ready = self.prefetched.pop(0) if self.prefetched else None
+            ready, claimed_at = self.prefetched.pop(0) if self.prefetched else (None, 0.0)
         if ready is not None:
-            # Claimed while the last tile rendered: check the job was not cancelled since.
-            if self.farm.state(ready.job_id) == q.QUEUED:
+            # Claimed while the last tile rendered: unless that was a moment ago, check
+            # the job was not cancelled since (the cancel boundary is one tile).
+            fresh = time.perf_counter() - claimed_at < PREFETCH_RECHECK_S
+            if fresh or self.farm.state(ready.job_id) == q.QUEUED:
                 return ready
             self.farm.drop(ready)
             self.release(ready)
@@ -305,10 +315,19 @@ class Worker:
             if nxt is not None:
                 with self._lock:
                     self.held[nxt.entry_id] = nxt
-                    self.prefetched.append(nxt)
+                    self.prefetched.append((nxt, time.perf_counter()))
         self.count(tiles_done=1, rays=rays, render_seconds=seconds, filter_seconds=t1 - t0,
                    finish_seconds=time.perf_counter() - t1)
         return code
+
+    def _finish_inline(self, item) -> bool:
+        """Finish a tile on this thread when its render was shorter than a store and the
+        finisher is idle: overlapping buys nothing then, and a hand-off costs a thread
+        switch. Returns whether it did."""
+        if item[4] >= INLINE_FINISH_S or self._finisher_busy or not self._finish_q.empty():
+            return False
+        self._finish_guarded(item)
+        return True
 
     def _finish_loop(self) -> None:
         """Store rendered tiles until the sentinel None arrives."""
@@ -316,16 +335,24 @@ class Worker:
             item = self._finish_q.get()
             if item is None:
                 return
-            claim, meta = item[0], item[1]
+            self._finisher_busy = True
             try:
-                self.finish(*item)
-            except Exception as exc:  # the tile failed after rendering (filter, Redis): retry it
-                try:
-                    self.fail(claim, meta, exc)
-                except Exception as exc2:  # Redis is gone: the lease expires and it is redelivered
-                    log.error("cannot record failure of tile %s: %s", claim.tile_id, exc2)
+                self._finish_guarded(item)
             finally:
-                self.release(claim)
+                self._finisher_busy = False
+
+    def _finish_guarded(self, item) -> None:
+        """:meth:`finish`, turning any failure into a retry of the tile."""
+        claim, meta = item[0], item[1]
+        try:
+            self.finish(*item)
+        except Exception as exc:  # the tile failed after rendering (filter, Redis): retry it
+            try:
+                self.fail(claim, meta, exc)
+            except Exception as exc2:  # Redis is gone: the lease expires and it is redelivered
+                log.error("cannot record failure of tile %s: %s", claim.tile_id, exc2)
+        finally:
+            self.release(claim)
 
     def downsample(self, rgba, k):
         """The box filter (``rayfarm.scheduler.downsample`` unless one was injected)."""
