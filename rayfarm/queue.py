@@ -308,6 +308,16 @@ for i = 7, #ARGV do redis.call('DEL', ARGV[i]) end
 return 1
 """
 
+# Store a scene blob unless an intact copy is already there (so a resubmit repairs a
+# corrupt one). The check runs on the server: sha1 of the stored bytes vs the new ones'.
+# KEYS: scene key; ARGV: blob, its sha1 hex. Returns 1 if written, 0 if already intact.
+PUT_SCENE = """
+local cur = redis.call('GET', KEYS[1])
+if cur and redis.sha1hex(cur) == ARGV[2] then return 0 end
+redis.call('SET', KEYS[1], ARGV[1])
+return 1
+"""
+
 # Move a job from one state to another if the state machine allows it.
 # KEYS: job hash; ARGV: new state, allowed-from states...
 # Returns 1 on success, 0 if the current state is not one of the allowed ones.
@@ -380,17 +390,19 @@ class FarmQueue:
         self._scripts_loaded = False
         self._mark_written = client.register_script(MARK_WRITTEN)
         self._transition = client.register_script(TRANSITION)
+        self._put_scene = client.register_script(PUT_SCENE)
 
     # scenes ---------------------------------------------------------------------
 
     def put_scene(self, blob: bytes) -> str:
-        """Store a scene blob under the sha256 of its bytes (once); return the hash."""
+        """Store a scene blob under the sha256 of its bytes, once (an intact copy is kept,
+        a corrupt one replaced); return the hash."""
         if len(blob) > MAX_SCENE_BYTES:
             raise QueueError(
                 f"scene blob is {len(blob) / 2**20:.0f} MiB, over the {MAX_SCENE_BYTES / 2**20:.0f} MiB cap"
             )
         digest = sha256_hex(blob)
-        self.r.set(scene_key(digest), blob, nx=True)
+        self._put_scene(keys=[scene_key(digest)], args=[blob, hashlib.sha1(blob).hexdigest()])
         return digest
 
     def get_scene(self, scene_hash: str) -> bytes:

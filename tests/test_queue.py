@@ -135,6 +135,8 @@ def test_scene_blob_is_stored_once_and_verified(redis_url):
     farm.r.set(q.scene_key(digest), b"scene bytez")
     with pytest.raises(CacheIntegrityError, match="corrupt"):
         farm.get_scene(digest)
+    assert farm.put_scene(b"scene bytes") == digest  # a resubmit repairs it
+    assert farm.get_scene(digest) == b"scene bytes"
     with pytest.raises(QueueError, match="not in Redis"):
         farm.get_scene("0" * 64)
 

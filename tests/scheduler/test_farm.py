@@ -192,3 +192,17 @@ def test_a_damaged_tile_result_is_rendered_again_never_written(redis_url, tmp_pa
     run_farm(redis_url, [job_id], [renderer], tmp_path)
     assert np.array_equal(np.load(tmp_path / "out" / "t" / "f_0001.npy"), standin_reference(farm.job(job_id), 1))
     assert sum(1 for r in renderer.rendered if (r[2], r[3]) == (8, 8)) == 2  # tile 4 rendered twice
+
+
+def test_a_frame_is_written_as_soon_as_its_last_tile_lands(redis_url, tmp_path):
+    farm, job_id, job = _submit(redis_url, tmp_path)
+    sched = Scheduler(connect(redis_url), out_root=tmp_path, write_frame=npy_writer)
+    sched.step()
+    worker = Worker(connect(redis_url), StandInRenderer(), worker_id="w", poll_s=0.01,
+                    downsample=reference_downsample)
+    worker.run(max_tiles=6)  # exactly frame 1's tiles (tiles are queued frame by frame)
+    sched.step()
+    p = farm.progress(job_id)
+    assert (p["frames_done"], p["tiles_done"], p["queued"]) == (1, 6, 12)
+    assert np.array_equal(np.load(tmp_path / "out" / "t" / "f_0001.npy"), standin_reference(farm.job(job_id), 1))
+    assert not (tmp_path / "out" / "t" / "f_0002.npy").exists()
