@@ -58,11 +58,12 @@ def test_scheduler_and_worker_processes_finish_a_submitted_job(redis_url, tmp_pa
         deadline = time.monotonic() + 60
         while farm.state(job_id) != q.DONE and time.monotonic() < deadline:
             time.sleep(0.05)
-        status = rayfarm("status", job_id, "--redis", redis_url, "--json")
     finally:
         for proc in (sched, worker):
             proc.send_signal(signal.SIGTERM)
         assert sched.wait(20) == 0 and worker.wait(20) == 0
+    # After the worker's last heartbeat (on exit), so its counters are final.
+    status = rayfarm("status", job_id, "--redis", redis_url, "--json")
     assert farm.state(job_id) == q.DONE
     from rayfarm.scheduler.output import read_exr
 
@@ -74,7 +75,8 @@ def test_scheduler_and_worker_processes_finish_a_submitted_job(redis_url, tmp_pa
     [job] = report["jobs"]
     assert (job["job"], job["state"], job["frames_done"], job["tiles_done"]) == (job_id, "done", 2, 12)
     [w] = report["workers"]
-    assert w["tiles_done"] == 12 and 0 <= w["heartbeat_age_s"] < 5 and w["bvh_builds"] == 1
+    assert w["tiles_done"] == 12 and 0 <= w["heartbeat_age_s"] < 10 and w["bvh_builds"] == 1
+    assert w["state"] == "stopped"
 
 
 def test_status_cancel_and_retry_by_name(redis_url, tmp_path):
