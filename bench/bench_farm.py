@@ -10,7 +10,7 @@ queue throughput with rendering replaced by a no-op.
 2. **Throughput.** Tiles of 8x8 at k=1 with a renderer that returns zeros: tile
    round-trips (claim -> store -> ack, frames assembled with a no-op writer) per
    second, 1 and 2 worker processes, on the embedded server (unix socket) and on the
-   machine's redis-server over TCP loopback when one is running (database 13, flushed).
+   machine's redis-server over TCP loopback when one is running (database 14, flushed).
 
 Usage: ``python bench/bench_farm.py [--frames 2] [--tiles 6000] [--no-docs]``.
 Writes its tables into the "Farm" section of docs/BENCHMARKS.md.
@@ -213,10 +213,10 @@ def throughput(url: str, workers: int, n_tiles: int, tmp: Path) -> dict:
 
 
 def local_redis_url():
-    """The machine's redis-server on TCP loopback (db 13), if one answers."""
+    """The machine's redis-server on TCP loopback (db 14), if one answers."""
     try:
         with socket.create_connection(("127.0.0.1", 6379), timeout=0.2):
-            return "redis://127.0.0.1:6379/13"
+            return "redis://127.0.0.1:6379/14"
     except OSError:
         return None
 
