@@ -23,7 +23,6 @@ import argparse
 import datetime
 import json
 import pathlib
-import platform
 import statistics
 import sys
 import time
@@ -34,6 +33,7 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import machine, write_section  # noqa: E402
 from rayfarm.bvh_cache.builders import build_bvh  # noqa: E402
 from rayfarm.bvh_cache.reference import traverse_flat_batch  # noqa: E402
 from rayfarm.scene.camera import Camera  # noqa: E402
@@ -196,19 +196,6 @@ def walk_heatmap(boxes_sweep, boxes_median, path):
 # ------------------------------------------------------------------ report
 
 
-def machine() -> str:
-    """nproc and the CPU model, for the report."""
-    import os
-
-    model = platform.processor() or "unknown CPU"
-    try:
-        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"nproc {len(os.sched_getaffinity(0))}, {model}"
 
 
 def table(rows) -> str:
@@ -264,17 +251,6 @@ def targets_text(rows) -> str:
     return "\n".join(out)
 
 
-def write_section(text: str) -> None:
-    """Replace the body of '## BVH build' in docs/BENCHMARKS.md, leaving other sections."""
-    path = DOCS / "BENCHMARKS.md"
-    doc = path.read_text() if path.exists() else "# rayfarm benchmarks\n\n## BVH build\n"
-    head = "## BVH build\n"
-    if head not in doc:
-        doc = doc.rstrip("\n") + "\n\n" + head
-    start = doc.index(head) + len(head)
-    nxt = doc.find("\n## ", start)
-    rest = doc[nxt:] if nxt >= 0 else "\n"
-    path.write_text(doc[:start] + "\n" + text.strip("\n") + "\n" + rest)
 
 
 def main(argv=None) -> int:
@@ -326,7 +302,7 @@ def main(argv=None) -> int:
     if ("sibenik", "sweep") in heat:
         walk_heatmap(heat[("sibenik", "sweep")], heat[("sibenik", "median")], DOCS / "bvh_walk_sibenik.png")
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    write_section(SECTION.format(
+    write_section("BVH build", SECTION.format(
         date=date, machine=machine(), repeats=args.repeats, table=report,
         targets=targets_text(rows), walk=walk_table(walks) if walks else "(not run)",
     ))

@@ -37,7 +37,8 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "bench"))
 
-from bench_build import machine, time_embree  # noqa: E402  (the shared anchor and machine line)
+from bench_build import time_embree  # noqa: E402  (the shared anchor)
+from common import machine, write_section  # noqa: E402
 
 from rayfarm import queue  # noqa: E402
 from rayfarm.bvh_cache.builders import build_bvh  # noqa: E402
@@ -226,17 +227,6 @@ def table(rows, labels) -> str:
     return "\n".join(lines)
 
 
-def write_section(text: str) -> None:
-    """Replace the body of '## BVH cache' in docs/BENCHMARKS.md, leaving other sections."""
-    path = DOCS / "BENCHMARKS.md"
-    doc = path.read_text() if path.exists() else "# rayfarm benchmarks\n"
-    head = "## BVH cache\n"
-    if head not in doc:
-        doc = doc.rstrip("\n") + "\n\n" + head
-    start = doc.index(head) + len(head)
-    nxt = doc.find("\n## ", start)
-    rest = doc[nxt:] if nxt >= 0 else "\n"
-    path.write_text(doc[:start] + "\n" + text.strip("\n") + "\n" + rest)
 
 
 def main(argv=None) -> int:
@@ -286,7 +276,7 @@ def main(argv=None) -> int:
     ])
     print(text)
     if not args.no_write:
-        write_section(text)
+        write_section("BVH cache", text)
     return 0
 
 

@@ -24,7 +24,6 @@ import argparse
 import datetime
 import os
 import pathlib
-import platform
 import sys
 import threading
 import time
@@ -34,6 +33,8 @@ import numpy as np
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from common import cpu_model, write_section  # noqa: E402
+
 SHARED = pathlib.Path(os.environ.get("RAYFARM_SHARED", REPO.parent / "shared"))
 DOCS = REPO / "docs"
 REPEATS = 5
@@ -43,12 +44,6 @@ SCENE_NAMES = ("sibenik", "conference", "sibenik-mirrored")
 EXTRA_VIEWS = {"sibenik-mirrored": ("sibenik", {"position": [18.0, -11.0, 0.0]})}
 
 
-def cpu_model() -> str:
-    """The CPU model line of /proc/cpuinfo."""
-    for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def best_of(fn, repeats=REPEATS) -> float:
@@ -315,8 +310,6 @@ def table(rows, args, threads) -> str:
     now = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     cmd = f".venv/bin/python bench/bench_render.py --width {args.width} --height {args.height} --samples {args.samples}"
     lines = [
-        "## Rendering",
-        "",
         f"Command: `{cmd}`, {now}, nproc {os.cpu_count()}, {cpu_model()}.",
         "",
         f"Mrays/s, best of {REPEATS}. Primary: the {args.width}×{args.height} camera rays of the standard view "
@@ -356,21 +349,6 @@ def table(rows, args, threads) -> str:
     return "\n".join(lines) + "\n"
 
 
-def update_benchmarks(section: str) -> None:
-    """Replace (or append) the "## Rendering" section of docs/BENCHMARKS.md, keeping the rest."""
-    path = DOCS / "BENCHMARKS.md"
-    text = path.read_text() if path.exists() else "# rayfarm benchmarks\n\n"
-    start = text.find("## Rendering\n")
-    if start < 0:
-        text = text.rstrip("\n") + "\n\n" + section
-    else:
-        end = text.find("\n## ", start + 1)
-        notes_at = text.find("### Rendering notes", start)
-        # keep the hand-written notes below the generated table
-        keep = "" if notes_at < 0 or (0 <= end < notes_at) else text[notes_at:end if end >= 0 else len(text)]
-        tail = "" if end < 0 else text[end:]
-        text = text[:start] + section + ("\n" + keep.rstrip("\n") + "\n" if keep else "") + tail
-    path.write_text(text)
 
 
 def main() -> int:
@@ -394,7 +372,7 @@ def main() -> int:
     section = table(rows, args, threads)
     print(section)
     if not args.no_docs:
-        update_benchmarks(section)
+        write_section("Rendering", section, keep_from="### Rendering notes")
     return 0
 
 
