@@ -54,6 +54,7 @@ HEARTBEAT_FRACTION = 1 / 3  # heartbeat every lease/3, so two may be missed
 WORKER_TTL_FACTOR = 3  # a worker key lives 3 heartbeats past the last one
 FRAME_CLAIM_S = 120.0  # one scheduler's hold on assembling a frame
 MAX_SCENE_BYTES = 400 * 2**20  # Redis strings cap at 512 MiB; stay clear of it
+DONE_RETENTION_S = 7 * 24 * 3600  # per-tile audit hashes of a done job are kept a week
 
 # Job states and the transitions allowed between them (the one state machine).
 SUBMITTED, QUEUED, DONE, INCOMPLETE, CANCELLED = "submitted", "queued", "done", "incomplete", "cancelled"
@@ -797,10 +798,16 @@ class FarmQueue:
         return len(dead)
 
     def settle(self, job_id: str, new_state: str) -> bool:
-        """Finish a job (done or incomplete): it leaves the active set."""
+        """Finish a job (done or incomplete): it leaves the active set. A done job's
+        per-tile bookkeeping expires after :data:`DONE_RETENTION_S`."""
         ok = self.transition(job_id, new_state)
         if ok:
-            self.r.zrem(active_key(), job_id)
+            pipe = self.r.pipeline(transaction=False)
+            pipe.zrem(active_key(), job_id)
+            if new_state == DONE:
+                for key in (attempts_key(job_id), errors_key(job_id), stores_key(job_id), renders_key(job_id)):
+                    pipe.expire(key, int(DONE_RETENTION_S))
+            pipe.execute()
         return ok
 
     # progress ---------------------------------------------------------------------
