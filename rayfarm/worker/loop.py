@@ -171,8 +171,10 @@ class Worker:
             self._finish_q.put(None)  # the finisher stores what it holds, then ends
             finisher.join()
             for claim, _ in self.prefetched:  # claimed but never started: hand them back
-                self.farm.requeue(claim, uncount=True)
-                self.release(claim)
+                try:
+                    self.farm.requeue(claim, uncount=True)
+                finally:
+                    self.release(claim)
             self.prefetched = []
             beat.join(timeout=5)
             self.state = "stopped"
@@ -225,15 +227,21 @@ class Worker:
         Usually the finisher already claimed it, in the same round trip as its last store.
         """
         with self._lock:
-            ready, claimed_at = self.prefetched.pop(0) if self.prefetched else (None, 0.0)
+            ready, claimed_at = self.prefetched[0] if self.prefetched else (None, 0.0)
         if ready is not None:
             # Claimed while the last tile rendered: unless that was a moment ago, check
-            # the job was not cancelled since (the cancel boundary is one tile).
+            # the job was not cancelled since (the cancel boundary is one tile). It stays
+            # in ``prefetched`` until decided, so a Redis error here cannot orphan it.
             fresh = time.perf_counter() - claimed_at < PREFETCH_RECHECK_S
-            if fresh or self.farm.state(ready.job_id) == q.QUEUED:
+            keep = fresh or self.farm.state(ready.job_id) == q.QUEUED
+            with self._lock:
+                self.prefetched.pop(0)
+            if keep:
                 return ready
-            self.farm.drop(ready)
-            self.release(ready)
+            try:
+                self.farm.drop(ready)
+            finally:
+                self.release(ready)
         claim = self.farm.claim_next(self.candidates(), self.id)
         if claim is not None:
             with self._lock:
@@ -249,13 +257,16 @@ class Worker:
         """Render one claimed tile; return it for the finisher, or None if handed back / failed."""
         meta = self.metas.get(claim.job_id) or self.farm.job(claim.job_id)
         max_attempts = int(meta.get("max_attempts", q.DEFAULT_MAX_ATTEMPTS))
-        if claim.attempts > max_attempts:  # counted at claim time, from queued jobs only
-            self.farm.dead_letter(claim, self.farm.last_error(claim) or "too many attempts", claim.attempts - 1)
-            self.release(claim)
-            return None
-        if self.stop.is_set():
-            self.farm.requeue(claim, uncount=True)  # hand it back untouched
-            self.release(claim)
+        if claim.attempts > max_attempts or self.stop.is_set():
+            # A lease we hold but will not render must never be left to the heartbeat.
+            try:
+                if claim.attempts > max_attempts:  # counted at claim time, from queued jobs only
+                    self.farm.dead_letter(claim, self.farm.last_error(claim) or "too many attempts",
+                                          claim.attempts - 1)
+                else:
+                    self.farm.requeue(claim, uncount=True)  # stopping: hand it back untouched
+            finally:
+                self.release(claim)
             return None
         self.current, self.state = claim, "rendering"
         try:
