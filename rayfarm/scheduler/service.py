@@ -15,6 +15,7 @@ import os
 import socket
 import time
 import uuid
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,7 @@ DEFAULT_AFFINITY_S = 2.0
 MIN_AFFINITY_S = 0.5
 MAX_AFFINITY_S = 30.0
 REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
+WRITTEN_KEEP = 10_000  # how many recent writes a scheduler remembers (for tests and logs)
 
 
 def tile_payload(frame: int, index: int, tile) -> dict:
@@ -104,7 +106,7 @@ class Scheduler:
         self.reclaim_every_s = reclaim_every_s if reclaim_every_s is not None else self.lease_s / 4
         self._last_reclaim = -1e18
         self._meta = {}
-        self.written = []  # (job, frame, paths) written by this scheduler
+        self.written = deque(maxlen=WRITTEN_KEEP)  # recent (job, frame, paths) written here
 
     def meta(self, job_id: str) -> dict:
         """The job's (immutable) metadata, cached."""
