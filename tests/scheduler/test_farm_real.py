@@ -35,7 +35,7 @@ width = 40
 height = 28
 supersampling = 2
 tile = {tile}
-samples = 4
+samples = {samples}
 sampler = "cosine"
 ao_radius = 0.5
 
@@ -49,14 +49,25 @@ keys = [
 """
 
 
-def _write_job(tmp_path: Path, tile: int) -> Path:
-    path = tmp_path / f"real-{tile}.toml"
-    path.write_text(JOB_TOML.format(mesh=MESH.as_posix(), tile=tile))
+def _write_job(tmp_path: Path, tile: int, samples: int = 4) -> Path:
+    path = tmp_path / f"real-{tile}-{samples}.toml"
+    path.write_text(JOB_TOML.format(mesh=MESH.as_posix(), tile=tile, samples=samples))
     return path
 
 
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
+    """frame -> float32 (H, W, 4): whole-frame render_tile + box_downsample, in this process."""
+    return _reference(tmp_path_factory.mktemp("ref"), samples=4)
+
+
+@pytest.fixture(scope="module")
+def reference_slow(tmp_path_factory):
+    """The same with 256 samples: tiles slow enough to kill a worker mid-job."""
+    return _reference(tmp_path_factory.mktemp("ref-slow"), samples=256)
+
+
+def _reference(tmp: Path, samples: int) -> dict:
     """frame -> float32 (H, W, 4): whole-frame render_tile + box_downsample, in this process."""
     from rayfarm.bvh_cache.builders import build_bvh
     from rayfarm.kernels.render import render_tile, upload_scene
@@ -65,7 +76,7 @@ def reference(tmp_path_factory):
     from rayfarm.scene.mesh import load_mesh
     from rayfarm.scheduler.downsample import box_downsample
 
-    job = load_job(_write_job(tmp_path_factory.mktemp("ref"), 4096))
+    job = load_job(_write_job(tmp, 4096, samples))
     mesh = load_mesh(job.mesh_paths)
     scene = upload_scene(None, mesh, build_bvh(mesh.triangles, job.bvh["builder"], job.bvh["bins"]))
     s = job.render
@@ -77,6 +88,7 @@ def reference(tmp_path_factory):
 
 
 def _check_files(out_root: Path, reference: dict):
+    """Every frame's EXR equals the reference bit for bit; its PNG is the reference's sRGB."""
     from rayfarm.scheduler.output import encode_srgb8, read_exr, read_png
 
     for f, ref in reference.items():
@@ -138,3 +150,40 @@ def test_render_command_is_invariant_to_tiles_and_workers(tmp_path, reference, t
     assert len(summary["outputs"]) == 6 and all(Path(p).exists() for p in summary["outputs"])
     assert "frames 3/3" in proc.stderr  # the progress bar
     _check_files(tmp_path, reference)
+
+
+def test_kill_9_a_real_worker_mid_job_frames_still_identical(redis_url, tmp_path, reference_slow):
+    import os
+    import signal
+
+    from rayfarm.scene.jobspec import load_job
+
+    client = connect(redis_url)
+    farm = q.FarmQueue(client)
+    job_id = submit_job(farm, load_job(_write_job(tmp_path, 8, samples=256), out_root=tmp_path))  # 60 tiles
+    sched = Scheduler(client, out_root=tmp_path, lease_s=1.0)
+    cmd = [sys.executable, "-m", "rayfarm.cli", "worker", "--redis", redis_url, "--lease", "1",
+           "--cache-dir", str(tmp_path / "cache")]
+    env = dict(os.environ, POCL_MAX_PTHREAD_COUNT="1")
+    victim = subprocess.Popen(cmd + ["--id", "victim"], cwd=REPO, env=env, stderr=subprocess.DEVNULL)
+    survivor = subprocess.Popen(cmd + ["--id", "survivor"], cwd=REPO, env=env, stderr=subprocess.DEVNULL)
+    stream = q.tiles_stream(job_id)
+    try:
+        deadline = time.monotonic() + 120
+        killed = False
+        while farm.state(job_id) not in q.SETTLED_STATES and time.monotonic() < deadline:
+            sched.step(block_s=0.02)
+            if not killed and client.exists(stream) and client.xpending_range(
+                    stream, q.WORKERS_GROUP, "-", "+", 1, consumername="victim"):
+                os.kill(victim.pid, signal.SIGKILL)  # it holds a leased tile right now
+                killed = True
+    finally:
+        for proc in (victim, survivor):
+            if proc.poll() is None:
+                proc.terminate()
+            proc.wait(30)
+    assert killed and farm.state(job_id) == q.DONE
+    stores = {k.decode(): int(v) for k, v in client.hgetall(q.stores_key(job_id)).items()}
+    assert len(stores) == 60 and set(stores.values()) == {1}
+    assert any(b"lease expired" in e for e in client.hvals(q.errors_key(job_id)))  # its tile came back
+    _check_files(tmp_path, reference_slow)
