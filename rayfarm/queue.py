@@ -67,6 +67,10 @@ TRANSITIONS = {
 }
 SETTLED_STATES = {DONE, INCOMPLETE, CANCELLED}
 
+# Job hash fields that FarmQueue.progress reports.
+PROGRESS_FIELDS = ("state", "name", "frames_total", "frames_done", "tiles_total", "tiles_done", "rays",
+                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at")
+
 
 # --- key builders -----------------------------------------------------------------
 
@@ -815,35 +819,36 @@ class FarmQueue:
     def progress(self, job_id: str) -> dict:
         """Counts for one job: frames and tiles done, queued, running, dead; rays; BVH."""
         pipe = self.r.pipeline(transaction=False)
-        pipe.hmget(job_key(job_id), ["state", "frames_total", "tiles_total", "frames_done", "tiles_done", "rays",
-                                     "render_seconds", "assemble_seconds", "submitted_at", "name",
-                                     "write_seconds"])
+        pipe.hmget(job_key(job_id), PROGRESS_FIELDS)
         pipe.xlen(tiles_stream(job_id))
         pipe.hlen(dead_key(job_id))
         pipe.hgetall(job_bvh_key(job_id))
-        (state, frames_total, tiles_total, frames_done, tiles_done, rays, rsec, asec, t0, name, wsec), length, dead, bvh = (
-            pipe.execute()
-        )
-        try:
-            running = int(self.r.xpending(tiles_stream(job_id), WORKERS_GROUP)["pending"])
-        except redis.ResponseError:
-            running = 0
+        pipe.xpending(tiles_stream(job_id), WORKERS_GROUP)
+        values, length, dead, bvh, pending = pipe.execute(raise_on_error=False)
+        f = dict(zip(PROGRESS_FIELDS, values))
+        # No group yet (not expanded) or none any more (cancelled): nothing is leased.
+        running = 0 if isinstance(pending, Exception) else int(pending["pending"])
+
+        def number(name, kind=int):
+            raw = f[name]
+            return kind(decode(raw)) if raw is not None else kind(0)
+
         return {
             "job": job_id,
-            "name": decode(name) if name else None,
-            "state": text(state),
-            "frames_total": int(decode(frames_total) or 0),
-            "frames_done": int(frames_done or 0),
-            "tiles_total": int(decode(tiles_total) or 0),
-            "tiles_done": int(tiles_done or 0),
+            "name": decode(f["name"]) if f["name"] else None,
+            "state": text(f["state"]),
+            "frames_total": number("frames_total"),
+            "frames_done": number("frames_done"),
+            "tiles_total": number("tiles_total"),
+            "tiles_done": number("tiles_done"),
             "queued": max(int(length) - running, 0),
             "running": running,
             "dead": int(dead),
-            "rays": int(rays or 0),
-            "render_seconds": float(rsec or 0.0),
-            "assemble_seconds": float(asec or 0.0),
-            "write_seconds": float(wsec or 0.0),
-            "submitted_at": float(t0 or 0.0),
+            "rays": number("rays"),
+            "render_seconds": number("render_seconds", float),
+            "assemble_seconds": number("assemble_seconds", float),
+            "write_seconds": number("write_seconds", float),
+            "submitted_at": number("submitted_at", float),
             "bvh": {text(k): float(v) for k, v in bvh.items()},
         }
 
