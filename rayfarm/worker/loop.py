@@ -39,7 +39,7 @@ from rayfarm.scheduler.tileresult import encode_tile
 log = logging.getLogger("rayfarm.worker")
 
 PREPARED_KEEP = 4  # scenes kept prepared per worker (the BVH cache bounds bytes itself)
-JOBS_REFRESH_S = 0.5  # how often the list of active jobs is re-read
+JOBS_REFRESH_S = 0.5  # how often a busy worker re-reads the list of active jobs
 # A prefetched claim older than this is re-checked for cancellation before it starts;
 # a younger one is as fresh as a claim made now (about one round trip).
 PREFETCH_RECHECK_S = 0.005
@@ -151,6 +151,7 @@ class Worker:
                     rendered = None
                 if claim is None:
                     self.state = "idle"
+                    self._jobs_at = -1e18  # idle: look for new jobs on every poll, not every 0.5 s
                     if idle_exit_s is not None and self.clock() - idle_since >= idle_exit_s:
                         break
                     self.sleep(self.poll_s)
