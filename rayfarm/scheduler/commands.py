@@ -21,7 +21,7 @@ from rayfarm.errors import QueueError, RayfarmError
 WORKER_STOP_S = 60.0  # how long ``render`` waits for a worker to finish its tile
 
 
-def _redis_arg(p, required_env=True) -> None:
+def _redis_arg(p) -> None:
     """The shared ``--redis URL`` option."""
     p.add_argument("--redis", default=os.environ.get("RAYFARM_REDIS"), metavar="URL",
                    help="redis://[user:pass@]host:port/db, rediss://..., or unix:///path?db=0 "
