@@ -9,14 +9,16 @@ queue protocol is tested on its own. A renderer has three methods:
 * ``render(handle, meta, frame, tile) -> (rgba, stats)``: ``rgba`` is float32
   ``(h*k, w*k, 4)``, the supersampled tile; ``stats`` a dict with ``rays``;
 * ``held_keys() -> list``: the BVH keys this worker holds (memory and disk), which
-  it reports in its heartbeat for affinity.
+  it reports in its heartbeat for affinity (optionally ``held_keys_by_tier()``).
 
 Jobs are tried in priority order (higher first, then submit order). A job whose
 BVH another live worker holds is left to the holders until ``affinity_until``.
 Tiles are box-downsampled here, before they travel: tile edges are on output
 pixels, so this equals downsampling the whole frame, with k^2 fewer bytes. The
-filter, compression and store run on a finisher thread while the next tile renders,
-so the farm's per-tile cost stays off the render's critical path.
+filter, compression and store run on a finisher thread while the next tile renders
+(and claim the tile after that in the same round trip), so the farm's per-tile cost
+stays off the render's critical path. Every tile in hand (rendering, prefetched,
+being stored) has its lease extended by the heartbeat until it is released.
 """
 
 import logging
