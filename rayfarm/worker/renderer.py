@@ -2,8 +2,9 @@
 
 :class:`OpenCLRenderer` implements the renderer interface of
 :mod:`rayfarm.worker.loop`. The BVH comes from the three-tier
-:class:`rayfarm.bvh_cache.cache.BVHCache` (worker memory with the device buffers
-uploaded, local disk, Redis), so a scene is built once for the whole farm.
+:class:`rayfarm.bvh_cache.cache.BVHCache` (worker memory, local disk, Redis), so a
+scene is built once for the whole farm; its device buffers are uploaded once per
+scene and kept by the worker.
 """
 
 import logging
@@ -33,9 +34,13 @@ class OpenCLRenderer:
 
         mesh = Mesh.from_blob(blob)  # verifies its own hash: CacheIntegrityError if corrupt
         builder, bins = meta["bvh"]["builder"], int(meta["bvh"]["bins"])
-        buffers, event = self.cache.get(mesh.triangles, builder, bins,
-                                        upload=lambda bvh: upload_scene(self.queue, mesh, bvh))
+        # The cache is keyed by the triangles alone, but the uploaded buffers also hold
+        # the materials' albedo: two scenes with the same triangles and other materials
+        # must not share buffers. So the cache gives the BVH and the upload is per
+        # scene; the worker keeps it (Worker.prepared, keyed by the whole scene's hash).
+        bvh, event = self.cache.get(mesh.triangles, builder, bins)
         counters = event.counters()
+        buffers = upload_scene(self.queue, mesh, bvh)
         return Prepared(buffers, event.key, counters, counters.get("build_seconds") or None)
 
     def render(self, handle, meta: dict, frame: int, tile):

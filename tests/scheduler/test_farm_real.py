@@ -187,3 +187,53 @@ def test_kill_9_a_real_worker_mid_job_frames_still_identical(redis_url, tmp_path
     assert len(stores) == 60 and set(stores.values()) == {1}
     assert any(b"lease expired" in e for e in client.hvals(q.errors_key(job_id)))  # its tile came back
     _check_files(tmp_path, reference_slow)
+
+
+def test_same_triangles_other_materials_are_not_mixed_up(redis_url, tmp_path):
+    """Two scenes share triangles (one BVH) but not materials; one worker renders both:
+    each job's frame equals its own single-process render."""
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.kernels.render import render_tile, upload_scene
+    from rayfarm.kernels.settings import Tile
+    from rayfarm.scene.jobspec import load_job
+    from rayfarm.scene.mesh import load_mesh
+    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.scheduler.output import read_exr
+    from rayfarm.worker.loop import Worker
+    from rayfarm.worker.renderer import OpenCLRenderer
+
+    geometry = "v -2 0 -2\nv 2 0 -2\nv 2 0 2\nv -2 0 2\nv 0 0 0\nv 0 1.5 0\nv 1 0 0\n"
+    jobs = []
+    for name, kd in (("red", "0.9 0.1 0.1"), ("blue", "0.1 0.2 0.9")):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "m.mtl").write_text(f"newmtl paint\nKd {kd}\n")
+        (d / "m.obj").write_text(f"mtllib m.mtl\n{geometry}usemtl paint\nf 1 2 3\nf 1 3 4\nf 5 6 7\n")
+        toml = _write_job(d, 16).read_text().replace(MESH.as_posix(), (d / "m.obj").as_posix())
+        toml = toml.replace('name = "real"', f'name = "{name}"').replace('frames = "1-3"', 'frames = "1"')
+        (d / "job.toml").write_text(toml)
+        jobs.append(load_job(d / "job.toml", out_root=tmp_path))
+    client = connect(redis_url)
+    farm = q.FarmQueue(client)
+    ids = [submit_job(farm, job) for job in jobs]
+    sched = Scheduler(client, out_root=tmp_path)
+    worker = Worker(connect(redis_url), OpenCLRenderer(cache_dir=tmp_path / "cache", redis_client=client),
+                    worker_id="w", poll_s=0.01)
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 120
+        while any(farm.state(j) not in q.SETTLED_STATES for j in ids) and time.monotonic() < deadline:
+            sched.step(block_s=0.02)
+    finally:
+        worker.stop.set()
+        thread.join(30)
+    assert farm.job(ids[1])["bvh"] == farm.job(ids[0])["bvh"]
+    assert farm.progress(ids[1])["bvh"].get("builds", 0) == 0  # the BVH was shared ...
+    for job in jobs:  # ... the materials were not
+        mesh = load_mesh(job.mesh_paths)
+        scene = upload_scene(None, mesh, build_bvh(mesh.triangles, "sweep", 32))
+        s = job.render
+        rgba, _ = render_tile(scene, job.camera_at(1), s, Tile(0, 0, s.width, s.height), frame=1)
+        got = read_exr(tmp_path / "out" / job.name / "frame_0001.exr")
+        assert np.array_equal(got, box_downsample(rgba, s.supersampling)), job.name
