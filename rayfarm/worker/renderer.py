@@ -34,13 +34,15 @@ class OpenCLRenderer:
 
         mesh = Mesh.from_blob(blob)  # verifies its own hash: CacheIntegrityError if corrupt
         builder, bins = meta["bvh"]["builder"], int(meta["bvh"]["bins"])
-        # The cache is keyed by the triangles alone, but the uploaded buffers also hold
-        # the materials' albedo: two scenes with the same triangles and other materials
-        # must not share buffers. So the cache gives the BVH and the upload is per
-        # scene; the worker keeps it (Worker.prepared, keyed by the whole scene's hash).
-        bvh, event = self.cache.get(mesh.triangles, builder, bins)
+        # The BVH key covers the triangles only, but the uploaded buffers also hold the
+        # materials' albedo: upload_key adds the whole scene's hash, so two scenes with
+        # the same triangles and other materials never share device buffers.
+        buffers, event = self.cache.get(
+            mesh.triangles, builder, bins,
+            upload=lambda bvh: upload_scene(self.queue, mesh, bvh),
+            upload_key=mesh.content_hash(),
+        )
         counters = event.counters()
-        buffers = upload_scene(self.queue, mesh, bvh)
         return Prepared(buffers, event.key, counters, counters.get("build_seconds") or None)
 
     def render(self, handle, meta: dict, frame: int, tile):
