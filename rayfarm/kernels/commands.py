@@ -52,13 +52,20 @@ def register(subparsers) -> None:
 
 
 def cmd_devices(args) -> int:
-    """Print one line per OpenCL device, marking the default."""
+    """Print one line per OpenCL device, marking the default (RAYFARM_DEVICE or PoCL's CPU)."""
+    from rayfarm.errors import DeviceError
     from rayfarm.kernels import device as devmod
 
-    default = devmod.get_device(None)
-    for i, dev in enumerate(devmod.list_devices()):
-        mark = "*" if dev.int_ptr == default.int_ptr else " "
+    devices = devmod.list_devices()
+    try:
+        default, problem = devmod.get_device(None), None
+    except DeviceError as exc:  # a bad RAYFARM_DEVICE: still list what there is, then say so
+        default, problem = None, exc
+    for i, dev in enumerate(devices):
+        mark = "*" if default is not None and dev.int_ptr == default.int_ptr else " "
         print(f"{mark} {i}: {devmod.describe(dev)}")
+    if problem is not None:
+        raise problem
     return 0
 
 
@@ -104,32 +111,38 @@ def _camera_and_entry(args):
 
 
 def _check_camera(camera) -> None:
-    """Reject cameras the convention cannot build a frame for."""
-    import numpy as np
+    """Reject cameras the convention cannot build a frame for (the job spec's rule)."""
+    from rayfarm.scene.jobspec import camera_problem
 
-    f = np.subtract(camera.look_at, camera.position)
-    if not np.all(np.isfinite(f)) or np.linalg.norm(f) == 0:
-        raise JobSpecError("camera position and look_at must be finite and distinct")
-    if np.linalg.norm(np.cross(f / np.linalg.norm(f), camera.up)) < 1e-6:
-        raise JobSpecError("camera up is parallel to the view direction; pick another --up")
-    if not 0.0 < camera.fov < 180.0:
-        raise JobSpecError(f"fov must be in (0, 180) degrees, got {camera.fov}")
+    values = [*camera.position, *camera.look_at, *camera.up, camera.fov]
+    problem = None if all(map(math.isfinite, values)) else "camera position, look_at, up and fov must be finite"
+    problem = problem or camera_problem(camera)
+    if problem:
+        raise JobSpecError(problem, source="render-still options")
 
 
 def _settings(args, entry) -> RenderSettings:
-    """RenderSettings from the flags (radius falls back to the camera entry's ao_radius)."""
+    """RenderSettings from the flags (radius falls back to the camera entry's ao_radius).
+
+    Checked by the job spec's ``[render]`` rules, so a still accepts what a job does.
+    """
+    from rayfarm.scene.jobspec import render_settings
+
     radius = args.radius if args.radius is not None else entry.get("ao_radius", math.inf)
-    albedo = "materials"
-    if args.albedo is not None and args.albedo != "materials":
-        try:
-            albedo = float(args.albedo)
-        except ValueError:
-            raise JobSpecError(f"--albedo must be a number or 'materials', got {args.albedo!r}") from None
-    return RenderSettings(
+    albedo = "materials" if args.albedo in (None, "materials") else args.albedo
+    try:
+        albedo = float(albedo) if albedo != "materials" else albedo
+    except ValueError:
+        raise JobSpecError(f"--albedo must be a number or 'materials', got {args.albedo!r}",
+                           source="render-still options") from None
+    table = dict(
         width=args.width, height=args.height, supersampling=args.supersampling, tile=args.tile,
-        samples=args.samples, sampler=args.sampler, ao_radius=float(radius), albedo=albedo,
-        background=tuple(args.background), seed=args.seed, traversal=args.traversal,
+        samples=args.samples, sampler=args.sampler, ao_radius=radius, albedo=albedo,
+        background=list(args.background), seed=args.seed, traversal=args.traversal,
     )
+    labels = {key: "--" + key.replace("_", "-") for key in table}
+    labels["ao_radius"] = "--radius"
+    return render_settings(table, labels, source="render-still options")
 
 
 def tiles_of(settings):

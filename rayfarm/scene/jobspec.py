@@ -501,18 +501,34 @@ RENDER_CHECKS = {
 }
 
 
-def _render_settings(problems, t):
-    """``[render]`` into :class:`RenderSettings`; absent keys take its defaults."""
+def _render_settings(problems, t, labels=None):
+    """``[render]`` into :class:`RenderSettings`; absent keys take its defaults.
+
+    ``labels`` maps a key to the name problems call it by (default ``[render].key``).
+    """
     values, ok = {}, True
     for key, default in _render_defaults().items():
         if key not in t:
             values[key] = default
             continue
         check = RENDER_CHECKS.get(key)
-        value = check(problems, f"[render].{key}", t[key]) if check else t[key]
+        where = (labels or {}).get(key, f"[render].{key}")
+        value = check(problems, where, t[key]) if check else t[key]
         ok = ok and value is not _BAD
         values[key] = value
     return RenderSettings(**values) if ok else _BAD
+
+
+def render_settings(table: dict, labels=None, source="render settings") -> RenderSettings:
+    """A ``[render]``-style dict checked by the job spec's own rules (``render-still``
+    uses this, so a still and a farm job accept the same values); else JobSpecError."""
+    problems = []
+    settings = _render_settings(problems, table, labels)
+    if settings is not _BAD:
+        _check_tiling(problems, settings)
+    if problems:
+        raise JobSpecError(problems, source=source)
+    return settings
 
 
 def _check_tiling(problems, render) -> None:

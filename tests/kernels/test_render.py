@@ -177,7 +177,34 @@ def test_render_still_errors(tmp_path, capsys):
     assert main(["render-still", "--camera", "nope", "--cameras", str(tmp_path / "none.toml"), "-o", str(out)]) == 2
     assert main(["render-still", str(CORNELL), "--position", "0", "1", "3", "--look-at", "0", "1", "0",
                  "-o", str(tmp_path / "x.jpg")]) == 2
+    # options a job spec rejects are rejected here too (same [render] rules)
+    view = [str(CORNELL), "--position", "0", "1", "3", "--look-at", "0", "1", "0", "--width", "4", "--height", "4"]
+    for bad in (["--albedo", "-3"], ["--albedo", "nan"], ["--background", "1", "nan", "0"], ["--seed", "-1"],
+                ["--tile", "0"], ["--up", "nan", "1", "0"], ["--radius", "nan"]):
+        assert main(["render-still", *view, *bad, "-o", str(out)]) == 2, bad
+        assert bad[0] in capsys.readouterr().err or bad[0] == "--up"
     assert not out.exists()
+
+
+def test_albedo_kd_grey_and_background():
+    """An open plane (AO exactly 1): a hit is its Kd, or the one grey albedo; a miss the background."""
+    kd = (0.9, 0.25, 0.1)
+    scene = _scenes.upload(_scenes.soup(_scenes.floor_square(1.0), kd=kd))
+    camera = Camera((0.0, 1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 120.0)
+    n = 16
+    # which pixels hit the square |x|, |z| <= 1, from the camera convention in float64
+    s, t = np.meshgrid((np.arange(n) + 0.5) / n, (np.arange(n) + 0.5) / n)
+    d = camera.ray_directions(s, t, 1.0)
+    reach = np.maximum(np.abs(d[..., 0]), np.abs(d[..., 2])) / -d[..., 1]  # max(|x|, |z|) on the plane
+    inside, outside = reach < 0.999, reach > 1.001
+    assert inside.sum() > 20 and outside.sum() > 20
+    background = (0.2, 0.4, 0.6)
+    base = dict(width=n, height=n, supersampling=1, samples=16, sampler="cosine", background=background)
+    for settings, expect in ((RenderSettings(**base), kd), (RenderSettings(**base, albedo=0.5), (0.5, 0.5, 0.5))):
+        rgba, _ = render.render_tile(scene, camera, settings, Tile(0, 0, n, n))
+        assert np.array_equal(rgba[inside][:, :3], np.tile(np.float32(expect), (inside.sum(), 1)))
+        assert np.array_equal(rgba[outside][:, :3], np.tile(np.float32(background), (outside.sum(), 1)))
+        assert np.all(rgba[..., 3] == 1.0)
 
 
 @requires_shared
@@ -195,6 +222,16 @@ def test_devices_lists_the_default(capsys):
     assert main(["devices"]) == 0
     out = capsys.readouterr().out
     assert out.startswith("* 0:") or "\n* " in out
+
+
+def test_devices_still_lists_when_rayfarm_device_is_wrong(monkeypatch, capsys):
+    """A bad RAYFARM_DEVICE is reported, after the list the user needs to fix it."""
+    from rayfarm.errors import DeviceError
+
+    monkeypatch.setenv("RAYFARM_DEVICE", "no-such-device")
+    assert main(["devices"]) == DeviceError.exit_code
+    captured = capsys.readouterr()
+    assert "  0: " in captured.out and "no-such-device" in captured.err
 
 
 def test_layout_mismatch_fails_the_build_with_its_log():
