@@ -10,7 +10,8 @@ local frame (z along the normal) and a weight. The OpenCL code is in
   2π exclusive (the seed's loop visited φ = 0 and 2π twice). Each direction's
   weight is its cell's cosine measure, (z_hi² − z_lo²)·Δφ/(2π), so the weights sum
   to exactly 1: an unoccluded point gets AO = 1. The pattern is the same at every
-  pixel, so its error is a bias (measured in ``bench/ring_bias.py``), not noise.
+  pixel, so its error is a bias, not noise (measured by ``bench/bench_render.py``;
+  table in docs/BENCHMARKS.md).
 * ``ring-jittered``: the same cells, one cosine-distributed direction inside each
   cell, all rotated per pixel by a random φ. Unbiased and stratified.
 * ``cosine``: independent cosine-weighted directions; AO = unoccluded fraction.

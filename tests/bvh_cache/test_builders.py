@@ -233,8 +233,8 @@ def test_shared_scene_trees(path):
     (e.g. 818 triangles: sweep 26.143, binned 25.914). On every shared scene sweep
     measured strictly cheaper (Sibenik 51.386 vs 51.816, Conference 40.126 vs 42.529,
     bunny 32.333 vs 32.476, teapot 35.034 vs 35.135; the 12-triangle Cornell boxes
-    tie). So sweep <= binned is asserted with a 1% tolerance (the largest binned
-    advantage seen anywhere) and binned <= median strictly.
+    tie exactly). Builds are deterministic, so on the shared scenes the issue's
+    order sweep <= binned <= median is asserted exactly, with no tolerance.
     """
     from rayfarm.scene.mesh import load_mesh
 
@@ -249,7 +249,7 @@ def test_shared_scene_trees(path):
         tri, t = traverse_flat_batch(bvh.nodes, bvh.sorted_triangles(tris), o, d)
         assert_same_hits(tri, t, tri_b, t_b, bvh.tri_order)
         costs[builder] = bvh.sah_cost()
-    assert costs["sweep"] <= costs["binned"] * 1.01, costs
+    assert costs["sweep"] <= costs["binned"], costs
     assert costs["binned"] <= costs["median"], costs
 
 

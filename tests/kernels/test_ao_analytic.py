@@ -2,7 +2,7 @@
 
 The ring sampler is deterministic (no per-pixel randomness), so it has no
 standard error; its bias is measured separately (test_ring_bias_is_recorded,
-bench/ring_bias.py, docs/BENCHMARKS.md).
+bench/bench_render.py, docs/BENCHMARKS.md).
 """
 
 import numpy as np
