@@ -242,3 +242,7 @@ def test_layout_mismatch_fails_the_build_with_its_log():
     assert source != render.kernel_source()
     with pytest.raises(DeviceError, match="rf_check_node_bytes"):
         devmod.build_program(devmod.get_device(None), source, render.BUILD_OPTIONS)
+    # the float4 reads of (bmin, node_count) and (bmax, extra) are tied to the word offsets
+    source = render.kernel_source().replace("#define RF_NODE_WORD_COUNT 3", "#define RF_NODE_WORD_COUNT 0")
+    with pytest.raises(DeviceError, match="rf_check_node_words"):
+        devmod.build_program(devmod.get_device(None), source, render.BUILD_OPTIONS)
