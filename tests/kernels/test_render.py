@@ -186,6 +186,20 @@ def test_render_still_errors(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_image_is_upright_and_not_mirrored():
+    """A quad up and to the right of the view axis (+x, +y, looking down -z with y up)
+    lands in the top-right quadrant of the image: row 0 is the top, column 0 the left."""
+    scene = _scenes.upload(_scenes.soup(_scenes.quad((0.4, 0.3, -2.0), (3.0, 0.3, -2.0), (3.0, 3.0, -2.0),
+                                                     (0.4, 3.0, -2.0))))
+    camera = Camera((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0), 90.0)
+    settings = RenderSettings(width=16, height=8, supersampling=1, samples=4, sampler="cosine", albedo=1.0)
+    rgba, _ = render.render_tile(scene, camera, settings, Tile(0, 0, 16, 8))
+    hit = rgba[..., 0] > 0
+    assert hit.sum() > 10
+    rows, cols = np.nonzero(hit)
+    assert rows.max() < 4 and cols.min() >= 8
+
+
 def test_albedo_kd_grey_and_background():
     """An open plane (AO exactly 1): a hit is its Kd, or the one grey albedo; a miss the background."""
     kd = (0.9, 0.25, 0.1)
