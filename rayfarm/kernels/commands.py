@@ -80,14 +80,32 @@ def load_camera_entry(cameras_file, name: str) -> dict:
         raise JobSpecError(f"cameras file {path} is not valid TOML: {exc}") from exc
     if name not in table:
         raise JobSpecError(f"camera {name!r} is not in {path}; it has: {', '.join(table) or 'nothing'}")
+    if not isinstance(table[name], dict):
+        raise JobSpecError(f"camera {name!r} in {path} must be a table ([{name}]), not {table[name]!r}")
     entry = dict(table[name])
     missing = [k for k in ("position", "look_at") if k not in entry]
     if missing:
         raise JobSpecError(f"camera {name!r} in {path} lacks {', '.join(missing)}")
+    wrong = [f"{k} must be 3 numbers, got {entry[k]!r}" for k in ("position", "look_at", "up")
+             if k in entry and not _is_vec3(entry[k])]
+    if "fov" in entry and not _is_number(entry["fov"]):
+        wrong.append(f"fov must be a number of degrees, got {entry['fov']!r}")
+    if wrong:
+        raise JobSpecError(wrong, source=f"camera {name!r} in {path}")
     if "mesh" in entry:
         # mesh paths are relative to the folder that holds scenes/, i.e. two up
         entry["mesh"] = str((path.resolve().parent.parent / entry["mesh"]).resolve())
     return entry
+
+
+def _is_number(value) -> bool:
+    """An int or float (TOML's numbers), not a bool."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _is_vec3(value) -> bool:
+    """A list of three numbers."""
+    return isinstance(value, list) and len(value) == 3 and all(map(_is_number, value))
 
 
 def _camera_and_entry(args):

@@ -200,6 +200,18 @@ def test_image_is_upright_and_not_mirrored():
     assert rows.max() < 4 and cols.min() >= 8
 
 
+def test_malformed_cameras_file_is_a_jobspec_error(tmp_path, capsys):
+    cameras = tmp_path / "cams.toml"
+    cameras.write_text('x = 3\n[a]\nposition = "abc"\nlook_at = [0, 0, 0]\n[b]\nposition = [1, 2]\n'
+                       'look_at = [0, 0, 0]\n[c]\nposition = [1, 2, 3]\nlook_at = [0, 0, 0]\nfov = "wide"\n')
+    for name, words in (("x", "must be a table"), ("a", "position must be 3 numbers"),
+                        ("b", "position must be 3 numbers"), ("c", "fov must be a number")):
+        assert main(["render-still", str(CORNELL), "--camera", name, "--cameras", str(cameras),
+                     "-o", str(tmp_path / "o.png")]) == 2, name
+        assert words in capsys.readouterr().err
+    assert not (tmp_path / "o.png").exists()
+
+
 def test_albedo_kd_grey_and_background():
     """An open plane (AO exactly 1): a hit is its Kd, or the one grey albedo; a miss the background."""
     kd = (0.9, 0.25, 0.1)
