@@ -28,6 +28,19 @@ def _redis_arg(p) -> None:
                         "(default $RAYFARM_REDIS)")
 
 
+def _at_least_one(text: str) -> int:
+    """argparse type: an integer >= 1 (a usage error otherwise, exit 2, not a traceback)."""
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, not {value}")
+    return value
+
+
 def register(subparsers) -> None:
     """Add the farm subcommands."""
     p = subparsers.add_parser("render", help="render a job on this machine (embedded Redis, local workers)")
@@ -39,7 +52,7 @@ def register(subparsers) -> None:
     p.add_argument("--cache-dir", default=None, metavar="DIR", help="BVH disk cache for the workers")
     p.add_argument("--device", default=None, metavar="D", help="OpenCL device for the workers")
     p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S", help="tile lease seconds")
-    p.add_argument("--max-attempts", type=int, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N",
+    p.add_argument("--max-attempts", type=_at_least_one, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N",
                    help="dead-letter a tile after N failed attempts (default 3)")
     p.set_defaults(func=cmd_render)
 
@@ -47,7 +60,8 @@ def register(subparsers) -> None:
     p.add_argument("job", metavar="JOB.toml")
     _redis_arg(p)
     p.add_argument("--out-root", default=".", metavar="DIR", help="check output paths against this root")
-    p.add_argument("--max-attempts", type=int, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N")
+    p.add_argument("--max-attempts", type=_at_least_one, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N",
+                   help="dead-letter a tile after N failed attempts (default 3)")
     p.set_defaults(func=cmd_submit)
 
     p = subparsers.add_parser("scheduler", help="expand jobs, reclaim leases, write frames (runs until stopped)")

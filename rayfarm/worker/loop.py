@@ -59,6 +59,7 @@ class Prepared:
     bvh_key: str = None
     bvh_counters: dict = field(default_factory=dict)  # builds, hits_<tier>, build_seconds, wait_seconds
     build_seconds: float = None
+    jobs: set = field(default_factory=set)  # jobs whose BVH counters already count this scene
 
 
 def stats_dict(stats) -> dict:
@@ -381,13 +382,21 @@ class Worker:
         field_ = meta["bvh_field"]
         if field_ in self.prepared:
             self.prepared.move_to_end(field_)
-            return self.prepared[field_]
+            prepared = self.prepared[field_]
+            if prepared.bvh_counters and meta["id"] not in prepared.jobs:
+                # Another job's scene, already in this worker's memory: that is a memory
+                # hit for this job too, else its status would show no BVH source at all.
+                prepared.jobs.add(meta["id"])
+                self.farm.record_bvh(meta["id"], {"hits_memory": 1})
+                self.count(bvh_hits_memory=1)
+            return prepared
         blob = self.farm.get_scene(meta["scene"])  # raises CacheIntegrityError if corrupt
         prepared = self.renderer.prepare(meta, blob)
         self.prepared[field_] = prepared
         while len(self.prepared) > PREPARED_KEEP:
             self.prepared.popitem(last=False)
         counters = dict(prepared.bvh_counters)
+        prepared.jobs.add(meta["id"])
         if counters:
             self.farm.record_bvh(meta["id"], counters)
             self.count(bvh_builds=counters.get("builds", 0), bvh_build_seconds=counters.get("build_seconds", 0.0),

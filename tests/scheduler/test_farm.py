@@ -117,6 +117,17 @@ def test_higher_priority_tiles_go_first(redis_url, tmp_path):
     assert order == [high] * 18 + [low] * 18
 
 
+def test_a_second_job_on_a_prepared_scene_counts_a_memory_hit_not_a_build(redis_url, tmp_path):
+    farm = q.FarmQueue(connect(redis_url))
+    first = submit_job(farm, make_job(tmp_path, name="first", frames="1"))
+    second = submit_job(farm, make_job(tmp_path, name="second", frames="1"))
+    _, (worker,) = run_farm(redis_url, [first, second], [StandInRenderer()], tmp_path)
+    a, b = farm.progress(first)["bvh"], farm.progress(second)["bvh"]
+    assert a.get("builds") == 1 and a.get("hits_memory", 0) == 0
+    assert b.get("builds", 0) == 0 and b.get("hits_memory") == 1  # the worker's own prepared scene
+    assert worker.counters["bvh_builds"] == 1 and worker.counters["bvh_hits_memory"] == 1
+
+
 def test_bad_spec_is_rejected_with_every_problem_and_nothing_queued(redis_url, tmp_path):
     write_scene(tmp_path)
     bad = tmp_path / "bad.toml"

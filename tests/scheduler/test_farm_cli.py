@@ -102,6 +102,12 @@ def test_status_cancel_and_retry_by_name(redis_url, tmp_path):
     assert q.FarmQueue(connect(redis_url)).progress(poison_id)["queued"] == 1
 
 
+def test_max_attempts_below_one_is_a_usage_error_and_nothing_is_queued(redis_url, tmp_path):
+    proc = rayfarm("submit", str(_job_file(tmp_path)), "--redis", redis_url, "--max-attempts", "0")
+    assert proc.returncode == 2 and "--max-attempts" in proc.stderr and "Traceback" not in proc.stderr
+    assert connect(redis_url).dbsize() == 0
+
+
 def test_unreachable_redis_is_one_clear_line(tmp_path):
     proc = rayfarm("status", "--redis", "redis://127.0.0.1:1/0")
     assert proc.returncode == 6 and "cannot reach Redis" in proc.stderr
