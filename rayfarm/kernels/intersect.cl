@@ -20,8 +20,10 @@ typedef char rf_check_node_bytes[(sizeof(rf_node) == RF_NODE_BYTES) ? 1 : -1];
 typedef char rf_check_triangle_floats[(RF_TRIANGLE_FLOATS == 12) ? 1 : -1];
 /* The traversals read node i as two float4s, (bmin, node_count) and (bmax, extra):
  * a reordered NODE_DTYPE must fail the build, not traverse garbage. */
-typedef char rf_check_node_words[(RF_NODE_WORD_BMIN == 0 && RF_NODE_WORD_COUNT == 3 && RF_NODE_WORD_BMAX == 4
-                                  && RF_NODE_WORD_EXTRA == 7) ? 1 : -1];
+typedef char rf_check_node_words_bmin[(RF_NODE_WORD_BMIN == 0) ? 1 : -1];
+typedef char rf_check_node_words_count[(RF_NODE_WORD_COUNT == 3) ? 1 : -1];
+typedef char rf_check_node_words_bmax[(RF_NODE_WORD_BMAX == 4) ? 1 : -1];
+typedef char rf_check_node_words_extra[(RF_NODE_WORD_EXTRA == 7) ? 1 : -1];
 
 /* 1 + 2*gamma(3) with gamma(n) = n*eps / (1 - n*eps), eps = 2^-24: the
  * factor that makes a float32 slab exit distance conservative (pbrt-v4). */
