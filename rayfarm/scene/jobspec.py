@@ -220,6 +220,10 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
         _check_tiling(problems, render)
     if frames is not _BAD and track is not _BAD:
         _check_frames_in_span(problems, frames, track)
+    elif frames is not _BAD:  # e.g. a bad fov: the keys may still be fine, so check their span too
+        keys = _camera_keys([], camera_t)  # its own problems were reported by _camera_track
+        if keys is not _BAD:
+            _frames_outside(problems, frames, min(k.frame for k in keys), max(k.frame for k in keys))
     if template is not _BAD and name is not _BAD and frames is not _BAD:
         _check_output_paths(problems, template, name, frames, root)
     if problems:
@@ -630,13 +634,7 @@ def _camera_key(problems, i, item):
 
 def _check_frames_in_span(problems, frames, track) -> None:
     """Every rendered frame inside the keys' span, with a usable camera on it."""
-    first, last = track.span
-    outside = [f for f in frames if not first <= f <= last]
-    if outside:
-        problems.append(
-            f"[job].frames: {_frame_list(outside)} outside the camera keys' span {first}..{last}; "
-            "add camera keys or shorten the frame range"
-        )
+    if _frames_outside(problems, frames, *track.span):
         return
     degenerate = []
     for frame in frames:
@@ -647,6 +645,17 @@ def _check_frames_in_span(problems, frames, track) -> None:
         problems.append(f"[camera] on frame {frame}: {reason}")
     if len(degenerate) > MAX_REPORTED_FRAMES:
         problems.append(f"[camera]: {len(degenerate) - MAX_REPORTED_FRAMES} more frames with a degenerate camera")
+
+
+def _frames_outside(problems, frames, first, last) -> bool:
+    """Report the frames outside the keys' span ``first..last``; whether there were any."""
+    outside = [f for f in frames if not first <= f <= last]
+    if outside:
+        problems.append(
+            f"[job].frames: {_frame_list(outside)} outside the camera keys' span {first}..{last}; "
+            "add camera keys or shorten the frame range"
+        )
+    return bool(outside)
 
 
 def camera_problem(camera: Camera):

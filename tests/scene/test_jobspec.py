@@ -571,10 +571,10 @@ def test_all_problems_are_reported_together(scene_dir):
     problems = problems_of(spec, scene_dir)
     expected = ["unknown key [render].colour", "[render].width = 0", "[render].sampler = 'rng'",
                 "[bvh].bins = 0", "[camera].fov must be a finite number", "file not found: 'missing.obj'",
-                "leaves the output root"]
+                "leaves the output root", "frames 4, 5, 6, 7, 8, ... (6 frames) are outside the camera keys' span 1..3"]
     for fragment in expected:
         assert sum(fragment in p for p in problems) == 1, (fragment, problems)
-    assert len(problems) == len(expected)  # the frames check waits for a valid camera
+    assert len(problems) == len(expected)  # the keys' span is checked even though the fov is bad
     with pytest.raises(JobSpecError) as info:
         parse_job(spec, base_dir=scene_dir, out_root=scene_dir, source="bad.toml")
     message = str(info.value)
