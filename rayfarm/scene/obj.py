@@ -3,7 +3,9 @@
 Why not trimesh for OBJ: trimesh 5.2.5 reads the McGuire Cornell boxes
 (CornellBox-Original, -Mirror, -Empty-*) with the right face count but the wrong
 geometry (bbox max x 0.13 instead of 1.0; see the manifest's
-``trimesh_geometry_correct: false``). Two things in those files trip it:
+``trimesh_geometry_correct: false``). It misplaces the walls of CornellBox-Glossy and
+-Glossy-Floor too, although the manifest marks those correct: there the bbox happens
+to come out right (tests/scene/test_mesh.py). Two things in those files trip it:
 
 * ``v<TAB>x y z`` lines: its vertex regex wants a space after ``v``, so those
   positions are silently skipped and every later index points at the wrong vertex;

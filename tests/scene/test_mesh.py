@@ -43,14 +43,57 @@ def test_manifest_counts_and_bbox(entry):
     np.testing.assert_allclose(hi, entry["bbox_max"], rtol=0, atol=1e-5 * scale)
 
 
+def _trimesh_triangles(path):
+    """trimesh's (n, 3, 3) triangles of an OBJ, geometry by geometry (its force="mesh"
+    concatenation deep-copies materials, which needs PIL for textured files)."""
+    scene = trimesh.load(path, force="scene", process=False)
+    return np.concatenate([np.asarray(g.vertices)[g.faces] for g in scene.geometry.values()])
+
+
+# Flagged trimesh_geometry_correct in the manifest, but trimesh 5.2.5 puts the walls'
+# triangles on other objects' vertices (relative indices again); the bbox happens to
+# come out right, which is presumably all the flag checked. See the test below.
+MANIFEST_FLAG_WRONG = ("scenes/cornell-box/CornellBox-Glossy.obj", "scenes/cornell-box/CornellBox-Glossy-Floor.obj")
+
+
+def _obj_entries(correct):
+    """Manifest OBJ entries by their trimesh_geometry_correct flag (OBJ is read by our reader;
+    entries with zero-area triangles are left out: we drop those, trimesh keeps them)."""
+    return [e["path"] for e in _manifest_entries() if e["path"].endswith(".obj")
+            and e["trimesh_geometry_correct"] is correct and e["zero_area_triangles"] == 0
+            and e["path"] not in MANIFEST_FLAG_WRONG]
+
+
 @requires_shared
-@pytest.mark.parametrize("name", ["teapot/teapot.obj", "suzanne/suzanne.obj", "cornell-box/CornellBox-Sphere.obj"])
-def test_obj_matches_trimesh_where_trimesh_is_right(name):
+@pytest.mark.parametrize("path", _obj_entries(True), ids=lambda p: p.split("/")[-1])
+def test_obj_matches_trimesh_where_trimesh_is_right(path):
     """On files the manifest marks trimesh_geometry_correct, the same triangle multiset."""
-    ours = load_mesh(SCENES / name)
-    theirs = trimesh.load(SCENES / name, force="mesh", process=False)
-    ref = np.asarray(theirs.vertices, dtype=np.float32)[theirs.faces]
+    ours = load_mesh(SCENES.parent / path)
+    ref = _trimesh_triangles(SCENES.parent / path).astype(np.float32)
     np.testing.assert_array_equal(canonical(ours.triangles), canonical(ref))
+
+
+@requires_shared
+@pytest.mark.parametrize("path", _obj_entries(False), ids=lambda p: p.split("/")[-1])
+def test_trimesh_is_wrong_where_the_manifest_says_so(path):
+    """Where the manifest marks trimesh wrong, trimesh's bbox misses the manifest's (ours
+    matches it, test_manifest_counts_and_bbox): the reason for rayfarm.scene.obj."""
+    entry = next(e for e in _manifest_entries() if e["path"] == path)
+    tris = _trimesh_triangles(SCENES.parent / path).reshape(-1, 3)
+    expected = np.concatenate([entry["bbox_min"], entry["bbox_max"]])
+    assert not np.allclose(np.concatenate([tris.min(0), tris.max(0)]), expected, atol=1e-3)
+
+
+@requires_shared
+@pytest.mark.parametrize("path", MANIFEST_FLAG_WRONG, ids=lambda p: p.split("/")[-1])
+def test_glossy_walls_where_trimesh_misreads_them(path):
+    """The left wall's own vertices (lines 2970-2973 of the file) are at x = -1.02..-0.99:
+    ours puts its triangles there; trimesh puts them at the ceiling light's height."""
+    mesh = load_mesh(SCENES.parent / path)
+    wall = mesh.triangles[mesh.material_index == [m.name for m in mesh.materials].index("leftWall")]
+    assert len(wall) == 2 and np.all(wall[..., 0] <= -0.99)
+    theirs = trimesh.load(SCENES.parent / path, force="scene", process=False).geometry["leftWall"]
+    assert not np.all(np.asarray(theirs.vertices)[theirs.faces][..., 0] <= -0.99)
 
 
 @requires_shared
