@@ -57,10 +57,10 @@ def get_device(spec=None):
     if not devices:
         raise DeviceError("no OpenCL device found; install pocl-binary-distribution")
     if spec in (None, ""):
-        for dev in devices:
-            if "portable computing language" in dev.platform.name.lower():
-                return dev
-        return devices[0]
+        pocl = [dev for dev in devices if "portable computing language" in dev.platform.name.lower()]
+        # PoCL's CPU device, not a PoCL GPU back-end (pocl-cuda) that may come first
+        cpu = [dev for dev in pocl if dev.type & _cl().device_type.CPU]
+        return (cpu or pocl or devices)[0]
     spec = str(spec)
     if spec.isdigit():
         idx = int(spec)
