@@ -51,6 +51,7 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="end with one JSON summary line on stdout")
     p.add_argument("--cache-dir", default=None, metavar="DIR", help="BVH disk cache for the workers")
     p.add_argument("--device", default=None, metavar="D", help="OpenCL device for the workers")
+    p.add_argument("--no-shared-cache", action="store_true", help="workers keep BVHs out of Redis")
     p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S", help="tile lease seconds")
     p.add_argument("--max-attempts", type=_at_least_one, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N",
                    help="dead-letter a tile after N failed attempts (default 3)")
@@ -219,7 +220,7 @@ def format_status(jobs: list, workers: list) -> str:
 
 
 def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, lease_s=q.DEFAULT_LEASE_S,
-                  id_prefix=None) -> list:
+                  id_prefix=None, shared_cache=True) -> list:
     """Start ``n`` ``rayfarm worker`` subprocesses (ids ``id_prefix-i``); logs go to ``log_dir``."""
     env = dict(os.environ)
     # Each PoCL CPU process uses every core by default; N of them would oversubscribe.
@@ -236,6 +237,8 @@ def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, 
             cmd += ["--device", str(device)]
         if cache_dir is not None:
             cmd += ["--cache-dir", str(cache_dir)]
+        if not shared_cache:
+            cmd += ["--no-shared-cache"]
         log = open(log_dir / f"worker-{i}.log", "wb")
         procs.append((subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env), log))
     return procs
@@ -323,7 +326,8 @@ def _render_with(args, job, mesh, url: str) -> int:
     t0 = time.monotonic()
     with tempfile.TemporaryDirectory(prefix="rayfarm-workers-") as log_dir:
         prefix = f"render-{job_id}-{os.getpid()}"
-        procs = spawn_workers(url, args.workers, Path(log_dir), args.device, args.cache_dir, args.lease, prefix)
+        procs = spawn_workers(url, args.workers, Path(log_dir), args.device, args.cache_dir, args.lease, prefix,
+                              shared_cache=not args.no_shared_cache)
         try:
             p = _drive(farm, sched, job_id, bar, procs, Path(log_dir))
         finally:

@@ -22,6 +22,8 @@ def register(subparsers) -> None:
     p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S",
                    help=f"lease seconds; heartbeat every lease/3 (default {q.DEFAULT_LEASE_S:g})")
     p.add_argument("--id", default=None, help="worker id (default host-pid-random)")
+    p.add_argument("--no-shared-cache", action="store_true",
+                   help="BVH cache without its Redis tier: memory and disk only, no farm-wide build lock")
     p.set_defaults(func=run)
 
 
@@ -47,7 +49,8 @@ def run(args) -> int:
     if not args.redis:
         raise QueueError("no Redis given: pass --redis URL or set RAYFARM_REDIS")
     client = connect(args.redis)
-    renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client)
+    renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client,
+                              shared_tier=not args.no_shared_cache)
     stop = threading.Event()
     install_stop_handlers(stop)
     worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop)

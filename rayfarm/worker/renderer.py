@@ -19,13 +19,13 @@ log = logging.getLogger("rayfarm.worker")
 class OpenCLRenderer:
     """Renders tiles with :func:`rayfarm.kernels.render.render_tile` on one device."""
 
-    def __init__(self, device=None, cache_dir=None, redis_client=None):
+    def __init__(self, device=None, cache_dir=None, redis_client=None, shared_tier=True):
         from rayfarm.bvh_cache.cache import BVHCache
         from rayfarm.kernels import device as devmod
 
         self.device = devmod.get_device(device)
         self.queue = devmod.get_queue(self.device)
-        self.cache = BVHCache(cache_dir=cache_dir, redis_client=redis_client)
+        self.cache = BVHCache(cache_dir=cache_dir, redis_client=redis_client, shared_tier=shared_tier)
 
     def prepare(self, meta: dict, blob: bytes) -> Prepared:
         """Mesh from its verified blob, BVH from the cache (or one build), uploaded once."""
