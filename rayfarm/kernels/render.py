@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rayfarm.bvh_cache import layout
+from rayfarm.bvh_cache.sah import tree_depth
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
 from rayfarm.kernels import samplers
@@ -93,21 +94,6 @@ def _resolve_queue(device_or_queue):
         return device_or_queue.device, device_or_queue.context, device_or_queue
     dev = device_or_queue if isinstance(device_or_queue, cl.Device) else devmod.get_device(device_or_queue)
     return dev, devmod.get_context(dev), devmod.get_queue(dev)
-
-
-def tree_depth(nodes: np.ndarray) -> int:
-    """Edges on the longest root-to-leaf path of a flat BVH (0 for one leaf)."""
-    count = nodes["node_count"].astype(np.int64)
-    if len(count) == 0:
-        return 0
-    frontier = np.array([0], dtype=np.int64)
-    depth = -1
-    while len(frontier):
-        depth += 1
-        inner = frontier[count[frontier] > 1]
-        left = inner + 1
-        frontier = np.concatenate([left, left + count[left]])
-    return depth
 
 
 def _check_bvh(nodes: np.ndarray, tri_order: np.ndarray, n_triangles: int):
