@@ -332,6 +332,7 @@ def _render_with(args, job, mesh, url: str) -> int:
             p = _drive(farm, sched, job_id, bar, procs, Path(log_dir))
         finally:
             stop_workers(procs)
+            _echo_warnings(Path(log_dir))
         seconds = time.monotonic() - t0
         workers = [w for w in farm.workers() if w["id"].startswith(prefix + "-")]
     bar.close(p)
@@ -359,6 +360,18 @@ def _drive(farm, sched, job_id, bar, procs, log_dir: Path) -> dict:
         if all(proc.poll() is not None for proc, _ in procs):
             tail = _log_tail(log_dir / "worker-0.log")
             raise RayfarmError(f"every worker exited before job {job_id} finished; worker-0 log:\n{tail}")
+
+
+def _echo_warnings(log_dir: Path, limit: int = 10) -> None:
+    """Show the workers' warnings (a corrupt cache entry, a failed tile) before their logs go."""
+    lines = []
+    for path in sorted(log_dir.glob("worker-*.log")):
+        text = path.read_text(errors="replace")
+        lines += [f"{path.stem}: {line}" for line in text.splitlines() if " WARNING " in line]
+    for line in lines[:limit]:
+        print(f"rayfarm: {line}", file=sys.stderr)
+    if len(lines) > limit:
+        print(f"rayfarm: ... and {len(lines) - limit} more worker warning(s)", file=sys.stderr)
 
 
 def _report(farm, job_id: str, summary: dict, embedded: bool) -> None:

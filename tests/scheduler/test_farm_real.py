@@ -163,6 +163,22 @@ def test_no_shared_cache_keeps_bvhs_out_of_redis(redis_url, tmp_path, reference)
         _check_files(tmp_path, reference)
 
 
+def test_render_reports_a_corrupt_disk_entry_rebuilds_it_and_the_frames_are_unchanged(tmp_path, reference):
+    cmd = [sys.executable, "-m", "rayfarm.cli", "render", str(_write_job(tmp_path, 64)), "--out-root", str(tmp_path),
+           "--json", "--cache-dir", str(tmp_path / "cache")]
+    assert subprocess.run(cmd, cwd=REPO, capture_output=True, timeout=150).returncode == 0
+    (entry,) = (tmp_path / "cache" / "bvh").glob("*.rfbvh")
+    data = bytearray(entry.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    entry.write_bytes(bytes(data))
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["bvh"]["corrupt_discarded"] >= 1 and summary["bvh_builds"] == 1
+    assert "WARNING" in proc.stderr and entry.stem in proc.stderr  # the warning names the key
+    _check_files(tmp_path, reference)
+
+
 def test_kill_9_a_real_worker_mid_job_frames_still_identical(redis_url, tmp_path, reference_slow):
     import os
     import signal
