@@ -754,6 +754,18 @@ class FarmQueue:
         pipe.xdel(frames_stream(), ready.entry_id)
         pipe.execute()
 
+    def leased_frames(self, job_id: str) -> list:
+        """Frames with a tile leased to a worker now (XPENDING, then those entries' payloads)."""
+        stream = tiles_stream(job_id)
+        try:
+            pending = self.r.xpending_range(stream, WORKERS_GROUP, "-", "+", 10_000)
+        except redis.ResponseError:  # no group: not expanded yet, or cancelled
+            return []
+        pipe = self.r.pipeline(transaction=False)
+        for entry in pending:
+            pipe.xrange(stream, entry["message_id"], entry["message_id"])
+        return sorted({decode(reply[0][1][b"tile"])["frame"] for reply in pipe.execute() if reply})
+
     def outputs(self, job_id: str) -> dict:
         """frame -> list of files written, for the frames written so far."""
         raw = self.r.hgetall(outputs_key(job_id))

@@ -109,6 +109,16 @@ def test_expired_lease_is_requeued_and_a_heartbeat_keeps_it(redis_url):
     assert "lease expired" in farm.last_error(again)
 
 
+def test_leased_frames_are_the_frames_of_tiles_in_workers_hands(redis_url):
+    farm = q.FarmQueue(_client(redis_url))
+    job_id = _queued_job(farm, tiles=2, frame=7)
+    assert farm.leased_frames(job_id) == [] and farm.leased_frames("no-such-job") == []
+    claim = farm.claim(job_id, "w")
+    assert farm.leased_frames(job_id) == [7]
+    farm.requeue(claim)
+    assert farm.leased_frames(job_id) == []
+
+
 def test_a_tile_past_its_attempts_is_dead_lettered_with_its_error(redis_url):
     farm = q.FarmQueue(_client(redis_url))
     job_id = _queued_job(farm, tiles=1, max_attempts=2)

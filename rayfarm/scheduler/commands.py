@@ -153,9 +153,14 @@ def cmd_scheduler(args) -> int:
 
 
 def job_summary(farm, job_id: str) -> dict:
-    """A job's progress plus its dead tiles' errors, for ``status``."""
+    """A job's progress plus its dead tiles' errors and its frames by state, for ``status``."""
     p = farm.progress(job_id)
-    p["dead_tiles"] = {t: rec["error"] for t, rec in farm.dead_tiles(job_id).items()}
+    dead = farm.dead_tiles(job_id)
+    p["dead_tiles"] = {t: rec["error"] for t, rec in dead.items()}
+    dead_frames = {rec["tile"]["frame"] for rec in dead.values()}  # cannot be written until `retry`
+    running_frames = set(farm.leased_frames(job_id)) - dead_frames
+    p["frames_dead"], p["frames_running"] = len(dead_frames), len(running_frames)
+    p["frames_queued"] = max(p["frames_total"] - p["frames_done"] - len(dead_frames) - len(running_frames), 0)
     return p
 
 
@@ -200,6 +205,7 @@ def format_status(jobs: list, workers: list) -> str:
     for p in jobs:
         lines.append(
             f"  {p['job']:<24} {p['state']:<10} frames {p['frames_done']}/{p['frames_total']} "
+            f"(queued {p['frames_queued']} running {p['frames_running']} dead {p['frames_dead']}) "
             f"tiles {p['tiles_done']}/{p['tiles_total']} queued {p['queued']} running {p['running']} "
             f"dead {p['dead']}  {_bvh_text(p['bvh'])}"
         )

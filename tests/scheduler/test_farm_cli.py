@@ -97,9 +97,13 @@ def test_status_cancel_and_retry_by_name(redis_url, tmp_path):
     status = json.loads(rayfarm("status", poison_id, "--redis", redis_url, "--json").stdout)
     [job] = status["jobs"]
     assert job["state"] == "incomplete" and "poisoned tile 1:0" in job["dead_tiles"]["1:0"]
+    frames = ("frames_done", "frames_queued", "frames_running", "frames_dead")
+    assert tuple(job[k] for k in frames) == (1, 0, 0, 1)  # frame 2 written, frame 1 blocked by its dead tile
     retry = rayfarm("retry", poison_id, "--redis", redis_url)
     assert retry.returncode == 0 and "requeued 1" in retry.stdout
     assert q.FarmQueue(connect(redis_url)).progress(poison_id)["queued"] == 1
+    [job] = json.loads(rayfarm("status", poison_id, "--redis", redis_url, "--json").stdout)["jobs"]
+    assert tuple(job[k] for k in frames) == (1, 1, 0, 0)
 
 
 def test_max_attempts_below_one_is_a_usage_error_and_nothing_is_queued(redis_url, tmp_path):
