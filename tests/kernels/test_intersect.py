@@ -191,11 +191,11 @@ def test_full_big_scenes_against_float64_flat_traversal(path):
     bvh = build_bvh(mesh.triangles)
     scene = render.upload_scene(None, mesh, bvh)
     tris64 = mesh.triangles.astype(np.float64)
-    o, d = random_rays(tris64, 1000, np.random.default_rng(len(path)))
+    o, d = random_rays(tris64, 3000, np.random.default_rng(len(path)))
     leaf, t_ref = traverse_flat_batch(bvh.nodes, tris64[bvh.tri_order], o, d)
     tri_ref = np.where(leaf >= 0, np.asarray(bvh.tri_order)[np.maximum(leaf, 0)], -1)
     for traversal in ("ordered", "skip"):
-        assert check_closest(scene, tris64, o, d, traversal, (tri_ref, t_ref)) > 300
+        assert check_closest(scene, tris64, o, d, traversal, (tri_ref, t_ref)) > 900
 
 
 def test_axis_parallel_rays_in_a_cube():
