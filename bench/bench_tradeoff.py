@@ -23,6 +23,7 @@ frame as one tile, then ``box_downsample``) and grey albedo 1 (so pixel values a
 Writes the "Speed vs accuracy" section of docs/BENCHMARKS.md.
 
 Usage: .venv/bin/python bench/bench_tradeoff.py [--quick] [--no-write]
+(``--quick``: 160×120, three sample counts, about 30 s; prints the section, writes nothing.)
 """
 
 import argparse
@@ -421,7 +422,8 @@ of {1 / ERROR_GAIN:g} or more) for samplers at {MAP_SAMPLES} samples per subpixe
 def main() -> int:
     """Measure every view, write PNGs and the BENCHMARKS.md section."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="160x120, samples 1/4/16: a fast check of the path")
+    parser.add_argument("--quick", action="store_true",
+                        help="160x120, samples 1/4/16: a fast check of the path (prints, writes nothing in docs/)")
     parser.add_argument("--no-write", action="store_true", help="print the section, write nothing in docs/")
     args = parser.parse_args()
     counts = (1, 4, 16) if args.quick else SAMPLE_COUNTS
@@ -430,7 +432,7 @@ def main() -> int:
     results = [measure_view(view, counts, log) for view in views(args.quick)]
     text = section(results, args, time.perf_counter() - start)
     print(text)
-    if not args.no_write:
+    if not (args.no_write or args.quick):  # a quick check must not replace the measured tables
         for result in results:
             plot_view(result, DOCS / f"tradeoff_{result['name']}.png")
             error_map_sheet(result, DOCS / f"tradeoff_errors_{result['name']}.png")
