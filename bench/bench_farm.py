@@ -18,8 +18,6 @@ Writes its tables into the "Farm" section of docs/BENCHMARKS.md.
 
 import argparse
 import datetime
-import os
-import platform
 import socket
 import subprocess
 import sys
@@ -32,31 +30,18 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import machine, write_section  # noqa: E402
 from rayfarm import queue as q  # noqa: E402
 from rayfarm.redisconn import EmbeddedRedis, connect  # noqa: E402
 from rayfarm.scheduler.service import Scheduler  # noqa: E402
 from rayfarm.scheduler.submit import submit_job  # noqa: E402
 
-DOCS = REPO / "docs" / "BENCHMARKS.md"
 LEASE_S = 3.0  # short, so heartbeats (lease/3) publish the workers' counters quickly
-SECTION = "## Farm"
-NEXT_SECTION = "## BVH cache"
 
 
 # --- helpers ------------------------------------------------------------------------
 
 
-def machine() -> str:
-    """nproc and CPU model, for the tables."""
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()} CPUs ({model}), {platform.system()} {platform.release()}"
 
 
 def orbit_job(out_root: Path, frames: str, name: str):
@@ -226,9 +211,12 @@ def local_redis_url():
 
 def overhead_table(anchor: dict, rows: list, frames: str) -> str:
     """Markdown for the overhead benchmark."""
+    from rayfarm.scene.jobspec import load_job
+
+    r = load_job(REPO / "examples" / "orbit.toml").render
     lines = [
-        f"Orbit scene (teapot + ground, examples/orbit.toml: 640x360, k=2, 64-px tiles, "
-        f"8 fibonacci AO samples), frames {frames}, embedded Redis, warm workers.",
+        f"Orbit scene (teapot + ground, examples/orbit.toml: {r.width}x{r.height}, k={r.supersampling}, "
+        f"{r.tile}-px tiles, {r.samples} {r.sampler} AO samples), frames {frames}, embedded Redis, warm workers.",
         "",
         f"Anchor, same tiles in one process (render_tile + box filter, no farm): "
         f"{anchor['wall']:.2f} s wall, {anchor['render']:.2f} s in render_tile.",
@@ -254,13 +242,6 @@ def throughput_table(rows: list) -> str:
     return "\n".join(lines)
 
 
-def update_docs(body: str) -> None:
-    """Replace the Farm section of docs/BENCHMARKS.md with ``body``."""
-    text = DOCS.read_text()
-    start = text.index(SECTION)
-    end = text.find(NEXT_SECTION, start + len(SECTION))
-    end = len(text) if end < 0 else end
-    DOCS.write_text(text[:start] + SECTION + "\n\n" + body.strip() + "\n\n" + text[end:])
 
 
 def main(argv=None) -> int:
@@ -307,7 +288,7 @@ def main(argv=None) -> int:
         "",
         overhead_table(anchor, rows, args.frames),
         "",
-        "This 2-core machine is shared with four other sessions' builds and tests while it runs, so "
+        "This 2-core machine may be shared with other work while it runs, so "
         "expect tens of percent between runs (both runs per worker count are shown; the anchor is "
         "measured in the same run). Two workers on two cores cannot beat one: PoCL already spreads one "
         "worker's tile over both cores, and `rayfarm render` gives each of N local workers cores/N "
@@ -322,7 +303,7 @@ def main(argv=None) -> int:
     ])
     print(body)
     if not args.no_docs:
-        update_docs(body)
+        write_section("Farm", body)
     return 0
 
 
