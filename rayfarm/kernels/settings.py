@@ -4,7 +4,7 @@ The job spec (``rayfarm.scene.jobspec``) fills :class:`RenderSettings`; the rend
 (``rayfarm.kernels.render``) reads it. Defaults here are the documented defaults.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 
 @dataclass(frozen=True)
