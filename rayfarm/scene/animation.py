@@ -20,6 +20,10 @@ look_at are interpolated independently, each with the same rule:
 
 Frames outside ``[first key, last key]`` are an error: the job spec rejects them before
 anything is queued, and :meth:`CameraTrack.camera_at` raises ``ValueError``.
+
+The curve code is :func:`interpolate`, shared with the object channels of
+:mod:`rayfarm.scene.objects`, which also use its third rule, ``"step"`` (hold the previous
+key's value until the next key's frame); cameras accept only :data:`INTERPOLATIONS`.
 """
 
 from dataclasses import dataclass
@@ -28,7 +32,8 @@ import numpy as np
 
 from rayfarm.scene.camera import Camera
 
-INTERPOLATIONS = ("catmull-rom", "linear")
+INTERPOLATIONS = ("catmull-rom", "linear")  # camera tracks
+RULES = ("catmull-rom", "linear", "step")  # everything interpolate() knows
 
 
 @dataclass(frozen=True)
@@ -88,16 +93,9 @@ class CameraTrack:
         if not self.covers(frame):
             first, last = self.span
             raise ValueError(f"frame {frame} is outside the camera keys' span {first}..{last}")
-        for key in self.keys:  # exactly the key on its own frame, no rounding
-            if key.frame == frame:
-                return np.array(key.position, dtype=np.float64), np.array(key.look_at, dtype=np.float64)
-        times = np.array([k.frame for k in self.keys], dtype=np.float64)
+        times = [k.frame for k in self.keys]
         points = np.array([[k.position, k.look_at] for k in self.keys], dtype=np.float64)
-        i = int(np.searchsorted(times, frame, side="right")) - 1  # segment [i, i+1]
-        if self.interpolation == "linear":
-            value = _lerp(times[i], times[i + 1], points[i], points[i + 1], float(frame))
-        else:
-            value = _catmull_rom_segment(times, points, i, float(frame))
+        value = interpolate(times, points, frame, self.interpolation)
         return value[0], value[1]
 
     def to_dict(self) -> dict:
@@ -116,6 +114,30 @@ class CameraTrack:
             CameraKey(int(k["frame"]), tuple(k["position"]), tuple(k["look_at"])) for k in d["keys"]
         )
         return cls(keys=keys, fov=float(d["fov"]), up=tuple(d["up"]), interpolation=d["interpolation"])
+
+
+def interpolate(times, points, t, rule) -> np.ndarray:
+    """The curve through ``points`` (float64, shape (n, ...)) at key ``times`` at ``t``.
+
+    ``times`` ascend strictly and ``t`` lies in ``[times[0], times[-1]]`` (else
+    ``ValueError``); the caller decides what happens outside (cameras refuse, objects
+    hold their end keys). On a key's own time the result is exactly that key's point, no
+    rounding. ``rule`` is one of :data:`RULES`: ``"linear"``, ``"catmull-rom"`` (see the
+    module docstring) or ``"step"`` (the previous key's point until the next key's time).
+    """
+    if rule not in RULES:
+        raise ValueError(f"unknown interpolation {rule!r}")
+    times = np.asarray(times, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    t = float(t)
+    if not times[0] <= t <= times[-1]:
+        raise ValueError(f"{t} is outside the keys' span {times[0]:g}..{times[-1]:g}")
+    i = int(np.searchsorted(times, t, side="right")) - 1  # segment [i, i+1], or the last key
+    if times[i] == t or rule == "step":
+        return points[i].copy()
+    if rule == "linear":
+        return _lerp(times[i], times[i + 1], points[i], points[i + 1], t)
+    return _catmull_rom_segment(times, points, i, t)
 
 
 def _lerp(t0, t1, p0, p1, t):

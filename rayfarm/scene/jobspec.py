@@ -1,17 +1,25 @@
 """The TOML job spec, validated completely into a :class:`Job` (user docs: docs/jobs.md).
 
 A job spec has five tables: ``[job]`` (name, frames, output, priority), ``[scene]``
-(mesh), ``[render]`` (the fields of :class:`~rayfarm.kernels.settings.RenderSettings`,
-whose defaults are the defaults here), ``[bvh]`` (builder, bins) and ``[camera]`` (fov,
-up, interpolation, keys). Only ``[job].name``, ``[job].frames``, ``[scene].mesh`` and
-``[camera].keys`` are required.
+(mesh, transform), ``[render]`` (the fields of
+:class:`~rayfarm.kernels.settings.RenderSettings`, whose defaults are the defaults here),
+``[bvh]`` (builder, bins) and ``[camera]`` (fov, up, interpolation, keys); and an array of
+tables ``[[object]]`` (name, mesh, interpolation, keys), each an animated object
+(:class:`~rayfarm.scene.objects.SceneObject`) whose mesh is one file or a per-frame
+sequence. ``[scene].mesh`` is the static part of the scene. Required: ``[job].name``,
+``[job].frames``, ``[camera].keys``, and ``[scene].mesh`` unless there is an ``[[object]]``.
 
 :func:`parse_job` checks everything before anything is queued and reports every problem
 at once in one :class:`~rayfarm.errors.JobSpecError` (exit code 2): unknown keys (with a
 "did you mean"), wrong types, sizes outside their caps (the ``MAX_*`` constants below),
-unknown sampler/builder names, missing mesh files, frames outside the camera keys' span,
-NaN/Inf where a finite number is needed, degenerate cameras on any rendered frame, and
-output paths that escape the operator's output root.
+unknown sampler/builder/interpolation names, missing mesh files (for a sequence, every
+rendered frame's file), frames outside the camera keys' span, NaN/Inf where a finite
+number is needed, zero scale components, duplicate object names and key frames,
+degenerate cameras on any rendered frame, and output paths that escape the operator's
+output root.
+
+:meth:`Job.mesh_refs_at` is what a renderer asks per frame: each instance's mesh files
+and its object-to-world matrix (the static scene first, then the objects in spec order).
 
 Paths: input paths (meshes) resolve against the job file's directory; output paths are
 relative to ``out_root`` (``--out-root``, default the current directory) and must stay
@@ -34,6 +42,8 @@ from rayfarm.kernels.settings import RenderSettings
 from rayfarm.scene.animation import INTERPOLATIONS, CameraKey, CameraTrack
 from rayfarm.scene.camera import Camera
 from rayfarm.scene.frames import MAX_FRAME_NUMBER, parse_frames
+from rayfarm.scene.objects import INTERPOLATIONS as OBJECT_INTERPOLATIONS
+from rayfarm.scene.objects import SEQUENCE_FIELD, ObjectKey, SceneObject, compose_affine
 
 # Caps: a value beyond one of these is a typo or would exhaust memory, not a render.
 MAX_WIDTH = 16384  # output pixels
@@ -49,6 +59,8 @@ MAX_SEED = 2**32 - 1  # the seed feeds a 32-bit counter-based hash
 MAX_MESHES = 64  # mesh files per scene
 MAX_NAME_LENGTH = 64
 MAX_CAMERA_KEYS = 10_000
+MAX_OBJECTS = 100_000  # [[object]] tables per job
+MAX_OBJECT_KEYS = 10_000  # keys per object
 MAX_NAME_BYTES = 255  # one path component, the usual filesystem limit (NAME_MAX)
 MAX_PATH_BYTES = 4096  # a whole output path (PATH_MAX)
 
@@ -57,6 +69,7 @@ DEFAULT_PRIORITY = 50
 DEFAULT_BUILDER = "sweep"
 DEFAULT_BINS = 32
 DEFAULT_INTERPOLATION = "catmull-rom"
+DEFAULT_OBJECT_INTERPOLATION = "linear"
 
 # Used when the registries (rayfarm.kernels.samplers, rayfarm.bvh_cache.builders) are
 # not importable yet; the registries are the source of truth once they exist.
@@ -65,7 +78,7 @@ FALLBACK_BUILDERS = ("sweep", "binned", "median")
 TRAVERSALS = ("ordered", "skip")
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-OUTPUT_FIELDS = ("name", "frame")
+OUTPUT_FIELDS = {"name": "x", "frame": 1}  # the fields [job].output may use, with sample values
 OUTPUT_EXTENSIONS = (".exr", ".png")
 # sin(angle) between up and the view direction below which the camera basis is undefined.
 MIN_UP_SINE = 1e-6
@@ -86,12 +99,17 @@ def _render_defaults() -> dict:
 
 SECTION_KEYS = {
     "job": ("name", "frames", "output", "priority"),
-    "scene": ("mesh",),
+    "scene": ("mesh", "transform"),
     "render": tuple(f.name for f in dataclasses.fields(RenderSettings)),
     "bvh": ("builder", "bins"),
     "camera": ("fov", "up", "interpolation", "keys"),
 }
 CAMERA_KEY_KEYS = ("frame", "position", "look_at")
+OBJECT_TABLE = "object"  # the array of tables [[object]], beside the SECTION_KEYS tables
+OBJECT_KEYS = ("name", "mesh", "interpolation", "keys")
+OBJECT_KEY_KEYS = ("frame", "translate", "rotate", "scale")
+TRANSFORM_KEYS = ("translate", "rotate", "scale")  # [scene].transform, and each object key
+SEQUENCE_EXAMPLE = '"sim/ball_{frame:04d}.ply"'
 
 
 # --------------------------------------------------------------------------- the Job
@@ -111,6 +129,8 @@ class Job:
     bvh: dict = field(default_factory=lambda: {"builder": DEFAULT_BUILDER, "bins": DEFAULT_BINS})
     camera: CameraTrack = None
     source: str = "job spec"
+    objects: tuple = ()  # SceneObject, in spec order
+    scene_transform: dict = None  # {translate, rotate, scale} as 3-lists; None is the identity
 
     def output_base(self, frame: int) -> Path:
         """Where ``frame`` is written, resolved under ``out_root``, without extension.
@@ -127,6 +147,31 @@ class Job:
     def camera_at(self, frame) -> Camera:
         """The camera on ``frame``."""
         return self.camera.camera_at(frame)
+
+    def has_objects(self) -> bool:
+        """Whether the job has ``[[object]]`` instances (so it needs the two-level BVH)."""
+        return bool(self.objects)
+
+    def scene_affine(self):
+        """Object-to-world float64 (3, 4) matrix of the static ``[scene].mesh``."""
+        t = self.scene_transform or {}
+        return compose_affine(t.get("translate", (0.0, 0.0, 0.0)), t.get("rotate", (0.0, 0.0, 0.0)),
+                              t.get("scale", (1.0, 1.0, 1.0)))
+
+    def mesh_refs_at(self, frame) -> list:
+        """``[(ref, affine), ...]``, one per instance on ``frame``.
+
+        ``ref`` is a tuple of absolute path strings, loaded together as one mesh: the static
+        scene's ``mesh_paths`` (first, when there are any, with :meth:`scene_affine`), then
+        each object's file on this frame, in spec order, with its float64 (3, 4) matrix.
+        Objects naming the same file give equal refs: one mesh, one BVH, many instances.
+        """
+        refs = []
+        if self.mesh_paths:
+            refs.append((tuple(str(p) for p in self.mesh_paths), self.scene_affine()))
+        for obj in self.objects:
+            refs.append(((str(obj.mesh_path(frame)),), obj.affine_at(frame)))
+        return refs
 
     def tile_count(self) -> int:
         """Tiles per frame: ceil(width / tile) * ceil(height / tile)."""
@@ -161,11 +206,14 @@ class Job:
             "bvh": dict(self.bvh),
             "camera": self.camera.to_dict(),
             "source": self.source,
+            "objects": [o.to_dict() for o in self.objects],
+            "scene_transform": _copy_transform(self.scene_transform),
         }
 
     @classmethod
     def from_dict(cls, d: dict) -> "Job":
-        """Inverse of :meth:`to_dict`. Does not re-validate: mesh files may be elsewhere."""
+        """Inverse of :meth:`to_dict`. Does not re-validate: mesh files may be elsewhere.
+        Dicts from before objects existed (no ``objects``/``scene_transform``) load too."""
         return cls(
             name=d["name"],
             frames=[int(f) for f in d["frames"]],
@@ -177,7 +225,16 @@ class Job:
             bvh=dict(d["bvh"]),
             camera=CameraTrack.from_dict(d["camera"]),
             source=d.get("source", "job spec"),
+            objects=tuple(SceneObject.from_dict(o) for o in d.get("objects", ())),
+            scene_transform=_copy_transform(d.get("scene_transform")),
         )
+
+
+def _copy_transform(t):
+    """A scene transform dict with fresh float lists (None stays None)."""
+    if t is None:
+        return None
+    return {k: [float(x) for x in t[k]] for k in TRANSFORM_KEYS}
 
 
 # --------------------------------------------------------------------------- entry points
@@ -205,12 +262,16 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
     problems = []
     tables = _top_level(problems, data)
     job_t, scene_t, render_t, bvh_t, camera_t = (tables[s] for s in SECTION_KEYS)
+    object_ts = _object_tables(problems, data)
 
     name = _job_name(problems, job_t)
     frames = _job_frames(problems, job_t)
     priority = _job_priority(problems, job_t)
     template = _job_output(problems, job_t)
-    meshes = _scene_meshes(problems, scene_t, Path(base_dir))
+    has_objects = bool(data.get(OBJECT_TABLE)) if isinstance(data, dict) else False
+    meshes = _scene_meshes(problems, scene_t, Path(base_dir), has_objects)
+    transform = _scene_transform(problems, scene_t)
+    objects, object_meshes = _scene_objects(problems, object_ts, Path(base_dir))
     render = _render_settings(problems, render_t)
     bvh = _bvh_settings(problems, bvh_t)
     track = _camera_track(problems, camera_t)
@@ -226,6 +287,9 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
             _frames_outside(problems, frames, min(k.frame for k in keys), max(k.frame for k in keys))
     if template is not _BAD and name is not _BAD and frames is not _BAD:
         _check_output_paths(problems, template, name, frames, root)
+    _check_object_meshes(problems, object_meshes, frames)
+    if frames is not _BAD:
+        _check_object_scales(problems, objects, frames)
     if problems:
         raise JobSpecError(problems, source=source)
     return Job(
@@ -239,6 +303,8 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
         bvh=bvh,
         camera=track,
         source=source,
+        objects=tuple(objects),
+        scene_transform=transform,
     )
 
 
@@ -250,7 +316,9 @@ def _top_level(problems, data) -> dict:
     if not isinstance(data, dict):
         problems.append(f"the job spec must be a TOML table, not {_type_name(data)}")
         data = {}
-    _unknown_keys(problems, data, SECTION_KEYS, "", is_section=True)
+    for key in data:
+        if key not in SECTION_KEYS and key != OBJECT_TABLE:
+            problems.append(f"unknown table [{key}]" + _section_suggestion(key))
     tables = {}
     for section in SECTION_KEYS:
         value = data.get(section, {})
@@ -262,20 +330,30 @@ def _top_level(problems, data) -> dict:
     return tables
 
 
-def _unknown_keys(problems, table, allowed, prefix, is_section=False) -> None:
+def _section_suggestion(key) -> str:
+    """'; did you mean ...?' for an unknown top-level table, or the tables allowed."""
+    names = (*SECTION_KEYS, OBJECT_TABLE)
+    close = difflib.get_close_matches(key, names, n=1, cutoff=0.6)
+    if close:
+        return "; did you mean [[object]]?" if close[0] == OBJECT_TABLE else f"; did you mean [{close[0]}]?"
+    elsewhere = [s for s, keys in SECTION_KEYS.items() if key in keys]
+    if elsewhere:
+        return f"; did you mean [{elsewhere[0]}].{key}?"
+    return f" (allowed: {', '.join(SECTION_KEYS)}) or [[object]]"
+
+
+def _unknown_keys(problems, table, allowed, prefix) -> None:
     """Report keys of ``table`` not in ``allowed``, suggesting the likely intended one."""
     for key in table:
-        if key in allowed:
-            continue
-        what = f"unknown table [{key}]" if is_section else f"unknown key {prefix}{key}"
-        problems.append(what + _suggestion(key, allowed, prefix))
+        if key not in allowed:
+            problems.append(f"unknown key {prefix}{key}" + _suggestion(key, allowed, prefix))
 
 
 def _suggestion(key, allowed, prefix) -> str:
     """'; did you mean ...?' from a close spelling here or the same key in another table."""
     close = difflib.get_close_matches(key, list(allowed), n=1, cutoff=0.6)
     if close:
-        return f"; did you mean {prefix}{close[0]}?" if prefix else f"; did you mean [{close[0]}]?"
+        return f"; did you mean {prefix}{close[0]}?"
     elsewhere = [s for s, keys in SECTION_KEYS.items() if key in keys and f"[{s}]." != prefix]
     if elsewhere:
         return f"; did you mean [{elsewhere[0]}].{key}?"
@@ -382,13 +460,18 @@ def _job_name(problems, t):
     value = _required(problems, t, "job", "name", '"orbit"')
     if value is _BAD:
         return _BAD
+    return _check_name(problems, "[job].name", value, "it becomes part of output paths")
+
+
+def _check_name(problems, where, value, why):
+    """A short identifier (NAME_PATTERN, at most MAX_NAME_LENGTH), or ``_BAD``."""
     if not isinstance(value, str):
-        problems.append(f"[job].name must be a string, not {_type_name(value)} {value!r}")
+        problems.append(f"{where} must be a string, not {_type_name(value)} {value!r}")
         return _BAD
     if not NAME_PATTERN.match(value) or len(value) > MAX_NAME_LENGTH:
         problems.append(
-            f"[job].name = {value!r}: use 1..{MAX_NAME_LENGTH} letters, digits, '.', '_' or '-', "
-            "starting with a letter or digit (it becomes part of output paths)"
+            f"{where} = {_short(value)}: use 1..{MAX_NAME_LENGTH} letters, digits, '.', '_' or '-', "
+            f"starting with a letter or digit ({why})"
         )
         return _BAD
     return value
@@ -418,18 +501,9 @@ def _job_output(problems, t):
     if not isinstance(value, str) or not value.strip():
         problems.append(f"[job].output must be a non-empty string, not {_short(value)}")
         return _BAD
-    try:
-        parsed = [(f, spec) for _, f, spec, _ in string.Formatter().parse(value) if f is not None]
-        unknown = sorted({f for f, _ in parsed if f not in OUTPUT_FIELDS})
-        if unknown:
-            problems.append(f"[job].output = {_short(value)}: unknown field(s) {unknown}; use {{name}} and {{frame}}")
-            return _BAD
-        if any(re.search(r"\d{3,}", spec or "") for _, spec in parsed):  # "{frame:999999999d}"
-            problems.append(f"[job].output = {_short(value)}: a field width of 100 or more is not a file name")
-            return _BAD
-        value.format(name="x", frame=1)
-    except (ValueError, KeyError, IndexError) as exc:
-        problems.append(f"[job].output = {_short(value)} is not a valid template: {exc}")
+    reason = _template_problem(value, OUTPUT_FIELDS, "use {name} and {frame}")
+    if reason:
+        problems.append(f"[job].output = {_short(value)}{reason}")
         return _BAD
     if value.lower().endswith(OUTPUT_EXTENSIONS):
         problems.append(f"[job].output = {_short(value)}: give the base path without extension; .exr and .png are added")
@@ -437,12 +511,39 @@ def _job_output(problems, t):
     return value
 
 
+def _template_problem(value, samples, use):
+    """Why ``value`` is not a path template naming only the fields in ``samples``, or None.
+
+    The reason starts with its own separator, to follow ``where = value``. Formatting is
+    tried with every sample value and with each frame field at 0 and MAX_FRAME_NUMBER, so
+    a spec that fails only for some frames (``{frame:c}``) is caught here.
+    """
+    try:
+        parsed = [(f, spec) for _, f, spec, _ in string.Formatter().parse(value) if f is not None]
+        unknown = sorted({f for f, _ in parsed if f not in samples})
+        if unknown:
+            return f": unknown field(s) {unknown}; {use}"
+        if any(re.search(r"\d{3,}", spec or "") for _, spec in parsed):  # "{frame:999999999d}"
+            return ": a field width of 100 or more is not a file name"
+        trials = [samples] + [{**samples, "frame": f} for f in (0, MAX_FRAME_NUMBER) if "frame" in samples]
+        for trial in trials:
+            value.format(**trial)
+    except (ValueError, KeyError, IndexError, OverflowError) as exc:
+        return f" is not a valid template: {exc}"
+    return None
+
+
 # --------------------------------------------------------------------------- [scene]
 
 
-def _scene_meshes(problems, t, base_dir):
-    """``[scene].mesh``: one path or a list, resolved against the job file's directory."""
-    value = _required(problems, t, "scene", "mesh", '"teapot.obj"')
+def _scene_meshes(problems, t, base_dir, has_objects=False):
+    """``[scene].mesh``: one path or a list, resolved against the job file's directory.
+
+    Optional when the job has ``[[object]]`` tables (then absent means ``[]``).
+    """
+    if "mesh" not in t and has_objects:
+        return []
+    value = _required(problems, t, "scene", "mesh", '"teapot.obj", or give at least one [[object]]')
     if value is _BAD:
         return _BAD
     items = value if isinstance(value, list) else [value]
@@ -465,6 +566,246 @@ def _scene_meshes(problems, t, base_dir):
             ok = False
         paths.append(path)
     return paths if ok else _BAD
+
+
+def _scene_transform(problems, t):
+    """``[scene].transform``: a static {translate, rotate, scale} for the scene mesh, or None."""
+    if "transform" not in t:
+        return None
+    value = t["transform"]
+    if not isinstance(value, dict):
+        problems.append(
+            f"[scene].transform must be a table like {{ translate = [0.0, 0.0, 0.0], rotate = [0.0, 90.0, 0.0], "
+            f"scale = 1.0 }}, not {_type_name(value)} {_short(value)}"
+        )
+        return _BAD
+    if "mesh" not in t:
+        problems.append("[scene].transform is given but [scene].mesh is not; it places that mesh")
+    _unknown_keys(problems, value, TRANSFORM_KEYS, "[scene].transform.")
+    channels = _transform_channels(problems, "[scene].transform", value)
+    return _BAD if channels is _BAD else {k: list(v) for k, v in zip(TRANSFORM_KEYS, channels)}
+
+
+def _transform_channels(problems, where, t):
+    """(translate, rotate, scale) of a transform or key table, defaults 0, 0, 1; or ``_BAD``."""
+    translate = _check_vec3(problems, f"{where}.translate", t.get("translate", [0.0, 0.0, 0.0]))
+    rotate = _check_vec3(problems, f"{where}.rotate", t.get("rotate", [0.0, 0.0, 0.0]))
+    scale = _check_scale(problems, f"{where}.scale", t.get("scale", 1.0))
+    return _BAD if _BAD in (translate, rotate, scale) else (translate, rotate, scale)
+
+
+def _check_scale(problems, where, value):
+    """One number (uniform) or 3, finite and non-zero (negative mirrors), as 3 floats; or ``_BAD``."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        number = _check_number(problems, where, value)
+        scale = _BAD if number is _BAD else (number,) * 3
+    elif isinstance(value, list):
+        scale = _check_vec3(problems, where, value)
+    else:
+        problems.append(f"{where} must be a number or an array of 3 numbers, not {_type_name(value)} {_short(value)}")
+        return _BAD
+    if scale is not _BAD and 0.0 in scale:
+        problems.append(f"{where} = {value!r}: a scale component of 0 flattens the object to nothing "
+                        "(negative values mirror; 0 is not allowed)")
+        return _BAD
+    return scale
+
+
+# --------------------------------------------------------------------------- [[object]]
+
+
+def _object_tables(problems, data) -> list:
+    """The raw ``[[object]]`` tables (``[]`` when absent), or ``_BAD``."""
+    value = data.get(OBJECT_TABLE, []) if isinstance(data, dict) else []
+    if isinstance(value, dict):
+        problems.append("[object] must be an array of tables: write [[object]] (double brackets) before each object")
+        return _BAD
+    if not isinstance(value, list):
+        problems.append(f"[[object]] must be an array of tables, not {_type_name(value)} {_short(value)}")
+        return _BAD
+    if len(value) > MAX_OBJECTS:
+        problems.append(f"the job has {len(value)} [[object]] tables; at most {MAX_OBJECTS} (MAX_OBJECTS)")
+        return _BAD
+    return value
+
+
+def _scene_objects(problems, tables, base_dir) -> tuple:
+    """(objects, meshes): every ``[[object]]`` as a :class:`SceneObject` in spec order
+    (``_BAD`` where it has a problem), and ``(index, absolute template)`` for every valid
+    mesh value, so its files are checked even when the rest of its object is not valid."""
+    if tables is _BAD:
+        return [], []
+    parsed = [_scene_object(problems, i, t, base_dir) for i, t in enumerate(tables)]
+    objects = [obj for obj, _ in parsed]
+    meshes = [(i, mesh) for i, (_, mesh) in enumerate(parsed) if mesh is not _BAD]
+    named = {}
+    for i, t in enumerate(tables):
+        if isinstance(t, dict) and isinstance(t.get("name"), str):
+            named.setdefault(t["name"], []).append(f"[[object]][{i}]")
+    for name, wheres in named.items():
+        if len(wheres) > 1:
+            problems.append(f"[[object]] names must be unique: {name!r} is used by {', '.join(wheres)}")
+    return objects, meshes
+
+
+def _scene_object(problems, i, t, base_dir) -> tuple:
+    """One ``[[object]]`` table: (object, absolute mesh template), each ``_BAD`` on a problem."""
+    where = f"[[object]][{i}]"
+    if not isinstance(t, dict):
+        problems.append(f'{where} must be a table like {{ name = "ball", mesh = "ball.obj" }}, not {_type_name(t)}')
+        return _BAD, _BAD
+    for key in t:
+        if key in TRANSFORM_KEYS:  # a channel written on the object, not in a key
+            problems.append(f"unknown key {where}.{key}; channels go in keys, "
+                            f"e.g. keys = [{{ frame = 1, {key} = [0.0, 0.0, 0.0] }}]")
+    _unknown_keys(problems, {k: v for k, v in t.items() if k not in TRANSFORM_KEYS}, OBJECT_KEYS, f"{where}.")
+    name = _required_in(problems, t, where, "name", '"ball"')
+    if name is not _BAD:
+        name = _check_name(problems, f"{where}.name", name, "it names the object in messages")
+    mesh = _required_in(problems, t, where, "mesh", f'"ball.obj" or a sequence {SEQUENCE_EXAMPLE}')
+    if mesh is not _BAD:
+        mesh = _object_mesh(problems, f"{where}.mesh", mesh, base_dir)
+    interpolation = _check_choice(problems, f"{where}.interpolation",
+                                  t.get("interpolation", DEFAULT_OBJECT_INTERPOLATION), OBJECT_INTERPOLATIONS)
+    keys = _object_keys(problems, where, t.get("keys", []))
+    if _BAD in (name, mesh, interpolation, keys):
+        return _BAD, mesh
+    return SceneObject(name=name, mesh=mesh, interpolation=interpolation, keys=keys), mesh
+
+
+def _required_in(problems, t, where, key, example):
+    """The value of a required key of a nested table, or ``_BAD`` with an example."""
+    if key not in t:
+        problems.append(f"{where}.{key} is required, e.g. {key} = {example}")
+        return _BAD
+    return t[key]
+
+
+def _object_mesh(problems, where, value, base_dir):
+    """An object's mesh: a path or a ``{frame}`` sequence template, made absolute; or ``_BAD``.
+
+    Only the syntax is checked here; the files are checked by :func:`_check_object_meshes`.
+    """
+    if not isinstance(value, str) or not value.strip():
+        problems.append(f"{where} must be a path or a sequence template like {SEQUENCE_EXAMPLE}, not {_short(value)}")
+        return _BAD
+    reason = _template_problem(value, {SEQUENCE_FIELD: 1}, f"a sequence names its frame as {{frame}}, e.g. {SEQUENCE_EXAMPLE} "
+                                                    "(write {{ and }} for literal braces)")
+    if reason:
+        problems.append(f"{where} = {_short(value)}{reason}")
+        return _BAD
+    try:
+        return _absolute_template(base_dir, value)
+    except (OSError, ValueError) as exc:  # e.g. an embedded NUL byte
+        problems.append(f"{where}: {value!r} is not a usable path: {exc}")
+        return _BAD
+
+
+def _absolute_template(base_dir: Path, template: str) -> str:
+    """``template`` made absolute against ``base_dir``.
+
+    The directories before the first component with a brace are resolved (symlinks and
+    ``..``, as for ``[scene].mesh``); the rest is kept as written, since it names no file
+    until formatted. Braces in the resolved part are doubled so they stay literal.
+    """
+    if "\0" in template:
+        raise ValueError("embedded null byte")
+    parts = Path(template).parts
+    k = next((j for j, part in enumerate(parts) if "{" in part or "}" in part), len(parts))
+    head = str((base_dir / Path(*parts[:k])).resolve()).replace("{", "{{").replace("}", "}}")
+    return os.path.join(head, *parts[k:])
+
+
+def _object_keys(problems, where, value):
+    """``keys`` of an object: an array of {frame, translate, rotate, scale}, distinct frames."""
+    example = "[{ frame = 1, translate = [0.0, 0.0, 0.0], rotate = [0.0, 0.0, 0.0], scale = 1.0 }]"
+    if not isinstance(value, list):
+        problems.append(f"{where}.keys must be an array of tables, e.g. keys = {example}")
+        return _BAD
+    if len(value) > MAX_OBJECT_KEYS:
+        problems.append(f"{where}.keys has {len(value)} keys; at most {MAX_OBJECT_KEYS} (MAX_OBJECT_KEYS)")
+        return _BAD
+    keys = [_object_key(problems, f"{where}.keys[{i}]", item) for i, item in enumerate(value)]
+    if _BAD in keys:
+        return _BAD
+    frames = [k.frame for k in keys]
+    dupes = sorted({f for f in frames if frames.count(f) > 1})
+    if dupes:
+        problems.append(f"{where}.keys: more than one key on frame(s) {dupes}")
+        return _BAD
+    return tuple(keys)
+
+
+def _object_key(problems, where, item):
+    """One object key table, or ``_BAD``."""
+    if not isinstance(item, dict):
+        problems.append(f"{where} must be a table like {{ frame = 1, translate = [...], rotate = [...], scale = 1.0 }}")
+        return _BAD
+    _unknown_keys(problems, item, OBJECT_KEY_KEYS, f"{where}.")
+    if "frame" not in item:
+        problems.append(f"{where}.frame is required")
+        frame = _BAD
+    else:
+        frame = _check_int(problems, f"{where}.frame", item["frame"], -MAX_FRAME_NUMBER, MAX_FRAME_NUMBER)
+    channels = _transform_channels(problems, where, item)
+    if _BAD in (frame, channels):
+        return _BAD
+    translate, rotate, scale = channels
+    return ObjectKey(frame=frame, translate=translate, rotate=rotate, scale=scale)
+
+
+def _check_object_meshes(problems, meshes, frames) -> None:
+    """Every object's mesh file exists; for a sequence, on every rendered frame.
+
+    ``meshes`` is ``[(object index, absolute template), ...]``. Each distinct file or
+    template is looked at once, however many objects share it. Sequences need valid
+    ``frames`` and are skipped otherwise (that problem is reported).
+    """
+    users = {}
+    for i, mesh in meshes:
+        users.setdefault(mesh, []).append(i)
+    for mesh, indices in users.items():
+        obj = SceneObject(name=f"object {indices[0]}", mesh=mesh)  # for its mesh_path()
+        where = f"[[object]][{indices[0]}].mesh"
+        shared = f" (used by {len(indices)} objects)" if len(indices) > 1 else ""
+        if not obj.is_sequence:
+            if not obj.mesh_path(0).is_file():
+                problems.append(f"{where}: file not found: {obj.mesh_path(0)}{shared}")
+        elif frames is not _BAD:
+            missing = [f for f in frames if not obj.mesh_path(f).is_file()]
+            if missing:
+                problems.append(
+                    f"{where}: sequence {mesh!r} has no file for {len(missing)} of the {len(frames)} "
+                    f"rendered frames: {_frame_ranges(missing)} (e.g. {obj.mesh_path(missing[0])}){shared}"
+                )
+
+
+def _check_object_scales(problems, objects, frames) -> None:
+    """No object's interpolated scale is 0 in any component on a rendered frame.
+
+    Keys are checked for 0 already; between keys a linear scale crosses 0 where it changes
+    sign, and a Catmull-Rom one may overshoot through 0. The affine would be singular.
+    """
+    for i, obj in enumerate(objects):
+        if obj is _BAD or not _scale_may_cross_zero(obj):
+            continue
+        first, last = obj.keys[0].frame, obj.keys[-1].frame
+        flat = [f for f in frames if first < f < last and 0.0 in obj.channels_at(f)[2]]
+        if flat:
+            problems.append(
+                f"[[object]][{i}] ({obj.name!r}): the interpolated scale is 0 in some component on frame(s) "
+                f"{_frame_ranges(flat)}, which flattens the object; move or add keys so it does not cross 0 there"
+            )
+
+
+def _scale_may_cross_zero(obj) -> bool:
+    """Whether ``obj``'s scale can be 0 between keys (so its frames need evaluating)."""
+    scales = [k.scale for k in obj.keys]
+    if obj.interpolation == "step" or len(set(scales)) <= 1:
+        return False
+    if obj.interpolation == "linear":
+        return any(a * b < 0 for s0, s1 in zip(scales, scales[1:]) for a, b in zip(s0, s1))
+    return True  # catmull-rom can overshoot
 
 
 # --------------------------------------------------------------------------- [render]
@@ -674,6 +1015,24 @@ def camera_problem(camera: Camera):
     if not 0.0 < float(camera.fov) < 180.0:
         return f"fov {camera.fov} is outside (0, 180)"
     return None
+
+
+def _frame_ranges(frames) -> str:
+    """Every frame of a sorted list, compactly in the ``[job].frames`` syntax: '3-4, 7, 10-20x2'."""
+    pieces, i = [], 0
+    while i < len(frames):
+        j = i + 1
+        if j < len(frames):
+            step = frames[j] - frames[i]
+            while j + 1 < len(frames) and frames[j + 1] - frames[j] == step:
+                j += 1
+        if j - i >= 2:  # three or more evenly spaced frames
+            pieces.append(f"{frames[i]}-{frames[j]}" + (f"x{step}" if step != 1 else ""))
+            i = j + 1
+        else:
+            pieces.append(str(frames[i]))
+            i += 1
+    return ", ".join(pieces)
 
 
 def _frame_list(frames) -> str:
