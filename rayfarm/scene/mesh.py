@@ -12,7 +12,7 @@ Then, on every format alike:
 * **Zero-area triangles are dropped and counted**: a triangle is zero-area when its
   corners are collinear up to rounding: ``|(v1 - v0) x (v2 - v0)| <= 1e-12 * l_max^2``
   in float64 on the coordinates as written in the file (``l_max`` the longest edge),
-  or exactly zero on the float32 corners the renderer sees. The relative tolerance is
+  or exactly zero on the float32 local corners the renderer sees (see :class:`Mesh`). The relative tolerance is
   why Sibenik has 11, not 7: three of its triangles are exactly collinear in the
   file's decimals but come out at 1e-16 relative in binary. The next-thinnest Sibenik
   triangle is at 3e-6 relative, a real sliver, and is kept. Zero-area triangles can
@@ -64,29 +64,54 @@ class MeshStats:
 
 @dataclass(frozen=True, eq=False)
 class Mesh:
-    """A triangle soup ready for BVH building: float32 ``(n, 3, 3)`` corners, int32 materials."""
+    """A triangle soup ready for BVH building, in its own frame of reference.
 
-    triangles: np.ndarray
+    ``local``: float32 ``(n, 3, 3)`` corners relative to ``centre``, the float64 centre
+    of the mesh's box. The renderer and the BVH see ``local`` only: float32 keeps its
+    24 bits for the mesh's own size, however far from the origin the mesh sits (a
+    1e-4 sphere at 1e5 is a sphere, not a point). ``triangles`` is the float32
+    world-space view, for tools that need world coordinates.
+    """
+
+    local: np.ndarray
     material_index: np.ndarray
     materials: list
     stats: MeshStats
     sources: tuple = field(default=())
+    centre: tuple = (0.0, 0.0, 0.0)
 
     def __len__(self) -> int:
-        return len(self.triangles)
+        return len(self.local)
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """float32 ``(n, 3, 3)`` world corners: ``local + centre`` rounded once."""
+        cached = self.__dict__.get("_world")
+        if cached is None:
+            world = np.asarray(self.local, dtype=np.float64) + np.asarray(self.centre, dtype=np.float64)
+            cached = world.astype(np.float32)
+            object.__setattr__(self, "_world", cached)
+        return cached
+
+    def local_bbox(self):
+        """(min, max) of ``local`` as float32 arrays (the bottom-level root box)."""
+        flat = self.local.reshape(-1, 3)
+        return flat.min(axis=0), flat.max(axis=0)
 
     def bbox(self):
-        """(min, max) corners as float64 arrays."""
-        flat = self.triangles.reshape(-1, 3)
-        return flat.min(axis=0).astype(np.float64), flat.max(axis=0).astype(np.float64)
+        """(min, max) world corners as float64 arrays."""
+        lo, hi = self.local_bbox()
+        c = np.asarray(self.centre, dtype=np.float64)
+        return lo.astype(np.float64) + c, hi.astype(np.float64) + c
 
     def _kd_array(self) -> np.ndarray:
         return np.asarray([m.kd for m in self.materials], dtype="<f4").reshape(-1, 3)
 
     def content_hash(self) -> str:
-        """sha256 hex of the triangle bytes, material indices and Kd values."""
+        """sha256 hex of the local triangle bytes, the centre, material indices and Kd values."""
         h = hashlib.sha256()
-        h.update(np.ascontiguousarray(self.triangles, dtype="<f4").tobytes())
+        h.update(np.ascontiguousarray(self.local, dtype="<f4").tobytes())
+        h.update(np.asarray(self.centre, dtype="<f8").tobytes())
         h.update(np.ascontiguousarray(self.material_index, dtype="<i4").tobytes())
         h.update(self._kd_array().tobytes())
         return h.hexdigest()
@@ -98,26 +123,49 @@ class Mesh:
             "stats": self.stats.to_json(),
             "sources": [str(s) for s in self.sources],
             "content_hash": self.content_hash(),
+            "centre": [float(c) for c in self.centre],
         }
-        return blob.pack(BLOB_KIND, meta, {"triangles": self.triangles, "material_index": self.material_index})
+        return blob.pack(BLOB_KIND, meta, {"local": self.local, "material_index": self.material_index})
 
     @classmethod
     def from_blob(cls, data) -> "Mesh":
         """Decode :meth:`to_blob` output; :class:`CacheIntegrityError` if corrupt or truncated."""
         meta, arrays = blob.unpack(data, BLOB_KIND, what="mesh blob")
-        mesh = cls(
-            triangles=arrays["triangles"],
+        return cls(
+            local=arrays["local"],
             material_index=arrays["material_index"],
             materials=[Material.from_json(m) for m in meta["materials"]],
             stats=MeshStats(**meta["stats"]),
             sources=tuple(meta["sources"]),
+            centre=tuple(float(c) for c in meta["centre"]),
         )
-        return mesh
+
+    @classmethod
+    def from_world(cls, triangles, material_index=None, materials=None, centre=None, sources=()) -> "Mesh":
+        """A mesh from float64 world corners, stored relative to ``centre`` (default: its box centre).
+
+        ``centre=(0, 0, 0)`` keeps world coordinates as they are (float32 in world space).
+        """
+        t64 = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+        if centre is None:
+            centre = box_centre(t64)
+        local = np.ascontiguousarray((t64 - np.asarray(centre, dtype=np.float64)).astype(np.float32))
+        if material_index is None:
+            material_index = np.zeros(len(local), dtype=np.int32)
+        stats = MeshStats(len(local), 0, count_duplicates(local))
+        return cls(local, np.ascontiguousarray(material_index, dtype=np.int32), materials or [default_material()],
+                   stats, tuple(sources), tuple(float(c) for c in centre))
 
 
 # Relative collinearity tolerance: float64 rounding of decimal coordinates gives
 # ~1e-16; real slivers in the shared scenes start at ~1e-6.
 ZERO_AREA_RTOL = 1e-12
+
+
+def box_centre(triangles64: np.ndarray) -> tuple:
+    """The float64 centre of the triangles' box: the origin of a mesh's local frame."""
+    flat = np.asarray(triangles64, dtype=np.float64).reshape(-1, 3)
+    return tuple(float(c) for c in (flat.min(axis=0) + flat.max(axis=0)) * 0.5)
 
 
 def triangle_areas_x2(triangles: np.ndarray) -> np.ndarray:
@@ -127,7 +175,8 @@ def triangle_areas_x2(triangles: np.ndarray) -> np.ndarray:
 
 
 def zero_area_mask(source: np.ndarray, triangles32: np.ndarray) -> np.ndarray:
-    """True for triangles that are degenerate in the file's coordinates or in float32."""
+    """True for triangles that are degenerate in the file's coordinates or in the float32
+    local corners the renderer sees."""
     t = np.asarray(source, dtype=np.float64)
     edges = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], axis=1)
     longest_sq = (edges * edges).sum(axis=2).max(axis=1)
@@ -249,13 +298,14 @@ def load_mesh(paths) -> Mesh:
         materials.extend(mtl)
     triangles64 = np.concatenate(tris)
     material_index = np.concatenate(mats).astype(np.int32)
-    triangles = triangles64.astype(np.float32)
-    keep = ~zero_area_mask(triangles64, triangles)
+    centre = box_centre(triangles64)
+    local = (triangles64 - np.asarray(centre)).astype(np.float32)
+    keep = ~zero_area_mask(triangles64, local)
     dropped = int((~keep).sum())
-    triangles, material_index = np.ascontiguousarray(triangles[keep]), np.ascontiguousarray(material_index[keep])
-    if len(triangles) == 0:
+    local, material_index = np.ascontiguousarray(local[keep]), np.ascontiguousarray(material_index[keep])
+    if len(local) == 0:
         raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
     if dropped:
         log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
-    stats = MeshStats(len(triangles64), dropped, count_duplicates(triangles))
-    return Mesh(triangles, material_index, materials, stats, tuple(str(p) for p in paths))
+    stats = MeshStats(len(triangles64), dropped, count_duplicates(local))
+    return Mesh(local, material_index, materials, stats, tuple(str(p) for p in paths), centre)

@@ -67,10 +67,11 @@ def _obj_entries(correct):
 @requires_shared
 @pytest.mark.parametrize("path", _obj_entries(True), ids=lambda p: p.split("/")[-1])
 def test_obj_matches_trimesh_where_trimesh_is_right(path):
-    """On files the manifest marks trimesh_geometry_correct, the same triangle multiset."""
+    """On files the manifest marks trimesh_geometry_correct, the same triangle multiset
+    (compared in our local frame: float32 of the float64 corners minus the centre)."""
     ours = load_mesh(SCENES.parent / path)
-    ref = _trimesh_triangles(SCENES.parent / path).astype(np.float32)
-    np.testing.assert_array_equal(canonical(ours.triangles), canonical(ref))
+    ref = (_trimesh_triangles(SCENES.parent / path) - np.asarray(ours.centre)).astype(np.float32)
+    np.testing.assert_array_equal(canonical(ours.local), canonical(ref))
 
 
 @requires_shared
@@ -107,10 +108,12 @@ def test_cornell_original_geometry_and_materials():
     def tris(name):
         return mesh.triangles[mesh.material_index == by_name[name]]
 
-    np.testing.assert_allclose(tris("rightWall")[..., 0], 1.0)
+    # the world view is local + centre rounded to float32 again: within an ulp of the box
+    atol = 2 * np.spacing(np.float32(2.0))
+    np.testing.assert_allclose(tris("rightWall")[..., 0], 1.0, atol=atol)
     assert np.all(tris("leftWall")[..., 0] <= -0.99)
-    np.testing.assert_allclose(tris("floor")[..., 1], 0.0)
-    np.testing.assert_allclose(tris("light")[..., 1], 1.98)
+    np.testing.assert_allclose(tris("floor")[..., 1], 0.0, atol=atol)
+    np.testing.assert_allclose(tris("light")[..., 1], 1.98, atol=atol)
     counts = {name: int((mesh.material_index == i).sum()) for name, i in by_name.items()}
     assert counts == {"floor": 2, "ceiling": 2, "backWall": 2, "rightWall": 2, "leftWall": 2,
                       "shortBox": 12, "tallBox": 12, "light": 2}  # 6 quads per box (bottom repeats a side)

@@ -49,9 +49,11 @@ def test_truncation_is_detected(box, keep):
 
 def test_content_hash_changes_with_geometry_material_and_kd(box):
     h = box.content_hash()
-    moved = box.triangles.copy()
+    moved = box.local.copy()
     moved[3, 1, 2] = np.nextafter(moved[3, 1, 2], np.float32(9))
-    assert dataclasses.replace(box, triangles=moved).content_hash() != h
+    assert dataclasses.replace(box, local=moved).content_hash() != h
+    shifted = (box.centre[0] + 1.0, box.centre[1], box.centre[2])
+    assert dataclasses.replace(box, centre=shifted).content_hash() != h
     remapped = box.material_index.copy()
     remapped[0] = (remapped[0] + 1) % len(box.materials)
     assert dataclasses.replace(box, material_index=remapped).content_hash() != h
