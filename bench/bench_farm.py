@@ -73,23 +73,24 @@ def drive(client, job_id, sched, timeout_s=900):
 def single_process_render(job) -> dict:
     """The anchor: every 64-px tile of the frames through render_tile in this process."""
     from rayfarm.bvh_cache.builders import build_bvh
-    from rayfarm.kernels.render import render_tile, upload_scene
-    from rayfarm.scene.mesh import load_mesh
+    from rayfarm.kernels.pipeline import prepare_scene
+    from rayfarm.scene.instancing import load_scene
     from rayfarm.scheduler.downsample import box_downsample
-    from rayfarm.scheduler.tiling import split_tiles
+    from rayfarm.tiling import split_tiles
 
-    mesh = load_mesh(job.mesh_paths)
-    scene = upload_scene(None, mesh, build_bvh(mesh.triangles, job.bvh["builder"], job.bvh["bins"]))
+    meshes, layout = load_scene(job)
+    builder, bins = job.bvh["builder"], job.bvh["bins"]
+    scene = prepare_scene(None, meshes, lambda m: build_bvh(m.local, builder, bins), builder, bins)
     s = job.render
     tiles = split_tiles(s.width, s.height, s.tile)
-    render_tile(scene, job.camera_at(job.frames[0]), s, tiles[0], frame=job.frames[0])  # compile
+    scene.render(layout, job.camera_at(job.frames[0]), s, tiles[0], job.frames[0])  # compile
     t0 = time.perf_counter()
     render_s = 0.0
     for f in job.frames:
         cam = job.camera_at(f)
         for t in tiles:
             t1 = time.perf_counter()
-            rgba, _ = render_tile(scene, cam, s, t, frame=f)
+            rgba, _ = scene.render(layout, cam, s, t, f)
             render_s += time.perf_counter() - t1
             box_downsample(rgba, s.supersampling)
     return {"wall": time.perf_counter() - t0, "render": render_s}
@@ -97,8 +98,8 @@ def single_process_render(job) -> dict:
 
 def farm_overhead(workers: int, frames: str, tmp: Path) -> dict:
     """Render the frames through the farm with ``workers`` processes; split the time."""
+    from rayfarm.scene.instancing import load_scene
     from rayfarm.scheduler.commands import spawn_workers, stop_workers
-    from rayfarm.scene.mesh import load_mesh
 
     tmp.mkdir(parents=True, exist_ok=True)
     with EmbeddedRedis(tmp / f"redis-{workers}") as server:
@@ -110,12 +111,12 @@ def farm_overhead(workers: int, frames: str, tmp: Path) -> dict:
         try:
             sched = Scheduler(client, out_root=tmp / f"out-{workers}", lease_s=LEASE_S)
             warm = orbit_job(tmp, frames.split(",")[0], "warmup")  # start-up, compile, BVH
-            mesh = load_mesh(warm.mesh_paths)
-            drive(client, submit_job(farm, warm, mesh=mesh), sched)
+            scene = load_scene(warm)
+            drive(client, submit_job(farm, warm, scene=scene), sched)
             time.sleep(1.5 * LEASE_S * q.HEARTBEAT_FRACTION)  # let every worker publish its counters
             before = {w["id"]: w for w in farm.workers()}
             job = orbit_job(tmp, frames, f"overhead{workers}")
-            job_id = submit_job(farm, job, mesh=mesh)
+            job_id = submit_job(farm, job)
             wall = drive(client, job_id, sched)
             time.sleep(1.5 * LEASE_S * q.HEARTBEAT_FRACTION)  # one more heartbeat
         finally:
@@ -138,7 +139,7 @@ def farm_overhead(workers: int, frames: str, tmp: Path) -> dict:
 class NoopRenderer:
     """Returns a zero tile at once: what is left is the queue."""
 
-    def prepare(self, meta, blob):
+    def prepare(self, meta, blobs):
         from rayfarm.worker.loop import Prepared
 
         return Prepared(None, "noop", {})

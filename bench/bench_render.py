@@ -74,7 +74,7 @@ def interleaved(runs, rounds=None) -> dict:
 class DeviceRays:
     """Rays already on the device and a function that traces them with one kernel."""
 
-    def __init__(self, scene, origins, dirs):
+    def __init__(self, scene, origins, dirs, frame=None):
         import pyopencl as cl
 
         from rayfarm.kernels import render
@@ -85,14 +85,16 @@ class DeviceRays:
         self.d = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=render._float4(dirs))
         self.t = cl.Buffer(scene.context, mf.READ_WRITE, 4 * self.n)
         self.leaf = cl.Buffer(scene.context, mf.READ_WRITE, 4 * self.n)
+        self.slot = cl.Buffer(scene.context, mf.READ_WRITE, 4 * self.n)
+        self.frame = frame
 
     def closest(self, traversal):
         """Callable tracing every ray for the closest hit with ``traversal``."""
         from rayfarm.kernels import render
 
-        k = render._kernel(self.scene, "closest_hit_rays", traversal=traversal)
-        s = self.scene
-        args = (s.nodes, s.triangles, np.uint32(s.n_nodes), self.o, self.d, np.uint32(self.n), self.t, self.leaf)
+        s, f = self.scene, self.frame
+        k = render.kernel_for(s.device, "closest_hit_rays", render.scene_features(s, f, traversal=traversal))
+        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t, self.leaf, self.slot)
 
         def run():
             k(s.queue, (self.n,), None, *args)
@@ -104,9 +106,9 @@ class DeviceRays:
         """Callable tracing every ray for any hit with ``traversal`` (tmax in origin.w)."""
         from rayfarm.kernels import render
 
-        k = render._kernel(self.scene, "any_hit_rays", any_traversal=traversal)
-        s = self.scene
-        args = (s.nodes, s.triangles, np.uint32(s.n_nodes), self.o, self.d, np.uint32(self.n), self.t)
+        s, f = self.scene, self.frame
+        k = render.kernel_for(s.device, "any_hit_rays", render.scene_features(s, f, any_traversal=traversal))
+        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t)
 
         def run():
             k(s.queue, (self.n,), None, *args)
@@ -198,7 +200,8 @@ def bench_scene(name, entry, args, threads):
     """Measure one scene; return a dict of numbers."""
     from rayfarm.bvh_cache.builders import build_bvh
     from rayfarm.kernels import render
-    from rayfarm.kernels.commands import render_frame
+    from rayfarm.kernels.pipeline import PreparedScene, render_tiles
+    from rayfarm.scene.instancing import SceneLayout
     from rayfarm.kernels.settings import RenderSettings, Tile
     from rayfarm.kernels.stillio import write_still
     from rayfarm.scene.camera import Camera
@@ -216,7 +219,7 @@ def bench_scene(name, entry, args, threads):
     prim_o = np.ascontiguousarray(np.broadcast_to(rays["primary_origin"], prim_d.shape), dtype=np.float32)
     ao_o, ao_d, ao_t = rays["ao_origin"], rays["ao_dir"], rays["ao_tmax"]
     out = {"scene": name, "triangles": len(mesh.triangles), "primary": len(prim_d), "ao": len(ao_d),
-           "depth": scene.stack_size - 2}
+           "depth": bvh.depth()}
 
     prim = DeviceRays(scene, prim_o, prim_d)
     ao = DeviceRays(scene, np.c_[ao_o, ao_t], ao_d)
@@ -254,8 +257,8 @@ def bench_scene(name, entry, args, threads):
     occluded = render.any_hit(scene, np.c_[ao_o, ao_t], ao_d)
     out["ao_agree"] = float(np.mean(occluded == (embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t) >= 0)))
 
-    image, _ = render_frame(scene, camera, RenderSettings(**{**settings.__dict__, "samples": 32,
-                                                             "albedo": "materials", "tile": 64}))
+    image, _ = render_tiles(PreparedScene(scene), SceneLayout.single(name), camera,
+                            RenderSettings(**{**settings.__dict__, "samples": 32, "albedo": "materials", "tile": 64}))
     write_still(image, DOCS / f"render_{name}.png")
     return out
 

@@ -210,6 +210,20 @@ def tile_id(frame: int, index: int) -> str:
     return f"{frame}:{index}"
 
 
+def scene_hashes(meta: dict) -> list:
+    """The scene blobs a job's workers fetch, in its layout's mesh order."""
+    layout = meta.get("scene_layout")
+    return list(layout["meshes"]) if layout else [meta["scene"]]
+
+
+def scene_id(mesh_hashes) -> str:
+    """One name for a scene's list of mesh blobs: the blob hash itself for one mesh."""
+    hashes = list(mesh_hashes)
+    if len(hashes) == 1:
+        return hashes[0]
+    return hashlib.sha256(":".join(hashes).encode()).hexdigest()
+
+
 def scene_bvh_field(scene_hash: str, builder: str, bins: int) -> str:
     """Field of :func:`scene_bvh_key` for one scene and build setting."""
     return f"{scene_hash}:{builder}:{bins}"

@@ -199,13 +199,18 @@ def _cutoff(n: int) -> int:
 
 
 def _build_cl(tris: np.ndarray, builder: str, bins: int):
-    """Run one builder's kernels: returns (nodes, tri_order, waves)."""
+    """Run one builder's kernels over triangles: returns (nodes, tri_order, waves)."""
+    lo, hi = triangle_boxes(tris)
+    return _build_cl_boxes(lo, hi, builder, bins)
+
+
+def _build_cl_boxes(lo: np.ndarray, hi: np.ndarray, builder: str, bins: int):
+    """Run one builder's kernels over (n, 3) float32 boxes: (nodes, order, waves)."""
     import pyopencl as cl
 
     from rayfarm.kernels.device import get_queue
 
-    n = len(tris)
-    lo, hi = triangle_boxes(tris)
+    n = len(lo)
     tbox = np.ascontiguousarray(np.concatenate([lo, hi], axis=1), dtype=np.float32)
     cents = np.ascontiguousarray(box_centroids(lo, hi))
     device, program = _program(bins if builder == "binned" else DEFAULT_BINS)
@@ -301,3 +306,28 @@ def build_bvh(triangles, builder: str = "sweep", bins: int = DEFAULT_BINS) -> Fl
         seconds = time.perf_counter() - start
     assert nodes.dtype == NODE_DTYPE
     return FlatBVH(nodes, tri_order, builder, spec.params(bins), seconds)
+
+
+def build_bvh_boxes(lo, hi, builder: str = "sweep", bins: int = DEFAULT_BINS) -> FlatBVH:
+    """A flat BVH over boxes (n, 3) ``lo``/``hi`` instead of triangles, one box per leaf.
+
+    The same builders and rules as :func:`build_bvh` (the build only ever sees each
+    primitive's box): the top level of a two-level scene is built with it, its
+    leaves being instances. ``tri_order`` then maps leaf j to box ``tri_order[j]``.
+    """
+    if builder not in BUILDERS:
+        raise ValueError(f"unknown BVH builder {builder!r}; choose one of {', '.join(BUILDERS)}")
+    spec = BUILDERS[builder]
+    bins = _check_bins(bins) if spec.takes_bins else DEFAULT_BINS
+    lo = np.ascontiguousarray(lo, dtype=np.float32).reshape(-1, 3)
+    hi = np.ascontiguousarray(hi, dtype=np.float32).reshape(-1, 3)
+    if len(lo) == 0 or lo.shape != hi.shape:
+        raise SceneError(f"BVH build over boxes needs matching non-empty (n, 3) arrays, got {lo.shape} and {hi.shape}")
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()) or (lo > hi).any():
+        raise SceneError("BVH build over boxes: a box is not finite or has lo > hi")
+    with _build_lock:
+        _warm_up(builder, bins)
+        start = time.perf_counter()
+        nodes, order, _ = _build_cl_boxes(lo, hi, builder, bins)
+        seconds = time.perf_counter() - start
+    return FlatBVH(nodes, order, builder, spec.params(bins), seconds)

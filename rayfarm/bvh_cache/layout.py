@@ -15,6 +15,12 @@ The seed's layout: nodes in depth-first order in one array, no child pointers.
 Triangles live in a separate float32 array in leaf order, 9 floats each
 (v0, v1, v2), padded to 12 floats (48 bytes) so a triangle is three float4 loads.
 
+Instances (the two-level scene's top-level leaves) are 7 float4 each, in the
+top level's leaf order: rows 0-2 the inverse affine (object from world, 3x4,
+row-major, translation in w), rows 3-5 the forward affine (world from object),
+row 6 the bottom level as uint4 (node offset, node count, triangle offset, 0) into
+the concatenated bottom-level arrays.
+
 OpenCL sources get these names through :func:`opencl_defines`; the kernels'
 ``static_assert``-style checks compare ``sizeof`` against the constants here.
 """
@@ -47,6 +53,24 @@ TRIANGLE_FLOATS = 12  # v0.xyz, pad, v1.xyz, pad, v2.xyz, pad
 TRIANGLE_BYTES = TRIANGLE_FLOATS * 4
 
 
+INSTANCE_FLOAT4S = 7
+INSTANCE_ROW_INVERSE = 0
+INSTANCE_ROW_FORWARD = 3
+INSTANCE_ROW_MESH = 6
+
+
+def pack_instances(inverse: np.ndarray, forward: np.ndarray, mesh_rows: np.ndarray) -> np.ndarray:
+    """(m, 3, 4) float inverse and forward affines and (m, 3) uint (node offset, node
+    count, triangle offset) into the (m, 7, 4) float32 device layout."""
+    m = len(mesh_rows)
+    out = np.zeros((m, INSTANCE_FLOAT4S, 4), dtype=np.float32)
+    out[:, INSTANCE_ROW_INVERSE:INSTANCE_ROW_INVERSE + 3] = inverse
+    out[:, INSTANCE_ROW_FORWARD:INSTANCE_ROW_FORWARD + 3] = forward
+    words = out.view(np.uint32)
+    words[:, INSTANCE_ROW_MESH, :3] = np.asarray(mesh_rows, dtype=np.uint32).reshape(m, 3)
+    return out
+
+
 def empty_nodes(n_triangles: int) -> np.ndarray:
     """A zeroed node array sized for ``n_triangles`` leaves (2n - 1 nodes)."""
     return np.zeros(max(2 * n_triangles - 1, 0), dtype=NODE_DTYPE)
@@ -75,6 +99,10 @@ def opencl_defines() -> str:
         f"#define RF_NODE_WORD_BMAX {NODE_WORD_BMAX}",
         f"#define RF_NODE_WORD_EXTRA {NODE_WORD_EXTRA}",
         f"#define RF_TRIANGLE_FLOATS {TRIANGLE_FLOATS}",
+        f"#define RF_INSTANCE_FLOAT4S {INSTANCE_FLOAT4S}",
+        f"#define RF_INSTANCE_ROW_INVERSE {INSTANCE_ROW_INVERSE}u",
+        f"#define RF_INSTANCE_ROW_FORWARD {INSTANCE_ROW_FORWARD}u",
+        f"#define RF_INSTANCE_ROW_MESH {INSTANCE_ROW_MESH}u",
         # The struct mirrors NODE_DTYPE; kernels check sizeof(rf_node) == RF_NODE_BYTES.
         "typedef struct { float bmin[3]; uint node_count; float bmax[3]; uint extra; } rf_node;",
     ]

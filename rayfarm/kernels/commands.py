@@ -163,36 +163,14 @@ def _settings(args, entry) -> RenderSettings:
     return render_settings(table, labels, source="render-still options")
 
 
-def tiles_of(settings):
-    """The frame's tiles, row by row, of edge ``settings.tile`` (the last ones smaller)."""
-    edge = max(1, settings.tile)
-    for y0 in range(0, settings.height, edge):
-        for x0 in range(0, settings.width, edge):
-            yield Tile(x0, y0, min(edge, settings.width - x0), min(edge, settings.height - y0))
-
-
-def render_frame(scene, camera, settings, frame=0):
-    """Render every tile and assemble the supersampled frame: ((H·k, W·k, 4), stats list)."""
-    import numpy as np
-
-    from rayfarm.kernels.render import render_tile
-
-    k = settings.supersampling
-    image = np.empty((settings.height * k, settings.width * k, 4), dtype=np.float32)
-    stats = []
-    for tile in tiles_of(settings):
-        rgba, st = render_tile(scene, camera, settings, tile, frame)
-        image[tile.y0 * k:(tile.y0 + tile.h) * k, tile.x0 * k:(tile.x0 + tile.w) * k] = rgba
-        stats.append(st)
-    return image, stats
-
-
 def cmd_render_still(args) -> int:
     """Load, build, upload, render, downsample, write; print one summary line."""
     from rayfarm.bvh_cache.builders import BUILDERS, build_bvh
     from rayfarm.kernels import device as devmod
-    from rayfarm.kernels.render import check_settings, upload_scene
+    from rayfarm.kernels.pipeline import prepare_scene, render_tiles
+    from rayfarm.kernels.render import check_settings
     from rayfarm.kernels.stillio import check_output_path, write_still
+    from rayfarm.scene.instancing import SceneLayout
     from rayfarm.scene.mesh import load_mesh
     from rayfarm.scheduler.downsample import box_downsample
 
@@ -206,9 +184,10 @@ def cmd_render_still(args) -> int:
     if not meshes:
         raise SceneError("no scene given: pass a mesh file, or --camera NAME whose entry names a mesh")
     mesh = load_mesh(meshes if len(meshes) > 1 else meshes[0])
-    bvh = build_bvh(mesh.triangles, args.builder)
-    scene = upload_scene(devmod.get_device(args.device or os.environ.get("RAYFARM_DEVICE")), mesh, bvh)
-    image, stats = render_frame(scene, camera, settings, args.frame)
+    device = devmod.get_device(args.device or os.environ.get("RAYFARM_DEVICE"))
+    scene = prepare_scene(device, [mesh], lambda m: build_bvh(m.local, args.builder), args.builder)
+    layout = SceneLayout.single(mesh.content_hash(), [args.frame], len(mesh))
+    image, stats = render_tiles(scene, layout, camera, settings, args.frame)
     write_still(box_downsample(image, settings.supersampling), output)
     seconds = sum(s.seconds for s in stats)
     rays = sum(s.rays for s in stats)

@@ -413,3 +413,24 @@ inline uint rf_closest(__global const float4* nodes, __global const float4* tris
     return rf_closest_skip(nodes, tris, n_nodes, r, best_t);
 #endif
 }
+
+/* Hit point from barycentrics (more exact than o + t d), the magnitudes that
+ * bound its rounding error, and the unit geometric normal facing the ray. */
+inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d,
+                       float3* p, float3* p_abs, float3* n)
+{
+    float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
+    *p = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
+    *p_abs = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2);
+    float3 ng = normalize(cross(v1 - v0, v2 - v0));
+    *n = dot(ng, d) > 0.0f ? -ng : ng;
+}
+
+/* Barycentrics of the closest hit, recomputed once after traversal. */
+inline float3 rf_hit_uvw(__global const float4* tris, uint leaf, const rf_ray* r)
+{
+    float t;
+    float3 uvw = (float3)(1.0f / 3.0f);
+    rf_triangle(tris, leaf, r, INFINITY, &t, &uvw);
+    return uvw;
+}

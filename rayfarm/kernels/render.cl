@@ -1,8 +1,9 @@
 /* render.cl: camera rays, robust AO ray origins, shading, and the kernels.
  *
- * Prepended by render.py: the layout defines (layout.py), the build switches
- * (RF_SAMPLER, RF_CLOSEST_ORDERED, RF_STACK_SIZE, RF_RADIUS_FINITE, RF_GREY_ALBEDO),
- * intersect.cl and samplers.cl.
+ * Prepended by render.py: the layout defines (layout.py), the build switches of
+ * one KernelFeatures value (features.py), intersect.cl, samplers.cl and
+ * instances.cl. Every kernel takes the scene as RF_SCENE_PARAMS (instances.cl):
+ * the bottom-level buffers, and the top level and instances when RF_TWO_LEVEL.
  *
  * Kernels:
  *   render_tile      one work-item per subpixel of a tile: the farm's path.
@@ -53,27 +54,6 @@ inline float3 rf_offset_ray(float3 p, float3 p_abs, float3 n)
     return select(p_i, p + float_scale * n, fabs(p) < origin);
 }
 
-/* Hit point from barycentrics (more exact than o + t d), the magnitudes that
- * bound its rounding error, and the unit geometric normal facing the ray. */
-inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d,
-                       float3* p, float3* p_abs, float3* n)
-{
-    float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
-    *p = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
-    *p_abs = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2);
-    float3 ng = normalize(cross(v1 - v0, v2 - v0));
-    *n = dot(ng, d) > 0.0f ? -ng : ng;
-}
-
-/* Barycentrics of the closest hit, recomputed once after traversal. */
-inline float3 rf_hit_uvw(__global const float4* tris, uint leaf, const rf_ray* r)
-{
-    float t;
-    float3 uvw = (float3)(1.0f / 3.0f);
-    rf_triangle(tris, leaf, r, INFINITY, &t, &uvw);
-    return uvw;
-}
-
 inline float rf_ao_tmax(float radius)
 {
 #if RF_RADIUS_FINITE
@@ -90,8 +70,7 @@ inline float3 rf_to_world(float4 s, float3 b1, float3 b2, float3 n)
 }
 
 /* Ambient occlusion at p (offset origin o) with normal n: the sampler's estimator. */
-inline float rf_ambient_occlusion(__global const float4* nodes, __global const float4* tris, uint n_nodes,
-                                  float3 o, float3 n, uint key, uint n_samples,
+inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key, uint n_samples,
                                   __global const float* cells, float radius)
 {
     float3 b1, b2;
@@ -101,7 +80,7 @@ inline float rf_ambient_occlusion(__global const float4* nodes, __global const f
     for (uint i = 0u; i < n_samples; ++i) {
         float4 s = rf_sample(i, n_samples, key, cells);
         rf_ray ray = rf_make_ray(o, rf_to_world(s, b1, b2, n));
-        int occluded = rf_any_hit_skip(nodes, tris, n_nodes, &ray, tmax);
+        int occluded = rf_scene_any(RF_SCENE_ARGS, &ray, tmax);
 #if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
         acc += occluded ? s.w : 0.0f;
 #elif RF_SAMPLER == RF_SAMPLER_UNIFORM
@@ -131,8 +110,7 @@ inline float3 rf_albedo(__global const float4* albedo, uint leaf, float grey)
 /* One subpixel per work-item. (x0s, y0s) is the tile origin and (ws, hs) its
  * size, both in subpixels; (WS, HS) is the whole frame in subpixels; k is the
  * supersampling factor. out is (hs, ws) float4, hit is (hs, ws) bytes. */
-__kernel void render_tile(__global const float4* nodes, __global const float4* tris,
-                          __global const float4* albedo, const uint n_nodes,
+__kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
                           __global const float* cells, const uint n_samples,
                           const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
                           const uint x0s, const uint y0s, const uint ws, const uint hs,
@@ -146,7 +124,8 @@ __kernel void render_tile(__global const float4* nodes, __global const float4* t
     uint X = x0s + i, Y = y0s + j;
     rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS));
     float best_t = INFINITY;
-    uint leaf = rf_closest(nodes, tris, n_nodes, &ray, &best_t);
+    uint slot;
+    uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
     uint idx = j * ws + i;
     if (leaf == RF_NO_HIT) {
         out[idx] = (float4)(background.xyz, 1.0f);
@@ -154,45 +133,45 @@ __kernel void render_tile(__global const float4* nodes, __global const float4* t
         return;
     }
     float3 p, p_abs, n;
-    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &p_abs, &n);
+    rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
     uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
-    float ao = rf_ambient_occlusion(nodes, tris, n_nodes, rf_offset_ray(p, p_abs, n), n, key, n_samples, cells,
-                                    radius);
+    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, rf_offset_ray(p, p_abs, n), n, key, n_samples, cells, radius);
     out[idx] = (float4)(rf_albedo(albedo, leaf, grey) * ao, 1.0f);
     hit[idx] = 1;
 }
 
-/* Closest hit of arbitrary rays: t (INFINITY on a miss) and leaf (RF_NO_HIT). */
-__kernel void closest_hit_rays(__global const float4* nodes, __global const float4* tris, const uint n_nodes,
-                               __global const float4* origins, __global const float4* dirs, const uint n_rays,
-                               __global float* t_out, __global uint* leaf_out)
+/* Closest hit of arbitrary rays: t (INFINITY on a miss), global leaf (RF_NO_HIT)
+ * and instance slot (0 for a single-level scene). */
+__kernel void closest_hit_rays(RF_SCENE_PARAMS, __global const float4* origins, __global const float4* dirs,
+                               const uint n_rays, __global float* t_out, __global uint* leaf_out,
+                               __global uint* slot_out)
 {
     uint g = get_global_id(0);
     if (g >= n_rays)
         return;
     rf_ray ray = rf_make_ray(origins[g].xyz, dirs[g].xyz);
     float best_t = INFINITY;
-    leaf_out[g] = rf_closest(nodes, tris, n_nodes, &ray, &best_t);
+    uint slot;
+    leaf_out[g] = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
+    slot_out[g] = slot;
     t_out[g] = best_t;
 }
 
 /* Any hit in (0, origins.w] by traversal A: 1 if occluded. */
-__kernel void any_hit_rays(__global const float4* nodes, __global const float4* tris, const uint n_nodes,
-                           __global const float4* origins, __global const float4* dirs, const uint n_rays,
+__kernel void any_hit_rays(RF_SCENE_PARAMS, __global const float4* origins, __global const float4* dirs, const uint n_rays,
                            __global uchar* hit_out)
 {
     uint g = get_global_id(0);
     if (g >= n_rays)
         return;
     rf_ray ray = rf_make_ray(origins[g].xyz, dirs[g].xyz);
-    hit_out[g] = (uchar)rf_any_hit(nodes, tris, n_nodes, &ray, origins[g].w);
+    hit_out[g] = (uchar)rf_scene_any(RF_SCENE_ARGS, &ray, origins[g].w);
 }
 
 /* The rays render_tile traces for one tile: primary (origin, dir) per subpixel
  * and, for subpixels that hit, n_samples AO rays (origin with w = tmax, dir);
  * AO slots of missing subpixels get w = -1. */
-__kernel void export_rays(__global const float4* nodes, __global const float4* tris, const uint n_nodes,
-                          __global const float* cells, const uint n_samples,
+__kernel void export_rays(RF_SCENE_PARAMS, __global const float* cells, const uint n_samples,
                           const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
                           const uint x0s, const uint y0s, const uint ws, const uint hs,
                           const uint WS, const uint HS, const uint k,
@@ -207,7 +186,8 @@ __kernel void export_rays(__global const float4* nodes, __global const float4* t
     rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS));
     prim_dir[idx] = (float4)(ray.d, 0.0f);
     float best_t = INFINITY;
-    uint leaf = rf_closest(nodes, tris, n_nodes, &ray, &best_t);
+    uint slot;
+    uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
     if (leaf == RF_NO_HIT) {
         for (uint s = 0u; s < n_samples; ++s) {
             ao_orig[idx * n_samples + s] = (float4)(0.0f, 0.0f, 0.0f, -1.0f);
@@ -216,7 +196,7 @@ __kernel void export_rays(__global const float4* nodes, __global const float4* t
         return;
     }
     float3 p, p_abs, n, b1, b2;
-    rf_surface(tris, leaf, rf_hit_uvw(tris, leaf, &ray), ray.d, &p, &p_abs, &n);
+    rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
     float3 o = rf_offset_ray(p, p_abs, n);
     rf_tangent_frame(n, &b1, &b2);
     uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));

@@ -1,14 +1,18 @@
 """Rendering one tile with OpenCL: scene upload, kernel specialisation, ray queries.
 
-* :func:`upload_scene` puts one scene's flat BVH, leaf-ordered triangles and
-  per-leaf albedo on the device once; the farm reuses the :class:`SceneBuffers`
-  for every tile.
+* :func:`upload_meshes` puts a scene's bottom levels (one flat BVH per distinct
+  mesh, in the mesh's local frame), their leaf-ordered triangles and per-leaf
+  albedo on the device once, concatenated; the farm reuses the
+  :class:`SceneBuffers` for every tile. :func:`upload_scene` is the one-mesh,
+  world-space form the tests and benchmarks use.
+* :func:`upload_frame` puts one frame's top level and instances
+  (:mod:`rayfarm.bvh_cache.tlas`) beside them, for two-level scenes.
 * :func:`render_tile` renders a tile's (h·k)×(w·k) subpixels (the seed's
   "render too large, then shrink" layout) and returns float32 RGBA and
-  :class:`TileStats`.
-* Kernels are specialised with ``#define``s to what a scene and its settings
-  need (sampler, closest-hit traversal, finite radius, grey albedo, stack depth),
-  and built once per (device, source, options) by :func:`device.build_program`.
+  :class:`TileStats`. Without a frame's instances it walks mesh 0 alone, with the
+  camera placed in that mesh's local frame in float64 (the single-level kernel).
+* Kernels are specialised by one :class:`~rayfarm.kernels.features.KernelFeatures`
+  value and built once per (device, source, options) by :func:`device.build_program`.
 * :func:`closest_hit`, :func:`any_hit`, :func:`export_rays` and
   :func:`sample_directions` run the same device code on given rays, for the
   tests (against float64 references) and the benchmark (against Embree).
@@ -24,18 +28,20 @@ import numpy as np
 
 from rayfarm.bvh_cache import layout
 from rayfarm.bvh_cache.sah import tree_depth
+from rayfarm.bvh_cache.tlas import MeshSlot
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
 from rayfarm.kernels import samplers
+from rayfarm.kernels.features import TRAVERSALS, KernelFeatures, stack_bucket
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
-KERNEL_FILES = ("intersect.cl", "samplers.cl", "render.cl")
+KERNEL_FILES = ("intersect.cl", "samplers.cl", "instances.cl", "render.cl")
 BUILD_OPTIONS = ("-cl-std=CL1.2",)
-TRAVERSALS = {"ordered": 1, "skip": 0}  # closest-hit traversal: B (ordered) or A (skip)
 NO_HIT = 0xFFFFFFFF
 
 _kernels = {}
 _cell_buffers = {}
+_dummy_buffers = {}
 # A pyopencl Kernel holds its arguments: setting them and enqueueing must not
 # interleave between threads that share the cached kernel objects.
 _launch_lock = threading.Lock()
@@ -69,19 +75,43 @@ class TileStats:
 
 @dataclass
 class SceneBuffers:
-    """One scene on one device: buffers uploaded once and the facts kernels need."""
+    """A scene's bottom levels on one device: buffers uploaded once and the facts kernels need.
+
+    Mesh ``m``'s nodes, triangles and albedo sit at ``slots[m]``'s offsets in the
+    concatenated buffers; its leaf ``j`` is global leaf ``slots[m].tri_offset + j``.
+    """
 
     device: object
     context: object
     queue: object
-    nodes: object  # cl.Buffer of NODE_DTYPE (2 float4 per node)
+    nodes: object  # cl.Buffer of NODE_DTYPE (2 float4 per node), every bottom level
     triangles: object  # cl.Buffer of leaf-ordered packed triangles (3 float4 each)
-    albedo: object  # cl.Buffer of float4 per leaf (material Kd)
-    n_nodes: int
-    n_triangles: int
-    stack_size: int  # traversal B's stack: tree depth + 2
-    tri_order: np.ndarray  # leaf j holds input triangle tri_order[j]
-    bounds: tuple  # (bmin, bmax) of the root
+    albedo: object  # cl.Buffer of float4 per global leaf (material Kd)
+    n_nodes: int  # mesh 0's nodes: what the single-level kernel walks
+    n_triangles: int  # all meshes
+    stack_size: int  # traversal B's stack: the deepest bottom level's depth + 2, bucketed
+    tri_order: np.ndarray  # global leaf g holds triangle tri_order[g] of its own mesh
+    bounds: tuple  # (bmin, bmax) of mesh 0's root, local coordinates
+    slots: list = None  # MeshSlot per mesh
+    device_bytes: int = 0
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Mesh 0's float64 centre: where the single-level kernel's local frame sits."""
+        return self.slots[0].centre
+
+
+@dataclass
+class FrameBuffers:
+    """One frame's top level and instances on the device (two-level scenes)."""
+
+    tlas: object  # cl.Buffer of NODE_DTYPE
+    instances: object  # cl.Buffer of layout.INSTANCE_FLOAT4S float4 per instance, leaf order
+    n_tlas: int
+    affine: bool
+    tlas_stack_size: int
+    instance_of_slot: np.ndarray
+    device_bytes: int = 0
 
 
 # ------------------------------------------------------------------ upload
@@ -123,29 +153,81 @@ def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
 
 
 def upload_scene(device_or_queue, mesh, bvh) -> SceneBuffers:
-    """Upload a mesh and its flat BVH once; the buffers serve every tile of the scene."""
+    """Upload one mesh in world coordinates (``mesh.triangles``) and a BVH built on them.
+
+    The tests' and benchmarks' form: rays are given in world space. The farm uses
+    :func:`upload_meshes`, whose meshes sit in their own local frames.
+    """
+    return _upload(device_or_queue, [mesh], [bvh], world=True)
+
+
+def upload_meshes(device_or_queue, meshes, bvhs) -> SceneBuffers:
+    """Upload each distinct mesh's local triangles with its bottom-level BVH (built on
+    ``mesh.local``), once; instances of one mesh share its device copy."""
+    return _upload(device_or_queue, meshes, bvhs, world=False)
+
+
+def _upload(device_or_queue, meshes, bvhs, world: bool) -> SceneBuffers:
+    """Check, concatenate and upload bottom levels; the offsets go into MeshSlots."""
     cl = _cl()
     dev, ctx, queue = _resolve_queue(device_or_queue)
-    triangles = np.asarray(mesh.triangles, dtype=np.float32).reshape(-1, 3, 3)
-    nodes = np.ascontiguousarray(bvh.nodes)
-    tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
-    if len(triangles) == 0:
-        raise SceneError("the scene has no triangles to render")
-    _check_bvh(nodes, tri_order, len(triangles))
-    packed = layout.pack_triangles(triangles[tri_order])
+    if not meshes:
+        raise SceneError("the scene has no meshes to render")
+    nodes_all, tris_all, albedo_all, order_all, slots = [], [], [], [], []
+    node_off = tri_off = depth = 0
+    for mesh, bvh in zip(meshes, bvhs):
+        coords = mesh.triangles if world else mesh.local
+        triangles = np.asarray(coords, dtype=np.float32).reshape(-1, 3, 3)
+        nodes = np.ascontiguousarray(bvh.nodes)
+        tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
+        if len(triangles) == 0:
+            raise SceneError("the scene has no triangles to render")
+        _check_bvh(nodes, tri_order, len(triangles))
+        centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
+        slots.append(MeshSlot(node_off, len(nodes), tri_off, len(triangles), nodes["bmin"][0].copy(),
+                              nodes["bmax"][0].copy(), centre))
+        nodes_all.append(nodes)
+        tris_all.append(layout.pack_triangles(triangles[tri_order]))
+        albedo_all.append(_leaf_albedo(mesh, tri_order))
+        order_all.append(tri_order)
+        node_off += len(nodes)
+        tri_off += len(triangles)
+        depth = max(depth, tree_depth(nodes))
+    host = [np.concatenate(nodes_all), np.concatenate(tris_all), np.concatenate(albedo_all)]
     flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+    bufs = [cl.Buffer(ctx, flags, hostbuf=a) for a in host]
+    first = slots[0]
     return SceneBuffers(
         device=dev,
         context=ctx,
         queue=queue,
-        nodes=cl.Buffer(ctx, flags, hostbuf=nodes),
-        triangles=cl.Buffer(ctx, flags, hostbuf=packed),
-        albedo=cl.Buffer(ctx, flags, hostbuf=_leaf_albedo(mesh, tri_order)),
-        n_nodes=len(nodes),
-        n_triangles=len(triangles),
-        stack_size=tree_depth(nodes) + 2,
-        tri_order=tri_order,
-        bounds=(tuple(map(float, nodes["bmin"][0])), tuple(map(float, nodes["bmax"][0]))),
+        nodes=bufs[0],
+        triangles=bufs[1],
+        albedo=bufs[2],
+        n_nodes=first.n_nodes,
+        n_triangles=tri_off,
+        stack_size=stack_bucket(depth),
+        tri_order=np.concatenate(order_all),
+        bounds=(tuple(map(float, first.local_lo)), tuple(map(float, first.local_hi))),
+        slots=slots,
+        device_bytes=sum(a.nbytes for a in host),
+    )
+
+
+def upload_frame(scene: SceneBuffers, frame_instances) -> FrameBuffers:
+    """Upload one frame's :class:`~rayfarm.bvh_cache.tlas.FrameInstances` for ``scene``."""
+    cl = _cl()
+    flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
+    nodes = np.ascontiguousarray(frame_instances.nodes)
+    packed = np.ascontiguousarray(frame_instances.packed)
+    return FrameBuffers(
+        tlas=cl.Buffer(scene.context, flags, hostbuf=nodes),
+        instances=cl.Buffer(scene.context, flags, hostbuf=packed),
+        n_tlas=len(nodes),
+        affine=bool(frame_instances.affine),
+        tlas_stack_size=stack_bucket(frame_instances.depth),
+        instance_of_slot=np.asarray(frame_instances.instance_of_slot),
+        device_bytes=nodes.nbytes + packed.nbytes,
     )
 
 
@@ -162,39 +244,58 @@ def _grey_albedo(settings):
         raise JobSpecError(f"albedo must be 'materials' or a number, got {settings.albedo!r}") from None
 
 
-def kernel_source(sampler="ring", traversal="ordered", radius_finite=False, grey=False, stack_size=64,
-                  any_traversal="skip") -> str:
-    """The full OpenCL source for one specialisation: defines + the three .cl files."""
-    for name in (traversal, any_traversal):
-        if name not in TRAVERSALS:
-            raise JobSpecError(f"unknown traversal {name!r}; choose one of {', '.join(TRAVERSALS)}")
-    switches = [
-        f"#define RF_CLOSEST_ORDERED {TRAVERSALS[traversal]}",
-        f"#define RF_ANY_ORDERED {TRAVERSALS[any_traversal]}",
-        f"#define RF_STACK_SIZE {int(stack_size)}",
-        f"#define RF_RADIUS_FINITE {int(bool(radius_finite))}",
-        f"#define RF_GREY_ALBEDO {int(bool(grey))}",
-    ]
-    parts = [layout.opencl_defines(), samplers.opencl_defines(sampler), "\n".join(switches) + "\n"]
+def kernel_source(features: KernelFeatures = None) -> str:
+    """The full OpenCL source for one specialisation: layout and feature defines + the .cl files."""
+    features = features or KernelFeatures()
+    parts = [layout.opencl_defines(), samplers.opencl_defines(features.sampler), "\n".join(features.switches()) + "\n"]
     parts += [(KERNEL_DIR / name).read_text() for name in KERNEL_FILES]
     return "\n".join(parts)
 
 
-def _kernel(scene: SceneBuffers, name: str, sampler="cosine", traversal="ordered", radius_finite=False, grey=False,
-            any_traversal="skip"):
-    """The kernel ``name`` of the scene's specialisation, built once and kept."""
-    return _kernel_on(scene.device, name, sampler, traversal, radius_finite, grey, scene.stack_size, any_traversal)
-
-
-def _kernel_on(device, name, sampler="cosine", traversal="ordered", radius_finite=False, grey=False, stack_size=64,
-               any_traversal="skip"):
+def kernel_for(device, name: str, features: KernelFeatures):
     """The kernel ``name`` for a device and specialisation, built once and kept."""
-    source = kernel_source(sampler, traversal, radius_finite, grey, stack_size, any_traversal)
-    program = devmod.build_program(device, source, BUILD_OPTIONS)
+    program = devmod.build_program(device, kernel_source(features), BUILD_OPTIONS)
     key = (id(program), name)
     if key not in _kernels:
         _kernels[key] = (program, getattr(program, name))  # keep program alive with its kernel
     return _kernels[key][1]
+
+
+def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
+    """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
+    shape = dict(stack_size=scene.stack_size)
+    if frame is not None:
+        shape.update(two_level=True, affine=frame.affine, tlas_stack_size=frame.tlas_stack_size)
+    return KernelFeatures(**{**chosen, **shape})
+
+
+def settings_features(settings) -> dict:
+    """The features render settings choose (sampler, traversal, radius, grey albedo)."""
+    return dict(
+        sampler=settings.sampler,
+        traversal=settings.traversal,
+        radius_finite=math.isfinite(settings.ao_radius),
+        grey=_grey_albedo(settings) is not None,
+    )
+
+
+def _dummy(context):
+    """A small read-only buffer standing in for the top level of a single-level scene."""
+    cl = _cl()
+    key = context.int_ptr
+    if key not in _dummy_buffers:
+        zeros = np.zeros((layout.INSTANCE_FLOAT4S, 4), dtype=np.float32)
+        _dummy_buffers[key] = cl.Buffer(context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=zeros)
+    return _dummy_buffers[key]
+
+
+def scene_args(scene: SceneBuffers, frame=None) -> list:
+    """The RF_SCENE_PARAMS arguments every kernel starts with."""
+    if frame is None:
+        dummy = _dummy(scene.context)
+        return [scene.nodes, scene.triangles, np.uint32(scene.n_nodes), dummy, dummy, np.uint32(0)]
+    return [scene.nodes, scene.triangles, np.uint32(scene.n_nodes), frame.tlas, frame.instances,
+            np.uint32(frame.n_tlas)]
 
 
 def _cells_buffer(context, sampler: str, samples: int):
@@ -210,12 +311,29 @@ def _cells_buffer(context, sampler: str, samples: int):
 # -------------------------------------------------------------------- tiles
 
 
-def camera_vectors(camera, width: int, height: int):
-    """float32 (o, f, r·tan·W/H, u·tan) as float4s for the kernels."""
+def camera_vectors(camera, width: int, height: int, origin=None):
+    """float32 (o, f, r·tan·W/H, u·tan) as float4s for the kernels.
+
+    ``origin`` is the camera position in the kernel's frame, computed by the caller
+    in float64 (default: the world position).
+    """
     f, r, u = camera.basis()
     h = math.tan(math.radians(camera.fov) / 2.0)
-    vecs = [np.asarray(camera.position, dtype=np.float64), f, r * h * (width / height), u * h]
+    o = np.asarray(camera.position if origin is None else origin, dtype=np.float64)
+    vecs = [o, f, r * h * (width / height), u * h]
     return [np.array([*v, 0.0], dtype=np.float32) for v in vecs]
+
+
+def kernel_origin(scene: SceneBuffers, camera, frame=None, translate=None):
+    """The camera position in the kernel's frame, in float64.
+
+    Two-level: world space is camera-relative, so the camera sits at 0. Single-level:
+    the frame is mesh 0's local one, placed at ``centre + translate`` in the world.
+    """
+    if frame is not None:
+        return np.zeros(3)
+    offset = scene.centre if translate is None else scene.centre + np.asarray(translate, dtype=np.float64)
+    return np.asarray(camera.position, dtype=np.float64) - offset
 
 
 def check_settings(settings):
@@ -247,10 +365,10 @@ def _check_tile(settings, tile):
         raise JobSpecError(f"tile {tile} lies outside the {settings.width}x{settings.height} frame")
 
 
-def _frame_args(scene, camera, settings, tile, frame):
+def _frame_args(scene, camera, settings, tile, frame, origin):
     """The camera/tile/sampling arguments render_tile and export_rays share."""
     k = settings.supersampling
-    cam = camera_vectors(camera, settings.width, settings.height)
+    cam = camera_vectors(camera, settings.width, settings.height, origin)
     n = np.uint32
     return [
         _cells_buffer(scene.context, settings.sampler, settings.samples),
@@ -263,21 +381,14 @@ def _frame_args(scene, camera, settings, tile, frame):
     ]
 
 
-def _specialisation(settings):
-    """Keyword arguments for :func:`_kernel` from render settings."""
-    return dict(
-        sampler=settings.sampler,
-        traversal=settings.traversal,
-        radius_finite=math.isfinite(settings.ao_radius),
-        grey=_grey_albedo(settings) is not None,
-    )
-
-
-def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
+def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, instances: FrameBuffers = None,
+                translate=None):
     """Render one tile: float32 RGBA (h·k, w·k, 4) of subpixels and :class:`TileStats`.
 
-    Subpixel values depend only on (camera, settings, frame, subpixel position):
-    the same pixel is bit-identical whichever tile renders it.
+    ``instances``: the frame's top level (two-level); without it mesh 0 is rendered
+    alone, translated by ``translate`` (world units, default none).
+    Subpixel values depend only on (scene, camera, settings, frame, subpixel
+    position): the same pixel is bit-identical whichever tile renders it.
     """
     cl = _cl()
     check_settings(settings)
@@ -285,15 +396,15 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
     k = settings.supersampling
     ws, hs = tile.w * k, tile.h * k
     start = time.perf_counter()
-    kernel = _kernel(scene, "render_tile", **_specialisation(settings))
+    kernel = kernel_for(scene.device, "render_tile", scene_features(scene, instances, **settings_features(settings)))
     rgba = np.empty((hs, ws, 4), dtype=np.float32)
     hits = np.empty((hs, ws), dtype=np.uint8)
     out_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, rgba.nbytes)
     hit_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, hits.nbytes)
     grey = _grey_albedo(settings)
     background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
-    args = [scene.nodes, scene.triangles, scene.albedo, np.uint32(scene.n_nodes)]
-    args += _frame_args(scene, camera, settings, tile, frame)
+    args = scene_args(scene, instances) + [scene.albedo]
+    args += _frame_args(scene, camera, settings, tile, frame, kernel_origin(scene, camera, instances, translate))
     args += [np.float32(1.0 if grey is None else grey), background, out_buf, hit_buf]
     with _launch_lock:
         kernel(scene.queue, (ws, hs), None, *args)
@@ -324,8 +435,13 @@ def _float4(a, w=0.0):
     return out
 
 
-def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered"):
-    """Closest hits: (t float32, leaf uint32, input triangle int64 or -1) per ray."""
+def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered", instances: FrameBuffers = None,
+                with_instance=False):
+    """Closest hits: (t float32, leaf uint32, input triangle int64 or -1) per ray.
+
+    Rays are in the kernel's frame (world for :func:`upload_scene`; camera-relative
+    with ``instances``). ``with_instance`` adds the instance index (-1 on a miss).
+    """
     cl = _cl()
     o, d = _float4(origins), _float4(dirs)
     n = len(o)
@@ -336,18 +452,26 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered"):
     d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
     t_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(t.nbytes, 4))
     l_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(leaf.nbytes, 4))
-    kernel = _kernel(scene, "closest_hit_rays", traversal=traversal)
+    slot = np.empty(n, dtype=np.uint32)
+    s_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(slot.nbytes, 4))
+    kernel = kernel_for(scene.device, "closest_hit_rays", scene_features(scene, instances, traversal=traversal))
     with _launch_lock:
-        kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
-               o_buf, d_buf, np.uint32(n), t_buf, l_buf)
+        kernel(scene.queue, (n,), None, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), t_buf, l_buf, s_buf)
     cl.enqueue_copy(scene.queue, t, t_buf)
     cl.enqueue_copy(scene.queue, leaf, l_buf)
+    cl.enqueue_copy(scene.queue, slot, s_buf)
     scene.queue.finish()
     tri = np.where(leaf == NO_HIT, -1, scene.tri_order[np.minimum(leaf, scene.n_triangles - 1)])
-    return t, leaf, tri
+    if not with_instance:
+        return t, leaf, tri
+    if instances is None:
+        inst = np.where(leaf == NO_HIT, -1, 0)
+    else:
+        inst = np.where(leaf == NO_HIT, -1, instances.instance_of_slot[np.minimum(slot, len(instances.instance_of_slot) - 1)])
+    return t, leaf, tri, inst
 
 
-def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip"):
+def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip", instances: FrameBuffers = None):
     """Any hit in (0, tmax]: bool per ray, by traversal A (``skip``, the renderer's) or B.
 
     ``origins`` given as (n, 4) carry tmax in w.
@@ -363,17 +487,17 @@ def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip"):
     o_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o)
     d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
     h_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(hit.nbytes, 4))
-    kernel = _kernel(scene, "any_hit_rays", any_traversal=traversal)
+    kernel = kernel_for(scene.device, "any_hit_rays", scene_features(scene, instances, any_traversal=traversal))
     with _launch_lock:
-        kernel(scene.queue, (n,), None, scene.nodes, scene.triangles, np.uint32(scene.n_nodes),
-               o_buf, d_buf, np.uint32(n), h_buf)
+        kernel(scene.queue, (n,), None, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), h_buf)
     cl.enqueue_copy(scene.queue, hit, h_buf)
     scene.queue.finish()
     return hit.astype(bool)
 
 
-def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
-    """The exact rays render_tile traces for a tile.
+def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0, instances: FrameBuffers = None,
+                translate=None):
+    """The exact rays render_tile traces for a tile, in the kernel's frame.
 
     Returns dict: ``primary_origin`` (3,), ``primary_dir`` (m, 3), ``ao_origin``
     (q, 3), ``ao_dir`` (q, 3), ``ao_tmax`` (q,) for the subpixels that hit.
@@ -389,11 +513,11 @@ def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
     ao_d = np.empty((ws * hs * used, 4), dtype=np.float32)
     mf = cl.mem_flags
     bufs = [cl.Buffer(scene.context, mf.WRITE_ONLY, a.nbytes) for a in (prim, ao_o, ao_d)]
-    spec = _specialisation(settings)
-    spec.pop("grey")
-    kernel = _kernel(scene, "export_rays", **spec)
-    args = [scene.nodes, scene.triangles, np.uint32(scene.n_nodes)]
-    args += _frame_args(scene, camera, settings, tile, frame) + bufs
+    chosen = settings_features(settings)
+    chosen.pop("grey")
+    kernel = kernel_for(scene.device, "export_rays", scene_features(scene, instances, **chosen))
+    origin = kernel_origin(scene, camera, instances, translate)
+    args = scene_args(scene, instances) + _frame_args(scene, camera, settings, tile, frame, origin) + bufs
     with _launch_lock:
         kernel(scene.queue, (ws, hs), None, *args)
     for host, buf in zip((prim, ao_o, ao_d), bufs):
@@ -401,7 +525,7 @@ def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0):
     scene.queue.finish()
     keep = ao_o[:, 3] >= 0
     return {
-        "primary_origin": np.asarray(camera.position, dtype=np.float32),
+        "primary_origin": np.asarray(origin, dtype=np.float32),
         "primary_dir": prim[:, :3].copy(),
         "ao_origin": ao_o[keep, :3].copy(),
         "ao_dir": ao_d[keep, :3].copy(),
@@ -424,7 +548,7 @@ def sample_directions(scene_or_device, sampler: str, samples: int, normals, keys
     n_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=normals)
     k_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=keys)
     o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    kernel = _kernel_on(dev, "sample_dirs", sampler=sampler)
+    kernel = kernel_for(dev, "sample_dirs", KernelFeatures(sampler=sampler))
     cells = _cells_buffer(ctx, sampler, samples)
     with _launch_lock:
         kernel(queue, (len(normals),), None, n_buf, k_buf, np.uint32(len(normals)), cells, np.uint32(used), o_buf)
@@ -442,7 +566,7 @@ def device_pixel_keys(device_spec, rows):
     mf = cl.mem_flags
     r_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=rows)
     o_buf = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
-    kernel = _kernel_on(dev, "pixel_keys")
+    kernel = kernel_for(dev, "pixel_keys", KernelFeatures())
     with _launch_lock:
         kernel(queue, (len(rows),), None, r_buf, np.uint32(len(rows)), o_buf)
     cl.enqueue_copy(queue, out, o_buf)

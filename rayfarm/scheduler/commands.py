@@ -99,14 +99,14 @@ def _connect(args):
 
 def cmd_submit(args) -> int:
     """Validate, store, queue; print the job id."""
+    from rayfarm.scene.instancing import load_scene
     from rayfarm.scene.jobspec import load_job
-    from rayfarm.scene.mesh import load_mesh
     from rayfarm.scheduler.submit import submit_job
 
     job = load_job(args.job, out_root=args.out_root)
-    mesh = load_mesh(job.mesh_paths)  # scene errors before anything is written
+    scene = load_scene(job)  # scene errors before anything is written
     client = _connect(args)
-    print(submit_job(q.FarmQueue(client), job, mesh=mesh, max_attempts=args.max_attempts))
+    print(submit_job(q.FarmQueue(client), job, scene=scene, max_attempts=args.max_attempts))
     return 0
 
 
@@ -195,8 +195,9 @@ def _bvh_text(c: dict) -> str:
         return float(c.get(name, c.get("bvh_" + name, 0)) or 0)
 
     hits = "/".join(str(int(get(f"hits_{t}"))) for t in ("memory", "disk", "redis", "waited"))
+    tlas = int(float(c.get("tlas_builds", 0) or 0))
     return (f"bvh builds {int(get('builds'))} ({get('build_seconds'):.2f}s) "
-            f"hits mem/disk/redis/waited {hits} wait {get('wait_seconds'):.2f}s")
+            f"hits mem/disk/redis/waited {hits} wait {get('wait_seconds'):.2f}s tlas builds {tlas}")
 
 
 def format_status(jobs: list, workers: list) -> str:
@@ -288,6 +289,7 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
         "mrays_per_s": round(p["rays"] / seconds / 1e6, 3) if seconds > 0 else 0.0,
         "dead_tiles": p["dead"],
         "bvh_builds": int(bvh.get("builds", 0)),
+        "tlas_builds": int(bvh.get("tlas_builds", 0)),
         "bvh": {k: (round(v, 3) if k.endswith("_seconds") else int(v)) for k, v in sorted(bvh.items())},
         "workers": [
             {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)),
@@ -301,22 +303,22 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
 
 def cmd_render(args) -> int:
     """Validate, start Redis if needed, submit, run workers + scheduler, report."""
+    from rayfarm.scene.instancing import load_scene
     from rayfarm.scene.jobspec import load_job
-    from rayfarm.scene.mesh import load_mesh
 
     if args.workers < 1:
         raise RayfarmError("--workers must be at least 1")
     job = load_job(args.job, out_root=args.out_root)
-    mesh = load_mesh(job.mesh_paths)  # scene errors before Redis or workers start
+    scene = load_scene(job)  # scene errors before Redis or workers start
     if args.redis:
-        return _render_with(args, job, mesh, args.redis)
+        return _render_with(args, job, scene, args.redis)
     from rayfarm.redisconn import EmbeddedRedis
 
     with EmbeddedRedis() as server:
-        return _render_with(args, job, mesh, server.url)
+        return _render_with(args, job, scene, server.url)
 
 
-def _render_with(args, job, mesh, url: str) -> int:
+def _render_with(args, job, scene, url: str) -> int:
     """The body of ``render`` once a Redis URL exists."""
     from rayfarm.redisconn import connect
     from rayfarm.scheduler.progress import ProgressBar
@@ -325,7 +327,7 @@ def _render_with(args, job, mesh, url: str) -> int:
 
     client = connect(url)
     farm = q.FarmQueue(client)
-    job_id = submit_job(farm, job, mesh=mesh, max_attempts=args.max_attempts)
+    job_id = submit_job(farm, job, scene=scene, max_attempts=args.max_attempts)
     print(f"rayfarm: job {job_id}: {len(job.frames)} frame(s), {args.workers} worker(s)", file=sys.stderr)
     sched = Scheduler(client, out_root=args.out_root, lease_s=args.lease)
     bar = ProgressBar()

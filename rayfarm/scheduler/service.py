@@ -25,7 +25,7 @@ from rayfarm import queue as q
 from rayfarm.errors import CacheIntegrityError, RayfarmError
 from rayfarm.kernels.settings import RenderSettings
 from rayfarm.scheduler.tileresult import decode_tile
-from rayfarm.scheduler.tiling import split_tiles
+from rayfarm.tiling import split_tiles
 
 log = logging.getLogger("rayfarm.scheduler")
 

@@ -1,15 +1,17 @@
-"""Submitting a job: validate, store the scene by content hash, record the job.
+"""Submitting a job: validate, store each distinct mesh by content hash, record the job.
 
 Nothing is queued unless the whole spec is valid (``load_job`` raises
-:class:`~rayfarm.errors.JobSpecError` listing every problem first) and the scene
-loads. Workers need no shared filesystem: everything they read is in the job's
-metadata (settings, one camera per frame, BVH settings) and the scene blob.
+:class:`~rayfarm.errors.JobSpecError` listing every problem first) and every mesh
+loads (:func:`rayfarm.scene.instancing.load_scene`). Workers need no shared
+filesystem: everything they read is in the job's metadata (settings, one camera per
+frame, BVH settings, the :class:`~rayfarm.scene.instancing.SceneLayout` with every
+frame's instances in float64) and the mesh blobs.
 """
 
 import dataclasses
 
 from rayfarm import queue as q
-from rayfarm.scheduler.tiling import tile_count
+from rayfarm.tiling import tile_count
 
 DEFAULT_MAX_ATTEMPTS = q.DEFAULT_MAX_ATTEMPTS
 
@@ -25,9 +27,11 @@ def camera_record(camera) -> dict:
     }
 
 
-def job_meta(job, scene_hash: str, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> dict:
-    """Everything the farm stores about a job, from a validated ``Job``."""
+def job_meta(job, layout, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> dict:
+    """Everything the farm stores about a job, from a validated ``Job`` and its layout
+    (whose ``meshes`` are the stored blobs' hashes)."""
     s = job.render
+    scene = q.scene_id(layout.meshes)
     per_frame = tile_count(s.width, s.height, s.tile)
     builder = job.bvh.get("builder", "sweep")
     bins = int(job.bvh.get("bins", 32))
@@ -38,8 +42,9 @@ def job_meta(job, scene_hash: str, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> 
         "settings": s.to_dict(),
         "cameras": {str(f): camera_record(job.camera_at(f)) for f in job.frames},
         "bvh": {"builder": builder, "bins": bins},
-        "bvh_field": q.scene_bvh_field(scene_hash, builder, bins),
-        "scene": scene_hash,
+        "bvh_field": q.scene_bvh_field(scene, builder, bins),
+        "scene": layout.meshes[0],
+        "scene_layout": layout.to_dict(),
         "spec": job.to_dict(),
         "max_attempts": int(max_attempts),
         "tiles_per_frame": per_frame,
@@ -48,17 +53,19 @@ def job_meta(job, scene_hash: str, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> 
     }
 
 
-def submit_job(farm: q.FarmQueue, job, mesh=None, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> str:
-    """Store the scene (once per content) and the job; return the job id.
+def submit_job(farm: q.FarmQueue, job, scene=None, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> str:
+    """Store each distinct mesh (once per content) and the job; return the job id.
 
-    ``mesh`` defaults to loading ``job.mesh_paths``; any SceneError is raised before
-    anything is written.
+    ``scene`` is ``(meshes, layout)`` from :func:`load_scene`, loaded here when not
+    given; any SceneError is raised before anything is written.
     """
     if max_attempts < 1:
         raise ValueError("max_attempts must be at least 1")
-    if mesh is None:
-        from rayfarm.scene.mesh import load_mesh
+    if scene is None:
+        from rayfarm.scene.instancing import load_scene
 
-        mesh = load_mesh(job.mesh_paths)
-    scene_hash = farm.put_scene(mesh.to_blob())
-    return farm.submit(job_meta(job, scene_hash, max_attempts))
+        scene = load_scene(job)
+    meshes, layout = scene
+    blob_hashes = [farm.put_scene(mesh.to_blob()) for mesh in meshes]
+    layout = dataclasses.replace(layout, meshes=blob_hashes)
+    return farm.submit(job_meta(job, layout, max_attempts))

@@ -4,8 +4,9 @@
 injected (the CLI wires :class:`rayfarm.worker.renderer.OpenCLRenderer`), so the
 queue protocol is tested on its own. A renderer has three methods:
 
-* ``prepare(meta, scene_blob) -> Prepared``: load the scene and its BVH once per
-  scene and build setting (the worker keeps the result);
+* ``prepare(meta, scene_blobs) -> Prepared``: load the scene's meshes (blobs in
+  :func:`rayfarm.queue.scene_hashes` order) and their BVHs once per scene and build
+  setting (the worker keeps the result);
 * ``render(handle, meta, frame, tile) -> (rgba, stats)``: ``rgba`` is float32
   ``(h*k, w*k, 4)``, the supersampled tile; ``stats`` a dict with ``rays``;
 * ``held_keys() -> list``: the BVH keys this worker holds (memory and disk), which
@@ -121,7 +122,8 @@ class Worker:
         self._finisher_busy = False
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
                          "busy_seconds": 0.0, "filter_seconds": 0.0, "finish_seconds": 0.0,
-                         "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0}
+                         "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0,
+                         "tlas_builds": 0}
         self.state = "starting"
         self._downsample = downsample
 
@@ -302,9 +304,11 @@ class Worker:
         prepared = self.prepare(meta)
         t = claim.tile
         t0 = time.perf_counter()
+        built = getattr(prepared.handle, "tlas_builds", 0)
         rgba, stats = self.renderer.render(prepared.handle, meta, int(t["frame"]),
                                            Tile(t["x0"], t["y0"], t["w"], t["h"]))
         seconds = time.perf_counter() - t0
+        self._record_tlas(meta, getattr(prepared.handle, "tlas_builds", 0) - built)
         k = int(meta["settings"]["supersampling"])
         expected = (t["h"] * k, t["w"] * k, 4)
         if tuple(rgba.shape) != expected:
@@ -312,6 +316,12 @@ class Worker:
         stats = stats_dict(stats)
         stats["seconds"] = seconds
         return rgba, stats, seconds
+
+    def _record_tlas(self, meta: dict, builds: int) -> None:
+        """Count top-level builds (one per frame a worker renders tiles of) for the job."""
+        if builds > 0:
+            self.farm.record_bvh(meta["id"], {"tlas_builds": builds})
+            self.count(tlas_builds=builds)
 
     def finish(self, claim, meta: dict, rgba, stats: dict, seconds: float) -> int:
         """Box-filter, compress and store one rendered tile (on the finisher thread)."""
@@ -390,8 +400,9 @@ class Worker:
                 self.farm.record_bvh(meta["id"], {"hits_memory": 1})
                 self.count(bvh_hits_memory=1)
             return prepared
-        blob = self.farm.get_scene(meta["scene"])  # raises CacheIntegrityError if corrupt
-        prepared = self.renderer.prepare(meta, blob)
+        # each raises CacheIntegrityError if corrupt
+        blobs = [self.farm.get_scene(h) for h in q.scene_hashes(meta)]
+        prepared = self.renderer.prepare(meta, blobs)
         self.prepared[field_] = prepared
         while len(self.prepared) > PREPARED_KEEP:
             self.prepared.popitem(last=False)

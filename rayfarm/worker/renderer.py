@@ -1,10 +1,13 @@
-"""The real renderer a worker uses: scene blob -> BVH (cached) -> OpenCL buffers -> tiles.
+"""The real renderer a worker uses: mesh blobs -> bottom-level BVHs (cached) -> OpenCL -> tiles.
 
 :class:`OpenCLRenderer` implements the renderer interface of
-:mod:`rayfarm.worker.loop`. The BVH comes from the three-tier
-:class:`rayfarm.bvh_cache.cache.BVHCache` (worker memory, local disk, Redis), so a
-scene is built once for the whole farm; its device buffers are uploaded once per
-scene and kept by the worker.
+:mod:`rayfarm.worker.loop`. Each distinct mesh's bottom-level BVH comes from the
+three-tier :class:`rayfarm.bvh_cache.cache.BVHCache` (worker memory, local disk,
+Redis), keyed by the mesh's local triangles and the builder, so a mesh is built
+once for the whole farm, whichever job, frame or instance uses it. The meshes'
+device buffers are uploaded once per scene and kept by the worker; tiles go
+through :class:`rayfarm.kernels.pipeline.PreparedScene`, the same code as
+``render-still``.
 """
 
 import logging
@@ -26,33 +29,49 @@ class OpenCLRenderer:
         self.device = devmod.get_device(device)
         self.queue = devmod.get_queue(self.device)
         self.cache = BVHCache(cache_dir=cache_dir, redis_client=redis_client, shared_tier=shared_tier)
+        self._layouts = {}
 
-    def prepare(self, meta: dict, blob: bytes) -> Prepared:
-        """Mesh from its verified blob, BVH from the cache (or one build), uploaded once."""
-        from rayfarm.kernels.render import upload_scene
+    def prepare(self, meta: dict, blobs: list) -> Prepared:
+        """Meshes from their verified blobs, each bottom level from the cache (or one build),
+        uploaded once. The counters add up over the meshes; the affinity key is the
+        largest mesh's (the build that matters)."""
+        from rayfarm.kernels.pipeline import prepare_scene
         from rayfarm.scene.mesh import Mesh
 
-        mesh = Mesh.from_blob(blob)  # verifies its own hash: CacheIntegrityError if corrupt
+        meshes = [Mesh.from_blob(b) for b in blobs]  # each verifies its hash: CacheIntegrityError
         builder, bins = meta["bvh"]["builder"], int(meta["bvh"]["bins"])
-        # The BVH key covers the triangles only, but the uploaded buffers also hold the
-        # materials' albedo: upload_key adds the whole scene's hash, so two scenes with
-        # the same triangles and other materials never share device buffers.
-        buffers, event = self.cache.get(
-            mesh.triangles, builder, bins,
-            upload=lambda bvh: upload_scene(self.queue, mesh, bvh),
-            upload_key=mesh.content_hash(),
-        )
-        counters = event.counters()
-        return Prepared(buffers, event.key, counters, counters.get("build_seconds") or None)
+        counters, keys = {}, []
+
+        def bvh_for(mesh):
+            bvh, event = self.cache.get(mesh.local, builder, bins)
+            for name, value in event.counters().items():
+                counters[name] = counters.get(name, 0) + value
+            keys.append((len(mesh), event.key))
+            return bvh
+
+        prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins)
+        key = max(keys)[1] if keys else None
+        return Prepared(prepared, key, counters, counters.get("build_seconds") or None)
 
     def render(self, handle, meta: dict, frame: int, tile):
         """One supersampled tile of ``frame`` and its stats."""
-        from rayfarm.kernels.render import render_tile
-
         cam = meta["cameras"][str(frame)]
         camera = Camera(tuple(cam["position"]), tuple(cam["look_at"]), tuple(cam["up"]), float(cam["fov"]))
         settings = RenderSettings.from_dict(meta["settings"])
-        return render_tile(handle, camera, settings, tile, frame=frame)
+        layout = self._layout(meta)
+        return handle.render(layout, camera, settings, tile, frame, job_key=meta.get("id"))
+
+    def _layout(self, meta: dict):
+        """The job's SceneLayout, decoded once per job."""
+        from rayfarm.scene.instancing import SceneLayout
+
+        cached = self._layouts.get(meta.get("id"))
+        if cached is None:
+            cached = SceneLayout.from_dict(meta["scene_layout"])
+            self._layouts[meta.get("id")] = cached
+            while len(self._layouts) > 16:
+                self._layouts.pop(next(iter(self._layouts)))
+        return cached
 
     def held_keys_by_tier(self) -> dict:
         """{"memory": [...], "disk": [...]}: BVH keys in this worker's cache tiers."""

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from rayfarm.scheduler.progress import eta_seconds, format_seconds, progress_line
-from rayfarm.scheduler.tiling import split_tiles, tile_count
+from rayfarm.tiling import split_tiles, tile_count
 from rayfarm.worker.loop import stats_dict
 
 

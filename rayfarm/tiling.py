@@ -4,6 +4,9 @@ Tiles are squares of ``tile`` output pixels, row-major from the top-left, with t
 last row and column cut to the frame. Tile edges fall on output pixels, so each
 k x k block of subpixels lies inside one tile and a tile can be box-downsampled on
 its own with the same result as the whole frame.
+
+A neutral module: the scheduler splits jobs with it and the render pipeline
+(``render-still``) splits stills with it, so there is one tiling.
 """
 
 from rayfarm.kernels.settings import Tile

@@ -1,0 +1,76 @@
+"""KernelFeatures: what one compiled kernel program models, and nothing more.
+
+"Model only what a scene requires": every ``#define`` that picks kernel code comes
+from one :class:`KernelFeatures` value, and that value (through the source it
+generates) is the program cache key. A job's features follow from its render
+settings and its scene:
+
+* ``two_level``: a top-level BVH over instances (objects, or a transformed static
+  mesh) or the single-level walk of one mesh;
+* ``affine``: instance transforms with rotation or scale, or translations only
+  (two-level only: a translation keeps the ray's direction and its precomputation);
+* ``radius_finite``: AO rays end at ``ao_radius`` or at infinity;
+* ``grey``: one grey albedo or per-triangle material colours;
+* ``sampler``: the AO sampler (its own defines, :mod:`rayfarm.kernels.samplers`);
+* ``traversal`` / ``any_traversal``: closest-hit and any-hit traversal, B
+  (``ordered``) or A (``skip``);
+* ``stack_size`` / ``tlas_stack_size``: traversal B's stacks, bucketed to powers of
+  two (:func:`stack_bucket`), so a new tree depth does not cost a compile.
+"""
+
+from dataclasses import dataclass, replace
+
+from rayfarm.errors import JobSpecError
+
+TRAVERSALS = {"ordered": 1, "skip": 0}  # B (near child first) or A (the seed's skip)
+MIN_STACK = 16
+
+
+def stack_bucket(depth: int) -> int:
+    """Traversal B's stack entries for a tree of ``depth``: the power of two >= depth + 2."""
+    need = max(int(depth) + 2, MIN_STACK)
+    return 1 << (need - 1).bit_length()
+
+
+@dataclass(frozen=True)
+class KernelFeatures:
+    """One specialisation of the kernels (see the module doc)."""
+
+    sampler: str = "cosine"
+    traversal: str = "ordered"
+    any_traversal: str = "skip"
+    two_level: bool = False
+    affine: bool = False
+    radius_finite: bool = False
+    grey: bool = False
+    stack_size: int = 64
+    tlas_stack_size: int = MIN_STACK
+
+    def __post_init__(self):
+        for name in (self.traversal, self.any_traversal):
+            if name not in TRAVERSALS:
+                raise JobSpecError(f"unknown traversal {name!r}; choose one of {', '.join(TRAVERSALS)}")
+        if self.affine and not self.two_level:
+            raise ValueError("affine instance transforms need the two-level kernels")
+
+    def with_(self, **changes) -> "KernelFeatures":
+        """A copy with some features changed."""
+        return replace(self, **changes)
+
+    def switches(self) -> list:
+        """The ``#define`` lines of these features (the sampler's come from samplers.py)."""
+        return [
+            f"#define RF_CLOSEST_ORDERED {TRAVERSALS[self.traversal]}",
+            f"#define RF_ANY_ORDERED {TRAVERSALS[self.any_traversal]}",
+            f"#define RF_STACK_SIZE {int(self.stack_size)}",
+            f"#define RF_TLAS_STACK_SIZE {int(self.tlas_stack_size)}",
+            f"#define RF_RADIUS_FINITE {int(bool(self.radius_finite))}",
+            f"#define RF_GREY_ALBEDO {int(bool(self.grey))}",
+            f"#define RF_TWO_LEVEL {int(bool(self.two_level))}",
+            f"#define RF_AFFINE {int(bool(self.affine))}",
+        ]
+
+    def cache_key(self) -> tuple:
+        """The fields as a tuple: equal keys mean the same program."""
+        return (self.sampler, self.traversal, self.any_traversal, self.two_level, self.affine,
+                self.radius_finite, self.grey, int(self.stack_size), int(self.tlas_stack_size))
