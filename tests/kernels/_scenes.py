@@ -4,6 +4,7 @@ Meshes here are plain namespaces with the fields upload_scene reads
 (triangles, material_index, materials), so tests can build any geometry.
 """
 
+import pathlib
 from types import SimpleNamespace
 
 import numpy as np
@@ -81,3 +82,49 @@ def random_soup(n, rng, size=1.0):
     centers = rng.uniform(-size, size, (n, 1, 3))
     edges = rng.normal(0.0, size * 0.15, (n, 3, 3)) * rng.uniform(0.05, 1.0, (n, 1, 1))
     return centers + edges
+
+
+ICOSAHEDRON_FACES = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4), (11, 10, 2),
+                     (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9), (4, 9, 5),
+                     (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+
+
+def icosphere_vf(subdivisions=3):
+    """A unit icosphere in numpy: float64 vertices (on the sphere) and int faces (CCW seen
+    from outside). Shared vertices, each edge split once: the mesh is watertight."""
+    g = (1.0 + 5.0**0.5) / 2.0
+    base = [(-1, g, 0), (1, g, 0), (-1, -g, 0), (1, -g, 0), (0, -1, g), (0, 1, g), (0, -1, -g), (0, 1, -g),
+            (g, 0, -1), (g, 0, 1), (-g, 0, -1), (-g, 0, 1)]
+    verts = [np.array(p, dtype=np.float64) / np.linalg.norm(p) for p in base]
+    faces = list(ICOSAHEDRON_FACES)
+    for _ in range(subdivisions):
+        midpoint = {}
+
+        def mid(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in midpoint:
+                p = verts[a] + verts[b]
+                verts.append(p / np.linalg.norm(p))
+                midpoint[key] = len(verts) - 1
+            return midpoint[key]
+
+        split = []
+        for a, b, c in faces:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            split += [(a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca)]
+        faces = split
+    return np.array(verts), np.array(faces, dtype=np.int64)
+
+
+def write_obj(path, vertices, faces):
+    """An OBJ of float64 ``vertices`` written with repr() (exact round trip) and 0-based ``faces``."""
+    lines = ["v %r %r %r" % tuple(float(x) for x in v) for v in np.asarray(vertices, dtype=np.float64)]
+    lines += ["f %d %d %d" % tuple(int(i) + 1 for i in f) for f in faces]
+    pathlib.Path(path).write_text("\n".join(lines) + "\n")
+    return pathlib.Path(path)
+
+
+def write_soup_obj(path, triangles):
+    """An OBJ of float64 (n, 3, 3) triangle corners, three vertices per face, repr() precision."""
+    tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    return write_obj(path, tris.reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3))
