@@ -139,7 +139,7 @@ def farm_overhead(workers: int, frames: str, tmp: Path) -> dict:
 class NoopRenderer:
     """Returns a zero tile at once: what is left is the queue."""
 
-    def prepare(self, meta, blobs):
+    def prepare(self, meta, blobs, mesh_ids=None):
         from rayfarm.worker.loop import Prepared
 
         return Prepared(None, "noop", {})

@@ -210,10 +210,24 @@ def tile_id(frame: int, index: int) -> str:
     return f"{frame}:{index}"
 
 
-def scene_hashes(meta: dict) -> list:
-    """The scene blobs a job's workers fetch, in its layout's mesh order."""
+def scene_mesh_ids(meta: dict, frame: int) -> list:
+    """Indices into the layout's meshes that a worker prepares for ``frame``: every mesh,
+    or, when frames use different meshes (sequences), just that frame's."""
     layout = meta.get("scene_layout")
-    return list(layout["meshes"]) if layout else [meta["scene"]]
+    if not layout:
+        return [0]
+    placements = layout["placements"]
+    sets = {tuple(sorted(set(p["mesh"]))) for p in placements}
+    if len(sets) == 1:
+        return list(range(len(layout["meshes"])))
+    return sorted(set(placements[int(layout["frames"][str(int(frame))])]["mesh"]))
+
+
+def scene_hashes(meta: dict, mesh_ids=None) -> list:
+    """The scene blobs a job's workers fetch: the layout's meshes (``mesh_ids`` of them)."""
+    layout = meta.get("scene_layout")
+    hashes = list(layout["meshes"]) if layout else [meta["scene"]]
+    return hashes if mesh_ids is None else [hashes[i] for i in mesh_ids]
 
 
 def scene_id(mesh_hashes) -> str:

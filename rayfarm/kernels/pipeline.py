@@ -22,6 +22,7 @@ from collections import OrderedDict
 import numpy as np
 
 from rayfarm.bvh_cache.tlas import frame_instances
+from rayfarm.errors import SceneError
 from rayfarm.kernels import render
 from rayfarm.tiling import split_tiles
 
@@ -32,8 +33,11 @@ class PreparedScene:
     """A scene's bottom levels on a device; renders tiles of any frame of any layout over
     the same meshes (two jobs with the same meshes and other motion share one)."""
 
-    def __init__(self, buffers, builder="sweep", bins=32):
+    def __init__(self, buffers, builder="sweep", bins=32, mesh_ids=None):
         self.buffers = buffers
+        # layout mesh index -> index into buffers.slots (identity when every mesh is held)
+        ids = range(len(buffers.slots)) if mesh_ids is None else mesh_ids
+        self.slot_of = {int(m): i for i, m in enumerate(ids)}
         self.builder = builder
         self.bins = bins
         self.tlas_builds = 0
@@ -52,8 +56,8 @@ class PreparedScene:
             if key in self._frames:
                 self._frames.move_to_end(key)
                 return self._frames[key], None
-            setup = frame_instances(self.buffers.slots, placement.mesh, placement.linear, placement.translate,
-                                    camera.position, self.builder, self.bins)
+            setup = frame_instances(self.buffers.slots, self._slots(placement.mesh), placement.linear,
+                                    placement.translate, camera.position, self.builder, self.bins)
             buffers = render.upload_frame(self.buffers, setup)
             self.tlas_builds += 1
             self.tlas_build_seconds += setup.build_seconds
@@ -61,6 +65,13 @@ class PreparedScene:
             while len(self._frames) > FRAMES_KEPT:
                 self._frames.popitem(last=False)
             return buffers, None
+
+    def _slots(self, meshes) -> list:
+        """Layout mesh indices as indices into the uploaded slots."""
+        try:
+            return [self.slot_of[int(m)] for m in meshes]
+        except KeyError as exc:
+            raise SceneError(f"mesh {exc.args[0]} of this frame is not in the prepared scene") from None
 
     def render(self, layout, camera, settings, tile, frame: int, job_key=None):
         """One supersampled tile of ``frame``: (float32 RGBA (h·k, w·k, 4), TileStats)."""
@@ -73,11 +84,12 @@ class PreparedScene:
         return self.buffers.device_bytes + sum(f.device_bytes for f in self._frames.values())
 
 
-def prepare_scene(device_or_queue, meshes, bvh_for, builder="sweep", bins=32) -> PreparedScene:
-    """Upload ``meshes`` (in the layout's mesh order) with ``bvh_for(mesh)`` bottom levels."""
+def prepare_scene(device_or_queue, meshes, bvh_for, builder="sweep", bins=32, mesh_ids=None) -> PreparedScene:
+    """Upload ``meshes`` with ``bvh_for(mesh)`` bottom levels. ``mesh_ids`` are their indices
+    in the layout (default: all of the layout's meshes, in order)."""
     bvhs = [bvh_for(mesh) for mesh in meshes]
     buffers = render.upload_meshes(device_or_queue, meshes, bvhs)
-    return PreparedScene(buffers, builder, bins)
+    return PreparedScene(buffers, builder, bins, mesh_ids)
 
 
 def render_tiles(prepared: PreparedScene, layout, camera, settings, frame: int = 0):

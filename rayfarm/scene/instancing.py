@@ -70,6 +70,16 @@ class SceneLayout:
     affine: bool = False
     mesh_triangles: list = field(default_factory=list)  # triangles per mesh, for estimates
 
+    def meshes_for(self, frame: int) -> tuple:
+        """The sorted distinct mesh indices ``frame`` uses."""
+        return tuple(sorted(set(self.placement(frame).mesh)))
+
+    @property
+    def per_frame_meshes(self) -> bool:
+        """Whether frames use different sets of meshes (a mesh sequence): workers then
+        upload each frame's set, not every mesh of the job at once."""
+        return len({tuple(sorted(set(p.mesh))) for p in self.placements}) > 1
+
     def placement(self, frame: int) -> Placement:
         """The placement of ``frame``; a frame outside the job is an error."""
         try:

@@ -301,7 +301,7 @@ class Worker:
 
     def render_claim(self, meta: dict, claim):
         """(supersampled rgba, stats dict, render seconds) for one tile."""
-        prepared = self.prepare(meta)
+        prepared = self.prepare(meta, int(claim.tile["frame"]))
         t = claim.tile
         t0 = time.perf_counter()
         built = getattr(prepared.handle, "tlas_builds", 0)
@@ -387,9 +387,13 @@ class Worker:
             self._downsample = box_downsample
         return self._downsample(rgba, k)
 
-    def prepare(self, meta: dict) -> Prepared:
-        """The prepared scene for this job (fetched by hash, verified, BVH from the cache)."""
+    def prepare(self, meta: dict, frame: int = None) -> Prepared:
+        """The prepared scene for this job's ``frame`` (meshes fetched by hash, verified,
+        BVHs from the cache): one per job, or per frame's mesh set for sequences."""
+        mesh_ids = q.scene_mesh_ids(meta, frame)
         field_ = meta["bvh_field"]
+        if len(mesh_ids) != len(q.scene_hashes(meta)):
+            field_ += ":" + ",".join(map(str, mesh_ids))
         if field_ in self.prepared:
             self.prepared.move_to_end(field_)
             prepared = self.prepared[field_]
@@ -401,8 +405,8 @@ class Worker:
                 self.count(bvh_hits_memory=1)
             return prepared
         # each raises CacheIntegrityError if corrupt
-        blobs = [self.farm.get_scene(h) for h in q.scene_hashes(meta)]
-        prepared = self.renderer.prepare(meta, blobs)
+        blobs = [self.farm.get_scene(h) for h in q.scene_hashes(meta, mesh_ids)]
+        prepared = self.renderer.prepare(meta, blobs, mesh_ids)
         self.prepared[field_] = prepared
         while len(self.prepared) > PREPARED_KEEP:
             self.prepared.popitem(last=False)

@@ -31,7 +31,7 @@ class OpenCLRenderer:
         self.cache = BVHCache(cache_dir=cache_dir, redis_client=redis_client, shared_tier=shared_tier)
         self._layouts = {}
 
-    def prepare(self, meta: dict, blobs: list) -> Prepared:
+    def prepare(self, meta: dict, blobs: list, mesh_ids=None) -> Prepared:
         """Meshes from their verified blobs, each bottom level from the cache (or one build),
         uploaded once. The counters add up over the meshes; the affinity key is the
         largest mesh's (the build that matters)."""
@@ -49,7 +49,7 @@ class OpenCLRenderer:
             keys.append((len(mesh), event.key))
             return bvh
 
-        prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins)
+        prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins, mesh_ids)
         key = max(keys)[1] if keys else None
         return Prepared(prepared, key, counters, counters.get("build_seconds") or None)
 

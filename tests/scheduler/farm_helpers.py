@@ -97,7 +97,7 @@ class StandInRenderer:
         self.rendered = [] if record is None else record  # (job, frame, x0, y0)
         self.lock = threading.Lock()
 
-    def prepare(self, meta, blobs):
+    def prepare(self, meta, blobs, mesh_ids=None):
         """The 'scene' is just its verified hash; one 'build' per scene."""
         return Prepared(hashlib.sha256(b"".join(blobs)).hexdigest(), f"standin:{meta['bvh_field']}",
                         {"builds": 1, "build_seconds": 0.001, "wait_seconds": 0.0}, 0.001)
