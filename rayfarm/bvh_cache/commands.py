@@ -83,7 +83,7 @@ def cmd_stats(args) -> int:
     from rayfarm.scene.mesh import load_mesh
 
     mesh = load_mesh(args.scene)
-    bvh = build_bvh(mesh.triangles, args.builder, bins=args.bins)
+    bvh = build_bvh(mesh.local, args.builder, bins=args.bins)
     stats = bvh_stats(mesh, bvh)
     print(format_stats(stats))
     if args.json:

@@ -192,6 +192,6 @@ def cmd_render_still(args) -> int:
     seconds = sum(s.seconds for s in stats)
     rays = sum(s.rays for s in stats)
     print(f"{output}: {settings.width}x{settings.height} k={settings.supersampling}, "
-          f"{len(mesh.triangles)} triangles, {rays} rays in {seconds:.2f} s "
+          f"{len(mesh)} triangles, {rays} rays in {seconds:.2f} s "
           f"({rays / max(seconds, 1e-9) / 1e6:.2f} Mrays/s), {stats[0].samples_per_hit} AO samples/hit")
     return 0

@@ -45,13 +45,14 @@ class PreparedScene:
         self._frames = OrderedDict()
         self._lock = threading.Lock()
 
-    def frame_setup(self, layout, frame: int, camera, job_key=None):
+    def frame_setup(self, layout, frame: int, camera):
         """(FrameBuffers or None, translate or None) for ``frame`` of ``layout`` seen from
-        ``camera``; top levels are kept per (job_key, frame, camera position)."""
+        ``camera``; top levels are kept per (placement, camera position), which is all
+        a top level depends on."""
         placement = layout.placement(frame)
         if not layout.two_level:
             return None, placement.translate[0]
-        key = (job_key, int(frame), tuple(map(float, camera.position)))
+        key = (placement.digest, tuple(map(float, camera.position)))
         with self._lock:
             if key in self._frames:
                 self._frames.move_to_end(key)
@@ -73,9 +74,9 @@ class PreparedScene:
         except KeyError as exc:
             raise SceneError(f"mesh {exc.args[0]} of this frame is not in the prepared scene") from None
 
-    def render(self, layout, camera, settings, tile, frame: int, job_key=None):
+    def render(self, layout, camera, settings, tile, frame: int):
         """One supersampled tile of ``frame``: (float32 RGBA (h·k, w·k, 4), TileStats)."""
-        instances, translate = self.frame_setup(layout, frame, camera, job_key)
+        instances, translate = self.frame_setup(layout, frame, camera)
         return render.render_tile(self.buffers, camera, settings, tile, frame, instances=instances,
                                   translate=translate)
 

@@ -12,13 +12,15 @@ scene has one placement for every frame. Workers compute nothing from the
 animation curves: every worker reads the same float64 numbers, so tiles stay
 bit-identical across workers and hosts.
 
-The layout also decides what the kernels must model: ``two_level`` when there are
-objects or the static mesh is rotated or scaled, else the single-level kernel
-with the mesh's translation folded into the camera offset; ``affine`` when any
-instance is rotated or scaled.
+The layout also decides what the kernels must model: the single-level kernel
+when every frame shows one instance of one mesh, at most translated (a static
+mesh, or a lone object that only moves), with the translation folded into the
+camera offset; else ``two_level``; ``affine`` when any instance is rotated or scaled.
 """
 
+import hashlib
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -43,6 +45,13 @@ class Placement:
         """Inverse of :meth:`to_dict`."""
         affine = np.asarray(d["affine"], dtype=np.float64).reshape(-1, 3, 4)
         return cls(tuple(int(i) for i in d["mesh"]), affine)
+
+    @cached_property
+    def digest(self) -> str:
+        """sha256 of the mesh indices and the affines' bytes: equal digests, equal placements."""
+        h = hashlib.sha256(repr(self.mesh).encode())
+        h.update(np.ascontiguousarray(self.affine, dtype="<f8").tobytes())
+        return h.hexdigest()
 
     def same_as(self, other: "Placement") -> bool:
         """Equal meshes and bit-equal affines."""

@@ -294,7 +294,7 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
         "workers": [
             {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)),
              # builds, hits per tier (memory/disk/redis/waited), build and wait seconds
-             **{k: w[k] for k in sorted(w) if k.startswith("bvh_") and k != "bvh_keys"}}
+             **{k: w[k] for k in sorted(w) if k.startswith(("bvh_", "tlas_")) and k != "bvh_keys"}}
             for w in workers
         ],
         "outputs": outputs,

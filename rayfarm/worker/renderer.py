@@ -59,7 +59,7 @@ class OpenCLRenderer:
         camera = Camera(tuple(cam["position"]), tuple(cam["look_at"]), tuple(cam["up"]), float(cam["fov"]))
         settings = RenderSettings.from_dict(meta["settings"])
         layout = self._layout(meta)
-        return handle.render(layout, camera, settings, tile, frame, job_key=meta.get("id"))
+        return handle.render(layout, camera, settings, tile, frame)
 
     def _layout(self, meta: dict):
         """The job's SceneLayout, decoded once per job."""
