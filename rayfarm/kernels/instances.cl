@@ -81,78 +81,41 @@ inline int rf_any_in_instance(RF_SCENE_PARAMS, uint j, const rf_ray* w, float tm
     return rf_any_hit(nodes + 2u * mesh.x, tris + 3u * mesh.z, mesh.y, &r, tmax);
 }
 
-/* Traversal A over the top level, closest hit. */
+/* Traversal A over the top level, closest hit: the bottom-level walk's skip steps
+ * (rf_skip_step), with an instance at each leaf. */
 inline void rf_tlas_closest_skip(RF_SCENE_PARAMS, const rf_ray* w, float* best_t, uint* best_slot, uint* best_leaf)
 {
-    uint i = 0u, slot = 0u;
-    while (i < n_tlas) {
-        float4 lo, hi;
-        rf_load_node(tlas, i, &lo, &hi);
-        uint count = as_uint(lo.w);
-        if (rf_slab(lo, hi, w, *best_t)) {
-            if (count == 1u) {
-                rf_closest_in_instance(RF_SCENE_ARGS, slot, w, best_t, best_slot, best_leaf);
-                slot += 1u;
-            }
-            i += 1u;
-        } else {
-            i += count;
-            slot += (count + 1u) / 2u;
-        }
-    }
+    uint i = 0u, slot = 0u, hit_slot;
+    while (i < n_tlas)
+        if (rf_skip_step(tlas, w, *best_t, &i, &slot, &hit_slot))
+            rf_closest_in_instance(RF_SCENE_ARGS, hit_slot, w, best_t, best_slot, best_leaf);
 }
 
 /* Traversal B over the top level, closest hit: near child first, far child pushed
- * with its entry distance (as rf_closest_ordered). */
+ * with its entry distance (rf_ordered_descend, rf_ordered_pop). */
 inline void rf_tlas_closest_ordered(RF_SCENE_PARAMS, const rf_ray* w, float* best_t, uint* best_slot,
                                     uint* best_leaf)
 {
     uint stack[RF_TLAS_STACK_SIZE];
     float stack_t[RF_TLAS_STACK_SIZE];
     int sp = 0;
+    uint i = 0u, neg_bits = rf_neg_bits(w);
     float t_enter;
+    float4 lo, hi;
     if (n_tlas == 0u)
         return;
-    uint neg_bits = (w->neg.x ? 1u : 0u) | (w->neg.y ? 2u : 0u) | (w->neg.z ? 4u : 0u);
-    uint i = 0u;
-    float4 lo, hi;
     rf_load_node(tlas, i, &lo, &hi);
     if (!rf_slab_t(lo, hi, w, *best_t, &t_enter))
         return;
     for (;;) {
         if (as_uint(lo.w) == 1u) {
             rf_closest_in_instance(RF_SCENE_ARGS, as_uint(hi.w), w, best_t, best_slot, best_leaf);
-        } else {
-            uint left = i + 1u;
-            float4 llo, lhi, rlo, rhi;
-            rf_load_node(tlas, left, &llo, &lhi);
-            uint right = left + as_uint(llo.w);
-            rf_load_node(tlas, right, &rlo, &rhi);
-            float tl, tr;
-            int hit_l, hit_r;
-            rf_slab2(llo, lhi, rlo, rhi, w, *best_t, &hit_l, &hit_r, &tl, &tr);
-            if (hit_l | hit_r) {
-                int right_first = (neg_bits >> as_uint(hi.w)) & 1u;
-                if (hit_l & hit_r) {
-                    stack[sp] = right_first ? left : right;
-                    stack_t[sp] = right_first ? tl : tr;
-                    ++sp;
-                    i = right_first ? right : left;
-                } else {
-                    i = hit_l ? left : right;
-                }
-                rf_load_node(tlas, i, &lo, &hi);
-                continue;
-            }
+        } else if (rf_ordered_descend(tlas, w, *best_t, neg_bits, hi, &i, stack, stack_t, &sp)) {
+            rf_load_node(tlas, i, &lo, &hi);
+            continue;
         }
-        for (;;) {
-            if (sp == 0)
-                return;
-            --sp;
-            if (stack_t[sp] <= *best_t * RF_CULL_SCALE)
-                break;
-        }
-        i = stack[sp];
+        if (!rf_ordered_pop(stack, stack_t, &sp, *best_t, &i))
+            return;
         rf_load_node(tlas, i, &lo, &hi);
     }
 }
@@ -160,23 +123,10 @@ inline void rf_tlas_closest_ordered(RF_SCENE_PARAMS, const rf_ray* w, float* bes
 /* Traversal A over the top level, any hit. */
 inline int rf_tlas_any_skip(RF_SCENE_PARAMS, const rf_ray* w, float tmax)
 {
-    uint i = 0u, slot = 0u;
-    while (i < n_tlas) {
-        float4 lo, hi;
-        rf_load_node(tlas, i, &lo, &hi);
-        uint count = as_uint(lo.w);
-        if (rf_slab(lo, hi, w, tmax)) {
-            if (count == 1u) {
-                if (rf_any_in_instance(RF_SCENE_ARGS, slot, w, tmax))
-                    return 1;
-                slot += 1u;
-            }
-            i += 1u;
-        } else {
-            i += count;
-            slot += (count + 1u) / 2u;
-        }
-    }
+    uint i = 0u, slot = 0u, hit_slot;
+    while (i < n_tlas)
+        if (rf_skip_step(tlas, w, tmax, &i, &slot, &hit_slot) && rf_any_in_instance(RF_SCENE_ARGS, hit_slot, w, tmax))
+            return 1;
     return 0;
 }
 
@@ -184,44 +134,26 @@ inline int rf_tlas_any_skip(RF_SCENE_PARAMS, const rf_ray* w, float tmax)
 inline int rf_tlas_any_ordered(RF_SCENE_PARAMS, const rf_ray* w, float tmax)
 {
     uint stack[RF_TLAS_STACK_SIZE];
+    float stack_t[RF_TLAS_STACK_SIZE];
     int sp = 0;
-    float t, tl, tr;
+    uint i = 0u, neg_bits = rf_neg_bits(w);
+    float t_enter;
+    float4 lo, hi;
     if (n_tlas == 0u)
         return 0;
-    uint i = 0u;
-    float4 lo, hi;
     rf_load_node(tlas, i, &lo, &hi);
-    if (!rf_slab_t(lo, hi, w, tmax, &t))
+    if (!rf_slab_t(lo, hi, w, tmax, &t_enter))
         return 0;
     for (;;) {
         if (as_uint(lo.w) == 1u) {
             if (rf_any_in_instance(RF_SCENE_ARGS, as_uint(hi.w), w, tmax))
                 return 1;
-        } else {
-            uint left = i + 1u;
-            float4 llo, lhi, rlo, rhi;
-            rf_load_node(tlas, left, &llo, &lhi);
-            uint right = left + as_uint(llo.w);
-            rf_load_node(tlas, right, &rlo, &rhi);
-            int hit_l, hit_r;
-            rf_slab2(llo, lhi, rlo, rhi, w, tmax, &hit_l, &hit_r, &tl, &tr);
-            int right_first = rf_pick(w->d, (int)as_uint(hi.w)) < 0.0f;
-            if (hit_l && hit_r) {
-                stack[sp++] = right_first ? left : right;
-                i = right_first ? right : left;
-            } else if (hit_l || hit_r) {
-                i = hit_l ? left : right;
-            } else {
-                if (sp == 0)
-                    return 0;
-                i = stack[--sp];
-            }
+        } else if (rf_ordered_descend(tlas, w, tmax, neg_bits, hi, &i, stack, stack_t, &sp)) {
             rf_load_node(tlas, i, &lo, &hi);
             continue;
         }
-        if (sp == 0)
+        if (!rf_ordered_pop(stack, stack_t, &sp, tmax, &i))
             return 0;
-        i = stack[--sp];
         rf_load_node(tlas, i, &lo, &hi);
     }
 }

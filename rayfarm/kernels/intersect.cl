@@ -40,6 +40,12 @@ typedef char rf_check_node_words_extra[(RF_NODE_WORD_EXTRA == 7) ? 1 : -1];
 
 #define RF_NO_HIT 0xffffffffu
 
+/* The traversal steps shared by every walk (rf_skip_step, rf_ordered_descend,
+ * rf_ordered_pop) write through pointers to the walk's private stack and counters;
+ * PoCL leaves them as calls unless forced, which kept the stack in memory and made
+ * closest-hit traversal B 65 % slower (Sibenik primary rays, 12.9 ms vs 22 ms). */
+#define RF_INLINE __attribute__((always_inline)) inline
+
 typedef struct {
     float3 o;       /* origin */
     float3 d;       /* direction (need not be unit) */
@@ -196,29 +202,38 @@ inline void rf_take_if_nearer(float t, uint leaf, float* best_t, uint* best_leaf
     }
 }
 
+/* One step of traversal A at node *i: a missed box skips its subtree (node_count
+ * nodes, (node_count + 1) / 2 leaves), a hit one is entered. Returns 1 when node
+ * *i was a leaf whose box the ray hits, with its leaf index in *hit_leaf. */
+RF_INLINE int rf_skip_step(__global const float4* nodes, const rf_ray* r, float tmax, uint* i, uint* leaf,
+                        uint* hit_leaf)
+{
+    float4 lo, hi;
+    rf_load_node(nodes, *i, &lo, &hi);
+    uint count = as_uint(lo.w);
+    if (!rf_slab(lo, hi, r, tmax)) {
+        *i += count;
+        *leaf += (count + 1u) / 2u;
+        return 0;
+    }
+    *i += 1u;
+    if (count != 1u)
+        return 0;
+    *hit_leaf = *leaf;
+    *leaf += 1u;
+    return 1;
+}
+
 /* Traversal A, any hit: stops at the first triangle hit with t <= tmax. */
 inline int rf_any_hit_skip(__global const float4* nodes, __global const float4* tris, uint n_nodes,
                            const rf_ray* r, float tmax)
 {
-    uint i = 0u, leaf = 0u;
+    uint i = 0u, leaf = 0u, hit_leaf;
     float t;
     float3 uvw;
-    while (i < n_nodes) {
-        float4 lo, hi;
-        rf_load_node(nodes, i, &lo, &hi);
-        uint count = as_uint(lo.w);
-        if (rf_slab(lo, hi, r, tmax)) {
-            if (count == 1u) {
-                if (rf_triangle(tris, leaf, r, tmax, &t, &uvw))
-                    return 1;
-                leaf += 1u;
-            }
-            i += 1u;
-        } else {
-            i += count;
-            leaf += (count + 1u) / 2u;
-        }
-    }
+    while (i < n_nodes)
+        if (rf_skip_step(nodes, r, tmax, &i, &leaf, &hit_leaf) && rf_triangle(tris, hit_leaf, r, tmax, &t, &uvw))
+            return 1;
     return 0;
 }
 
@@ -226,25 +241,13 @@ inline int rf_any_hit_skip(__global const float4* nodes, __global const float4* 
 inline uint rf_closest_skip(__global const float4* nodes, __global const float4* tris, uint n_nodes,
                             const rf_ray* r, float* best_t)
 {
-    uint i = 0u, leaf = 0u, best_leaf = RF_NO_HIT;
+    uint i = 0u, leaf = 0u, hit_leaf, best_leaf = RF_NO_HIT;
     float t;
     float3 uvw;
-    while (i < n_nodes) {
-        float4 lo, hi;
-        rf_load_node(nodes, i, &lo, &hi);
-        uint count = as_uint(lo.w);
-        if (rf_slab(lo, hi, r, *best_t)) {
-            if (count == 1u) {
-                if (rf_triangle(tris, leaf, r, *best_t, &t, &uvw))
-                    rf_take_if_nearer(t, leaf, best_t, &best_leaf);
-                leaf += 1u;
-            }
-            i += 1u;
-        } else {
-            i += count;
-            leaf += (count + 1u) / 2u;
-        }
-    }
+    while (i < n_nodes)
+        if (rf_skip_step(nodes, r, *best_t, &i, &leaf, &hit_leaf) &&
+            rf_triangle(tris, hit_leaf, r, *best_t, &t, &uvw))
+            rf_take_if_nearer(t, hit_leaf, best_t, &best_leaf);
     return best_leaf;
 }
 
@@ -274,70 +277,86 @@ inline void rf_slab2(float4 llo, float4 lhi, float4 rlo, float4 rhi, const rf_ra
     *hit_r = nr <= fr;
 }
 
-/* Traversal B, closest hit: at an inner node both children's boxes are tested;
- * if both are hit, the near one by the split axis (`extra`) and the sign of d
- * along it is visited first and the far one is pushed with its entry distance,
- * so it is skipped on pop once a nearer hit is known. A leaf's triangle index is
- * its `extra` word. The stack holds at most one entry per tree level. */
+/* Bit a set where d goes down axis a: there the right child (the upper side of
+ * the split) is the near one. */
+inline uint rf_neg_bits(const rf_ray* r)
+{
+    return (r->neg.x ? 1u : 0u) | (r->neg.y ? 2u : 0u) | (r->neg.z ? 4u : 0u);
+}
+
+/* One descent of traversal B at inner node *i (`hi` is its second word, whose
+ * `extra` is the split axis): both children's boxes are tested; the near one (by
+ * the split axis and the sign of d along it) is visited first and, when both are
+ * hit, the far one is pushed with its entry distance, so it is skipped on pop once
+ * a nearer hit is known. Returns 1 with *i the next node, 0 when neither is hit.
+ * The stack holds at most one entry per tree level. */
+RF_INLINE int rf_ordered_descend(__global const float4* nodes, const rf_ray* r, float tmax, uint neg_bits, float4 hi,
+                              uint* i, uint* stack, float* stack_t, int* sp)
+{
+    uint left = *i + 1u;
+    float4 llo, lhi, rlo, rhi;
+    rf_load_node(nodes, left, &llo, &lhi);
+    uint right = left + as_uint(llo.w);
+    rf_load_node(nodes, right, &rlo, &rhi);
+    float tl, tr;
+    int hit_l, hit_r;
+    rf_slab2(llo, lhi, rlo, rhi, r, tmax, &hit_l, &hit_r, &tl, &tr);
+    if (!(hit_l | hit_r))
+        return 0;
+    int right_first = (neg_bits >> as_uint(hi.w)) & 1u;
+    if (hit_l & hit_r) {
+        stack[*sp] = right_first ? left : right;
+        stack_t[*sp] = right_first ? tl : tr;
+        *sp += 1;
+        *i = right_first ? right : left;
+    } else {
+        *i = hit_l ? left : right;
+    }
+    return 1;
+}
+
+/* The next pushed subtree whose entry distance may still beat tmax, into *i;
+ * 0 when none is left. */
+RF_INLINE int rf_ordered_pop(const uint* stack, const float* stack_t, int* sp, float tmax, uint* i)
+{
+    while (*sp > 0) {
+        *sp -= 1;
+        if (stack_t[*sp] <= tmax * RF_CULL_SCALE) {
+            *i = stack[*sp];
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* Traversal B, closest hit: near child first (rf_ordered_descend); a leaf's
+ * triangle index is its `extra` word. The node is reloaded after each step rather
+ * than carried: an L1 hit, and fewer conditional moves (+3-5 % by CPU time). */
 inline uint rf_closest_ordered(__global const float4* nodes, __global const float4* tris, uint n_nodes,
                                const rf_ray* r, float* best_t)
 {
     uint stack[RF_STACK_SIZE];
     float stack_t[RF_STACK_SIZE];
     int sp = 0;
-    uint best_leaf = RF_NO_HIT;
-    float t, t_enter;
+    uint i = 0u, best_leaf = RF_NO_HIT, neg_bits = rf_neg_bits(r);
+    float t;
     float3 uvw;
+    float4 lo, hi;
     if (n_nodes == 0u)
         return best_leaf;
-    /* bit a set where d goes down axis a: there the right child (the upper
-     * side of the split) is the near one */
-    uint neg_bits = (r->neg.x ? 1u : 0u) | (r->neg.y ? 2u : 0u) | (r->neg.z ? 4u : 0u);
-    uint i = 0u;
-    float4 lo, hi;
     rf_load_node(nodes, i, &lo, &hi);
-    if (!rf_slab_t(lo, hi, r, *best_t, &t_enter))
+    if (!rf_slab_t(lo, hi, r, *best_t, &t))
         return best_leaf;
     for (;;) {
         if (as_uint(lo.w) == 1u) {
-            uint leaf = as_uint(hi.w);
-            if (rf_triangle(tris, leaf, r, *best_t, &t, &uvw))
-                rf_take_if_nearer(t, leaf, best_t, &best_leaf);
-        } else {
-            uint left = i + 1u;
-            float4 llo, lhi, rlo, rhi;
-            rf_load_node(nodes, left, &llo, &lhi);
-            uint right = left + as_uint(llo.w);
-            rf_load_node(nodes, right, &rlo, &rhi);
-            float tl, tr;
-            int hit_l, hit_r;
-            rf_slab2(llo, lhi, rlo, rhi, r, *best_t, &hit_l, &hit_r, &tl, &tr);
-            if (hit_l | hit_r) {
-                int right_first = (neg_bits >> as_uint(hi.w)) & 1u;
-                uint near_i = right_first ? right : left;
-                if (hit_l & hit_r) {
-                    stack[sp] = right_first ? left : right;
-                    stack_t[sp] = right_first ? tl : tr;
-                    ++sp;
-                    i = near_i;
-                } else {
-                    i = hit_l ? left : right;
-                }
-                /* reload rather than carry the child's node: an L1 hit, and
-                 * fewer conditional moves (+3-5 % by process CPU time) */
-                rf_load_node(nodes, i, &lo, &hi);
-                continue;
-            }
+            if (rf_triangle(tris, as_uint(hi.w), r, *best_t, &t, &uvw))
+                rf_take_if_nearer(t, as_uint(hi.w), best_t, &best_leaf);
+        } else if (rf_ordered_descend(nodes, r, *best_t, neg_bits, hi, &i, stack, stack_t, &sp)) {
+            rf_load_node(nodes, i, &lo, &hi);
+            continue;
         }
-        /* pop the next subtree that may still hold a nearer hit */
-        for (;;) {
-            if (sp == 0)
-                return best_leaf;
-            --sp;
-            if (stack_t[sp] <= *best_t * RF_CULL_SCALE)
-                break;
-        }
-        i = stack[sp];
+        if (!rf_ordered_pop(stack, stack_t, &sp, *best_t, &i))
+            return best_leaf;
         rf_load_node(nodes, i, &lo, &hi);
     }
 }
@@ -348,13 +367,14 @@ inline int rf_any_hit_ordered(__global const float4* nodes, __global const float
                               const rf_ray* r, float tmax)
 {
     uint stack[RF_STACK_SIZE];
+    float stack_t[RF_STACK_SIZE];
     int sp = 0;
-    float t, tl, tr;
+    uint i = 0u, neg_bits = rf_neg_bits(r);
+    float t;
     float3 uvw;
+    float4 lo, hi;
     if (n_nodes == 0u)
         return 0;
-    uint i = 0u;
-    float4 lo, hi;
     rf_load_node(nodes, i, &lo, &hi);
     if (!rf_slab_t(lo, hi, r, tmax, &t))
         return 0;
@@ -362,31 +382,12 @@ inline int rf_any_hit_ordered(__global const float4* nodes, __global const float
         if (as_uint(lo.w) == 1u) {
             if (rf_triangle(tris, as_uint(hi.w), r, tmax, &t, &uvw))
                 return 1;
-        } else {
-            uint left = i + 1u;
-            float4 llo, lhi, rlo, rhi;
-            rf_load_node(nodes, left, &llo, &lhi);
-            uint right = left + as_uint(llo.w);
-            rf_load_node(nodes, right, &rlo, &rhi);
-            int hit_l, hit_r;
-            rf_slab2(llo, lhi, rlo, rhi, r, tmax, &hit_l, &hit_r, &tl, &tr);
-            int right_first = rf_pick(r->d, (int)as_uint(hi.w)) < 0.0f;
-            if (hit_l && hit_r) {
-                stack[sp++] = right_first ? left : right;
-                i = right_first ? right : left;
-            } else if (hit_l || hit_r) {
-                i = hit_l ? left : right;
-            } else {
-                if (sp == 0)
-                    return 0;
-                i = stack[--sp];
-            }
+        } else if (rf_ordered_descend(nodes, r, tmax, neg_bits, hi, &i, stack, stack_t, &sp)) {
             rf_load_node(nodes, i, &lo, &hi);
             continue;
         }
-        if (sp == 0)
+        if (!rf_ordered_pop(stack, stack_t, &sp, tmax, &i))
             return 0;
-        i = stack[--sp];
         rf_load_node(nodes, i, &lo, &hi);
     }
 }
