@@ -5,7 +5,7 @@
    bunny, best of 5; the build alone (``build_bvh_boxes``) is reported apart. The
    anchor is the bottom-level build of the bunny itself (what every frame of a
    baked scene pays per bunny instead).
-2. **Instanced against baked.** Sibenik plus 100 bunny instances (scaled x4 and
+2. **Instanced against baked.** Sibenik plus 100 bunny instances (scaled x10 and
    scattered over the nave's floor, random turns), rendered once as instances
    (two-level) and once as one baked mesh (single-level, every bunny's triangles
    transformed into world space and built into one BVH): BVH build seconds, device
@@ -113,7 +113,7 @@ def bunny_placements(bunny, sibenik, n, rng):
     """n (linear, translate): bunnies x4 standing on Sibenik's floor, random turns."""
     lo, hi = sibenik.bbox()
     blo, bhi = bunny.bbox()
-    scale = 4.0
+    scale = 10.0
     linear = np.stack([rotation_matrix((0.0, a, 0.0)) * scale for a in rng.uniform(0, 360, n)])
     floor = lo[1] + 0.05 * (hi[1] - lo[1])
     xs = rng.uniform(lo[0] + 0.15 * (hi[0] - lo[0]), hi[0] - 0.15 * (hi[0] - lo[0]), n)
@@ -162,7 +162,11 @@ def instanced_vs_baked(sibenik, bunny, n, width, height, samples, rng) -> dict:
         rays_inst=st_i.rays, rays_baked=st_b.rays,
         mean_diff=float(np.abs(img_i[..., :3] - img_b[..., :3]).mean()),
     )
-    _write_pair(img_i, img_b, DOCS / "animation_instanced_vs_baked.png")
+    # the picture: the same view with 32 samples and materials, so the bunnies show
+    shown = dataclasses.replace(settings, samples=32, albedo="materials", width=640, height=360, tile=640)
+    whole = Tile(0, 0, 640, 360)
+    _write_pair(inst.render(inst_layout, camera, shown, whole, 0)[0], flat.render(flat_layout, camera, shown, whole, 0)[0],
+                DOCS / "animation_instanced_vs_baked.png")
     return out
 
 
@@ -384,7 +388,7 @@ def main(argv=None) -> int:
     body = report(tl, ib, farm_rows, st, args, date)
     print(body)
     if not args.no_docs:
-        write_section("Animation", body)
+        write_section("Animation", body, keep_from="### Findings")
     return 0
 
 
