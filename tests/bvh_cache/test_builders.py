@@ -174,7 +174,7 @@ def test_registry_and_params():
     assert build_bvh(tris, "binned", bins=16).params == {"bins": 16}
     assert build_bvh(tris, "sweep", bins=16).params == {}
     bvh = build_bvh(tris, "median")
-    assert bvh.builder == "median" and bvh.build_seconds >= 0.0
+    assert bvh.builder == "median" and bvh.build_seconds > 0.0
 
 
 def test_sah_cost_is_area_weighted_node_sum():

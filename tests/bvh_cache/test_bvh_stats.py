@@ -21,15 +21,15 @@ def test_json_line_matches_the_reference_tree(builder, capsys):
     stats = json.loads(out[-1])
     assert KEYS <= set(stats)
     mesh = load_mesh(CORNELL)
-    n = len(mesh.triangles)
-    nodes, _ = reference_build(mesh.triangles, builder)
+    n = len(mesh)
+    nodes, _ = reference_build(mesh.local, builder)  # the tree the farm builds: the local frame
     assert stats["builder"] == builder
     assert stats["triangles"] == n and stats["nodes"] == 2 * n - 1
     assert stats["depth"] == tree_depth(nodes)
     assert stats["sah_cost"] == pytest.approx(sah_cost(nodes), abs=1e-6)
     assert stats["bytes_per_triangle"] == pytest.approx((32 * (2 * n - 1) + 48 * n) / n, abs=1e-3)
     assert stats["dropped_degenerate"] == mesh.stats.zero_area_dropped
-    assert stats["build_seconds"] >= 0
+    assert stats["build_seconds"] > 0
     text = "\n".join(out[:-1])
     for label in ("triangles", "dropped degenerate", "nodes", "depth", "SAH cost", "bytes per triangle", "build seconds"):
         assert label in text
@@ -38,7 +38,7 @@ def test_json_line_matches_the_reference_tree(builder, capsys):
 def test_bins_reaches_the_builder(capsys):
     assert main(["bvh", "stats", str(CORNELL), "--builder", "binned", "--bins", "4", "--json"]) == 0
     stats = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    nodes, _ = reference_build(load_mesh(CORNELL).triangles, "binned", bins=4)
+    nodes, _ = reference_build(load_mesh(CORNELL).local, "binned", bins=4)
     assert stats["params"] == {"bins": 4}
     assert stats["sah_cost"] == pytest.approx(sah_cost(nodes), abs=1e-6)
 

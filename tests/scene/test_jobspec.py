@@ -631,12 +631,16 @@ def test_demo_orbit_meets_the_make_demo_brief(tmp_path):
     job = load_job(path, out_root=tmp_path)
     assert len(job.frames) >= 24
     assert job.render.width >= 640 and job.render.height >= 360 and job.render.supersampling == 2
-    # A full turn: the azimuth around the look-at point advances monotonically by ~360 deg.
+    # A full turn: the azimuth around the look-at point moves one way by ~360 deg.
     pos = np.array([job.camera_at(f).position for f in job.frames + [job.frames[-1] + 1]])
     look = np.array(job.camera_at(1).look_at)
     azimuth = np.unwrap(np.arctan2(pos[:, 0] - look[0], pos[:, 2] - look[2]))
-    assert np.all(np.diff(azimuth) > 0)
-    assert abs(np.degrees(azimuth[-1] - azimuth[0]) - 360.0) < 1e-6
+    assert np.all(np.diff(azimuth) < 0)
+    assert abs(np.degrees(azimuth[0] - azimuth[-1]) - 360.0) < 1e-6
+    # It shows animation: several objects, instances of one mesh, each moving between frames.
+    assert len(job.objects) >= 3 and len({o.mesh for o in job.objects}) == 1
+    for obj in job.objects:
+        assert not np.array_equal(obj.affine_at(job.frames[0]), obj.affine_at(job.frames[len(job.frames) // 2]))
     radius = np.hypot(pos[:, 0] - look[0], pos[:, 2] - look[2])
     assert radius.max() / radius.min() < 1.005  # a circle, not a wobbly polygon
     assert job.output_base(1) == tmp_path.resolve() / "out" / "orbit" / "frame_0001"

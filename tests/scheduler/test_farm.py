@@ -198,7 +198,8 @@ def test_a_damaged_tile_result_is_rendered_again_never_written(redis_url, tmp_pa
     blob = bytearray(farm.r.get(key))
     blob[-5] ^= 0x10
     farm.r.set(key, bytes(blob))
-    assert sched.step() >= 0 and not (tmp_path / "out" / "t" / "f_0001.npy").exists()
+    sched.step()
+    assert not (tmp_path / "out" / "t" / "f_0001.npy").exists()
     assert farm.progress(job_id)["queued"] == 1  # only the damaged tile
     run_farm(redis_url, [job_id], [renderer], tmp_path)
     assert np.array_equal(np.load(tmp_path / "out" / "t" / "f_0001.npy"), standin_reference(farm.job(job_id), 1))

@@ -1,0 +1,24 @@
+"""FarmQueue: the farm's operations on one Redis database, one mixin per concern.
+"""
+
+import time
+
+from rayfarm.queue.frames import FramesMixin
+from rayfarm.queue.jobs import JobsMixin
+from rayfarm.queue.scripts import CLAIM_TILE, MARK_WRITTEN, PUT_SCENE, STORE_TILE, TRANSITION
+from rayfarm.queue.tiles import TilesMixin
+from rayfarm.queue.workers import WorkersMixin
+
+
+class FarmQueue(JobsMixin, TilesMixin, FramesMixin, WorkersMixin):
+    """The farm's operations on one Redis database; every method is one named hop."""
+
+    def __init__(self, client, clock=time.time):
+        self.r = client
+        self.clock = clock
+        self._store = client.register_script(STORE_TILE)
+        self._claim = client.register_script(CLAIM_TILE)
+        self._scripts_loaded = False
+        self._mark_written = client.register_script(MARK_WRITTEN)
+        self._transition = client.register_script(TRANSITION)
+        self._put_scene = client.register_script(PUT_SCENE)

@@ -1,0 +1,118 @@
+"""Frames: frames announced ready, claimed for assembly, marked written once, rerendered.
+"""
+
+from dataclasses import dataclass
+
+import redis
+
+from rayfarm.queue.codec import decode, encode, text
+from rayfarm.queue.keys import (
+    ASSEMBLERS_GROUP, FRAME_CLAIM_S, WORKERS_GROUP, attempts_key, ensure_group, frame_claim_key,
+    frame_tiles_key, frames_stream, job_key, outputs_key, stores_key, tile_id, tile_result_key,
+    tiles_stream, written_key
+)
+from rayfarm.queue.tiles import tile_entry
+
+
+@dataclass(frozen=True)
+class ReadyFrame:
+    """A frame whose tiles are all stored, as announced on :func:`frames_stream`."""
+
+    entry_id: str
+    job_id: str
+    frame: int
+
+
+class FramesMixin:
+    """FarmQueue's frame operations."""
+
+    # frames (scheduler) ---------------------------------------------------------
+
+    def take_ready_frames(self, consumer: str, count: int = 10, block_s: float = 0.0) -> list:
+        """Frames ready to assemble, including ones an assembling scheduler abandoned.
+
+        With ``block_s``, waits up to that long for an announcement (XREADGROUP BLOCK)
+        instead of returning empty at once, so an idle scheduler does not poll.
+        """
+        ensure_group(self.r, frames_stream(), ASSEMBLERS_GROUP)
+        _, stale, *_ = self.r.xautoclaim(
+            frames_stream(), ASSEMBLERS_GROUP, consumer, int(FRAME_CLAIM_S * 1000), "0-0", count=count
+        )
+        stale = [e for e in stale if e[0] is not None and e[1] is not None]
+        block = int(block_s * 1000) if block_s > 0 and not stale else None
+        fresh = self.r.xreadgroup(ASSEMBLERS_GROUP, consumer, {frames_stream(): ">"}, count=count, block=block)
+        out = []
+        for entry_id, fields in stale + [e for _, es in fresh or () for e in es]:
+            out.append(ReadyFrame(text(entry_id), text(fields[b"job"]), int(fields[b"frame"])))
+        return out
+
+    def claim_frame(self, job_id: str, frame: int, owner: str) -> bool:
+        """Hold the right to assemble ``frame`` (SET NX with a TTL); False if held or written."""
+        if self.r.sismember(written_key(job_id), frame):
+            return False
+        return bool(self.r.set(frame_claim_key(job_id, frame), owner, nx=True, px=int(FRAME_CLAIM_S * 1000)))
+
+    def frame_written(self, job_id: str, frame: int) -> bool:
+        """Whether ``frame`` has been written."""
+        return bool(self.r.sismember(written_key(job_id), frame))
+
+    def release_ready(self, ready: ReadyFrame) -> None:
+        """Acknowledge a frame announcement that needs no work (cancelled, written)."""
+        self.r.xack(frames_stream(), ASSEMBLERS_GROUP, ready.entry_id)
+        self.r.xdel(frames_stream(), ready.entry_id)
+
+    def tile_results(self, job_id: str, tile_ids: list) -> list:
+        """The stored result blobs of ``tile_ids`` (None where missing)."""
+        return self.r.mget([tile_result_key(job_id, t) for t in tile_ids])
+
+    def mark_written(self, ready: ReadyFrame, tile_ids: list, outputs: list, seconds: float,
+                     write_seconds: float = 0.0) -> bool:
+        """Record a written frame once and delete its tile results."""
+        job_id, frame = ready.job_id, ready.frame
+        keys = [
+            written_key(job_id),
+            job_key(job_id),
+            outputs_key(job_id),
+            frame_tiles_key(job_id, frame),
+            frames_stream(),
+            frame_claim_key(job_id, frame),
+        ]
+        args = [frame, encode(outputs), ready.entry_id, ASSEMBLERS_GROUP, float(seconds), float(write_seconds)]
+        args += [tile_result_key(job_id, t) for t in tile_ids]
+        return bool(self._mark_written(keys=keys, args=args))
+
+    def rerender(self, ready: ReadyFrame, payloads: list) -> None:
+        """Queue damaged tiles of a ready frame again; the frame is announced again when
+        they are stored (their results and set members are removed first)."""
+        job_id, frame = ready.job_id, ready.frame
+        stream = tiles_stream(job_id)
+        pipe = self.r.pipeline(transaction=True)
+        for payload in payloads:
+            tid = tile_id(payload["frame"], payload["index"])
+            pipe.srem(frame_tiles_key(job_id, frame), tid)
+            pipe.delete(tile_result_key(job_id, tid))
+            pipe.hdel(stores_key(job_id), tid)
+            pipe.hdel(attempts_key(job_id), tid)
+            pipe.hincrby(job_key(job_id), "tiles_done", -1)
+            pipe.xadd(stream, tile_entry(payload))
+        pipe.delete(frame_claim_key(job_id, frame))
+        pipe.xack(frames_stream(), ASSEMBLERS_GROUP, ready.entry_id)
+        pipe.xdel(frames_stream(), ready.entry_id)
+        pipe.execute()
+
+    def leased_frames(self, job_id: str) -> list:
+        """Frames with a tile leased to a worker now (XPENDING, then those entries' payloads)."""
+        stream = tiles_stream(job_id)
+        try:
+            pending = self.r.xpending_range(stream, WORKERS_GROUP, "-", "+", 10_000)
+        except redis.ResponseError:  # no group: not expanded yet, or cancelled
+            return []
+        pipe = self.r.pipeline(transaction=False)
+        for entry in pending:
+            pipe.xrange(stream, entry["message_id"], entry["message_id"])
+        return sorted({decode(reply[0][1][b"tile"])["frame"] for reply in pipe.execute() if reply})
+
+    def outputs(self, job_id: str) -> dict:
+        """frame -> list of files written, for the frames written so far."""
+        raw = self.r.hgetall(outputs_key(job_id))
+        return {int(k): decode(v) for k, v in raw.items()}

@@ -1,0 +1,54 @@
+"""Workers: heartbeats, the worker list, and the BVH bookkeeping they report.
+"""
+
+from rayfarm.queue.codec import decode, encode, text
+from rayfarm.queue.keys import bvh_build_seconds_key, job_bvh_key, scene_bvh_key, worker_key, workers_key
+
+
+class WorkersMixin:
+    """FarmQueue's worker operations."""
+
+    # workers and BVH bookkeeping ----------------------------------------------------
+
+    def heartbeat(self, worker_id: str, fields: dict, ttl_s: float) -> None:
+        """Publish a worker's state; the key expires if the worker stops beating."""
+        now = self.clock()
+        pipe = self.r.pipeline(transaction=False)
+        pipe.hset(worker_key(worker_id), mapping={k: encode(v) for k, v in fields.items()} | {"last_seen": now})
+        pipe.pexpire(worker_key(worker_id), max(int(ttl_s * 1000), 1))
+        pipe.zadd(workers_key(), {worker_id: now})
+        pipe.execute()
+
+    def workers(self) -> list:
+        """Live workers' heartbeat records (expired ones are pruned)."""
+        out = []
+        for wid in [text(w) for w in self.r.zrange(workers_key(), 0, -1)]:
+            raw = self.r.hgetall(worker_key(wid))
+            if not raw:
+                self.r.zrem(workers_key(), wid)
+                continue
+            rec = {text(k): decode(v) for k, v in raw.items()}
+            rec["id"] = wid
+            out.append(rec)
+        return out
+
+    def record_bvh(self, job_id: str, counters: dict) -> None:
+        """Add a worker's BVH counters for one job (builds, hits per tier, seconds)."""
+        pipe = self.r.pipeline(transaction=False)
+        for name, value in counters.items():
+            pipe.hincrbyfloat(job_bvh_key(job_id), name, float(value))
+        pipe.execute()
+
+    def learn_bvh_key(self, field: str, bvh_key: str, build_seconds=None) -> None:
+        """Remember which BVH key a scene and build setting gave, and how long it took."""
+        self.r.hset(scene_bvh_key(), field, bvh_key)
+        if build_seconds:
+            self.r.hset(bvh_build_seconds_key(), bvh_key, float(build_seconds))
+
+    def known_bvh_key(self, field: str):
+        """(BVH key, last build seconds) learned for a scene and build setting, or (None, None)."""
+        key = text(self.r.hget(scene_bvh_key(), field))
+        if key is None:
+            return None, None
+        secs = self.r.hget(bvh_build_seconds_key(), key)
+        return key, (float(secs) if secs is not None else None)
