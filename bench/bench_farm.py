@@ -75,7 +75,7 @@ def single_process_render(job) -> dict:
     from rayfarm.bvh_cache.builders import build_bvh
     from rayfarm.kernels.pipeline import prepare_scene
     from rayfarm.scene.instancing import load_scene
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
     from rayfarm.tiling import split_tiles
 
     meshes, layout = load_scene(job)

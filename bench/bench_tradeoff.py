@@ -106,7 +106,7 @@ def render_image(scene, camera, settings):
     """The whole frame as one tile, box-downsampled: (float32 (H, W, 4), TileStats)."""
     from rayfarm.kernels import render
     from rayfarm.kernels.settings import Tile
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
 
     rgba, stats = render.render_tile(scene, camera, settings, Tile(0, 0, settings.width, settings.height))
     return box_downsample(rgba, settings.supersampling), stats

@@ -9,7 +9,7 @@ import pytest
 from rayfarm import queue as q
 from rayfarm.errors import CacheIntegrityError, QueueError
 from rayfarm.redisconn import connect, redact
-from rayfarm.scheduler.tileresult import MAGIC, decode_tile, encode_tile
+from rayfarm.tileformat import MAGIC, decode_tile, encode_tile
 
 
 def _client(url):

@@ -172,7 +172,7 @@ def cmd_render_still(args) -> int:
     from rayfarm.kernels.stillio import check_output_path, write_still
     from rayfarm.scene.instancing import SceneLayout
     from rayfarm.scene.mesh import load_mesh
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
 
     output = check_output_path(args.output)
     camera, entry = _camera_and_entry(args)

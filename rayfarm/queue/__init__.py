@@ -13,7 +13,7 @@ Nothing outside this module formats a Redis key. The data model, per job ``J``:
 * ``rayfarm:job:J:attempts`` / ``:errors`` / ``:dead`` (hashes by tile id): how often a
   tile was started, its last error, and the dead-lettered tiles with their error text.
 * ``rayfarm:job:J:tile:T`` (string): one finished tile, compressed float32
-  (:mod:`rayfarm.scheduler.tileresult`), stored once by the ``STORE_TILE`` script,
+  (:mod:`rayfarm.tileformat`), stored once by the ``STORE_TILE`` script,
   deleted when its frame is written.
 * ``rayfarm:job:J:frame:F:tiles`` (set): the tiles of frame F stored so far. The store
   that completes the set announces the frame on ``rayfarm:frames`` (group
@@ -38,7 +38,7 @@ from rayfarm.queue.codec import decode, encode, sha256_hex, text  # noqa: F401
 from rayfarm.queue.farm import FarmQueue  # noqa: F401
 from rayfarm.queue.frames import ReadyFrame  # noqa: F401
 from rayfarm.queue.jobs import (  # noqa: F401
-    CANCELLED, DONE, INCOMPLETE, PROGRESS_FIELDS, QUEUED, SETTLED_STATES, SUBMITTED, TRANSITIONS,
+    CANCELLED, DONE, FAILED, INCOMPLETE, PROGRESS_FIELDS, QUEUED, SETTLED_STATES, SUBMITTED, TRANSITIONS,
 )
 from rayfarm.queue.keys import *  # noqa: F401,F403
 from rayfarm.queue.keys import ensure_group  # noqa: F401

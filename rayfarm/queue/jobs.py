@@ -21,18 +21,20 @@ from rayfarm.queue.tiles import tile_entry
 
 # Job states and the transitions allowed between them (the one state machine).
 SUBMITTED, QUEUED, DONE, INCOMPLETE, CANCELLED = "submitted", "queued", "done", "incomplete", "cancelled"
+FAILED = "failed"  # a permanent error (spec, scene, output): the reason is the job's `failure`
 TRANSITIONS = {
-    SUBMITTED: {QUEUED, CANCELLED},
-    QUEUED: {DONE, INCOMPLETE, CANCELLED},
-    INCOMPLETE: {QUEUED, CANCELLED},  # retry requeues the dead tiles
+    SUBMITTED: {QUEUED, CANCELLED, FAILED},
+    QUEUED: {DONE, INCOMPLETE, CANCELLED, FAILED},
+    INCOMPLETE: {QUEUED, CANCELLED, FAILED},  # retry requeues the dead tiles
     DONE: set(),
-    CANCELLED: set(),
+    CANCELLED: {QUEUED},  # retry (resume) requeues its unfinished tiles
+    FAILED: set(),
 }
-SETTLED_STATES = {DONE, INCOMPLETE, CANCELLED}
+SETTLED_STATES = {DONE, INCOMPLETE, CANCELLED, FAILED}
 
 # Job hash fields that FarmQueue.progress reports.
 PROGRESS_FIELDS = ("state", "name", "frames_total", "frames_done", "tiles_total", "tiles_done", "rays",
-                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at")
+                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at", "failure")
 
 
 def _slug(name: str) -> str:
@@ -217,6 +219,22 @@ class JobsMixin:
             self.transition(job_id, QUEUED)
         return len(dead)
 
+    def fail_job(self, job_id: str, reason: str) -> bool:
+        """Fail a job for a permanent reason (it burns no tile attempts): it leaves the
+        active set, its queued tiles are dropped, and ``status`` shows the reason."""
+        ok = self.transition(job_id, FAILED)
+        if ok:
+            pipe = self.r.pipeline(transaction=False)
+            pipe.hset(job_key(job_id), mapping={"failure": encode(str(reason)), "failed_at": self.clock()})
+            pipe.zrem(active_key(), job_id)
+            pipe.delete(tiles_stream(job_id))
+            pipe.execute()
+        return ok
+
+    def failure(self, job_id: str):
+        """Why a job failed, or None."""
+        return decode(self.r.hget(job_key(job_id), "failure"))
+
     def settle(self, job_id: str, new_state: str) -> bool:
         """Finish a job (done or incomplete): it leaves the active set. A done job's
         per-tile bookkeeping expires after :data:`DONE_RETENTION_S`."""
@@ -266,4 +284,5 @@ class JobsMixin:
             "write_seconds": number("write_seconds", float),
             "submitted_at": number("submitted_at", float),
             "bvh": {text(k): float(v) for k, v in bvh.items()},
+            "failure": decode(f["failure"]),
         }

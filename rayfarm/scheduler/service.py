@@ -24,7 +24,7 @@ import redis
 from rayfarm import queue as q
 from rayfarm.errors import CacheIntegrityError, RayfarmError
 from rayfarm.kernels.settings import RenderSettings
-from rayfarm.scheduler.tileresult import decode_tile
+from rayfarm.tileformat import decode_tile
 from rayfarm.tiling import split_tiles
 
 log = logging.getLogger("rayfarm.scheduler")

@@ -37,7 +37,7 @@ import redis
 
 from rayfarm import queue as q
 from rayfarm.kernels.settings import Tile
-from rayfarm.scheduler.tileresult import encode_tile
+from rayfarm.tileformat import encode_tile
 
 log = logging.getLogger("rayfarm.worker")
 
@@ -380,9 +380,9 @@ class Worker:
             self.release(claim)
 
     def downsample(self, rgba, k):
-        """The box filter (``rayfarm.scheduler.downsample`` unless one was injected)."""
+        """The box filter (``rayfarm.downsample`` unless one was injected)."""
         if self._downsample is None:
-            from rayfarm.scheduler.downsample import box_downsample
+            from rayfarm.downsample import box_downsample
 
             self._downsample = box_downsample
         return self._downsample(rgba, k)

@@ -13,7 +13,7 @@ from rayfarm.kernels import render
 from rayfarm.kernels.reference import reference_pixels
 from rayfarm.kernels.settings import RenderSettings, Tile
 from rayfarm.scene.camera import Camera
-from rayfarm.scheduler.downsample import box_downsample
+from rayfarm.downsample import box_downsample
 from tests.conftest import EXAMPLES, SCENES, requires_shared
 from tests.kernels import _scenes
 

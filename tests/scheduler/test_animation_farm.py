@@ -103,7 +103,7 @@ def reference(job) -> dict:
     from rayfarm.kernels.pipeline import prepare_scene
     from rayfarm.kernels.settings import Tile
     from rayfarm.scene.instancing import load_scene
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
 
     meshes, layout = load_scene(job)
     scene = prepare_scene(None, meshes, lambda m: build_bvh(m.local, job.bvh["builder"], job.bvh["bins"]))
@@ -269,7 +269,7 @@ def test_one_prepared_scene_renders_two_layouts_over_the_same_meshes(tmp_path):
     from rayfarm.kernels.pipeline import prepare_scene
     from rayfarm.kernels.settings import Tile
     from rayfarm.scene.instancing import load_scene
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
 
     first = load(write_job(tmp_path, job_spec(name="anim")), tmp_path)
     second = load(write_job(tmp_path, job_spec(name="anim2", objects=MOTION[1])), tmp_path)

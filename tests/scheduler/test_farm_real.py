@@ -74,7 +74,7 @@ def _reference(tmp: Path, samples: int) -> dict:
     from rayfarm.kernels.settings import Tile
     from rayfarm.scene.instancing import load_scene
     from rayfarm.scene.jobspec import load_job
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
 
     job = load_job(_write_job(tmp, 4096, samples))
     meshes, layout = load_scene(job)
@@ -224,7 +224,7 @@ def test_same_triangles_other_materials_are_not_mixed_up(redis_url, tmp_path):
     from rayfarm.kernels.settings import Tile
     from rayfarm.scene.jobspec import load_job
     from rayfarm.scene.mesh import load_mesh
-    from rayfarm.scheduler.downsample import box_downsample
+    from rayfarm.downsample import box_downsample
     from rayfarm.scheduler.output import read_exr
     from rayfarm.worker.loop import Worker
     from rayfarm.worker.renderer import OpenCLRenderer

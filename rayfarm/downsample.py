@@ -2,6 +2,7 @@
 
 Each output pixel is the plain mean of its k×k block of subpixels. Better
 reconstruction filters come later; this is the reference they are compared to.
+A neutral module: workers filter tiles with it, ``render-still`` whole frames.
 """
 
 import numpy as np

@@ -8,6 +8,9 @@ The pixels are the tile *after* box-downsampling (output resolution). Tile edges
 fall on output pixels, so downsampling per tile gives the same floats as
 downsampling the whole frame, and it sends k^2 times fewer bytes. The raw size is
 capped (:data:`MAX_RAW_BYTES`) and decompression never inflates past it.
+
+A neutral module: workers encode tiles with it and the scheduler decodes them, so
+neither imports the other.
 """
 
 import hashlib
