@@ -52,7 +52,7 @@ from rayfarm.bvh_cache.sah import box_centroids, sah_cost, tree_depth, triangle_
 from rayfarm.errors import DeviceError, SceneError
 
 DEFAULT_BINS = 32
-MIN_BINS, MAX_BINS = 2, 256
+from rayfarm.limits import MAX_BINS, MIN_BINS  # noqa: E402  (one definition with the job spec)
 # Explicit stack per work-item: the smaller child is always built first, so the
 # stack holds at most log2(n) + 1 entries; 64 covers any n that fits in memory.
 STACK_ENTRIES = 64

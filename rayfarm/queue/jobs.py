@@ -11,9 +11,10 @@ import re
 import redis
 
 from rayfarm.errors import CacheIntegrityError, QueueError  # noqa: F401
+from rayfarm.limits import MAX_SCENE_BYTES
 from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
-    DONE_RETENTION_S, MAX_SCENE_BYTES, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key,
+    DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key,
     attempts_key, dead_key, ensure_group, errors_key, job_bvh_key, job_key, job_seq_key, jobs_key,
     renders_key, scene_key, stores_key, submitted_stream, tiles_stream
 )

@@ -25,7 +25,6 @@ DEFAULT_MAX_ATTEMPTS = 3  # a tile started this many times without success is de
 HEARTBEAT_FRACTION = 1 / 3  # heartbeat every lease/3, so two may be missed
 WORKER_TTL_FACTOR = 3  # a worker key lives 3 heartbeats past the last one
 FRAME_CLAIM_S = 120.0  # one scheduler's hold on assembling a frame
-MAX_SCENE_BYTES = 400 * 2**20  # Redis strings cap at 512 MiB; stay clear of it
 DONE_RETENTION_S = 7 * 24 * 3600  # per-tile audit hashes of a done job are kept a week
 
 

@@ -45,24 +45,12 @@ from rayfarm.scene.frames import MAX_FRAME_NUMBER, parse_frames
 from rayfarm.scene.objects import INTERPOLATIONS as OBJECT_INTERPOLATIONS
 from rayfarm.scene.objects import SEQUENCE_FIELD, ObjectKey, SceneObject, compose_affine
 
-# Caps: a value beyond one of these is a typo or would exhaust memory, not a render.
-MAX_WIDTH = 16384  # output pixels
-MAX_HEIGHT = 16384
-MAX_SUPERSAMPLING = 16  # k; k*k subpixels per output pixel
-MAX_SAMPLES = 4096  # AO samples per subpixel
-MAX_TILE = 4096  # tile edge in output pixels
-MAX_TILES_PER_FRAME = 16384  # tiles one frame splits into
-MAX_TILE_SUBPIXELS = 2048 * 2048  # subpixels in one tile's buffer (64 MiB of float32 RGBA)
-MIN_BINS, MAX_BINS = 2, 1024  # SAH bins of the binned builder
-MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first
-MAX_SEED = 2**32 - 1  # the seed feeds a 32-bit counter-based hash
-MAX_MESHES = 64  # mesh files per scene
-MAX_NAME_LENGTH = 64
-MAX_CAMERA_KEYS = 10_000
-MAX_OBJECTS = 100_000  # [[object]] tables per job
-MAX_OBJECT_KEYS = 10_000  # keys per object
-MAX_NAME_BYTES = 255  # one path component, the usual filesystem limit (NAME_MAX)
-MAX_PATH_BYTES = 4096  # a whole output path (PATH_MAX)
+# Caps: one definition for the spec, the builders and the queue (rayfarm.limits).
+from rayfarm.limits import (
+    MAX_BINS, MAX_CAMERA_KEYS, MAX_HEIGHT, MAX_MESHES, MAX_NAME_BYTES, MAX_NAME_LENGTH, MAX_OBJECT_KEYS,
+    MAX_OBJECTS, MAX_PATH_BYTES, MAX_PRIORITY, MAX_SAMPLES, MAX_SEED, MAX_SUPERSAMPLING, MAX_TILE,
+    MAX_TILE_SUBPIXELS, MAX_TILES_PER_FRAME, MAX_TILES_PER_JOB, MAX_WIDTH, MIN_BINS, MIN_PRIORITY,
+)
 
 DEFAULT_OUTPUT = "out/{name}/frame_{frame:04d}"
 DEFAULT_PRIORITY = 50
@@ -279,6 +267,8 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
 
     if render is not _BAD:
         _check_tiling(problems, render)
+        if frames is not _BAD:
+            _check_job_tiles(problems, render, frames)
     if frames is not _BAD and track is not _BAD:
         _check_frames_in_span(problems, frames, track)
     elif frames is not _BAD:  # e.g. a bad fov: the keys may still be fine, so check their span too
@@ -890,6 +880,17 @@ def _check_tiling(problems, render) -> None:
         problems.append(
             f"[render].tile = {render.tile} with supersampling {k} gives {sub} subpixels per tile; "
             f"at most {MAX_TILE_SUBPIXELS} (MAX_TILE_SUBPIXELS): use a smaller tile"
+        )
+
+
+def _check_job_tiles(problems, render, frames) -> None:
+    """The whole job's tile count within MAX_TILES_PER_JOB (expansion memory and Redis)."""
+    per_frame = _ceil_div(render.width, render.tile) * _ceil_div(render.height, render.tile)
+    total = per_frame * len(frames)
+    if total > MAX_TILES_PER_JOB:
+        problems.append(
+            f"the job expands into {total:,} tiles ({len(frames)} frames x {per_frame} tiles); "
+            f"at most {MAX_TILES_PER_JOB:,} (MAX_TILES_PER_JOB): use a larger tile or split the job"
         )
 
 

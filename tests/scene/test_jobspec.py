@@ -337,12 +337,30 @@ def test_tile_buffer_too_large(scene_dir):
     one_problem(spec, scene_dir, "67108864 subpixels per tile", "MAX_TILE_SUBPIXELS")
 
 
+def test_bins_cap_is_the_builders_cap(scene_dir):
+    """The spec accepts exactly the bins the builder accepts (rayfarm.limits): 512 used to
+    pass validation and then fail every tile."""
+    from rayfarm.bvh_cache import builders
+
+    job = parse_job(with_(minimal(), "bvh", "bins", builders.MAX_BINS), base_dir=scene_dir, out_root=scene_dir)
+    assert job.bvh["bins"] == builders.MAX_BINS
+    one_problem(with_(minimal(), "bvh", "bins", 512), scene_dir, "[bvh].bins = 512", "MAX_BINS")
+
+
+def test_a_job_past_max_tiles_per_job_is_rejected(scene_dir):
+    spec = with_(with_(with_(minimal(), "render", "width", 16384), "render", "height", 16384), "render", "tile", 128)
+    spec["job"]["frames"] = "1-100"
+    spec["camera"]["keys"] = [{"frame": 1, "position": [0, 0, 5], "look_at": [0, 0, 0]},
+                              {"frame": 100, "position": [0, 1, 5], "look_at": [0, 0, 0]}]
+    one_problem(spec, scene_dir, "1,638,400 tiles", "MAX_TILES_PER_JOB")
+
+
 def test_a_tile_larger_than_the_frame_is_one_tile(scene_dir):
     spec = with_(minimal(), "render", "tile", 4096)
     assert parse_job(spec, base_dir=scene_dir, out_root=scene_dir).tile_count() == 1
 
 
-@pytest.mark.parametrize("section, key, value, cap", [("bvh", "bins", 1, "MAX_BINS"), ("bvh", "bins", 1025, "MAX_BINS"),
+@pytest.mark.parametrize("section, key, value, cap", [("bvh", "bins", 1, "MAX_BINS"), ("bvh", "bins", 257, "MAX_BINS"),
                                                       ("job", "priority", -1, "100"), ("job", "priority", 101, "100")])
 def test_bins_and_priority_ranges(scene_dir, section, key, value, cap):
     one_problem(with_(minimal(), section, key, value), scene_dir, f"[{section}].{key} = {value}", cap)
