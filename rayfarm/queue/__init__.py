@@ -34,6 +34,7 @@ client). Everything is re-exported here, so callers write ``q.FarmQueue``,
 ``q.tiles_stream(job)``.
 """
 
+from rayfarm.failure import DEFAULT_MAX_ATTEMPTS  # noqa: F401
 from rayfarm.queue.codec import decode, encode, sha256_hex, text  # noqa: F401
 from rayfarm.queue.farm import FarmQueue  # noqa: F401
 from rayfarm.queue.frames import ReadyFrame  # noqa: F401

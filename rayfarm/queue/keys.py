@@ -21,7 +21,6 @@ REAPER_CONSUMER = "reaper"
 
 # Lease and failure defaults (seconds / counts); every one is configurable.
 DEFAULT_LEASE_S = 30.0  # an entry idle this long has lost its worker
-DEFAULT_MAX_ATTEMPTS = 3  # a tile started this many times without success is dead
 HEARTBEAT_FRACTION = 1 / 3  # heartbeat every lease/3, so two may be missed
 WORKER_TTL_FACTOR = 3  # a worker key lives 3 heartbeats past the last one
 FRAME_CLAIM_S = 120.0  # one scheduler's hold on assembling a frame
@@ -200,6 +199,15 @@ def scene_bvh_field(scene_hash: str, builder: str, bins: int) -> str:
 
 
 
+def worker_failures_key(job_id: str, worker_id: str) -> str:
+    """Set of the failures counted against ``worker_id`` on job ``job_id`` (rayfarm.failure)."""
+    return f"{PREFIX}:job:{job_id}:worker-failures:{worker_id}"
+
+
+def blocklist_key(job_id: str) -> str:
+    """Set of worker ids blocklisted for job ``job_id``: they take none of its tiles."""
+    return f"{PREFIX}:job:{job_id}:blocklist"
+
 
 def ensure_group(client, stream: str, group: str) -> None:
     """Create ``group`` on ``stream`` (and the stream) unless it exists."""
@@ -208,3 +216,9 @@ def ensure_group(client, stream: str, group: str) -> None:
     except redis.ResponseError as exc:
         if "BUSYGROUP" not in str(exc):
             raise
+
+
+def frame_errors_key(job_id: str) -> str:
+    """Hash frame -> JSON {error, attempts, at, retry_at, entry}: frames whose write failed
+    and wait for a retry (deleted when the frame is written)."""
+    return f"{PREFIX}:job:{job_id}:frame-errors"

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import redis
 
+from rayfarm.failure import is_last_attempt
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
     REAPER_CONSUMER, WORKERS_GROUP, attempts_key, dead_key, errors_key, frame_tiles_key, frames_stream,
@@ -181,7 +182,7 @@ class TilesMixin:
                 claim = Claim(job_id, text(entry_id), decode(fields[b"tile"]))
                 attempts = int(self.r.hget(attempts_key(job_id), claim.tile_id) or 0)  # starts so far
                 lost = f"lease expired on attempt {attempts} (worker died or hung)"
-                if attempts >= max_attempts:
+                if is_last_attempt(attempts, max_attempts):
                     self.dead_letter(claim, self.last_error(claim) or lost, attempts)
                     dead += 1
                 else:

@@ -2,11 +2,30 @@
 """
 
 from rayfarm.queue.codec import decode, encode, text
-from rayfarm.queue.keys import bvh_build_seconds_key, job_bvh_key, scene_bvh_key, worker_key, workers_key
+from rayfarm.queue.keys import (
+    blocklist_key, bvh_build_seconds_key, job_bvh_key, scene_bvh_key, worker_failures_key, worker_key, workers_key
+)
 
 
 class WorkersMixin:
     """FarmQueue's worker operations."""
+
+    def record_worker_failure(self, job_id: str, worker_id: str, what: str) -> int:
+        """Count failure ``what`` against ``worker_id`` on a job, once per distinct ``what``;
+        returns the worker's count on the job so far."""
+        key = worker_failures_key(job_id, worker_id)
+        pipe = self.r.pipeline(transaction=True)
+        pipe.sadd(key, what)
+        pipe.scard(key)
+        return int(pipe.execute()[1])
+
+    def blocklist(self, job_id: str, worker_id: str) -> None:
+        """Keep ``worker_id`` off the job's tiles (shown by ``status``)."""
+        self.r.sadd(blocklist_key(job_id), worker_id)
+
+    def blocklisted(self, job_id: str) -> set:
+        """The workers blocklisted for a job."""
+        return {text(w) for w in self.r.smembers(blocklist_key(job_id))}
 
     # workers and BVH bookkeeping ----------------------------------------------------
 

@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, field, is_dataclass
 
 import redis
 
+from rayfarm import failure
 from rayfarm import queue as q
 from rayfarm.kernels.settings import Tile
 from rayfarm.tileformat import encode_tile
@@ -120,6 +121,9 @@ class Worker:
         self._jobs_lock = threading.Lock()
         self._finish_q = queue.Queue(maxsize=1)  # rendered tiles waiting for the finisher
         self._finisher_busy = False
+        self.blocklisted = set()  # jobs this worker failed too often (rayfarm.failure)
+        self.quarantined = False
+        self.transient_failures = 0
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
                          "busy_seconds": 0.0, "filter_seconds": 0.0, "finish_seconds": 0.0,
                          "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0,
@@ -155,7 +159,7 @@ class Worker:
                     self._finish_q.put(rendered)
                     rendered = None
                 if claim is None:
-                    self.state = "idle"
+                    self.state = "quarantined" if self.quarantined else "idle"
                     self._jobs_at = -1e18  # idle: look for new jobs on every poll, not every 0.5 s
                     if idle_exit_s is not None and self.clock() - idle_since >= idle_exit_s:
                         break
@@ -223,9 +227,19 @@ class Worker:
             return True
         return key in set(self.held_keys())
 
+    def _fail_if_nobody_left(self, job_id: str, err: str) -> None:
+        """Fail the job when every live worker is blocklisted for it: nothing could finish it."""
+        live = {w["id"] for w in self.farm.workers() if w.get("state") not in ("stopped", "lost")} | {self.id}
+        blocked = self.farm.blocklisted(job_id)
+        if live <= blocked:
+            self.farm.fail_job(job_id, f"every live worker ({len(live)}) is blocklisted for this job; last error: {err}")
+
     def candidates(self) -> list:
-        """Ids of the jobs this worker may take tiles from now, in the order to try."""
-        return [m["id"] for m in self.jobs() if self.may_take(m)]
+        """Ids of the jobs this worker may take tiles from now, in the order to try:
+        none when quarantined, never a job it is blocklisted for."""
+        if self.quarantined:
+            return []
+        return [m["id"] for m in self.jobs() if m["id"] not in self.blocklisted and self.may_take(m)]
 
     def next_claim(self):
         """The next tile to render, by priority and affinity; None if there is none.
@@ -262,11 +276,12 @@ class Worker:
     def process(self, claim):
         """Render one claimed tile; return it for the finisher, or None if handed back / failed."""
         meta = self.metas.get(claim.job_id) or self.farm.job(claim.job_id)
-        max_attempts = int(meta.get("max_attempts", q.DEFAULT_MAX_ATTEMPTS))
-        if claim.attempts > max_attempts or self.stop.is_set():
+        max_attempts = int(meta.get("max_attempts", failure.DEFAULT_MAX_ATTEMPTS))
+        exhausted = failure.exhausted_before_start(claim.attempts, max_attempts)
+        if exhausted or self.stop.is_set():
             # A lease we hold but will not render must never be left to the heartbeat.
             try:
-                if claim.attempts > max_attempts:  # counted at claim time, from queued jobs only
+                if exhausted:  # counted at claim time, from queued jobs only
                     self.farm.dead_letter(claim, self.farm.last_error(claim) or "too many attempts",
                                           claim.attempts - 1)
                 else:
@@ -281,23 +296,56 @@ class Worker:
             self.fail(claim, meta, exc)
             return None
         finally:
-            self.current, self.state = None, "idle"
+            self.current, self.state = None, "quarantined" if self.quarantined else "idle"
+        self.transient_failures = 0
         return (claim, meta, rgba, stats, seconds)
 
     def fail(self, claim, meta: dict, exc: BaseException) -> None:
-        """Record a failed tile: requeue it now, or dead-letter it on its last attempt."""
-        max_attempts = int(meta.get("max_attempts", q.DEFAULT_MAX_ATTEMPTS))
+        """Handle a failed tile by the failure policy (rayfarm.failure): fail the job on a
+        permanent error, hand the tile back uncounted on a worker-local or transient one,
+        else count it against the tile (dead-lettered on its last attempt); worker-local
+        and tile errors also count against this worker."""
+        max_attempts = int(meta.get("max_attempts", failure.DEFAULT_MAX_ATTEMPTS))
+        kind = failure.classify(exc)
         err = error_text(exc, self.id)
-        log.warning("tile %s of %s failed (attempt %d/%d): %s", claim.tile_id, claim.job_id,
+        log.warning("tile %s of %s failed (%s error, attempt %d/%d): %s", claim.tile_id, claim.job_id, kind,
                     claim.attempts, max_attempts, err)
         self.count(tiles_failed=1)
         try:
-            if claim.attempts >= max_attempts:
+            if kind == failure.PERMANENT:
+                self.farm.drop(claim)
+                self.farm.fail_job(claim.job_id, err)
+            elif kind in (failure.WORKER, failure.TRANSIENT):
+                self.farm.requeue(claim, error=err, uncount=True)
+            elif failure.is_last_attempt(claim.attempts, max_attempts):
                 self.farm.dead_letter(claim, err, claim.attempts)
             else:
                 self.farm.requeue(claim, error=err)
+            if kind == failure.WORKER:  # every one counts: the worker is at fault whatever the tile
+                self.count_against_worker(claim.job_id, f"{claim.tile_id}@{claim.attempts}:{uuid.uuid4().hex[:8]}", err)
+            elif kind == failure.TILE:  # once per tile: a poisoned tile is the tile's fault
+                self.count_against_worker(claim.job_id, claim.tile_id, err)
         finally:
             self.release(claim)
+        if kind == failure.TRANSIENT:
+            self.transient_failures += 1
+            self.stop.wait(failure.backoff_s(self.transient_failures))
+
+    def count_against_worker(self, job_id: str, what: str, err: str) -> None:
+        """Count failure ``what`` against this worker on ``job_id``: blocklist it for the job
+        past BLOCKLIST_AFTER (failing the job if no live worker is left for it);
+        quarantine it once blocklisted on QUARANTINE_AFTER jobs."""
+        failures = self.farm.record_worker_failure(job_id, self.id, what)
+        if not failure.should_blocklist(failures) or job_id in self.blocklisted:
+            return
+        self.farm.blocklist(job_id, self.id)
+        self.blocklisted.add(job_id)
+        log.error("worker %s blocklisted for job %s after %d failures", self.id, job_id, failures)
+        self._fail_if_nobody_left(job_id, err)
+        if failure.should_quarantine(len(self.blocklisted)):
+            self.quarantined = True
+            log.error("worker %s quarantined: blocklisted on %d jobs (%s); it takes no more tiles",
+                      self.id, len(self.blocklisted), ", ".join(sorted(self.blocklisted)))
 
     def render_claim(self, meta: dict, claim):
         """(supersampled rgba, stats dict, render seconds) for one tile."""
@@ -394,9 +442,11 @@ class Worker:
         field_ = meta["bvh_field"]
         if len(mesh_ids) != len(q.scene_hashes(meta)):
             field_ += ":" + ",".join(map(str, mesh_ids))
-        if field_ in self.prepared:
-            self.prepared.move_to_end(field_)
-            prepared = self.prepared[field_]
+        with self._lock:
+            prepared = self.prepared.get(field_)
+            if prepared is not None:
+                self.prepared.move_to_end(field_)
+        if prepared is not None:
             if prepared.bvh_counters and meta["id"] not in prepared.jobs:
                 # Another job's scene, already in this worker's memory: that is a memory
                 # hit for this job too, else its status would show no BVH source at all.
@@ -407,9 +457,10 @@ class Worker:
         # each raises CacheIntegrityError if corrupt
         blobs = [self.farm.get_scene(h) for h in q.scene_hashes(meta, mesh_ids)]
         prepared = self.renderer.prepare(meta, blobs, mesh_ids)
-        self.prepared[field_] = prepared
-        while len(self.prepared) > PREPARED_KEEP:
-            self.prepared.popitem(last=False)
+        with self._lock:
+            self.prepared[field_] = prepared
+            while len(self.prepared) > PREPARED_KEEP:
+                self.prepared.popitem(last=False)
         counters = dict(prepared.bvh_counters)
         prepared.jobs.add(meta["id"])
         if counters:
@@ -425,9 +476,15 @@ class Worker:
     # heartbeat ----------------------------------------------------------------
 
     def held_keys(self) -> list:
-        """BVH keys held here: the renderer's (memory and disk) and the prepared ones."""
+        """BVH keys held here: the renderer's (memory and disk) and the prepared ones.
+
+        Called from the heartbeat thread too, while the render thread changes
+        ``prepared``: read a snapshot under the lock.
+        """
         keys = list(getattr(self.renderer, "held_keys", lambda: [])() or [])
-        keys += [p.bvh_key for p in self.prepared.values() if p.bvh_key]
+        with self._lock:
+            prepared = list(self.prepared.values())
+        keys += [p.bvh_key for p in prepared if p.bvh_key]
         return sorted(set(keys))
 
     def beat_now(self, ttl_s=None) -> None:
@@ -446,6 +503,7 @@ class Worker:
             "state": self.state,
             "current": f"{current.job_id}/{current.tile_id}" if current else None,
             "bvh_keys": self.held_keys(),
+            "blocklisted": sorted(self.blocklisted),
             "bvh_keys_by_tier": {tier: len(keys) for tier, keys in
                                  getattr(self.renderer, "held_keys_by_tier", dict)().items()},
             **counters,

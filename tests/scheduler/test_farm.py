@@ -155,9 +155,10 @@ def test_corrupt_scene_blob_is_detected_and_never_rendered(redis_url, tmp_path):
     run_farm(redis_url, [job_id], [renderer], tmp_path)
     assert renderer.rendered == []
     p = farm.progress(job_id)
-    assert p["state"] == q.INCOMPLETE and p["dead"] == p["tiles_total"] == 6
-    errors = {rec["error"] for rec in farm.dead_tiles(job_id).values()}
-    assert all("CacheIntegrityError" in e and "corrupt" in e for e in errors), errors
+    # a permanent error (rayfarm.failure): the job fails at once with the reason, no tile
+    # attempts are burned and nothing is dead-lettered
+    assert p["state"] == q.FAILED and p["dead"] == 0 and p["tiles_done"] == 0
+    assert "CacheIntegrityError" in p["failure"] and "corrupt" in p["failure"], p["failure"]
 
 
 def test_affinity_leaves_a_scene_to_the_worker_holding_its_bvh(redis_url, tmp_path):
