@@ -5,7 +5,7 @@ import time
 
 from rayfarm.queue.frames import FramesMixin
 from rayfarm.queue.jobs import JobsMixin
-from rayfarm.queue.scripts import CLAIM_TILE, MARK_WRITTEN, PUT_SCENE, STORE_TILE, TRANSITION
+from rayfarm.queue.scripts import CLAIM_OUTPUTS, CLAIM_TILE, MARK_WRITTEN, PUT_SCENE, STORE_TILE, TRANSITION
 from rayfarm.queue.tiles import TilesMixin
 from rayfarm.queue.workers import WorkersMixin
 
@@ -22,3 +22,4 @@ class FarmQueue(JobsMixin, TilesMixin, FramesMixin, WorkersMixin):
         self._mark_written = client.register_script(MARK_WRITTEN)
         self._transition = client.register_script(TRANSITION)
         self._put_scene = client.register_script(PUT_SCENE)
+        self._claim_outputs = client.register_script(CLAIM_OUTPUTS)

@@ -7,16 +7,17 @@ expands a submitted job into its tile stream in one transaction.
 import hashlib
 import json
 import re
+import secrets
 
 import redis
 
-from rayfarm.errors import CacheIntegrityError, QueueError  # noqa: F401
+from rayfarm.errors import CacheIntegrityError, JobSpecError, QueueError  # noqa: F401
 from rayfarm.limits import MAX_SCENE_BYTES
 from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
-    DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key,
-    attempts_key, dead_key, ensure_group, errors_key, job_bvh_key, job_key, job_seq_key, jobs_key,
-    renders_key, scene_key, stores_key, submitted_stream, tiles_stream
+    DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
+    ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key, jobs_key,
+    outputs_index_key, renders_key, scene_key, stores_key, submitted_stream, tiles_stream, written_key
 )
 from rayfarm.queue.tiles import tile_entry
 
@@ -36,6 +37,17 @@ SETTLED_STATES = {DONE, INCOMPLETE, CANCELLED, FAILED}
 # Job hash fields that FarmQueue.progress reports.
 PROGRESS_FIELDS = ("state", "name", "frames_total", "frames_done", "tiles_total", "tiles_done", "rays",
                    "render_seconds", "assemble_seconds", "write_seconds", "submitted_at", "failure")
+
+
+def new_job_id(name: str, seq: int) -> str:
+    """``slug-seq-xxxx``: readable, ordered, and unique across a Redis that lost its data."""
+    return f"{_slug(name)}-{seq}-{secrets.token_hex(2)}"
+
+
+def job_name_part(job_id: str) -> str:
+    """The name slug of a job id (ids from before the random part have one dash less)."""
+    parts = job_id.rsplit("-", 2)
+    return parts[0] if len(parts) == 3 and len(parts[2]) == 4 and parts[1].isdigit() else job_id.rsplit("-", 1)[0]
 
 
 def _slug(name: str) -> str:
@@ -74,10 +86,18 @@ class JobsMixin:
 
     # jobs -----------------------------------------------------------------------
 
-    def submit(self, meta: dict) -> str:
-        """Record a validated job and queue it for expansion; return its id."""
+    def submit(self, meta: dict, overwrite: bool = False) -> str:
+        """Record a validated job and queue it for expansion; return its id.
+
+        Ids are ``name-seq-xxxx`` with a random part, so they never repeat, even after
+        Redis lost its data and the sequence restarted. The job's output paths
+        (``meta["output_bases"]``) are claimed first, all or none: another job that is
+        not failed owning one of them is a :class:`JobSpecError` naming it, unless
+        ``overwrite``.
+        """
         seq = int(self.r.incr(job_seq_key()))
-        job_id = f"{_slug(meta['name'])}-{seq}"
+        job_id = new_job_id(meta["name"], seq)
+        self.claim_outputs(job_id, meta.get("output_bases") or [], overwrite)
         fields = {k: encode(v) for k, v in meta.items()}
         fields.update(id=encode(job_id), seq=seq, state=SUBMITTED, submitted_at=self.clock())
         fields.update(tiles_done=0, frames_done=0, rays=0, render_seconds=0.0)
@@ -110,12 +130,27 @@ class JobsMixin:
         """Every job id in submit order."""
         return [text(j) for j in self.r.zrange(jobs_key(), 0, -1)]
 
+    def claim_outputs(self, job_id: str, bases: list, overwrite: bool = False) -> None:
+        """Make ``job_id`` the writer of its relative output ``bases``, or raise a
+        :class:`JobSpecError` naming the jobs that already write them."""
+        if not bases:
+            return
+        reply = self._claim_outputs(keys=[outputs_index_key(), job_key_prefix()],
+                                    args=[job_id, int(bool(overwrite)), *bases])
+        if reply:
+            pairs = [(text(reply[i]), text(reply[i + 1])) for i in range(0, len(reply), 2)]
+            owners = sorted({owner for _, owner in pairs})
+            shown = ", ".join(base for base, _ in pairs[:3]) + (f" and {len(pairs) - 3} more" if len(pairs) > 3 else "")
+            raise JobSpecError(
+                [f"its frames would overwrite those of job(s) {', '.join(owners)} ({shown}); "
+                 "change [job].name or [job].output, or pass --overwrite"], source="submit")
+
     def resolve(self, ref: str) -> str:
         """A job id from an id or a name (the latest job of that name)."""
         if self.r.exists(job_key(ref)):
             return ref
         for job_id in reversed(self.job_ids()):
-            if job_id.rsplit("-", 1)[0] == _slug(ref):
+            if job_name_part(job_id) == _slug(ref):
                 return job_id
         raise QueueError(f"no job {ref!r} in this Redis; see `rayfarm status`")
 
@@ -198,14 +233,38 @@ class JobsMixin:
         """tile id -> {tile, error, attempts} for the dead-lettered tiles."""
         return {text(k): decode(v) for k, v in self.r.hgetall(dead_key(job_id)).items()}
 
+    def resume(self, job_id: str, payloads: list) -> int:
+        """Queue a cancelled job again: ``payloads`` are its tiles of unwritten frames
+        (the scheduler's tiling); fresh attempt counts. Returns how many."""
+        if self.state(job_id) != CANCELLED:
+            raise QueueError(f"job {job_id} is {self.state(job_id)}, not cancelled; `retry` requeues dead tiles")
+        stream = tiles_stream(job_id)
+        ensure_group(self.r, stream, WORKERS_GROUP)
+        seq = self.r.hget(job_key(job_id), "seq")
+        per_frame = int(self.r.hget(job_key(job_id), "tiles_per_frame") or 0)
+        pipe = self.r.pipeline(transaction=True)
+        pipe.delete(dead_key(job_id), attempts_key(job_id))
+        # the cancel dropped the stored tiles of unwritten frames: count only written ones
+        pipe.hset(job_key(job_id), "tiles_done", per_frame * len(self.written_frames(job_id)))
+        for payload in payloads:
+            pipe.xadd(stream, tile_entry(payload))
+        pipe.zadd(active_key(), {job_id: int(seq)})
+        pipe.execute()
+        self.transition(job_id, QUEUED)
+        return len(payloads)
+
+    def written_frames(self, job_id: str) -> set:
+        """The frames of a job written so far."""
+        return {int(text(f)) for f in self.r.smembers(written_key(job_id))}
+
     def retry(self, job_id: str) -> int:
         """Queue the dead tiles again with fresh attempt counts; return how many."""
+        state = self.state(job_id)
+        if state == CANCELLED:
+            raise QueueError(f"job {job_id} was cancelled: `rayfarm retry` resumes it (requeues its unfinished tiles)")
         dead = self.dead_tiles(job_id)
         if not dead:
             return 0
-        state = self.state(job_id)
-        if state == CANCELLED:
-            raise QueueError(f"job {job_id} was cancelled; submit it again instead")
         stream = tiles_stream(job_id)
         ensure_group(self.r, stream, WORKERS_GROUP)
         seq = self.r.hget(job_key(job_id), "seq")

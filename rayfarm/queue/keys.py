@@ -57,7 +57,7 @@ def frames_stream() -> str:
 
 def job_key(job_id: str) -> str:
     """Hash of one job's metadata and counters."""
-    return f"{PREFIX}:job:{job_id}"
+    return job_key_prefix() + job_id
 
 
 def tiles_stream(job_id: str) -> str:
@@ -197,6 +197,16 @@ def scene_bvh_field(scene_hash: str, builder: str, bins: int) -> str:
     """Field of :func:`scene_bvh_key` for one scene and build setting."""
     return f"{scene_hash}:{builder}:{bins}"
 
+
+
+def outputs_index_key() -> str:
+    """Hash relative output base -> the job that writes it (collisions are refused at submit)."""
+    return f"{PREFIX}:outputs-index"
+
+
+def job_key_prefix() -> str:
+    """The prefix of every :func:`job_key` (for the Lua scripts that build job keys)."""
+    return f"{PREFIX}:job:"
 
 
 def worker_failures_key(job_id: str, worker_id: str) -> str:

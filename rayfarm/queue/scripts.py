@@ -85,6 +85,30 @@ redis.call('SET', KEYS[1], ARGV[1])
 return 1
 """
 
+# Claim a job's output paths, all or none: refuse when another job that is not failed
+# already owns one of them (unless overwriting, which takes them over).
+# KEYS: outputs index hash, then the job hash of every current owner (resolved in ARGV)
+# ARGV: job id, overwrite (0/1), then relative output bases
+# Returns {} when claimed, else a flat list {base, owner, ...} of the conflicts.
+CLAIM_OUTPUTS = """
+local conflicts = {}
+if ARGV[2] == '0' then
+  for i = 3, #ARGV do
+    local owner = redis.call('HGET', KEYS[1], ARGV[i])
+    if owner and owner ~= ARGV[1] then
+      local state = redis.call('HGET', KEYS[2] .. owner, 'state')
+      if state and state ~= 'failed' then
+        table.insert(conflicts, ARGV[i])
+        table.insert(conflicts, owner)
+      end
+    end
+  end
+end
+if #conflicts > 0 then return conflicts end
+for i = 3, #ARGV do redis.call('HSET', KEYS[1], ARGV[i], ARGV[1]) end
+return conflicts
+"""
+
 # Move a job from one state to another if the state machine allows it.
 # KEYS: job hash; ARGV: new state, allowed-from states...
 # Returns 1 on success, 0 if the current state is not one of the allowed ones.

@@ -41,6 +41,12 @@ def _at_least_one(text: str) -> int:
     return value
 
 
+def _overwrite_arg(p) -> None:
+    """--overwrite: take over the output paths of an earlier job."""
+    p.add_argument("--overwrite", action="store_true",
+                   help="write frames another job (active or finished) already writes; default: refuse")
+
+
 def register(subparsers) -> None:
     """Add the farm subcommands."""
     p = subparsers.add_parser("render", help="render a job on this machine (embedded Redis, local workers)")
@@ -55,6 +61,7 @@ def register(subparsers) -> None:
     p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S", help="tile lease seconds")
     p.add_argument("--max-attempts", type=_at_least_one, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N",
                    help="dead-letter a tile after N failed attempts (default 3)")
+    _overwrite_arg(p)
     p.set_defaults(func=cmd_render)
 
     p = subparsers.add_parser("submit", help="validate a job, store its scene, queue it; print its id")
@@ -63,6 +70,7 @@ def register(subparsers) -> None:
     p.add_argument("--out-root", default=".", metavar="DIR", help="check output paths against this root")
     p.add_argument("--max-attempts", type=_at_least_one, default=q.DEFAULT_MAX_ATTEMPTS, metavar="N",
                    help="dead-letter a tile after N failed attempts (default 3)")
+    _overwrite_arg(p)
     p.set_defaults(func=cmd_submit)
 
     p = subparsers.add_parser("scheduler", help="expand jobs, reclaim leases, write frames (runs until stopped)")
@@ -78,7 +86,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_status)
 
     for name, func, text in (("cancel", cmd_cancel, "drop a job's queued tiles; workers stop at the next tile"),
-                             ("retry", cmd_retry, "requeue a job's dead-lettered tiles")):
+                             ("retry", cmd_retry, "requeue a job's dead-lettered tiles, or resume a cancelled job")):
         p = subparsers.add_parser(name, help=text)
         p.add_argument("job", metavar="JOB", help="job id or name")
         _redis_arg(p)
@@ -106,7 +114,7 @@ def cmd_submit(args) -> int:
     job = load_job(args.job, out_root=args.out_root)
     scene = load_scene(job)  # scene errors before anything is written
     client = _connect(args)
-    print(submit_job(q.FarmQueue(client), job, scene=scene, max_attempts=args.max_attempts))
+    print(submit_job(q.FarmQueue(client), job, scene=scene, max_attempts=args.max_attempts, overwrite=args.overwrite))
     return 0
 
 
@@ -122,9 +130,19 @@ def cmd_cancel(args) -> int:
 
 
 def cmd_retry(args) -> int:
-    """Requeue a job's dead tiles."""
+    """Requeue a job's dead tiles; resume a cancelled job (its tiles of unwritten frames)."""
+    from rayfarm.kernels.settings import RenderSettings
+    from rayfarm.scheduler.service import tile_payloads
+
     farm = q.FarmQueue(_connect(args))
     job_id = farm.resolve(args.job)
+    if farm.state(job_id) == q.CANCELLED:
+        meta = farm.job(job_id)
+        written = farm.written_frames(job_id)
+        frames = [f for f in meta["frames"] if int(f) not in written]
+        n = farm.resume(job_id, tile_payloads(frames, RenderSettings.from_dict(meta["settings"])))
+        print(f"resumed {job_id}: requeued {n} tile(s) of {len(frames)} unwritten frame(s)")
+        return 0
     n = farm.retry(job_id)
     print(f"requeued {n} dead tile(s) of {job_id}")
     return 0
@@ -327,7 +345,7 @@ def _render_with(args, job, scene, url: str) -> int:
 
     client = connect(url)
     farm = q.FarmQueue(client)
-    job_id = submit_job(farm, job, scene=scene, max_attempts=args.max_attempts)
+    job_id = submit_job(farm, job, scene=scene, max_attempts=args.max_attempts, overwrite=args.overwrite)
     print(f"rayfarm: job {job_id}: {len(job.frames)} frame(s), {args.workers} worker(s)", file=sys.stderr)
     sched = Scheduler(client, out_root=args.out_root, lease_s=args.lease)
     bar = ProgressBar()

@@ -47,17 +47,26 @@ def job_meta(job, layout, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> dict:
         "scene_layout": layout.to_dict(),
         "spec": job.to_dict(),
         "max_attempts": int(max_attempts),
+        "output_bases": output_bases(job),
         "tiles_per_frame": per_frame,
         "frames_total": len(job.frames),
         "tiles_total": per_frame * len(job.frames),
     }
 
 
-def submit_job(farm: q.FarmQueue, job, scene=None, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> str:
+def output_bases(job) -> list:
+    """The job's frames' output paths relative to the output root, without extension:
+    what two jobs must not share (the queue refuses a collision at submit)."""
+    return [job.output_template.format(name=job.name, frame=int(f)) for f in job.frames]
+
+
+def submit_job(farm: q.FarmQueue, job, scene=None, max_attempts: int = DEFAULT_MAX_ATTEMPTS,
+               overwrite: bool = False) -> str:
     """Store each distinct mesh (once per content) and the job; return the job id.
 
     ``scene`` is ``(meshes, layout)`` from :func:`load_scene`, loaded here when not
-    given; any SceneError is raised before anything is written.
+    given; any SceneError is raised before anything is written. A job whose frames
+    another job (not failed) writes is refused unless ``overwrite``.
     """
     if max_attempts < 1:
         raise ValueError("max_attempts must be at least 1")
@@ -68,4 +77,4 @@ def submit_job(farm: q.FarmQueue, job, scene=None, max_attempts: int = DEFAULT_M
     meshes, layout = scene
     blob_hashes = [farm.put_scene(mesh.to_blob()) for mesh in meshes]
     layout = dataclasses.replace(layout, meshes=blob_hashes)
-    return farm.submit(job_meta(job, layout, max_attempts))
+    return farm.submit(job_meta(job, layout, max_attempts), overwrite=overwrite)
