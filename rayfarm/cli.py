@@ -8,6 +8,7 @@ stderr and its ``exit_code``; ``--debug`` shows the traceback instead.
 
 import argparse
 import importlib
+import os
 import sys
 
 from rayfarm.errors import RayfarmError
@@ -56,6 +57,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("rayfarm: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # `rayfarm status | head`: the reader left; not an error, and no traceback at exit
+        # when Python flushes stdout (the recipe of the signal module's docs)
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -53,3 +53,9 @@ class OutputError(RayfarmError):
     """An output image could not be written (OpenImageIO failed, disk full, no permission)."""
 
     exit_code = 7
+
+
+class SetupError(RayfarmError):
+    """This machine cannot run the part it was asked to (a cache directory it cannot write)."""
+
+    exit_code = 8

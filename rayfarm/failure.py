@@ -36,7 +36,7 @@ The attempt rule is written once: a tile's starts are counted when it is claimed
 
 import redis
 
-from rayfarm.errors import CacheIntegrityError, DeviceError, JobSpecError, OutputError, SceneError
+from rayfarm.errors import CacheIntegrityError, DeviceError, JobSpecError, OutputError, SceneError, SetupError
 
 PERMANENT, WORKER, TRANSIENT, TILE = "permanent", "worker", "transient", "tile"
 
@@ -62,7 +62,7 @@ def classify(exc: BaseException) -> str:
         return TRANSIENT
     if isinstance(exc, _PERMANENT_TYPES):
         return PERMANENT
-    if isinstance(exc, (DeviceError, MemoryError, OSError)) or _is_opencl_error(exc):
+    if isinstance(exc, (DeviceError, SetupError, MemoryError, OSError)) or _is_opencl_error(exc):
         return WORKER
     return TILE
 

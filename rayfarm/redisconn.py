@@ -30,6 +30,8 @@ def connect(url: str, check: bool = True) -> redis.Redis:
             raise QueueError(f"Redis at {redact(url)} refused the credentials: {exc}") from exc
         except (redis.ConnectionError, redis.TimeoutError, OSError) as exc:
             raise QueueError(f"cannot reach Redis at {redact(url)}: {exc}") from exc
+        except (redis.exceptions.InvalidResponse, redis.ResponseError) as exc:
+            raise QueueError(f"{redact(url)} did not answer like a Redis server ({exc}); check the host and port") from exc
     return client
 
 

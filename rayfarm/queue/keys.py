@@ -22,7 +22,8 @@ REAPER_CONSUMER = "reaper"
 # Lease and failure defaults (seconds / counts); every one is configurable.
 DEFAULT_LEASE_S = 30.0  # an entry idle this long has lost its worker
 HEARTBEAT_FRACTION = 1 / 3  # heartbeat every lease/3, so two may be missed
-WORKER_TTL_FACTOR = 3  # a worker key lives 3 heartbeats past the last one
+WORKER_TTL_FACTOR = 3  # a worker that missed 3 heartbeats is lost
+LOST_VISIBLE_S = 120.0  # a lost worker's record stays in `status` this long
 FRAME_CLAIM_S = 120.0  # one scheduler's hold on assembling a frame
 DONE_RETENTION_S = 7 * 24 * 3600  # per-tile audit hashes of a done job are kept a week
 

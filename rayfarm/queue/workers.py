@@ -3,7 +3,7 @@
 
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
-    blocklist_key, bvh_build_seconds_key, job_bvh_key, scene_bvh_key, worker_failures_key, worker_key, workers_key
+    LOST_VISIBLE_S, WORKER_TTL_FACTOR, blocklist_key, bvh_build_seconds_key, job_bvh_key, scene_bvh_key, worker_failures_key, worker_key, workers_key
 )
 
 
@@ -39,8 +39,11 @@ class WorkersMixin:
         pipe.execute()
 
     def workers(self) -> list:
-        """Live workers' heartbeat records (expired ones are pruned)."""
+        """Workers' heartbeat records (expired ones are pruned). A worker that missed
+        WORKER_TTL_FACTOR beats (killed, hung, cut off) shows state ``lost``; its record
+        stays visible for LOST_VISIBLE_S more, then expires."""
         out = []
+        now = self.clock()
         for wid in [text(w) for w in self.r.zrange(workers_key(), 0, -1)]:
             raw = self.r.hgetall(worker_key(wid))
             if not raw:
@@ -48,8 +51,16 @@ class WorkersMixin:
                 continue
             rec = {text(k): decode(v) for k, v in raw.items()}
             rec["id"] = wid
+            every = float(rec.get("beat_every_s") or 0.0)
+            silent = now - float(rec.get("last_seen") or now)
+            if every > 0 and rec.get("state") != "stopped" and silent > WORKER_TTL_FACTOR * every:
+                rec["state"] = "lost"
             out.append(rec)
         return out
+
+    def live_workers(self) -> list:
+        """The workers that are neither stopped nor lost."""
+        return [w for w in self.workers() if w.get("state") not in ("stopped", "lost")]
 
     def record_bvh(self, job_id: str, counters: dict) -> None:
         """Add a worker's BVH counters for one job (builds, hits per tier, seconds)."""

@@ -179,6 +179,9 @@ def job_summary(farm, job_id: str) -> dict:
     running_frames = set(farm.leased_frames(job_id)) - dead_frames
     p["frames_dead"], p["frames_running"] = len(dead_frames), len(running_frames)
     p["frames_queued"] = max(p["frames_total"] - p["frames_done"] - len(dead_frames) - len(running_frames), 0)
+    p["blocklisted"] = sorted(farm.blocklisted(job_id))
+    # a queued job with tiles leased is rendering: say so (the state machine has no such state)
+    p["activity"] = "rendering" if p["state"] == q.QUEUED and p["running"] > 0 else p["state"]
     return p
 
 
@@ -223,11 +226,15 @@ def format_status(jobs: list, workers: list) -> str:
     lines = [f"jobs ({len(jobs)}):"]
     for p in jobs:
         lines.append(
-            f"  {p['job']:<24} {p['state']:<10} frames {p['frames_done']}/{p['frames_total']} "
+            f"  {p['job']:<24} {p.get('activity', p['state']):<10} frames {p['frames_done']}/{p['frames_total']} "
             f"(queued {p['frames_queued']} running {p['frames_running']} dead {p['frames_dead']}) "
             f"tiles {p['tiles_done']}/{p['tiles_total']} queued {p['queued']} running {p['running']} "
             f"dead {p['dead']}  {_bvh_text(p['bvh'])}"
         )
+        if p.get("failure"):
+            lines.append(f"      failed: {p['failure']}")
+        if p.get("blocklisted"):
+            lines.append(f"      blocklisted workers: {', '.join(p['blocklisted'])}")
         for tid, err in list(p["dead_tiles"].items())[:5]:
             lines.append(f"      dead tile {tid}: {err}")
     lines.append(f"workers ({len(workers)}):")
@@ -248,6 +255,9 @@ def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, 
                   id_prefix=None, shared_cache=True) -> list:
     """Start ``n`` ``rayfarm worker`` subprocesses (ids ``id_prefix-i``); logs go to ``log_dir``."""
     env = dict(os.environ)
+    # The URL (it may hold a password) goes in the environment, never in argv: argv is
+    # visible to every user in `ps`.
+    env["RAYFARM_REDIS"] = url
     # Each PoCL CPU process uses every core by default; N of them would oversubscribe.
     # (POCL_MAX_PTHREAD_COUNT for PoCL's "pthread" device, POCL_CPU_MAX_CU_COUNT for "cpu".)
     share = str(max(1, (os.cpu_count() or 1) // max(n, 1)))
@@ -255,7 +265,7 @@ def spawn_workers(url: str, n: int, log_dir: Path, device=None, cache_dir=None, 
     env.setdefault("POCL_CPU_MAX_CU_COUNT", share)
     procs = []
     for i in range(n):
-        cmd = [sys.executable, "-m", "rayfarm.cli", "worker", "--redis", url, "--lease", str(lease_s)]
+        cmd = [sys.executable, "-m", "rayfarm.cli", "worker", "--lease", str(lease_s)]
         if id_prefix:
             cmd += ["--id", f"{id_prefix}-{i}"]
         if device is not None:

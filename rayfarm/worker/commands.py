@@ -44,6 +44,7 @@ def run(args) -> int:
     from rayfarm.redisconn import connect
     from rayfarm.worker.loop import Worker
     from rayfarm.worker.renderer import OpenCLRenderer
+    from rayfarm.worker.selfcheck import self_check
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not args.redis:
@@ -51,6 +52,8 @@ def run(args) -> int:
     client = connect(args.redis)
     renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client,
                               shared_tier=not args.no_shared_cache)
+    # refuse to start, rather than fail every tile claimed (rayfarm.worker.selfcheck)
+    self_check(renderer.queue, renderer.cache.disk.dir)
     stop = threading.Event()
     install_stop_handlers(stop)
     worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop)

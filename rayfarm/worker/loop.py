@@ -229,7 +229,7 @@ class Worker:
 
     def _fail_if_nobody_left(self, job_id: str, err: str) -> None:
         """Fail the job when every live worker is blocklisted for it: nothing could finish it."""
-        live = {w["id"] for w in self.farm.workers() if w.get("state") not in ("stopped", "lost")} | {self.id}
+        live = {w["id"] for w in self.farm.live_workers()} | {self.id}
         blocked = self.farm.blocklisted(job_id)
         if live <= blocked:
             self.farm.fail_job(job_id, f"every live worker ({len(live)}) is blocklisted for this job; last error: {err}")
@@ -508,7 +508,9 @@ class Worker:
                                  getattr(self.renderer, "held_keys_by_tier", dict)().items()},
             **counters,
         }
-        self.farm.heartbeat(self.id, fields, ttl_s=ttl_s or self.heartbeat_s * q.WORKER_TTL_FACTOR)
+        fields["beat_every_s"] = self.heartbeat_s
+        self.farm.heartbeat(self.id, fields,
+                            ttl_s=ttl_s or self.heartbeat_s * q.WORKER_TTL_FACTOR + q.LOST_VISIBLE_S)
 
     def _heartbeat_loop(self) -> None:
         """Beat every lease/3 until stopped; a failed beat is logged, not fatal."""
