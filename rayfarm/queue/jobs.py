@@ -17,7 +17,8 @@ from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
     DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
     ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key, jobs_key,
-    outputs_index_key, renders_key, scene_key, stores_key, submitted_stream, tiles_stream, written_key
+    outputs_index_key, renders_key, scene_key, scenes_seen_key, stores_key, submitted_stream,
+    tiles_stream, written_key
 )
 from rayfarm.queue.tiles import tile_entry
 
@@ -69,6 +70,7 @@ class JobsMixin:
             )
         digest = sha256_hex(blob)
         self._put_scene(keys=[scene_key(digest)], args=[blob, hashlib.sha1(blob).hexdigest()])
+        self.r.zadd(scenes_seen_key(), {digest: self.clock()})  # gc's grace period starts now
         return digest
 
     def get_scene(self, scene_hash: str) -> bytes:
@@ -220,6 +222,7 @@ class JobsMixin:
         if not self.transition(job_id, CANCELLED):
             return False
         pipe = self.r.pipeline(transaction=True)
+        pipe.hset(job_key(job_id), "settled_at", self.clock())
         pipe.zrem(active_key(), job_id)
         pipe.delete(tiles_stream(job_id))
         pipe.execute()
@@ -285,7 +288,7 @@ class JobsMixin:
         ok = self.transition(job_id, FAILED)
         if ok:
             pipe = self.r.pipeline(transaction=False)
-            pipe.hset(job_key(job_id), mapping={"failure": encode(str(reason)), "failed_at": self.clock()})
+            pipe.hset(job_key(job_id), mapping={"failure": encode(str(reason)), "settled_at": self.clock()})
             pipe.zrem(active_key(), job_id)
             pipe.delete(tiles_stream(job_id))
             pipe.execute()
@@ -301,6 +304,7 @@ class JobsMixin:
         ok = self.transition(job_id, new_state)
         if ok:
             pipe = self.r.pipeline(transaction=False)
+            pipe.hset(job_key(job_id), "settled_at", self.clock())
             pipe.zrem(active_key(), job_id)
             if new_state == DONE:
                 for key in (attempts_key(job_id), errors_key(job_id), stores_key(job_id), renders_key(job_id)):

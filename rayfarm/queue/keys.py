@@ -210,6 +210,16 @@ def job_key_prefix() -> str:
     return f"{PREFIX}:job:"
 
 
+def scenes_seen_key() -> str:
+    """Zset scene hash -> when it was last stored: rayfarm gc keeps recent ones."""
+    return f"{PREFIX}:scenes-seen"
+
+
+def job_keys_pattern(job_id: str) -> str:
+    """SCAN pattern of every key that belongs to job ``job_id`` (besides its hash)."""
+    return f"{PREFIX}:job:{job_id}:*"
+
+
 def worker_failures_key(job_id: str, worker_id: str) -> str:
     """Set of the failures counted against ``worker_id`` on job ``job_id`` (rayfarm.failure)."""
     return f"{PREFIX}:job:{job_id}:worker-failures:{worker_id}"

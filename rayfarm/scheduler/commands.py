@@ -73,6 +73,13 @@ def register(subparsers) -> None:
     _overwrite_arg(p)
     p.set_defaults(func=cmd_submit)
 
+    p = subparsers.add_parser("gc", help="collect settled jobs, unused scene blobs and idle BVH entries (see docs/farm.md)")
+    _redis_arg(p)
+    p.add_argument("--older-than-days", type=float, default=None, metavar="D",
+                   help="settled jobs kept this long (default 30)")
+    p.add_argument("--dry-run", action="store_true", help="print what would go, delete nothing")
+    p.set_defaults(func=cmd_gc)
+
     p = subparsers.add_parser("scheduler", help="expand jobs, reclaim leases, write frames (runs until stopped)")
     _redis_arg(p)
     p.add_argument("--out-root", default=".", metavar="DIR", help="write frames under DIR (default: cwd)")
@@ -145,6 +152,19 @@ def cmd_retry(args) -> int:
         return 0
     n = farm.retry(job_id)
     print(f"requeued {n} dead tile(s) of {job_id}")
+    return 0
+
+
+def cmd_gc(args) -> int:
+    """Collect what the retention policy lets go (rayfarm.queue.retention); running jobs never."""
+    from rayfarm.queue import retention
+
+    farm = q.FarmQueue(_connect(args))
+    keep_s = retention.JOB_RETENTION_S if args.older_than_days is None else args.older_than_days * 86400.0
+    report = retention.collect(farm, job_retention_s=keep_s, dry_run=args.dry_run)
+    print(("would collect " if args.dry_run else "collected ") + report.summary())
+    for job_id in report.jobs:
+        print(f"  job {job_id}")
     return 0
 
 
