@@ -12,7 +12,7 @@ import secrets
 import redis
 
 from rayfarm.errors import CacheIntegrityError, JobSpecError, QueueError  # noqa: F401
-from rayfarm.limits import MAX_SCENE_BYTES
+from rayfarm.limits import EXPAND_BATCH, MAX_QUEUED_TILES, MAX_SCENE_BYTES
 from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
     DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
@@ -97,6 +97,7 @@ class JobsMixin:
         not failed owning one of them is a :class:`JobSpecError` naming it, unless
         ``overwrite``.
         """
+        self.check_admission(int(meta.get("tiles_total") or 0))
         seq = int(self.r.incr(job_seq_key()))
         job_id = new_job_id(meta["name"], seq)
         self.claim_outputs(job_id, meta.get("output_bases") or [], overwrite)
@@ -131,6 +132,26 @@ class JobsMixin:
     def job_ids(self) -> list:
         """Every job id in submit order."""
         return [text(j) for j in self.r.zrange(jobs_key(), 0, -1)]
+
+    def unfinished_tiles(self) -> int:
+        """Tiles of every unsettled job not yet stored: what the farm still has to render."""
+        pipe = self.r.pipeline(transaction=False)
+        ids = self.job_ids()
+        for job_id in ids:
+            pipe.hmget(job_key(job_id), "state", "tiles_total", "tiles_done")
+        total = 0
+        for state, tiles_total, tiles_done in pipe.execute():
+            if text(state) not in SETTLED_STATES:
+                total += max(int(decode(tiles_total) or 0) - int(tiles_done or 0), 0)
+        return total
+
+    def check_admission(self, tiles: int, cap: int = MAX_QUEUED_TILES) -> None:
+        """Refuse a job that would take the farm past ``cap`` unfinished tiles (QueueError)."""
+        waiting = self.unfinished_tiles()
+        if waiting + tiles > cap:
+            raise QueueError(
+                f"the farm already has {waiting:,} tiles to render; this job's {tiles:,} would pass the "
+                f"{cap:,}-tile cap (MAX_QUEUED_TILES): wait for jobs to finish, or cancel some")
 
     def claim_outputs(self, job_id: str, bases: list, overwrite: bool = False) -> None:
         """Make ``job_id`` the writer of its relative output ``bases``, or raise a
@@ -186,14 +207,54 @@ class JobsMixin:
             out.append((text(entry_id), text(fields[b"job"])))
         return out
 
-    def expand(self, job_id: str, entry_id: str, tiles: list, extra: dict) -> bool:
-        """Queue every tile of a submitted job in one transaction; False if not submitted.
+    def expand(self, job_id: str, entry_id: str, tiles: list, extra: dict, batch: int = EXPAND_BATCH) -> bool:
+        """Queue every tile of a submitted job; False if it is not submitted (any more).
 
-        ``tiles`` are payload dicts; ``extra`` is merged into the job hash (totals,
-        affinity). All or nothing: a scheduler dying mid-way leaves the job submitted.
+        ``tiles`` are payload dicts in a fixed order; ``extra`` is merged into the job
+        hash (totals, affinity). Tiles go in batches of ``batch`` (a million-tile job
+        neither blocks Redis in one MULTI nor builds one giant reply), each batch a
+        transaction that also advances the job's ``expanded`` count, watched, so a
+        scheduler that takes over after a crash resumes where the last batch ended and
+        two schedulers never both add a batch. Workers take tiles only from queued jobs,
+        so none is rendered before the job is fully expanded and queued.
         """
         stream = tiles_stream(job_id)
         ensure_group(self.r, stream, WORKERS_GROUP)
+        tiles = list(tiles)
+        done = int(self.r.hget(job_key(job_id), "expanded") or 0)
+        while done < len(tiles):
+            step = self._expand_batch(job_id, stream, tiles, done, batch)
+            if step is None:
+                self.r.xack(submitted_stream(), SCHEDULERS_GROUP, entry_id)
+                return False
+            done = step
+        return self._finish_expand(job_id, entry_id, extra)
+
+    def _expand_batch(self, job_id: str, stream: str, tiles: list, start: int, batch: int):
+        """Add ``tiles[start:start + batch]`` if the job is still submitted and nobody else
+        advanced it; returns the new count, None if the job is no longer submitted."""
+        with self.r.pipeline(transaction=True) as pipe:
+            try:
+                pipe.watch(job_key(job_id))
+                state, expanded = pipe.hmget(job_key(job_id), "state", "expanded")
+                if text(state) != SUBMITTED:
+                    pipe.unwatch()
+                    return None
+                if int(expanded or 0) != start:  # another scheduler moved on: follow it
+                    pipe.unwatch()
+                    return int(expanded or 0)
+                end = min(start + batch, len(tiles))
+                pipe.multi()
+                for payload in tiles[start:end]:
+                    pipe.xadd(stream, tile_entry(payload))
+                pipe.hset(job_key(job_id), "expanded", end)
+                pipe.execute()
+                return end
+            except redis.WatchError:
+                return int(self.r.hget(job_key(job_id), "expanded") or 0)
+
+    def _finish_expand(self, job_id: str, entry_id: str, extra: dict) -> bool:
+        """Queue a fully expanded job: totals and state in one transaction."""
         with self.r.pipeline(transaction=True) as pipe:
             try:
                 pipe.watch(job_key(job_id))
@@ -203,8 +264,6 @@ class JobsMixin:
                     return False
                 seq = pipe.hget(job_key(job_id), "seq")
                 pipe.multi()
-                for payload in tiles:
-                    pipe.xadd(stream, tile_entry(payload))
                 pipe.hset(job_key(job_id), mapping={k: encode(v) for k, v in extra.items()})
                 pipe.hset(job_key(job_id), "state", QUEUED)
                 pipe.zadd(active_key(), {job_id: int(seq)})
