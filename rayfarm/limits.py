@@ -32,6 +32,7 @@ MAX_OBJECTS = 100_000  # [[object]] tables per job
 MAX_OBJECT_KEYS = 10_000  # keys per object
 MAX_CAMERA_KEYS = 10_000
 MAX_SCENE_BYTES = 400 * 2**20  # one mesh blob; Redis strings cap at 512 MiB
+MAX_MESH_FILE_BYTES = 8 * 2**30  # a mesh file, checked before it is read
 
 # Names and paths.
 MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first

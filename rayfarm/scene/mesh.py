@@ -35,6 +35,7 @@ import numpy as np
 
 from rayfarm import blob
 from rayfarm.errors import SceneError
+from rayfarm.limits import MAX_MESH_FILE_BYTES
 from rayfarm.scene.materials import WHITE, Material, default_material
 from rayfarm.scene.obj import read_obj
 
@@ -261,6 +262,10 @@ def _read_one(path) -> tuple:
     path = pathlib.Path(path)
     if not path.is_file():
         raise SceneError(f"{path}: no such mesh file" + (" (it is a directory)" if path.is_dir() else ""))
+    size = path.stat().st_size
+    if size > MAX_MESH_FILE_BYTES:  # checked before reading: a wrong path must not fill memory
+        raise SceneError(f"{path}: {size / 2**30:.1f} GiB is over the {MAX_MESH_FILE_BYTES / 2**30:.0f} GiB "
+                         "MAX_MESH_FILE_BYTES cap for one mesh file")
     suffix = path.suffix.lower()
     if suffix == ".obj":
         try:

@@ -39,6 +39,18 @@ _IGNORED = frozenset(
 )
 
 
+# Error messages quote at most this much of the file: enough to find the line, never
+# a dump of whatever the file holds.
+EXCERPT_CHARS = 32
+
+
+def _excerpt(text: str) -> str:
+    """A short, printable quote of file content for an error message."""
+    text = text.strip()
+    short = text[:EXCERPT_CHARS] + ("..." if len(text) > EXCERPT_CHARS else "")
+    return repr(short)
+
+
 def _decode(path, data: bytes) -> str:
     """The file as text; binary garbage (NUL bytes) is a SceneError, legacy 8-bit text is fine."""
     if b"\0" in data:
@@ -76,12 +88,12 @@ def _tokenise(path, text: str) -> _ObjTokens:
         key = parts[0]
         if key == "v":
             if len(parts) < 4:
-                raise SceneError(f"{path}:{lineno}: vertex needs 3 coordinates, got {line.strip()!r} (truncated?)")
+                raise SceneError(f"{path}:{lineno}: vertex needs 3 coordinates, got {_excerpt(line)} (truncated?)")
             tok.coords.extend(parts[1:4])  # a 4th value (w) or vertex colours are ignored
             tok.v_lines.append(lineno)
         elif key == "f":
             if len(parts) < 4:
-                raise SceneError(f"{path}:{lineno}: face needs at least 3 corners, got {line.strip()!r} (truncated?)")
+                raise SceneError(f"{path}:{lineno}: face needs at least 3 corners, got {_excerpt(line)} (truncated?)")
             tok.corner_tokens.extend(p.partition("/")[0] for p in parts[1:])
             tok.face_sizes.append(len(parts) - 1)
             tok.face_nv.append(len(tok.v_lines))
@@ -110,7 +122,7 @@ def _to_numbers(path, strings, dtype, line_numbers, per_line, what):
                 dtype(s)
             except (ValueError, OverflowError):
                 lineno = line_numbers[np.searchsorted(per_line, i, side="right") - 1]
-                raise SceneError(f"{path}:{lineno}: bad {what} {s!r}") from None
+                raise SceneError(f"{path}:{lineno}: bad {what} {_excerpt(s)}") from None
         raise
 
 

@@ -141,3 +141,23 @@ def test_one_bad_file_in_a_list_is_named(tmp_path):
     good = write(tmp_path, "good.obj", CUBE_OBJ)
     with pytest.raises(SceneError, match="missing.obj"):
         load_mesh([good, tmp_path / "missing.obj"])
+
+
+def test_obj_errors_quote_a_short_excerpt_not_the_file(tmp_path):
+    path = tmp_path / "long.obj"
+    secret = "v 1 2 " + "x" * 5000
+    path.write_text(secret + "\nf 1 1 1\n")
+    with pytest.raises(SceneError) as err:
+        load_mesh(path)
+    assert len(str(err.value)) < 200 and "xxxx..." in str(err.value)
+
+
+def test_a_mesh_file_over_the_cap_is_refused_before_it_is_read(tmp_path, monkeypatch):
+    from rayfarm.scene import mesh as mesh_module
+
+    path = tmp_path / "big.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    monkeypatch.setattr(mesh_module, "MAX_MESH_FILE_BYTES", 10)
+    monkeypatch.setattr(mesh_module, "read_obj", lambda p: pytest.fail("the file was read"))
+    with pytest.raises(SceneError, match="MAX_MESH_FILE_BYTES"):
+        load_mesh(path)
