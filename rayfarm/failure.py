@@ -45,6 +45,12 @@ BLOCKLIST_AFTER = 2  # worker-local failures on one job before the worker leaves
 QUARANTINE_AFTER = 3  # jobs a worker is blocklisted on before it stops claiming
 BACKOFF_BASE_S = 0.5
 BACKOFF_CAP_S = 30.0
+# Frame write retries (disk full, read-only volume): 1 s, 2 s, 4 s ... at most a minute
+# apart; the 8th failure fails the job (about two minutes after the first, time enough
+# to free a disk or remount a volume).
+FRAME_RETRY_BASE_S = 1.0
+FRAME_RETRY_CAP_S = 60.0
+FRAME_WRITE_ATTEMPTS = 8
 
 _PERMANENT_TYPES = (JobSpecError, SceneError, OutputError, CacheIntegrityError)
 _TRANSIENT_TYPES = (redis.ConnectionError, redis.TimeoutError, redis.exceptions.BusyLoadingError,
@@ -56,15 +62,28 @@ def _is_opencl_error(exc: BaseException) -> bool:
     return type(exc).__module__.split(".")[0] == "pyopencl"
 
 
+def _is_redis_oom(exc: BaseException) -> bool:
+    """Redis out of memory inside a Lua script comes back as a plain ResponseError, and a
+    replica being promoted refuses writes: both pass."""
+    if isinstance(exc, redis.exceptions.ReadOnlyError):
+        return True
+    return isinstance(exc, redis.ResponseError) and "OOM command not allowed" in str(exc)
+
+
 def classify(exc: BaseException) -> str:
     """The kind of an error (see the module doc)."""
-    if isinstance(exc, _TRANSIENT_TYPES):
+    if isinstance(exc, _TRANSIENT_TYPES) or _is_redis_oom(exc):
         return TRANSIENT
     if isinstance(exc, _PERMANENT_TYPES):
         return PERMANENT
     if isinstance(exc, (DeviceError, SetupError, MemoryError, OSError)) or _is_opencl_error(exc):
         return WORKER
     return TILE
+
+
+def frame_retry_s(attempts: int) -> float:
+    """Seconds to wait before writing a frame again after ``attempts`` failed writes."""
+    return backoff_s(attempts, FRAME_RETRY_BASE_S, FRAME_RETRY_CAP_S)
 
 
 def is_last_attempt(attempts: int, max_attempts: int) -> bool:

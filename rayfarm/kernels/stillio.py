@@ -1,16 +1,13 @@
 """Writing one still image for ``rayfarm render-still``: EXR (linear float) or PNG (sRGB).
 
-The farm writes frames with :func:`rayfarm.scheduler.output.write_frame` (EXR and
-PNG together); a still names one file, so this writes just that one, atomically
-(temporary file, then rename), with the same sRGB encoding for PNG.
+A still names one file, so this writes just that one, with the farm's image writer
+(:func:`rayfarm.images.write_images`: temp file, fsync, read back and compared, then
+rename), the same float EXR and the same sRGB encoding for PNG as the farm's frames.
 """
 
-import os
 from pathlib import Path
 
-import numpy as np
-
-from rayfarm.errors import JobSpecError, OutputError
+from rayfarm.errors import JobSpecError
 
 SUFFIXES = (".exr", ".png")
 
@@ -24,31 +21,9 @@ def check_output_path(path) -> Path:
 
 
 def write_still(rgba, path) -> Path:
-    """Write float32 RGBA (H, W, 4) to ``path`` (.exr float, .png 8-bit sRGB) atomically."""
-    import OpenImageIO as oiio
-
-    from rayfarm.scheduler.output import encode_srgb8
+    """Write float32 RGBA (H, W, 4) to ``path`` (.exr float, .png 8-bit sRGB), verified."""
+    from rayfarm import images  # OpenImageIO is heavy: loaded only when writing
 
     path = check_output_path(path)
-    rgba = np.ascontiguousarray(rgba, dtype=np.float32)
-    if path.suffix.lower() == ".png":
-        pixels, pixel_type = encode_srgb8(rgba), oiio.UINT8
-    else:
-        pixels, pixel_type = rgba, oiio.FLOAT
-    temp = path.with_name(f".{path.name}.{os.getpid()}.tmp{path.suffix}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        out = oiio.ImageOutput.create(str(temp))
-        if out is None:
-            raise OutputError(f"OpenImageIO cannot write {path.suffix} files: {oiio.geterror()}")
-        spec = oiio.ImageSpec(pixels.shape[1], pixels.shape[0], pixels.shape[2], pixel_type)
-        if not out.open(str(temp), spec) or not out.write_image(pixels):
-            raise OutputError(f"cannot write {path}: {out.geterror()}")
-        out.close()
-        os.replace(temp, path)
-    except OSError as exc:
-        raise OutputError(f"cannot write {path}: {exc}") from exc
-    finally:
-        if temp.exists():
-            temp.unlink()
-    return path
+    build = images.srgb_png_image if path.suffix.lower() == ".png" else images.exr_image
+    return images.write_images([build(rgba, path)])[0]

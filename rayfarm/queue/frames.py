@@ -1,17 +1,27 @@
-"""Frames: frames announced ready, claimed for assembly, marked written once, rerendered.
+"""Frames: frames announced ready, claimed for assembly, marked written once, rerendered,
+and frames whose write failed, waiting for a retry.
+
+A failed write leaves the frame unwritten: its announcement stays pending, its claim is
+released, and :meth:`FramesMixin.record_frame_error` keeps ``{error, attempts, at,
+retry_at, entry}`` in the job's :func:`frame_errors_key` hash, ``retry_at`` backing off
+``FRAME_RETRY_BASE_S · 2^(attempts-1)`` up to ``FRAME_RETRY_CAP_S``. A scheduler retries
+it once due (:meth:`FramesMixin.due_frame_errors`); after ``FRAME_WRITE_ATTEMPTS``
+failures the scheduler fails the job. Writing the frame deletes its record.
 """
 
 from dataclasses import dataclass
 
 import redis
 
+from rayfarm.failure import FRAME_RETRY_BASE_S, FRAME_RETRY_CAP_S, FRAME_WRITE_ATTEMPTS, frame_retry_s  # noqa: F401
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
     ASSEMBLERS_GROUP, FRAME_CLAIM_S, WORKERS_GROUP, attempts_key, ensure_group, frame_claim_key,
-    frame_tiles_key, frames_stream, job_key, outputs_key, stores_key, tile_id, tile_result_key,
-    tiles_stream, written_key
+    frame_errors_key, frame_tiles_key, frames_stream, job_key, outputs_key, stores_key, tile_id,
+    tile_result_key, tiles_stream, written_key
 )
 from rayfarm.queue.tiles import tile_entry
+
 
 
 @dataclass(frozen=True)
@@ -47,10 +57,14 @@ class FramesMixin:
         return out
 
     def claim_frame(self, job_id: str, frame: int, owner: str) -> bool:
-        """Hold the right to assemble ``frame`` (SET NX with a TTL); False if held or written."""
+        """Hold the right to assemble ``frame`` (SET NX with a TTL); False if written or held
+        by another owner."""
         if self.r.sismember(written_key(job_id), frame):
             return False
-        return bool(self.r.set(frame_claim_key(job_id, frame), owner, nx=True, px=int(FRAME_CLAIM_S * 1000)))
+        key = frame_claim_key(job_id, frame)
+        if self.r.set(key, owner, nx=True, px=int(FRAME_CLAIM_S * 1000)):
+            return True
+        return text(self.r.get(key)) == owner  # ours already: releasing it after an error did not reach Redis
 
     def frame_written(self, job_id: str, frame: int) -> bool:
         """Whether ``frame`` has been written."""
@@ -79,7 +93,9 @@ class FramesMixin:
         ]
         args = [frame, encode(outputs), ready.entry_id, ASSEMBLERS_GROUP, float(seconds), float(write_seconds)]
         args += [tile_result_key(job_id, t) for t in tile_ids]
-        return bool(self._mark_written(keys=keys, args=args))
+        written = bool(self._mark_written(keys=keys, args=args))
+        self.clear_frame_error(job_id, frame)  # written now (or before): nothing to retry
+        return written
 
     def rerender(self, ready: ReadyFrame, payloads: list) -> None:
         """Queue damaged tiles of a ready frame again; the frame is announced again when
@@ -96,9 +112,61 @@ class FramesMixin:
             pipe.hincrby(job_key(job_id), "tiles_done", -1)
             pipe.xadd(stream, tile_entry(payload))
         pipe.delete(frame_claim_key(job_id, frame))
+        pipe.hdel(frame_errors_key(job_id), frame)  # announced again when rendered: a fresh start
         pipe.xack(frames_stream(), ASSEMBLERS_GROUP, ready.entry_id)
         pipe.xdel(frames_stream(), ready.entry_id)
         pipe.execute()
+
+    def release_frame(self, job_id: str, frame: int) -> None:
+        """Give up the claim on assembling ``frame`` (after a failure), so that any
+        scheduler may retry it at once instead of after :data:`FRAME_CLAIM_S`."""
+        self.r.delete(frame_claim_key(job_id, frame))
+
+    # failed writes ----------------------------------------------------------------
+
+    def record_frame_error(self, job_id: str, frame: int, error, entry_id=None, retry_s=frame_retry_s) -> dict:
+        """Record that writing ``frame`` failed with ``error``; return the record
+        ``{error, attempts, at, retry_at, entry}``.
+
+        ``attempts`` counts the failures so far (this one included), ``retry_at`` is
+        ``now + retry_s(attempts)`` and ``entry`` the frame's pending announcement. Called
+        while holding the frame's claim, so no other scheduler updates it meanwhile.
+        """
+        previous = self.frame_error(job_id, frame) or {}
+        attempts = int(previous.get("attempts", 0)) + 1
+        now = float(self.clock())
+        record = {"error": str(error), "attempts": attempts, "at": now, "retry_at": now + float(retry_s(attempts)),
+                  "entry": entry_id or previous.get("entry")}
+        self.r.hset(frame_errors_key(job_id), frame, encode(record))
+        return record
+
+    def frame_error(self, job_id: str, frame: int):
+        """The failed-write record of ``frame``, or None."""
+        return decode(self.r.hget(frame_errors_key(job_id), frame))
+
+    def frame_errors(self, job_id: str) -> dict:
+        """frame -> {error, attempts, at, retry_at, entry} for the job's frames whose write failed."""
+        return {int(k): decode(v) for k, v in self.r.hgetall(frame_errors_key(job_id)).items()}
+
+    def clear_frame_error(self, job_id: str, frame: int) -> None:
+        """Forget ``frame``'s failed writes (it was written)."""
+        self.r.hdel(frame_errors_key(job_id), frame)
+
+    def due_frame_errors(self, job_ids: list, now: float) -> list:
+        """(job id, frame, record) of failed writes whose ``retry_at`` has come, for
+        ``job_ids`` (one round trip), oldest retry first."""
+        if not job_ids:
+            return []
+        pipe = self.r.pipeline(transaction=False)
+        for job_id in job_ids:
+            pipe.hgetall(frame_errors_key(job_id))
+        due = []
+        for job_id, raw in zip(job_ids, pipe.execute()):
+            for frame, value in raw.items():
+                record = decode(value)
+                if float(record.get("retry_at", 0.0)) <= now:
+                    due.append((job_id, int(frame), record))
+        return sorted(due, key=lambda d: d[2]["retry_at"])
 
     def leased_frames(self, job_id: str) -> list:
         """Frames with a tile leased to a worker now (XPENDING, then those entries' payloads)."""

@@ -491,6 +491,9 @@ def _job_output(problems, t):
     if not isinstance(value, str) or not value.strip():
         problems.append(f"[job].output must be a non-empty string, not {_short(value)}")
         return _BAD
+    if "\0" in value:  # no filesystem takes it; it used to pass here and crash the scheduler
+        problems.append(f"[job].output = {_short(value)} holds a NUL character")
+        return _BAD
     reason = _template_problem(value, OUTPUT_FIELDS, "use {name} and {frame}")
     if reason:
         problems.append(f"[job].output = {_short(value)}{reason}")

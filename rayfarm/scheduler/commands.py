@@ -177,9 +177,10 @@ def cmd_scheduler(args) -> int:
     import signal
     import threading
 
-    from rayfarm.scheduler.service import Scheduler
+    from rayfarm.scheduler.service import Scheduler, check_out_root
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    check_out_root(args.out_root)  # an unusable --out-root refuses to start (exit 7), not fails every job
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     sched = Scheduler(_connect(args), out_root=args.out_root, lease_s=args.lease)
@@ -202,6 +203,8 @@ def job_summary(farm, job_id: str) -> dict:
     p["blocklisted"] = sorted(farm.blocklisted(job_id))
     # a queued job with tiles leased is rendering: say so (the state machine has no such state)
     p["activity"] = "rendering" if p["state"] == q.QUEUED and p["running"] > 0 else p["state"]
+    # frames whose write failed (disk full, read-only, ...): retried with backoff, reason shown
+    p["frame_errors"] = {str(f): rec for f, rec in sorted(farm.frame_errors(job_id).items())}
     return p
 
 
@@ -255,6 +258,8 @@ def format_status(jobs: list, workers: list) -> str:
             lines.append(f"      failed: {p['failure']}")
         if p.get("blocklisted"):
             lines.append(f"      blocklisted workers: {', '.join(p['blocklisted'])}")
+        for frame, rec in list(p.get("frame_errors", {}).items())[:5]:
+            lines.append(f"      frame {frame} not written (attempt {rec['attempts']}): {rec['error']}")
         for tid, err in list(p["dead_tiles"].items())[:5]:
             lines.append(f"      dead tile {tid}: {err}")
     lines.append(f"workers ({len(workers)}):")
@@ -346,6 +351,7 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
             for w in workers
         ],
         "outputs": outputs,
+        "failure": p["failure"],
     }
 
 
@@ -408,7 +414,7 @@ def _render_with(args, job, scene, url: str) -> int:
 def _drive(farm, sched, job_id, bar, procs, log_dir: Path) -> dict:
     """Run the scheduler until the job settles; fail if every worker has died."""
     while True:
-        sched.step(block_s=0.05)
+        sched.tick(block_s=0.05)  # a Redis hiccup waits and goes on; a bad job fails, never raises
         p = farm.progress(job_id)
         bar.update(p)
         if p["state"] in q.SETTLED_STATES:
@@ -436,6 +442,9 @@ def _report(farm, job_id: str, summary: dict, embedded: bool) -> None:
     if outputs:
         folders = sorted({str(Path(o).parent) for o in outputs})
         print(f"rayfarm: {summary['frames']} frame(s) written to {', '.join(folders)}", file=sys.stderr)
+    if summary["state"] == q.FAILED:
+        print(f"rayfarm: error: job {job_id} failed: {farm.failure(job_id)}", file=sys.stderr)
+        return
     if summary["state"] != q.DONE:
         dead = farm.dead_tiles(job_id)
         again = "run `rayfarm render` again" if embedded else f"run `rayfarm retry {job_id} --redis URL`"

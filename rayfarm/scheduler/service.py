@@ -8,8 +8,25 @@ per-frame SET NX claim plus the "written" set make each frame written once.
 
 A frame is assembled as soon as its last tile lands (the store that completes it
 announces it), not at the end of the job.
+
+Errors never stop the process. Each job's step (expanding it, reclaiming its leases,
+assembling and writing one of its frames, settling it) handles its own errors:
+
+* **permanent** — the job cannot work as stored: a :class:`JobSpecError` (an output path
+  that leaves the output root, e.g. through a symlink made after submit), a
+  ``ValueError`` (a NUL in the output template), unreadable metadata, an output path
+  that is not a directory or too long. The job is failed with the reason
+  (``FarmQueue.fail_job``); other jobs go on.
+* **a frame write that failed** (:class:`OutputError`: disk full, read-only, no
+  permission, a read-back that differs): the frame stays unwritten, the reason is
+  recorded (``FarmQueue.record_frame_error``), and it is written again after 1 s, 2 s,
+  4 s ... (at most 60 s); the 8th failure fails the job.
+* **transient** — Redis unreachable, timing out, loading or out of memory: the step
+  stops, what it had taken is kept for the next one, and :meth:`Scheduler.tick` waits
+  1 s, 2 s, 4 s ... (at most 30 s) before trying again.
 """
 
+import errno
 import logging
 import os
 import socket
@@ -22,8 +39,10 @@ import numpy as np
 import redis
 
 from rayfarm import queue as q
-from rayfarm.errors import CacheIntegrityError, RayfarmError
+from rayfarm.errors import CacheIntegrityError, JobSpecError, OutputError, QueueError, RayfarmError
+from rayfarm.failure import TRANSIENT, backoff_s, classify
 from rayfarm.kernels.settings import RenderSettings
+from rayfarm.queue.frames import FRAME_WRITE_ATTEMPTS, ReadyFrame
 from rayfarm.tileformat import decode_tile
 from rayfarm.tiling import split_tiles
 
@@ -35,7 +54,11 @@ DEFAULT_AFFINITY_S = 2.0
 # Bounds on the window: at least a few worker polls and heartbeats, at most half a minute.
 MIN_AFFINITY_S = 0.5
 MAX_AFFINITY_S = 30.0
-REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
+REDIS_RETRY_S = 1.0  # first wait after a transient Redis error; doubles while it lasts
+REDIS_RETRY_MAX_S = 30.0
+# An output path failing with one of these can never be written, whatever is retried
+# (EEXIST: mkdir found a file where a directory of the path must be).
+PERMANENT_OUTPUT_ERRNOS = frozenset({errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP})
 WRITTEN_KEEP = 10_000  # how many recent writes a scheduler remembers (for tests and logs)
 
 
@@ -77,6 +100,49 @@ def assemble_frame(settings: RenderSettings, tiles: list, blobs: list):
     return frame, totals, damaged
 
 
+def is_transient(exc: BaseException) -> bool:
+    """Whether ``exc`` is Redis trouble that passes (unreachable, timeout, loading, out of
+    memory, also as an error inside a script): retry later, blame no job."""
+    return classify(exc) == TRANSIENT
+
+
+def is_permanent(exc: BaseException) -> bool:
+    """Whether an error while assembling or writing a frame means the job can never work.
+
+    Output errors are retried (a disk can be freed, a volume remounted) unless their
+    cause is a path that cannot be a file (:data:`PERMANENT_OUTPUT_ERRNOS`).
+    """
+    if isinstance(exc, OutputError):
+        cause = exc.__cause__
+        return isinstance(cause, OSError) and cause.errno in PERMANENT_OUTPUT_ERRNOS
+    return isinstance(exc, (JobSpecError, ValueError, KeyError, TypeError))
+
+
+def reason_text(exc: BaseException) -> str:
+    """One line saying what went wrong, for ``status`` and the log."""
+    if isinstance(exc, JobSpecError):
+        text = "; ".join(exc.problems)
+    elif isinstance(exc, RayfarmError):
+        text = str(exc)
+    else:
+        text = f"{type(exc).__name__}: {exc}"
+    return " ".join(text.split())
+
+
+def check_out_root(out_root) -> Path:
+    """The output root, resolved, created if missing and proven writable (a probe file is
+    created and removed); :class:`OutputError` otherwise. For a scheduler's start."""
+    root = Path(out_root).resolve()
+    probe = root / f".rayfarm-probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputError(f"the output root {root} is not writable: {exc}") from exc
+    return root
+
+
 def default_write_frame(rgba, base_path, metadata):
     """Write EXR + PNG with the output module (imported late: OpenImageIO is heavy)."""
     from rayfarm.scheduler.output import write_frame
@@ -84,28 +150,46 @@ def default_write_frame(rgba, base_path, metadata):
     return write_frame(rgba, base_path, metadata)
 
 
-def output_base(meta: dict, frame: int, out_root) -> Path:
-    """Where ``frame`` of the job goes under this scheduler's ``out_root``."""
+def job_under(meta: dict, out_root):
+    """The job's spec (a :class:`~rayfarm.scene.jobspec.Job`) writing under ``out_root``;
+    JobSpecError if its outputs leave that root."""
     from rayfarm.scene.jobspec import Job
 
-    job = Job.from_dict(meta["spec"]).with_out_root(out_root)
-    return Path(job.output_base(frame))
+    return Job.from_dict(meta["spec"]).with_out_root(out_root)
+
+
+def output_base(meta: dict, frame: int, out_root) -> Path:
+    """Where ``frame`` of the job goes under this scheduler's ``out_root``."""
+    return Path(job_under(meta, out_root).output_base(frame))
 
 
 class Scheduler:
-    """One scheduler process's duties against one Redis database."""
+    """One scheduler process's duties against one Redis database.
+
+    ``clock`` (time) and ``sleep`` (waits after Redis errors) are injected so tests
+    never sleep; ``max_write_attempts`` is how many failed writes of one frame fail its job.
+    """
 
     def __init__(self, client, out_root=".", clock=time.time, lease_s=q.DEFAULT_LEASE_S,
-                 write_frame=default_write_frame, scheduler_id=None, reclaim_every_s=None):
+                 write_frame=default_write_frame, scheduler_id=None, reclaim_every_s=None,
+                 sleep=time.sleep, max_write_attempts=FRAME_WRITE_ATTEMPTS):
         self.farm = q.FarmQueue(client, clock)
         self.clock = clock
+        self.sleep = sleep
         self.out_root = Path(out_root).resolve()
         self.lease_s = float(lease_s)
         self.write_frame = write_frame
+        self.max_write_attempts = int(max_write_attempts)
         self.id = scheduler_id or f"sched-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.reclaim_every_s = reclaim_every_s if reclaim_every_s is not None else self.lease_s / 4
         self._last_reclaim = -1e18
         self._meta = {}
+        self._jobs = {}  # job id -> its Job under this out_root
+        self._transient_failures = 0  # consecutive steps cut short by Redis errors
+        # Taken from a stream but cut short by a Redis error: done first in the next step
+        # (their entries stay pending here, so no other reader would see them for a while).
+        self._again_submitted = {}  # entry id -> job id
+        self._again_frames = {}  # (job id, frame) -> ReadyFrame
         self.written = deque(maxlen=WRITTEN_KEEP)  # recent (job, frame, paths) written here
 
     def meta(self, job_id: str) -> dict:
@@ -114,10 +198,23 @@ class Scheduler:
             self._meta[job_id] = self.farm.job(job_id)
         return self._meta[job_id]
 
+    def job_spec(self, job_id: str):
+        """The job's :class:`~rayfarm.scene.jobspec.Job` under this scheduler's out_root, cached."""
+        if job_id not in self._jobs:
+            self._jobs[job_id] = job_under(self.meta(job_id), self.out_root)
+        return self._jobs[job_id]
+
+    def forget(self, job_id: str) -> None:
+        """Drop what is cached about a job (it settled or failed)."""
+        self._meta.pop(job_id, None)
+        self._jobs.pop(job_id, None)
+
     def step(self, block_s: float = 0.0) -> int:
         """Do each duty once; return how many things happened (0 = idle).
 
         ``block_s`` lets the wait for a ready frame block that long (no busy polling).
+        A job's own errors are handled here (see the module doc); a transient Redis
+        error ends the step and is raised (:meth:`tick` waits and goes on).
         """
         n = self.expand_submitted()
         now = self.clock()
@@ -125,37 +222,103 @@ class Scheduler:
             self._last_reclaim = now
             n += self.reclaim()
         n += self.assemble_ready(block_s)
+        n += self.retry_frames()
         n += self.settle_finished()
         return n
 
+    def tick(self, block_s: float = 0.0) -> int:
+        """One :meth:`step` that never raises: after an error it logs and waits
+        1 s, 2 s, 4 s ... (at most :data:`REDIS_RETRY_MAX_S`) while the errors last."""
+        try:
+            n = self.step(block_s)
+        except Exception as exc:  # noqa: BLE001 - a scheduler stays up; per-job errors never get here
+            self._transient_failures += 1
+            delay = backoff_s(self._transient_failures, REDIS_RETRY_S, REDIS_RETRY_MAX_S)
+            if is_transient(exc):
+                log.warning("Redis unavailable (%s); retrying in %.0f s", reason_text(exc), delay)
+            else:
+                log.exception("scheduler step failed; retrying in %.0f s", delay)
+            self.sleep(delay)
+            return 0
+        self._transient_failures = 0
+        return n
+
     def run(self, until=None, poll_s=0.1) -> None:
-        """Loop :meth:`step` until ``until()`` is true (forever if None)."""
+        """Loop :meth:`tick` until ``until()`` is true (forever if None)."""
         while until is None or not until():
-            try:
-                self.step(block_s=poll_s)
-            except (redis.ConnectionError, redis.TimeoutError) as exc:
-                log.warning("Redis unavailable (%s); retrying in %.0f s", exc, REDIS_RETRY_S)
-                time.sleep(REDIS_RETRY_S)
+            self.tick(block_s=poll_s)
+
+    def fail(self, job_id: str, reason: str) -> bool:
+        """Fail a job for a permanent reason (it leaves the active set, status shows why);
+        False if it had settled meanwhile (cancelled, say) or its record is gone."""
+        self.forget(job_id)
+        if self.farm.fail_job(job_id, reason):
+            log.error("job %s failed: %s", job_id, reason)
+            return True
+        state = self.farm.state(job_id)
+        if state is None:  # its record is gone: stop looking at it
+            self.farm.r.zrem(q.active_key(), job_id)
+        log.warning("job %s (%s): %s", job_id, state or "gone", reason)
+        return False
 
     # duties ---------------------------------------------------------------------
 
     def expand_submitted(self) -> int:
         """Turn submitted jobs into queued tiles (one transaction per job)."""
+        fresh = self.farm.take_submitted(self.id)
+        taken = list(self._again_submitted.items()) + [e for e in fresh if e[0] not in self._again_submitted]
+        self._again_submitted = {}
         n = 0
-        for entry_id, job_id in self.farm.take_submitted(self.id):
+        for i, (entry_id, job_id) in enumerate(taken):
             try:
-                meta = self.farm.job(job_id)
-            except RayfarmError:
-                self.farm.r.xack(q.submitted_stream(), q.SCHEDULERS_GROUP, entry_id)
-                continue
-            settings = RenderSettings.from_dict(meta["settings"])
-            payloads = tile_payloads(meta["frames"], settings)
-            extra = self.affinity(meta)
-            extra["queued_at"] = self.clock()
-            if self.farm.expand(job_id, entry_id, payloads, extra):
-                log.info("expanded %s into %d tiles", job_id, len(payloads))
-                n += 1
+                n += self.expand_guarded(entry_id, job_id)
+            except Exception:  # Redis trouble: these stay pending here; next step first
+                self._again_submitted.update(taken[i:])
+                raise
         return n
+
+    def expand_guarded(self, entry_id: str, job_id: str) -> int:
+        """:meth:`expand_one`, failing the job (not the scheduler) if it cannot be expanded."""
+        try:
+            return self.expand_one(entry_id, job_id)
+        except Exception as exc:
+            if is_transient(exc):
+                raise
+            self.fail(job_id, f"cannot expand the job: {reason_text(exc)}")
+            self.drop_submitted(entry_id)
+            return 0
+
+    def drop_submitted(self, entry_id: str) -> None:
+        """Acknowledge and delete a job's entry on the submitted stream."""
+        self.farm.r.xack(q.submitted_stream(), q.SCHEDULERS_GROUP, entry_id)
+        self.farm.r.xdel(q.submitted_stream(), entry_id)
+
+    def expand_one(self, entry_id: str, job_id: str) -> int:
+        """Check one submitted job's outputs under this root, then queue its tiles."""
+        try:
+            meta = self.farm.job(job_id)
+        except QueueError:  # its record is gone
+            self.drop_submitted(entry_id)
+            return 0
+        self.forget(job_id)
+        self._meta[job_id] = meta
+        settings = RenderSettings.from_dict(meta["settings"])
+        self.check_outputs(job_id)
+        payloads = tile_payloads(meta["frames"], settings)
+        extra = self.affinity(meta)
+        extra["queued_at"] = self.clock()
+        if self.farm.expand(job_id, entry_id, payloads, extra):
+            log.info("expanded %s into %d tiles", job_id, len(payloads))
+            return 1
+        return 0
+
+    def check_outputs(self, job_id: str) -> None:
+        """Raise now (JobSpecError, ValueError) if the job's first or last frame cannot be
+        written under this out_root, before any tile is rendered. Each frame's path is
+        checked again when it is written (a symlink may appear meanwhile)."""
+        job = self.job_spec(job_id)
+        for frame in {job.frames[0], job.frames[-1]}:
+            job.output_base(frame)
 
     def affinity(self, meta: dict) -> dict:
         """Affinity fields for a job: its BVH key and until when only holders take tiles.
@@ -171,32 +334,95 @@ class Scheduler:
         delay = min(max(build_s if build_s else DEFAULT_AFFINITY_S, MIN_AFFINITY_S), MAX_AFFINITY_S)
         return {"bvh_key": key, "affinity_until": self.clock() + delay}
 
-    def reclaim(self) -> int:
-        """Requeue (or dead-letter) tiles whose worker's lease expired."""
+    def each_active_job(self, what: str, duty) -> int:
+        """``duty(job_id)`` for every active job; a job whose duty fails (not transiently)
+        is failed with the reason, the others go on."""
         n = 0
         for job_id in self.farm.active_jobs():
-            meta = self.meta(job_id)
-            requeued, dead = self.farm.reclaim_expired(job_id, self.lease_s, int(meta.get("max_attempts", 3)))
-            if requeued or dead:
-                log.warning("%s: %d expired lease(s) requeued, %d tile(s) dead", job_id, requeued, dead)
-            n += requeued + dead
+            try:
+                n += duty(job_id)
+            except Exception as exc:
+                if is_transient(exc):
+                    raise
+                self.fail(job_id, f"{what}: {reason_text(exc)}")
         return n
+
+    def reclaim(self) -> int:
+        """Requeue (or dead-letter) tiles whose worker's lease expired."""
+        return self.each_active_job("cannot reclaim its expired leases", self.reclaim_job)
+
+    def reclaim_job(self, job_id: str) -> int:
+        """Requeue (or dead-letter) one job's tiles whose lease expired."""
+        meta = self.meta(job_id)
+        requeued, dead = self.farm.reclaim_expired(job_id, self.lease_s, int(meta.get("max_attempts", 3)))
+        if requeued or dead:
+            log.warning("%s: %d expired lease(s) requeued, %d tile(s) dead", job_id, requeued, dead)
+        return requeued + dead
 
     def assemble_ready(self, block_s: float = 0.0) -> int:
         """Assemble and write every frame whose last tile has landed."""
+        fresh = self.farm.take_ready_frames(self.id, block_s=0.0 if self._again_frames else block_s)
+        todo = list(self._again_frames.values())
+        todo += [r for r in fresh if (r.job_id, r.frame) not in self._again_frames]
+        self._again_frames = {}
         n = 0
-        for ready in self.farm.take_ready_frames(self.id, block_s=block_s):
-            n += self.assemble_one(ready)
+        for i, ready in enumerate(todo):
+            try:
+                n += self.assemble_one(ready)
+            except Exception:  # Redis trouble: these stay pending here; next step first
+                self._again_frames.update({(r.job_id, r.frame): r for r in todo[i:]})
+                raise
+        return n
+
+    def retry_frames(self) -> int:
+        """Write again the frames whose failed write is due (their announcement is
+        still pending; any scheduler may take them)."""
+        n = 0
+        due = self.farm.due_frame_errors(self.farm.active_jobs(), self.clock())
+        for job_id, frame, record in due:
+            n += self.assemble_one(ReadyFrame(record.get("entry") or "0-0", job_id, frame))
         return n
 
     def assemble_one(self, ready) -> int:
-        """Assemble, write and record one frame, exactly once across schedulers."""
-        state = self.farm.state(ready.job_id)
-        if state in (None, q.CANCELLED) or self.farm.frame_written(ready.job_id, ready.frame):
+        """Assemble, write and record one frame, exactly once across schedulers.
+
+        Raises only transient Redis errors; anything else about the frame is recorded
+        and retried, or fails its job (:meth:`write_failed`).
+        """
+        try:
+            return self._assemble(ready)
+        except Exception as exc:
+            if is_transient(exc):
+                raise
+            self.fail(ready.job_id, f"frame {ready.frame}: {reason_text(exc)}")
             self.farm.release_ready(ready)
             return 0
+
+    def _assemble(self, ready) -> int:
+        """The body of :meth:`assemble_one`: skip, back off, or claim and write."""
+        state = self.farm.state(ready.job_id)
+        if state in (None, q.CANCELLED, q.FAILED) or self.farm.frame_written(ready.job_id, ready.frame):
+            self.farm.release_ready(ready)
+            self.farm.clear_frame_error(ready.job_id, ready.frame)
+            return 0
+        failed = self.farm.frame_error(ready.job_id, ready.frame)
+        if failed and float(failed["retry_at"]) > self.clock():
+            return 0  # backing off after a failed write: retry_frames takes it when due
         if not self.farm.claim_frame(ready.job_id, ready.frame, self.id):
             return 0  # another scheduler is on it; its entry stays pending until it finishes
+        try:
+            try:
+                return self.write_claimed(ready)
+            except Exception as exc:
+                if is_transient(exc):
+                    raise
+                return self.write_failed(ready, exc)
+        except Exception:
+            self._release_quietly(ready)  # so that the next step (or any scheduler) may retry at once
+            raise
+
+    def write_claimed(self, ready) -> int:
+        """Assemble a frame we hold the claim on, write it (verified), record it written."""
         t0 = time.perf_counter()
         meta = self.meta(ready.job_id)
         settings = RenderSettings.from_dict(meta["settings"])
@@ -208,7 +434,7 @@ class Scheduler:
             payloads = [tile_payload(ready.frame, i, tiles[i]) for i in damaged]
             self.farm.rerender(ready, payloads)
             return 0
-        base = output_base(meta, ready.frame, self.out_root)
+        base = Path(self.job_spec(ready.job_id).output_base(ready.frame))
         metadata = self.frame_metadata(meta, ready.frame, totals, len(tiles))
         t1 = time.perf_counter()
         paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
@@ -218,6 +444,32 @@ class Scheduler:
             self.written.append((ready.job_id, ready.frame, paths))
             return 1
         return 0
+
+    def write_failed(self, ready, exc: BaseException) -> int:
+        """A frame could not be written: record why and retry it later, or fail the job
+        (a permanent error, or the last attempt). The frame stays unwritten."""
+        job_id, frame = ready.job_id, ready.frame
+        reason = reason_text(exc)
+        record = self.farm.record_frame_error(job_id, frame, reason, entry_id=ready.entry_id)
+        self.farm.release_frame(job_id, frame)
+        if is_permanent(exc):
+            self.fail(job_id, f"frame {frame} cannot be written: {reason}")
+        elif record["attempts"] >= self.max_write_attempts:
+            self.fail(job_id, f"frame {frame} could not be written in {record['attempts']} attempts: {reason}")
+        else:
+            log.warning("%s: frame %d not written (attempt %d of %d), retrying in %.0f s: %s", job_id, frame,
+                        record["attempts"], self.max_write_attempts, record["retry_at"] - record["at"], reason)
+            return 0
+        self.farm.release_ready(ready)
+        return 0
+
+    def _release_quietly(self, ready) -> None:
+        """Give up a frame's claim after a Redis error, if Redis lets us (a DEL is
+        allowed even when it is out of memory); otherwise the claim expires."""
+        try:
+            self.farm.release_frame(ready.job_id, ready.frame)
+        except redis.RedisError:
+            pass
 
     def frame_metadata(self, meta: dict, frame: int, totals: dict, n_tiles: int) -> dict:
         """What goes in the EXR header: job, frame, settings, camera, this frame's timings."""
@@ -236,16 +488,18 @@ class Scheduler:
 
     def settle_finished(self) -> int:
         """Mark jobs done (every frame written) or incomplete (the rest blocked by dead tiles)."""
-        n = 0
-        for job_id in self.farm.active_jobs():
-            p = self.farm.progress(job_id)
-            if p["state"] != q.QUEUED:
-                continue
-            if p["frames_done"] == p["frames_total"]:
-                n += self.farm.settle(job_id, q.DONE)
-                self._meta.pop(job_id, None)
-            elif p["dead"] and p["queued"] == 0 and p["running"] == 0:
-                dead_frames = {rec["tile"]["frame"] for rec in self.farm.dead_tiles(job_id).values()}
-                if p["frames_done"] + len(dead_frames) == p["frames_total"]:
-                    n += self.farm.settle(job_id, q.INCOMPLETE)
-        return n
+        return self.each_active_job("cannot settle the job", self.settle_job)
+
+    def settle_job(self, job_id: str) -> int:
+        """Mark one job done or incomplete if it is finished; 1 if it was."""
+        p = self.farm.progress(job_id)
+        if p["state"] != q.QUEUED:
+            return 0
+        if p["frames_done"] == p["frames_total"]:
+            self.forget(job_id)
+            return int(self.farm.settle(job_id, q.DONE))
+        if p["dead"] and p["queued"] == 0 and p["running"] == 0:
+            dead_frames = {rec["tile"]["frame"] for rec in self.farm.dead_tiles(job_id).values()}
+            if p["frames_done"] + len(dead_frames) == p["frames_total"]:
+                return int(self.farm.settle(job_id, q.INCOMPLETE))
+        return 0

@@ -337,6 +337,10 @@ def test_tile_buffer_too_large(scene_dir):
     one_problem(spec, scene_dir, "67108864 subpixels per tile", "MAX_TILE_SUBPIXELS")
 
 
+def test_a_nul_in_the_output_template_is_a_spec_error(scene_dir):
+    one_problem(with_(minimal(), "job", "output", "out/{name}\0/f_{frame}"), scene_dir, "[job].output", "NUL")
+
+
 def test_bins_cap_is_the_builders_cap(scene_dir):
     """The spec accepts exactly the bins the builder accepts (rayfarm.limits): 512 used to
     pass validation and then fail every tile."""

@@ -154,7 +154,8 @@ def test_render_command_is_invariant_to_tiles_and_workers(tmp_path, reference, t
 
 def test_no_shared_cache_keeps_bvhs_out_of_redis(redis_url, tmp_path, reference):
     client = connect(redis_url)
-    for flag, cache, expected in ((["--no-shared-cache"], "off", 0), ([], "on", 1)):
+    # the second run writes the first's frames again: that takes --overwrite
+    for flag, cache, expected in ((["--no-shared-cache"], "off", 0), (["--overwrite"], "on", 1)):
         cmd = [sys.executable, "-m", "rayfarm.cli", "render", str(_write_job(tmp_path, 64)), "--redis", redis_url,
                "--out-root", str(tmp_path), "--cache-dir", str(tmp_path / cache), *flag]
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=150)

@@ -1,4 +1,5 @@
-"""Frame output: pixels read back with OpenImageIO equal the input, files appear atomically."""
+"""Frame output: pixels read back with OpenImageIO equal the input, files appear atomically
+(rayfarm.scheduler.output on top of rayfarm.images, the one image writer)."""
 
 import json
 import math
@@ -11,6 +12,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
+from rayfarm import images
 from rayfarm.errors import OutputError
 from rayfarm.scheduler import output
 from rayfarm.scheduler.output import decode_srgb8, encode_srgb8, read_exr, write_frame, write_png
@@ -129,7 +131,7 @@ def test_overwrite_replaces_both_files(tmp_path):
 
 
 def test_failure_mid_write_leaves_no_partial_output(tmp_path, monkeypatch):
-    real = output._write_image
+    real = images._write_image
     calls = []
 
     def fail_on_png(path, *args):
@@ -139,7 +141,7 @@ def test_failure_mid_write_leaves_no_partial_output(tmp_path, monkeypatch):
             raise OutputError("simulated failure")
         return real(path, *args)
 
-    monkeypatch.setattr(output, "_write_image", fail_on_png)
+    monkeypatch.setattr(images, "_write_image", fail_on_png)
     with pytest.raises(OutputError, match="simulated"):
         write_frame(_image(), tmp_path / "frame", {})
     assert len(calls) == 2
@@ -154,7 +156,7 @@ def test_failure_keeps_the_previous_good_files(tmp_path, monkeypatch):
         path.write_bytes(b"partial")  # a half-written temp file
         raise OutputError("simulated failure")
 
-    monkeypatch.setattr(output, "_write_image", boom)
+    monkeypatch.setattr(images, "_write_image", boom)
     with pytest.raises(OutputError):
         write_frame(_image(seed=2), tmp_path / "frame", {})
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
@@ -164,12 +166,13 @@ def test_a_killed_process_leaves_no_final_file(tmp_path):
     # The process dies (os._exit, like kill -9) after the EXR temp is complete.
     script = textwrap.dedent(f"""
         import os, numpy as np
+        from rayfarm import images
         from rayfarm.scheduler import output
-        real = output._write_image
+        real = images._write_image
         def write_then_die(path, *args):
             real(path, *args)
             os._exit(9)
-        output._write_image = write_then_die
+        images._write_image = write_then_die
         output.write_frame(np.ones((4, 4, 4), np.float32), {str(tmp_path / 'frame')!r}, {{}})
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=60)
@@ -188,11 +191,22 @@ def test_openimageio_failure_is_a_clear_error(tmp_path):
 
 
 def test_openimageio_open_failure_is_an_output_error(tmp_path, monkeypatch):
-    # Point the temp file into a directory that does not exist: OpenImageIO's own open() fails.
-    real_temp = output._temp_path
-    monkeypatch.setattr(output, "_temp_path", lambda final: real_temp(final.parent / "gone" / final.name))
+    # Point the temp file into a directory that does not exist (and skip our own create, which
+    # would fail first with the OSError): OpenImageIO's own open() fails.
+    real_temp = images._temp_path
+    monkeypatch.setattr(images, "_temp_path", lambda final: real_temp(final.parent / "gone" / final.name))
+    monkeypatch.setattr(images, "_create_temp", lambda path, final: None)
     with pytest.raises(OutputError, match="OpenImageIO could not open"):
         write_frame(_image(), tmp_path / "frame", {})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_uncreatable_temp_file_is_an_output_error_with_the_os_error_as_cause(tmp_path, monkeypatch):
+    real_temp = images._temp_path
+    monkeypatch.setattr(images, "_temp_path", lambda final: real_temp(final.parent / "gone" / final.name))
+    with pytest.raises(OutputError, match="cannot write .*frame.exr: creating") as info:
+        write_frame(_image(), tmp_path / "frame", {})
+    assert isinstance(info.value.__cause__, FileNotFoundError)
     assert list(tmp_path.iterdir()) == []
 
 

@@ -1,0 +1,407 @@
+"""Image files with OpenImageIO: EXR (linear float) and PNG (sRGB 8-bit), written safely.
+
+Neutral: the scheduler's frames (:func:`rayfarm.scheduler.output.write_frame`),
+``render-still`` (:mod:`rayfarm.kernels.stillio`) and contact sheets all write through
+:func:`write_images`; nothing here imports the scheduler, workers or kernels.
+
+Formats
+    ``.exr``: 32-bit float ("float", not half, so the file holds exactly the pixels
+    computed), ZIP-compressed (lossless), channels R, G, B, A.
+    ``.png``: 8-bit codes, written as given and flagged unassociated (colour is never
+    divided by alpha). :func:`encode_srgb8` makes those codes from linear float: the
+    exact sRGB transfer function (IEC 61966-2-1: 12.92 x below 0.0031308, else
+    1.055 x^(1/2.4) - 0.055) after clamping to [0, 1], alpha kept linear, rounded to the
+    nearest code (floor(255 v + 0.5)), no dithering, NaN as 0.
+    Header attributes ``rayfarm:<key>`` carry metadata as strings (non-strings as JSON).
+
+Safe writes (:func:`write_images`), for each file:
+
+1. write it completely to a hidden temporary file in the target directory, so the
+   final rename never crosses a filesystem;
+2. flush it to disk (``fsync``);
+3. open the temporary file again with OpenImageIO and read it back: width, height,
+   channels and pixel type must match, and every pixel must equal what was written
+   (EXR bit for bit; PNG code for code). A full disk shows up here even when the
+   format library reported success (a truncated PNG, a short EXR);
+4. only when every file of the call passed, rename each onto its final name
+   (``os.replace``, atomic) and ``fsync`` the directory.
+
+Any failure — an OpenImageIO error, an ``OSError`` (ENOSPC, EROFS, EACCES, ...), a short
+or differing read-back — raises :class:`~rayfarm.errors.OutputError` naming the file
+and the cause (the ``OSError``, when there is one, is its ``__cause__``), removes every
+temporary file, and leaves the final names as they were: an older complete file stays,
+and no partial file ever appears. A process killed mid-write leaves at most a hidden
+``.<name>.<random>.tmp.<ext>`` file, never a final one.
+"""
+
+import errno
+import json
+import logging
+import math
+import os
+import re
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from rayfarm.errors import OutputError
+
+log = logging.getLogger("rayfarm.images")
+
+EXR_COMPRESSION = "zip"
+METADATA_PREFIX = "rayfarm:"
+_METADATA_KEY = re.compile(r"^[A-Za-z0-9_.:-]+$")
+
+# Per file suffix: the pixel type stored, the numpy dtype it reads back as, extra spec attributes.
+FORMATS = {
+    ".exr": (oiio.FLOAT, np.float32, {"compression": EXR_COMPRESSION}),
+    ".png": (oiio.UINT8, np.uint8, {"oiio:UnassociatedAlpha": 1}),
+}
+
+
+@dataclass(frozen=True)
+class Image:
+    """One file to write: its final path, the exact pixels it must hold, its header.
+
+    ``pixels`` is (h, w, channels) in the file's own type: float32 for ``.exr``, uint8
+    for ``.png`` (already encoded). ``attributes`` are full header names -> values.
+    """
+
+    path: Path
+    pixels: np.ndarray
+    attributes: dict
+
+
+# --------------------------------------------------------------------------- building images
+
+
+def exr_image(rgba, path, metadata=None) -> Image:
+    """An EXR of linear float RGBA (h, w, 4), stored as float32."""
+    return Image(Path(path), check_rgba(rgba), metadata_attributes(metadata or {}))
+
+
+def srgb_png_image(rgba, path, metadata=None) -> Image:
+    """A PNG of linear float RGBA (h, w, 4), sRGB-encoded to 8 bits (:func:`encode_srgb8`)."""
+    return Image(Path(path), encode_srgb8(check_rgba(rgba)), metadata_attributes(metadata or {}))
+
+
+def png8_image(codes, path, metadata=None) -> Image:
+    """A PNG of 8-bit codes (h, w, 3|4), written as they are (contact sheets)."""
+    array = np.ascontiguousarray(codes, dtype=np.uint8)
+    if array.ndim != 3 or array.shape[2] not in (3, 4):
+        raise ValueError(f"expected an (h, w, 3|4) uint8 array, got shape {array.shape}")
+    return Image(Path(path), array, metadata_attributes(metadata or {}))
+
+
+def check_rgba(rgba) -> np.ndarray:
+    """A C-contiguous float32 (h, w, 4) array, or ValueError."""
+    array = np.asarray(rgba)
+    if array.ndim != 3 or array.shape[2] != 4 or array.shape[0] < 1 or array.shape[1] < 1:
+        raise ValueError(f"expected an (h, w, 4) RGBA array, got shape {array.shape}")
+    if not np.issubdtype(array.dtype, np.floating):
+        raise ValueError(f"expected float RGBA, got dtype {array.dtype}")
+    return np.ascontiguousarray(array, dtype=np.float32)
+
+
+def encode_srgb8(rgba) -> np.ndarray:
+    """Linear float RGBA to 8-bit: exact sRGB curve on RGB, alpha linear; see module doc."""
+    x = np.nan_to_num(np.asarray(rgba, dtype=np.float64), nan=0.0)
+    x = np.clip(x, 0.0, 1.0)
+    out = x.copy()
+    rgb = x[..., :3]
+    out[..., :3] = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1.0 / 2.4) - 0.055)
+    return np.floor(out * 255.0 + 0.5).astype(np.uint8)
+
+
+def decode_srgb8(codes) -> np.ndarray:
+    """8-bit sRGB RGBA to linear float64 (the exact inverse curve; alpha linear)."""
+    v = np.asarray(codes, dtype=np.float64) / 255.0
+    out = v.copy()
+    rgb = v[..., :3]
+    out[..., :3] = np.where(rgb <= 0.04045, rgb / 12.92, np.power((rgb + 0.055) / 1.055, 2.4))
+    return out
+
+
+def metadata_attributes(metadata: dict) -> dict:
+    """``rayfarm:<key>`` -> string for each entry; non-strings become JSON.
+
+    A key that already starts with ``rayfarm:`` is used as it is (not prefixed twice).
+    """
+    attributes = {}
+    for key, value in metadata.items():
+        if not isinstance(key, str) or not _METADATA_KEY.match(key):
+            raise ValueError(f"metadata key {key!r} must match {_METADATA_KEY.pattern}")
+        text = value if isinstance(value, str) else json.dumps(_json_safe(value), sort_keys=True)
+        name = key if key.startswith(METADATA_PREFIX) else METADATA_PREFIX + key
+        attributes[name] = text
+    return attributes
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def write_images(images: list) -> list:
+    """Write every image safely (see the module doc), all or none; return the final paths.
+
+    The final names are replaced only after every temporary file is written, flushed and
+    verified, so a failure on the last image leaves the first one's old file too.
+    """
+    for image in images:
+        _format_of(image.path)  # an unknown suffix fails before anything is written
+    temps = []
+    try:
+        for image in images:
+            _make_parent(image.path)
+            temp = _temp_path(image.path)
+            _create_temp(temp, image.path)
+            temps.append(temp)
+            _write_image(temp, image)
+            _fsync_file(temp, image.path)
+            verify_image(temp, image)
+        for temp, image in zip(temps, images):
+            _replace(temp, image.path)
+    finally:
+        for temp in temps:
+            _remove_quietly(temp)
+    for directory in sorted({image.path.parent for image in images}):
+        _fsync_dir(directory)
+    return [image.path for image in images]
+
+
+def verify_image(path, image: Image) -> None:
+    """Read ``path`` back with OpenImageIO; OutputError unless it holds exactly ``image``."""
+    pixel_type, dtype, _ = _format_of(image.path)
+    h, w, c = image.pixels.shape
+    try:
+        inp = _open_input(path)
+    except OutputError as exc:
+        raise _verify_error(image.path, path, str(exc)) from None
+    try:
+        spec = inp.spec()
+        found = (spec.width, spec.height, spec.nchannels)
+        if found != (w, h, c) or spec.format != pixel_type:
+            raise _verify_error(image.path, path, f"its header says {found[0]}x{found[1]}x{found[2]} "
+                                f"{spec.format}, expected {w}x{h}x{c} {pixel_type}")
+        pixels = inp.read_image(pixel_type)
+        error = inp.geterror()
+    finally:
+        inp.close()
+    if pixels is None or error:
+        raise _verify_error(image.path, path, f"OpenImageIO could not read it back ({_one_line(error) or 'no pixels'})")
+    pixels = np.asarray(pixels, dtype=dtype)
+    if pixels.size != h * w * c:
+        raise _verify_error(image.path, path, f"read back {pixels.size} values, expected {h * w * c}")
+    if not _same_pixels(pixels.reshape(h, w, c), image.pixels):
+        raise _verify_error(image.path, path, "its pixels differ from what was written")
+
+
+def _same_pixels(found: np.ndarray, written: np.ndarray) -> bool:
+    """Bit-identical (floats: NaN matches NaN whatever its payload)."""
+    if written.dtype == np.float32:
+        same = found.view(np.uint32) == written.view(np.uint32)
+        return bool(np.all(same | (np.isnan(found) & np.isnan(written))))
+    return bool(np.array_equal(found, written))
+
+
+def _verify_error(final: Path, temp, cause: str) -> OutputError:
+    """The OutputError for a failed read-back, with the free space when the disk looks full."""
+    hint = _disk_hint(Path(temp).parent)
+    return OutputError(f"cannot write {final}: the written file failed its check: {cause}{hint}")
+
+
+def _free_bytes(directory: Path):
+    """Bytes free to unprivileged users on ``directory``'s filesystem, or None."""
+    try:
+        st = os.statvfs(directory)
+    except OSError:
+        return None
+    return st.f_bavail * st.f_frsize
+
+
+def _format_of(path: Path) -> tuple:
+    """(pixel type, dtype, extra attributes) for the file's suffix, or OutputError."""
+    fmt = FORMATS.get(Path(path).suffix.lower())
+    if fmt is None:
+        raise OutputError(f"cannot write {path}: only {', '.join(FORMATS)} files are written")
+    return fmt
+
+
+def _make_parent(path: Path) -> None:
+    """Create the output directory (and its parents)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        blocked = " (a file is where a directory must be)" if exc.errno in (errno.EEXIST, errno.ENOTDIR) else ""
+        raise OutputError(f"cannot create the output directory {path.parent}{blocked}: {exc}") from exc
+
+
+def _temp_path(final: Path) -> Path:
+    """A hidden, unique temp name in the same directory, keeping the extension for OIIO.
+
+    The stem is shortened so that the temp name stays within the 255-byte name limit
+    whenever the final name does.
+    """
+    return final.with_name(f".{final.stem[:200]}.{uuid.uuid4().hex[:12]}.tmp{final.suffix}")
+
+
+def _write_image(path: Path, image: Image) -> None:
+    """Write one image file with OpenImageIO; any failure becomes an ``OutputError``."""
+    pixel_type, _, extra = _format_of(image.path)
+    h, w, c = image.pixels.shape
+    spec = oiio.ImageSpec(w, h, c, pixel_type)
+    if c in (3, 4):
+        spec.channelnames = ("R", "G", "B", "A")[:c]
+    if c == 4:
+        spec.alpha_channel = 3
+    for name, value in {**extra, **image.attributes}.items():
+        spec.attribute(name, value)
+    out = oiio.ImageOutput.create(str(path))
+    if out is None:
+        raise OutputError(f"OpenImageIO cannot write {path.suffix} files: {_one_line(oiio.geterror())}")
+    if not out.open(str(path), spec):
+        raise _oiio_error(image.path, f"OpenImageIO could not open {path} for writing", out.geterror())
+    written = out.write_image(image.pixels)
+    error = out.geterror() if not written else ""
+    closed = out.close()  # always close, so the file handle is released before cleanup
+    if not written:
+        raise _oiio_error(image.path, f"OpenImageIO failed writing {path.name}", error)
+    if not closed:
+        raise _oiio_error(image.path, f"OpenImageIO failed closing {path.name}", out.geterror())
+
+
+def _oiio_error(final: Path, what: str, error: str) -> OutputError:
+    """``cannot write FINAL: WHAT: ERROR`` as one line, with a hint when the disk is full."""
+    return OutputError(f"cannot write {final}: {what}: {_one_line(error)}{_disk_hint(final.parent)}")
+
+
+def _one_line(text: str) -> str:
+    """OpenImageIO's multi-line error text as one line."""
+    return "; ".join(line.strip() for line in str(text).splitlines() if line.strip())
+
+
+def _create_temp(path: Path, final: Path) -> None:
+    """Create the (empty) temp file ourselves first, so that a read-only, unwritable or
+    full directory fails with its real ``OSError`` (OpenImageIO reports only text)."""
+    try:
+        os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+    except OSError as exc:
+        raise OutputError(f"cannot write {final}: creating {path.name} failed: {exc}") from exc
+
+
+def _disk_hint(directory: Path) -> str:
+    """``; the filesystem has N bytes free (disk full?)`` when little is free, else ``""``."""
+    free = _free_bytes(directory)
+    if free is not None and free < 4 * 2**20:
+        return f"; the filesystem has {free} bytes free (disk full?)"
+    return ""
+
+
+def _fsync_file(path: Path, final: Path) -> None:
+    """Flush a written file to disk, so the rename never exposes an empty file after a crash."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        raise OutputError(f"cannot write {final}: flushing {path.name} failed: {exc}") from exc
+
+
+def _replace(temp: Path, final: Path) -> None:
+    """Rename a verified temp file onto its final name (atomic within the directory)."""
+    try:
+        os.replace(temp, final)
+    except OSError as exc:
+        raise OutputError(f"cannot write {final}: renaming {temp.name} into place failed: {exc}") from exc
+
+
+def _fsync_dir(directory: Path) -> None:
+    """Persist the renames in ``directory`` (best effort: not every filesystem allows it)."""
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError as exc:
+        log.warning("cannot open %s to flush its renames: %s", directory, exc)
+        return
+    try:
+        os.fsync(fd)
+    except OSError as exc:
+        log.warning("flushing the renames in %s failed: %s", directory, exc)
+    finally:
+        os.close(fd)
+
+
+def _remove_quietly(path: Path) -> None:
+    """Delete a temp file if it is still there."""
+    try:
+        os.unlink(path)
+    except OSError:  # already gone (renamed), or never created: the original error matters
+        pass
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def read_exr(path) -> np.ndarray:
+    """Pixels of an image file as float32 (h, w, channels), exactly as stored for float EXR."""
+    return _read_image(path, oiio.FLOAT, np.float32)
+
+
+def read_png(path) -> np.ndarray:
+    """Pixels of an 8-bit PNG as uint8 (h, w, channels), alpha left unassociated."""
+    return _read_image(path, oiio.UINT8, np.uint8)
+
+
+def read_attributes(path) -> dict:
+    """The ``rayfarm:*`` header attributes of an image file, prefix removed."""
+    inp = _open_input(path)
+    try:
+        spec = inp.spec()
+        return {
+            p.name[len(METADATA_PREFIX):]: p.value
+            for p in spec.extra_attribs
+            if p.name.startswith(METADATA_PREFIX)
+        }
+    finally:
+        inp.close()
+
+
+def _open_input(path):
+    """An ImageInput that reports PNG alpha unassociated (as stored), or ``OutputError``."""
+    config = oiio.ImageSpec()
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    inp = oiio.ImageInput.open(str(path), config)
+    if inp is None:
+        raise OutputError(f"OpenImageIO cannot read {path}: {_one_line(oiio.geterror())}")
+    return inp
+
+
+def _read_image(path, pixel_type, dtype) -> np.ndarray:
+    """All pixels of ``path`` as ``dtype`` (h, w, channels)."""
+    inp = _open_input(path)
+    try:
+        pixels = inp.read_image(pixel_type)
+        if pixels is None:
+            raise OutputError(f"OpenImageIO failed reading {path}: {inp.geterror()}")
+        spec = inp.spec()
+        return np.asarray(pixels, dtype=dtype).reshape(spec.height, spec.width, spec.nchannels)
+    finally:
+        inp.close()
+
+
+def _json_safe(value):
+    """Replace non-finite floats (not valid JSON) by strings, recursively."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        return _json_safe(value.item())
+    if isinstance(value, Path):
+        return str(value)
+    return value
