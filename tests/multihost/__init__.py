@@ -1,0 +1,1 @@
+"""The farm across hosts: network namespaces on one machine (root only; skipped elsewhere)."""
