@@ -20,7 +20,12 @@ def connect(url: str, check: bool = True) -> redis.Redis:
     if not url or not url.startswith(SCHEMES):
         raise QueueError(f"Redis URL {url!r} must start with one of {', '.join(SCHEMES)}")
     try:
-        client = redis.Redis.from_url(url, socket_connect_timeout=5, health_check_interval=30)
+        # A read timeout and TCP keepalive: a worker cut off mid-request must notice
+        # (multi-host tests: without them it blocked until TCP gave up, ~15 minutes).
+        # 60 s is far above any blocking call the farm makes (under a second) and the
+        # transfer of the largest blob on a LAN.
+        client = redis.Redis.from_url(url, socket_connect_timeout=5, socket_timeout=60, socket_keepalive=True,
+                                      health_check_interval=30)
     except ValueError as exc:
         raise QueueError(f"bad Redis URL {redact(url)}: {exc}") from exc
     if check:
