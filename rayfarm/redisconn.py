@@ -24,8 +24,9 @@ def connect(url: str, check: bool = True) -> redis.Redis:
         # (multi-host tests: without them it blocked until TCP gave up, ~15 minutes).
         # 60 s is far above any blocking call the farm makes (under a second) and the
         # transfer of the largest blob on a LAN.
-        client = redis.Redis.from_url(url, socket_connect_timeout=5, socket_timeout=60, socket_keepalive=True,
-                                      health_check_interval=30)
+        tcp = {"socket_keepalive": True} if url.startswith(("redis://", "rediss://")) else {}
+        client = redis.Redis.from_url(url, socket_connect_timeout=5, socket_timeout=60, health_check_interval=30,
+                                      **tcp)
     except ValueError as exc:
         raise QueueError(f"bad Redis URL {redact(url)}: {exc}") from exc
     if check:
