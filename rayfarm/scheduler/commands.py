@@ -17,6 +17,7 @@ from pathlib import Path
 
 from rayfarm import queue as q
 from rayfarm.errors import QueueError, RayfarmError
+from rayfarm.status import format_status, job_summary, render_summary, worker_summary  # noqa: F401
 
 WORKER_STOP_S = 60.0  # how long ``render`` waits for a worker to finish its tile
 
@@ -191,31 +192,6 @@ def cmd_scheduler(args) -> int:
 # --- status -----------------------------------------------------------------------
 
 
-def job_summary(farm, job_id: str) -> dict:
-    """A job's progress plus its dead tiles' errors and its frames by state, for ``status``."""
-    p = farm.progress(job_id)
-    dead = farm.dead_tiles(job_id)
-    p["dead_tiles"] = {t: rec["error"] for t, rec in dead.items()}
-    dead_frames = {rec["tile"]["frame"] for rec in dead.values()}  # cannot be written until `retry`
-    running_frames = set(farm.leased_frames(job_id)) - dead_frames
-    p["frames_dead"], p["frames_running"] = len(dead_frames), len(running_frames)
-    p["frames_queued"] = max(p["frames_total"] - p["frames_done"] - len(dead_frames) - len(running_frames), 0)
-    p["blocklisted"] = sorted(farm.blocklisted(job_id))
-    # a queued job with tiles leased is rendering: say so (the state machine has no such state)
-    p["activity"] = "rendering" if p["state"] == q.QUEUED and p["running"] > 0 else p["state"]
-    # frames whose write failed (disk full, read-only, ...): retried with backoff, reason shown
-    p["frame_errors"] = {str(f): rec for f, rec in sorted(farm.frame_errors(job_id).items())}
-    return p
-
-
-def worker_summary(rec: dict, now: float) -> dict:
-    """A worker's heartbeat record with its age in seconds."""
-    out = dict(rec)
-    out["heartbeat_age_s"] = round(now - float(rec.get("last_seen") or 0.0), 2)
-    out["bvh_keys"] = len(rec.get("bvh_keys") or [])
-    return out
-
-
 def cmd_status(args) -> int:
     """Print jobs and workers (or one job)."""
     farm = q.FarmQueue(_connect(args))
@@ -228,49 +204,6 @@ def cmd_status(args) -> int:
         return 0
     print(format_status(jobs, workers))
     return 0
-
-
-def _bvh_text(c: dict) -> str:
-    """``bvh builds 1 (2.10s) hits mem/disk/redis/waited 3/0/1/0 wait 0.40s`` from BVH counters.
-
-    Job counters are named ``builds``...; worker counters ``bvh_builds``...
-    """
-    def get(name):
-        return float(c.get(name, c.get("bvh_" + name, 0)) or 0)
-
-    hits = "/".join(str(int(get(f"hits_{t}"))) for t in ("memory", "disk", "redis", "waited"))
-    tlas = int(float(c.get("tlas_builds", 0) or 0))
-    return (f"bvh builds {int(get('builds'))} ({get('build_seconds'):.2f}s) "
-            f"hits mem/disk/redis/waited {hits} wait {get('wait_seconds'):.2f}s tlas builds {tlas}")
-
-
-def format_status(jobs: list, workers: list) -> str:
-    """The human-readable status table."""
-    lines = [f"jobs ({len(jobs)}):"]
-    for p in jobs:
-        lines.append(
-            f"  {p['job']:<24} {p.get('activity', p['state']):<10} frames {p['frames_done']}/{p['frames_total']} "
-            f"(queued {p['frames_queued']} running {p['frames_running']} dead {p['frames_dead']}) "
-            f"tiles {p['tiles_done']}/{p['tiles_total']} queued {p['queued']} running {p['running']} "
-            f"dead {p['dead']}  {_bvh_text(p['bvh'])}"
-        )
-        if p.get("failure"):
-            lines.append(f"      failed: {p['failure']}")
-        if p.get("blocklisted"):
-            lines.append(f"      blocklisted workers: {', '.join(p['blocklisted'])}")
-        for frame, rec in list(p.get("frame_errors", {}).items())[:5]:
-            lines.append(f"      frame {frame} not written (attempt {rec['attempts']}): {rec['error']}")
-        for tid, err in list(p["dead_tiles"].items())[:5]:
-            lines.append(f"      dead tile {tid}: {err}")
-    lines.append(f"workers ({len(workers)}):")
-    for w in workers:
-        lines.append(
-            f"  {w['id']:<28} {w.get('state', '?'):<9} heartbeat {w['heartbeat_age_s']:.1f}s ago "
-            f"tiles {int(w.get('tiles_done', 0))} current {w.get('current') or '-'}  "
-            f"{_bvh_text(w)} keys {w['bvh_keys']} "
-            f"({', '.join(f'{t} {n}' for t, n in sorted((w.get('bvh_keys_by_tier') or {}).items())) or '-'})"
-        )
-    return "\n".join(lines)
 
 
 # --- render (everything on this machine) ------------------------------------------
@@ -325,34 +258,6 @@ def _log_tail(path: Path, lines: int = 8) -> str:
         return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
     except OSError:
         return "(no log)"
-
-
-def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
-    """The ``--json`` summary of a finished (or stopped) job."""
-    p = farm.progress(job_id)
-    outputs = [path for _, paths in sorted(farm.outputs(job_id).items()) for path in paths]
-    bvh = p["bvh"]
-    return {
-        "job": job_id,
-        "state": p["state"],
-        "frames": p["frames_done"],
-        "tiles": p["tiles_done"],
-        "seconds": round(seconds, 3),
-        "rays": p["rays"],
-        "mrays_per_s": round(p["rays"] / seconds / 1e6, 3) if seconds > 0 else 0.0,
-        "dead_tiles": p["dead"],
-        "bvh_builds": int(bvh.get("builds", 0)),
-        "tlas_builds": int(bvh.get("tlas_builds", 0)),
-        "bvh": {k: (round(v, 3) if k.endswith("_seconds") else int(v)) for k, v in sorted(bvh.items())},
-        "workers": [
-            {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)),
-             # builds, hits per tier (memory/disk/redis/waited), build and wait seconds
-             **{k: w[k] for k in sorted(w) if k.startswith(("bvh_", "tlas_")) and k != "bvh_keys"}}
-            for w in workers
-        ],
-        "outputs": outputs,
-        "failure": p["failure"],
-    }
 
 
 def cmd_render(args) -> int:
