@@ -9,6 +9,12 @@ fall on output pixels, so downsampling per tile gives the same floats as
 downsampling the whole frame, and it sends k^2 times fewer bytes. The raw size is
 capped (:data:`MAX_RAW_BYTES`) and decompression never inflates past it.
 
+Every pixel is finite: AO and albedo are in [0, 1], so a NaN or Inf is a broken
+device or a bad tree, never an image. :func:`encode_tile` refuses such a tile
+(:class:`NonFiniteTileError`, a failure of that tile, retried elsewhere) and
+:func:`decode_tile` refuses a stored one (:class:`CacheIntegrityError`: the hash only
+says the bytes are the ones written), so none is ever assembled into a frame.
+
 A neutral module: workers encode tiles with it and the scheduler decodes them, so
 neither imports the other.
 """
@@ -32,11 +38,32 @@ MAX_RAW_BYTES = 2048 * 2048 * CHANNELS * 4
 ZLIB_LEVEL = 1  # float noise barely compresses; level 1 is ~5x faster than 6 for ~the same size
 
 
+class NonFiniteTileError(ValueError):
+    """A rendered tile holds NaN or Inf pixels: the tile failed, it is not stored."""
+
+
+def non_finite_summary(pixels: np.ndarray):
+    """None if every value is finite, else ``"N of M pixels ... first at (row, col)"``."""
+    finite = np.isfinite(pixels)
+    if finite.all():
+        return None
+    bad = ~finite.all(axis=-1)
+    row, col = np.unravel_index(int(np.argmax(bad)), bad.shape)
+    return f"{int(bad.sum())} of {bad.size} pixels are NaN or Inf, the first at (row {row}, col {col})"
+
+
 def encode_tile(rgba: np.ndarray, stats: dict) -> bytes:
-    """The blob for one downsampled tile (float32 ``(h, w, 4)``) and its stats."""
+    """The blob for one downsampled tile (float32 ``(h, w, 4)``) and its stats.
+
+    Raises :class:`NonFiniteTileError` when a pixel is NaN or Inf.
+    """
     if rgba.ndim != 3 or rgba.shape[2] != CHANNELS:
         raise ValueError(f"tile must be (h, w, {CHANNELS}), got {rgba.shape}")
-    raw = np.ascontiguousarray(rgba, dtype=DTYPE).tobytes()
+    pixels = np.ascontiguousarray(rgba, dtype=DTYPE)
+    problem = non_finite_summary(pixels)
+    if problem is not None:
+        raise NonFiniteTileError(f"rendered tile rejected: {problem} (a device or BVH fault); not stored")
+    raw = pixels.tobytes()
     if len(raw) > MAX_RAW_BYTES:
         raise ValueError(f"tile of {len(raw)} bytes exceeds the {MAX_RAW_BYTES}-byte cap")
     header = {
@@ -53,7 +80,8 @@ def encode_tile(rgba: np.ndarray, stats: dict) -> bytes:
 
 
 def decode_tile(blob: bytes):
-    """(float32 ``(h, w, 4)``, header) from a blob; CacheIntegrityError if it is damaged."""
+    """(float32 ``(h, w, 4)``, header) from a blob; CacheIntegrityError if it is damaged
+    or holds a NaN or Inf pixel."""
     if blob is None or blob[:4] != MAGIC or len(blob) < 8:
         raise CacheIntegrityError("tile result is missing or not a rayfarm tile blob")
     (head_len,) = struct.unpack("<I", blob[4:8])
@@ -72,4 +100,7 @@ def decode_tile(blob: bytes):
     if len(raw) != expected or hashlib.sha256(raw).hexdigest() != header["sha256"]:
         raise CacheIntegrityError("tile result failed its hash check")
     pixels = np.frombuffer(raw, dtype=DTYPE).reshape(header["h"], header["w"], header["channels"])
+    problem = non_finite_summary(pixels)
+    if problem is not None:
+        raise CacheIntegrityError(f"tile result rejected: {problem}")
     return pixels.astype(np.float32, copy=False), header

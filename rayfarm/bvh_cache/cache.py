@@ -16,9 +16,19 @@ longer than building (:func:`should_build_locally`): once it has waited
 ``WAIT_FACTOR`` times its own estimated build time plus ``WAIT_GRACE_S`` (the
 holder is slow, stuck, or dead and its lock not yet expired). Results found in a slower tier are copied into the faster ones.
 
-Every entry carries its sha256 and is checked on load, in every tier. A corrupt or
-truncated entry is logged as a warning with its key, discarded from that tier, and
-the next tier (or a build) supplies the BVH; a bad entry is never traced.
+Every entry read from disk or Redis is checked before use: its sha256 (corruption,
+truncation) and then every node of its tree and each leaf against its triangle
+(:mod:`.validate`: the hash does not stop a forged entry with a matching hash). A
+corrupt, truncated or unsound entry is logged as a warning with its key, discarded
+from that tier and counted (``corrupt_discarded``), and the next tier (or a build)
+supplies the BVH; a bad entry is never traced. The memory tier holds only what was
+checked or built here.
+
+The disk tier is a speed-up, never a reason for a tile to fail: the first OS error
+it raises (``--cache-dir`` under a regular file, no permission, EIO, a full disk)
+is logged once with the directory and the error, and the cache carries on without
+it (memory and Redis still work). Workers can find such a directory before any tile
+with :func:`rayfarm.bvh_cache.disk_tier.check_cache_dir`.
 
 The key (:func:`bvh_key`) is the sha256 of the triangle bytes, the builder name,
 its parameters as canonical JSON, and the layout version: change any of them and
@@ -185,6 +195,7 @@ class BVHCache:
         self._seconds_per_triangle = dict(DEFAULT_SECONDS_PER_TRIANGLE)
         self._counters = _Counters()
         self._futures, self._pending, self._writes_lock = [], {}, threading.Lock()
+        self.disk_error = None  # the OSError that turned the disk tier off, if one did
 
     # public -------------------------------------------------------------------
 
@@ -206,11 +217,11 @@ class BVHCache:
         if value is not None:
             return value, self._record(CacheEvent("memory", key, self.clock() - start))
         discarded = []
-        bvh = self._from_disk(key, len(tris), discarded)
+        bvh = self._from_disk(key, tris, discarded)
         tier, build_s, wait_s = "disk", 0.0, 0.0
         if bvh is None:
             bvh, data, tier, build_s, wait_s = self._from_farm(key, tris, builder, bins, discarded)
-            self._store_disk(key, data)
+            self._store_disk(key, bvh, data)
         value = upload(bvh) if upload is not None else bvh
         self.memory.put(memory_key, value, self._resident_bytes(bvh, len(tris)))
         event = CacheEvent(tier, key, self.clock() - start, build_s, wait_s, tuple(discarded))
@@ -224,7 +235,8 @@ class BVHCache:
     def held_keys_by_tier(self) -> dict:
         """``{"memory": [...], "disk": [...]}`` (after the pending disk writes land)."""
         self.flush()
-        return {"memory": sorted({key for key, _ in self.memory.keys()}), "disk": sorted(self.disk.keys())}
+        disk = self._disk("list", self.disk.keys) or []
+        return {"memory": sorted({key for key, _ in self.memory.keys()}), "disk": sorted(disk)}
 
     def counters(self) -> dict:
         """Builds, hits per tier, build and wait seconds, corrupt entries dropped (since start)."""
@@ -247,42 +259,65 @@ class BVHCache:
         """Bytes a ready BVH pins: nodes, leaf order and the packed triangle buffer."""
         return int(bvh.nodes.nbytes + np.asarray(bvh.tri_order).nbytes + n_triangles * TRIANGLE_BYTES)
 
-    def _decode(self, data, key, n_triangles, tier, discarded):
-        """Decode an entry from ``tier``; a corrupt one is logged, dropped and reported as None."""
+    def _decode(self, data, key, tris, tier, discarded):
+        """Decode and check an entry from ``tier``; a bad one is logged, dropped and reported as None."""
         try:
-            return decode_entry(data, key, n_triangles, self._make_bvh)
+            return decode_entry(data, key, len(tris), self._make_bvh, triangles=tris)
         except CacheIntegrityError as exc:
             log.warning("BVH cache: discarding corrupt %s entry %s: %s", tier, key, exc)
             discarded.append(tier)
-            (self.disk if tier == "disk" else self.redis).discard(key)
+            if tier == "disk":
+                self._disk("discard", self.disk.discard, key)
+            else:
+                self.redis.discard(key)
             return None
 
-    def _from_disk(self, key, n_triangles, discarded):
-        with self._writes_lock:
-            data = self._pending.get(key)  # written by us a moment ago, still on its way
-        if data is None:
-            data = self.disk.load(key)
-        return None if data is None else self._decode(data, key, n_triangles, "disk", discarded)
+    def _disk(self, what, operation, *args):
+        """``operation(*args)`` on the disk tier, or None once the tier is off.
 
-    def _store_disk(self, key, data: bytes) -> None:
+        The first OSError turns the tier off for this cache: one warning with the
+        directory and the error, then memory and Redis carry on without it.
+        """
+        if self.disk_error is not None:
+            return None
+        try:
+            return operation(*args)
+        except OSError as exc:
+            if self.disk_error is None:
+                self.disk_error = exc
+                log.warning("BVH cache: disk tier %s failed to %s (%s); carrying on without it "
+                            "(memory and Redis still work)", self.disk.dir, what, exc)
+            return None
+
+    def _from_disk(self, key, tris, discarded):
+        with self._writes_lock:
+            pending = self._pending.get(key)  # written by us a moment ago, still on its way
+        if pending is not None:
+            return pending[0]  # checked or built here: no need to check it again
+        data = self._disk("read", self.disk.load, key)
+        return None if data is None else self._decode(data, key, tris, "disk", discarded)
+
+    def _store_disk(self, key, bvh, data: bytes) -> None:
         """Keep the entry bytes on disk, in the background (see :meth:`flush`).
 
         The BVH is ready to trace before its disk copy exists: writing a few MiB costs
         about as much as the rest of a Redis hit, and nothing waits on it.
         """
+        if self.disk_error is not None:
+            return
+        item = (bvh, data)
         with self._writes_lock:
-            self._pending[key] = data  # readable by _from_disk until the file exists
-            self._futures.append(_disk_writer().submit(self._write_disk, key, data))
+            self._pending[key] = item  # used by _from_disk until the file exists
+            self._futures.append(_disk_writer().submit(self._write_disk, key, item))
 
-    def _write_disk(self, key, data: bytes) -> None:
+    def _write_disk(self, key, item) -> None:
+        """A full or read-only disk costs speed, not correctness (see :meth:`_disk`)."""
         try:
-            if not self.disk.store(key, data):
+            if self._disk("write", self.disk.store, key, item[1]) is False:
                 log.info("BVH cache: entry %s is larger than the disk bound; not kept on disk", key)
-        except OSError as exc:  # a full or read-only disk costs speed, not correctness
-            log.warning("BVH cache: cannot write disk entry %s: %s", key, exc)
         finally:
             with self._writes_lock:
-                if self._pending.get(key) is data:
+                if self._pending.get(key) is item:
                     del self._pending[key]
 
     def flush(self) -> None:
@@ -292,7 +327,7 @@ class BVHCache:
         for future in futures:
             future.result()
 
-    def _from_redis(self, key, n_triangles, discarded):
+    def _from_redis(self, key, tris, discarded):
         """``(bvh, entry bytes)`` from the shared tier, or ``(None, None)``."""
         try:
             data = self.redis.load(key)
@@ -303,7 +338,7 @@ class BVHCache:
             return None, None
         if data is None:
             return None, None
-        bvh = self._decode(data, key, n_triangles, "redis", discarded)
+        bvh = self._decode(data, key, tris, "redis", discarded)
         return (bvh, data) if bvh is not None else (None, None)
 
     def _build_timed(self, key, tris, builder, bins):
@@ -325,7 +360,7 @@ class BVHCache:
             t0 = self.clock()
             bvh, data = self._build_timed(key, tris, builder, bins)
             return bvh, data, "built", self.clock() - t0, 0.0
-        bvh, data = self._from_redis(key, n, discarded)
+        bvh, data = self._from_redis(key, tris, discarded)
         if bvh is not None:
             return bvh, data, "redis", 0.0, 0.0
         local_estimate = self.estimate_build_seconds(n, builder)
@@ -334,7 +369,7 @@ class BVHCache:
             token = self.redis.try_lock(key, estimate_s=local_estimate)
             if token is not None:
                 return self._build_under_lock(key, tris, builder, bins, token, wait_start, polled, discarded)
-            bvh, data = self._from_redis(key, n, discarded)
+            bvh, data = self._from_redis(key, tris, discarded)
             waited = self.clock() - wait_start
             if bvh is not None:
                 return bvh, data, "waited", 0.0, waited
@@ -350,10 +385,9 @@ class BVHCache:
 
     def _build_under_lock(self, key, tris, builder, bins, token, wait_start, polled, discarded):
         """We hold the lock: check Redis once more (a build may have just landed), else build."""
-        n = len(tris)
         waited = self.clock() - wait_start if polled else 0.0
         try:
-            bvh, data = self._from_redis(key, n, discarded)
+            bvh, data = self._from_redis(key, tris, discarded)
             if bvh is not None:
                 return bvh, data, ("waited" if polled else "redis"), 0.0, waited
             t0 = self.clock()

@@ -16,6 +16,10 @@ per file. The default directory is ``$XDG_CACHE_HOME/rayfarm``, else
 * **Fast load**: one ``read_bytes``; decoding is ``np.frombuffer`` (see entry.py).
 * Several processes may share a directory: every file operation tolerates the
   file vanishing under it (another process evicted it).
+* **Other OS errors propagate** (a directory under a regular file, no permission,
+  EIO, a full disk): :class:`~rayfarm.bvh_cache.cache.BVHCache` turns the disk tier
+  off on the first one, with one warning, and carries on with memory and Redis.
+  :func:`check_cache_dir` is the start-up self-check that finds them before any tile.
 """
 
 import os
@@ -23,6 +27,8 @@ import pathlib
 import re
 import tempfile
 import time
+
+from rayfarm.errors import SetupError
 
 SUFFIX = ".rfbvh"
 _KEY_RE = re.compile(r"^[0-9a-f]{64}$")
@@ -35,6 +41,41 @@ def default_cache_dir() -> pathlib.Path:
     xdg = os.environ.get("XDG_CACHE_HOME", "")
     base = pathlib.Path(xdg) if xdg and os.path.isabs(xdg) else pathlib.Path.home() / ".cache"
     return base / "rayfarm"
+
+
+PROBE_BYTES = b"rayfarm cache-dir probe\n" * 16
+
+
+def check_cache_dir(cache_dir=None) -> pathlib.Path:
+    """Make sure the disk tier can work in ``cache_dir`` (default: :func:`default_cache_dir`).
+
+    Creates ``<cache_dir>/bvh``, writes a probe file there, fsyncs it, reads it back,
+    compares and deletes it. Returns that directory; raises
+    :class:`~rayfarm.errors.SetupError` naming the path, the step and the OS error
+    when any step fails (a parent that is a regular file, no permission, a read-only
+    or full file system, an I/O error).
+    """
+    root = pathlib.Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    folder = root / "bvh"
+    probe = folder / f".probe-{os.getpid()}-{os.urandom(4).hex()}.tmp"
+    step = "create"
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        step = "write"
+        with open(probe, "wb") as f:
+            f.write(PROBE_BYTES)
+            f.flush()
+            os.fsync(f.fileno())
+        step = "read back"
+        if probe.read_bytes() != PROBE_BYTES:
+            raise OSError(f"read back {probe} differs from what was written")
+        step = "delete"
+        probe.unlink()
+    except OSError as exc:
+        _unlink_quietly(probe)
+        raise SetupError(f"the BVH cache directory {folder} is not usable ({step} failed: {exc}); "
+                         "pass --cache-dir DIR on a writable disk") from None
+    return folder
 
 
 def check_key(key: str) -> str:
@@ -68,10 +109,11 @@ class DiskTier:
         return data
 
     def _touch(self, path) -> None:
+        """Mark the entry used now: best effort (a read-only directory keeps its old order)."""
         now = self.clock()
         try:
             os.utime(path, (now, now))
-        except FileNotFoundError:
+        except OSError:
             pass
 
     def store(self, key: str, data: bytes) -> bool:
@@ -158,4 +200,12 @@ def _unlink(path: pathlib.Path) -> None:
     try:
         path.unlink()
     except FileNotFoundError:
+        pass
+
+
+def _unlink_quietly(path: pathlib.Path) -> None:
+    """Remove ``path`` if it can be removed at all (cleanup after a failure)."""
+    try:
+        path.unlink()
+    except OSError:
         pass

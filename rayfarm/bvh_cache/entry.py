@@ -3,15 +3,21 @@
 An entry is a :mod:`rayfarm.blob` of kind ``rayfarm-bvh``: the ``nodes`` (NODE_DTYPE)
 and ``tri_order`` (int32) arrays raw, plus a JSON header with its cache key,
 builder, parameters, layout version and build seconds. The blob's sha256 is checked
-on every load; after that the tree's shape is checked too (node count ``2n - 1``,
-root ``node_count``, ``tri_order`` a permutation), so an entry for the wrong mesh
-or a buggy writer is refused as well. Loading is one ``np.frombuffer`` per array.
+on every load. It detects corruption, not tampering: whoever can write a tier can
+write a matching hash. So the header is checked field by field and the whole tree
+by :func:`rayfarm.bvh_cache.validate.check_bvh` (every node, and each leaf against
+its triangle when the triangles are given): an entry for the wrong mesh, from a
+buggy writer or forged is refused with a :class:`CacheIntegrityError`, never
+traced. Loading is one ``np.frombuffer`` per array.
 """
+
+import math
 
 import numpy as np
 
 from rayfarm import blob
-from rayfarm.bvh_cache.layout import LAYOUT_VERSION, NODE_DTYPE
+from rayfarm.bvh_cache.layout import LAYOUT_VERSION
+from rayfarm.bvh_cache.validate import check_bvh
 from rayfarm.errors import CacheIntegrityError
 
 BLOB_KIND = "rayfarm-bvh"
@@ -30,37 +36,45 @@ def encode_entry(key: str, bvh, n_triangles: int) -> bytes:
     return blob.pack(BLOB_KIND, meta, {"nodes": bvh.nodes, "tri_order": np.asarray(bvh.tri_order, dtype=np.int32)})
 
 
-def _check_shape(key, meta, nodes, tri_order, n_triangles):
-    """Refuse an entry whose tree cannot belong to ``key``'s mesh."""
+def _check_meta(key, meta, n_triangles):
+    """Refuse a header that is not this key's: the fields decode_entry reads, typed."""
+    if not isinstance(meta, dict):
+        return ["its header meta is not an object"]
     problems = []
     if meta.get("key") != key:
         problems.append(f"it is stored for key {str(meta.get('key'))[:16]}")
     if meta.get("layout_version") != LAYOUT_VERSION:
         problems.append(f"layout version {meta.get('layout_version')} != {LAYOUT_VERSION}")
-    if nodes.dtype != NODE_DTYPE:
-        problems.append("node dtype differs from NODE_DTYPE")
-    elif len(nodes) != 2 * n_triangles - 1 or (len(nodes) and int(nodes["node_count"][0]) != len(nodes)):
-        problems.append(f"{len(nodes)} nodes for {n_triangles} triangles")
-    if len(tri_order) != n_triangles:
-        problems.append(f"tri_order has {len(tri_order)} entries for {n_triangles} triangles")
-    elif n_triangles and (tri_order.min() < 0 or tri_order.max() >= n_triangles
-                          or np.bincount(tri_order, minlength=n_triangles).max() != 1):
-        problems.append("tri_order is not a permutation")
-    if problems:
-        raise CacheIntegrityError(f"BVH entry {key[:16]}: " + "; ".join(problems))
+    if meta.get("triangles", n_triangles) != n_triangles:
+        problems.append(f"it is for {meta.get('triangles')} triangles, not {n_triangles}")
+    if not isinstance(meta.get("builder"), str) or not isinstance(meta.get("params"), dict):
+        problems.append("builder or params missing")
+    seconds = meta.get("build_seconds")
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
+        problems.append("build_seconds is not a number")
+    return problems
 
 
-def decode_entry(data, key: str, n_triangles: int, make_bvh):
+def decode_entry(data, key: str, n_triangles: int, make_bvh, triangles=None):
     """Verify ``data`` and rebuild the BVH with ``make_bvh(nodes=..., tri_order=..., ...)``.
 
-    Raises :class:`CacheIntegrityError` when the hash, the header or the tree shape is
-    wrong. The arrays are read-only views of ``data`` (no copy).
+    Raises :class:`CacheIntegrityError` when the hash, the header or the tree is
+    wrong (:class:`~rayfarm.bvh_cache.validate.BVHStructureError` for the tree);
+    ``triangles`` (the mesh's, float32 ``(n, 3, 3)``) adds the leaf-box check. The
+    arrays are read-only views of ``data`` (no copy).
     """
-    meta, arrays = blob.unpack(data, BLOB_KIND, what=f"BVH entry {key[:16]}")
+    what = f"BVH entry {key[:16]}"
+    try:
+        meta, arrays = blob.unpack(data, BLOB_KIND, what=what)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:  # a header blob.unpack did not foresee
+        raise CacheIntegrityError(f"{what}: malformed header ({exc!r})") from None
     nodes, tri_order = arrays.get("nodes"), arrays.get("tri_order")
     if nodes is None or tri_order is None:
-        raise CacheIntegrityError(f"BVH entry {key[:16]}: missing nodes or tri_order")
-    _check_shape(key, meta, nodes, tri_order, n_triangles)
+        raise CacheIntegrityError(f"{what}: missing nodes or tri_order")
+    problems = _check_meta(key, meta, n_triangles)
+    if problems:
+        raise CacheIntegrityError(f"{what}: " + "; ".join(problems))
+    check_bvh(nodes, tri_order, n_triangles, triangles, what=what)
     return make_bvh(
         nodes=nodes,
         tri_order=tri_order,

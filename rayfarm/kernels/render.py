@@ -126,18 +126,17 @@ def _resolve_queue(device_or_queue):
     return dev, devmod.get_context(dev), devmod.get_queue(dev)
 
 
-def _check_bvh(nodes: np.ndarray, tri_order: np.ndarray, n_triangles: int):
-    """Reject a BVH that does not match the mesh or the flat layout."""
-    n = n_triangles
-    if nodes.dtype != layout.NODE_DTYPE:
-        raise SceneError(f"BVH nodes have dtype {nodes.dtype}, expected layout.NODE_DTYPE")
-    if len(nodes) != max(2 * n - 1, 0) or len(tri_order) != n:
-        raise SceneError(f"BVH has {len(nodes)} nodes / {len(tri_order)} leaves for {n} triangles; rebuild it")
-    if n and int(nodes["node_count"][0]) != len(nodes):
-        raise SceneError("BVH root node_count does not cover the array; the cache entry is corrupt, rebuild it")
-    leaves = nodes["node_count"] == 1
-    if n and (np.count_nonzero(leaves) != n or int(nodes["extra"][leaves].max()) >= n):
-        raise SceneError("BVH leaves do not index the triangle array; rebuild it")
+def _check_bvh(nodes: np.ndarray, tri_order: np.ndarray, n_triangles: int, triangles=None) -> int:
+    """Refuse a BVH that does not match the mesh or is not a sound flat tree; its depth.
+
+    Every node is checked (:func:`rayfarm.bvh_cache.validate.check_bvh`; with
+    ``triangles``, each leaf box against its triangle too), so nothing unchecked
+    reaches the device: a wrong tree raises ``BVHStructureError`` (a
+    :class:`~rayfarm.errors.CacheIntegrityError`) instead of reading out of bounds.
+    """
+    from rayfarm.bvh_cache.validate import check_bvh
+
+    return check_bvh(nodes, tri_order, n_triangles, triangles, what="BVH to upload")
 
 
 def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
