@@ -8,7 +8,8 @@ import subprocess
 import sys
 
 BENCH = pathlib.Path(__file__).resolve().parent
-SCRIPTS = ["bench_build.py", "bench_render.py", "bench_farm.py", "bench_cache.py", "bench_tradeoff.py", "bench_animation.py"]
+SCRIPTS = ["bench_build.py", "bench_render.py", "bench_farm.py", "bench_cache.py", "bench_tradeoff.py", "bench_animation.py",
+           "bench_load.py"]
 
 
 def main() -> int:

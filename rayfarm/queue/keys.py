@@ -243,3 +243,14 @@ def frame_errors_key(job_id: str) -> str:
     """Hash frame -> JSON {error, attempts, at, retry_at, entry}: frames whose write failed
     and wait for a retry (deleted when the frame is written)."""
     return f"{PREFIX}:job:{job_id}:frame-errors"
+
+
+DRAINED_S = 0.25  # the drained set (below) is dropped this long after its first member
+
+
+def drained_streams_key() -> str:
+    """Set of tiles streams whose job a claim found queued with every tile leased; claims
+    skip them. Whatever queues tiles in a stream removes it; the set expires
+    :data:`DRAINED_S` after it is created, so a path that forgot would delay its tiles by
+    that much at most, never lose them."""
+    return f"{PREFIX}:drained-streams"

@@ -11,8 +11,8 @@ import redis
 from rayfarm.failure import is_last_attempt
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
-    REAPER_CONSUMER, WORKERS_GROUP, attempts_key, dead_key, errors_key, frame_tiles_key, frames_stream,
-    job_key, renders_key, stores_key, tile_id, tile_result_key, tiles_stream, written_key
+    REAPER_CONSUMER, WORKERS_GROUP, attempts_key, dead_key, drained_streams_key, errors_key, frame_tiles_key,
+    frames_stream, job_key, renders_key, stores_key, tile_id, tile_result_key, tiles_stream, written_key
 )
 from rayfarm.queue.scripts import CLAIM_TILE, STORE_TILE
 
@@ -50,6 +50,8 @@ class TilesMixin:
         """Take the next tile of the first of ``job_ids`` that has one (a lease), or None.
 
         The tile's start is counted (``Claim.attempts``); jobs not queued are skipped.
+        A job whose every tile is leased costs next to nothing once a claim found it so
+        (see :data:`CLAIM_TILE`), so claims stay fast as such jobs pile up.
         """
         if not job_ids:
             return None
@@ -57,8 +59,9 @@ class TilesMixin:
 
     @staticmethod
     def _claim_keys(job_ids: list) -> list:
-        """KEYS of :data:`CLAIM_TILE` for these jobs, in order."""
-        return [k for j in job_ids for k in (job_key(j), tiles_stream(j), attempts_key(j))]
+        """KEYS of :data:`CLAIM_TILE` for these jobs: the drained set, then each job's
+        tiles stream, in order (the script derives the job's other keys from it)."""
+        return [drained_streams_key(), *(tiles_stream(j) for j in job_ids)]
 
     @staticmethod
     def _claim_reply(job_ids: list, reply):
