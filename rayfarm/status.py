@@ -60,6 +60,8 @@ def format_status(jobs: list, workers: list) -> str:
         )
         if p.get("failure"):
             lines.append(f"      failed: {p['failure']}")
+        for warning in p.get("warnings") or []:
+            lines.append(f"      warning: {warning}")
         if p.get("blocklisted"):
             lines.append(f"      blocklisted workers: {', '.join(p['blocklisted'])}")
         for frame, rec in list(p.get("frame_errors", {}).items())[:5]:

@@ -37,7 +37,7 @@ SETTLED_STATES = {DONE, INCOMPLETE, CANCELLED, FAILED}
 
 # Job hash fields that FarmQueue.progress reports.
 PROGRESS_FIELDS = ("state", "name", "frames_total", "frames_done", "tiles_total", "tiles_done", "rays",
-                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at", "failure")
+                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at", "failure", "warnings")
 
 
 def new_job_id(name: str, seq: int) -> str:
@@ -353,6 +353,18 @@ class JobsMixin:
             pipe.execute()
         return ok
 
+    def claim_out_root(self, job_id: str, root: str) -> str:
+        """Record the output root a job's frames go to (the first scheduler's); return it."""
+        self.r.hsetnx(job_key(job_id), "out_root_used", encode(root))
+        return decode(self.r.hget(job_key(job_id), "out_root_used"))
+
+    def add_warning(self, job_id: str, warning: str) -> None:
+        """Keep a warning about a job for ``status`` (at most 20)."""
+        key = job_key(job_id)
+        warnings = decode(self.r.hget(key, "warnings")) or []
+        if warning not in warnings and len(warnings) < 20:
+            self.r.hset(key, "warnings", encode(warnings + [warning]))
+
     def failure(self, job_id: str):
         """Why a job failed, or None."""
         return decode(self.r.hget(job_key(job_id), "failure"))
@@ -408,4 +420,5 @@ class JobsMixin:
             "submitted_at": number("submitted_at", float),
             "bvh": {text(k): float(v) for k, v in bvh.items()},
             "failure": decode(f["failure"]),
+            "warnings": decode(f["warnings"]) or [],
         }

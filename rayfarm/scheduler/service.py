@@ -177,6 +177,7 @@ class Scheduler:
         self.clock = clock
         self.sleep = sleep
         self.out_root = Path(out_root).resolve()
+        self._root_warned = set()
         self.lease_s = float(lease_s)
         self.write_frame = write_frame
         self.max_write_attempts = int(max_write_attempts)
@@ -435,6 +436,7 @@ class Scheduler:
             self.farm.rerender(ready, payloads)
             return 0
         base = Path(self.job_spec(ready.job_id).output_base(ready.frame))
+        self.check_one_out_root(ready.job_id)
         metadata = self.frame_metadata(meta, ready.frame, totals, len(tiles))
         t1 = time.perf_counter()
         paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
@@ -444,6 +446,17 @@ class Scheduler:
             self.written.append((ready.job_id, ready.frame, paths))
             return 1
         return 0
+
+    def check_one_out_root(self, job_id: str) -> None:
+        """Warn (log and ``status``) when schedulers with different ``--out-root``s write
+        frames of one job: its frames would end up split between two trees."""
+        first = self.farm.claim_out_root(job_id, str(self.out_root))
+        if first != str(self.out_root) and job_id not in self._root_warned:
+            self._root_warned.add(job_id)
+            warning = (f"scheduler {self.id} writes frames of {job_id} under {self.out_root}, another under {first}: "
+                       "the job's frames are split between two output roots")
+            log.warning("%s", warning)
+            self.farm.add_warning(job_id, warning)
 
     def write_failed(self, ready, exc: BaseException) -> int:
         """A frame could not be written: record why and retry it later, or fail the job

@@ -118,3 +118,23 @@ def test_retry_resumes_a_cancelled_job(redis_url, tmp_path):
     for f in (1, 2, 3):
         img = np.load(tmp_path / "out" / "t" / f"f_{f:04d}.npy")
         assert np.array_equal(img, standin_reference(meta, f))
+
+
+def test_schedulers_with_different_out_roots_on_one_job_warn(redis_url, tmp_path):
+    """Two schedulers with other --out-roots would split a job's frames between two trees:
+    the second one to write a frame says so (log and status)."""
+    farm = q.FarmQueue(connect(redis_url))
+    job_id = submit_job(farm, make_job(tmp_path, frames="1-2"))
+    first = Scheduler(connect(redis_url), out_root=tmp_path / "a", write_frame=npy_writer)
+    second = Scheduler(connect(redis_url), out_root=tmp_path / "b", write_frame=npy_writer)
+    first.step()  # expand
+    worker = Worker(connect(redis_url), StandInRenderer(), worker_id="w", poll_s=0.01, downsample=reference_downsample)
+    worker.run(max_tiles=farm.job(job_id)["tiles_per_frame"])  # frame 1's tiles
+    first.step()
+    assert farm.written_frames(job_id) == {1} and farm.progress(job_id)["warnings"] == []
+    worker.stop.clear()
+    worker.run(idle_exit_s=0.2)
+    second.step()
+    assert farm.written_frames(job_id) == {1, 2}
+    [warning] = farm.progress(job_id)["warnings"]
+    assert str(tmp_path / "a") in warning and str(tmp_path / "b") in warning
