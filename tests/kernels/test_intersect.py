@@ -7,6 +7,7 @@ reference hit grazes its triangle's boundary (float32 may decide either way).
 """
 
 import json
+import zlib
 
 import numpy as np
 import pytest
@@ -166,7 +167,7 @@ def test_shared_scenes_against_brute_force(path):
     from rayfarm.scene.mesh import load_mesh
 
     mesh = load_mesh(SCENES.parent / path)
-    rng = np.random.default_rng(abs(hash(path)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(path.encode()))  # hash() is salted per process
     tris = mesh.triangles
     if len(tris) > MAX_TRIANGLES:
         tris = tris[np.sort(rng.choice(len(tris), MAX_TRIANGLES, replace=False))]
