@@ -52,6 +52,7 @@ from rayfarm import queue as q  # noqa: E402
 from rayfarm.queue.tiles import TilesMixin  # noqa: E402
 from rayfarm.redisconn import EmbeddedRedis, connect  # noqa: E402
 from rayfarm.tileformat import encode_tile  # noqa: E402
+from rayfarm.worker.loop import JOBS_REFRESH_S  # noqa: E402  (how often a worker re-reads the active jobs)
 
 TILES_PER_FRAME = 100
 LIVE_PRIORITIES = [70, 50, 50, 30, 70, 50, 30, 50, 70, 30, 50, 50, 30, 70, 50, 30, 50, 70, 30]  # 19 jobs
@@ -59,8 +60,7 @@ LATE_PRIORITY = 90  # the 20th job, queued during the run
 HELD_PRIORITY = 95  # the 80 jobs whose tiles are all leased elsewhere
 HELD_JOBS, HELD_TILES = 80, 100
 LATE_AT = 0.25  # share of the first 19 jobs' tiles stored when the late job is queued
-JOBS_REFRESH_S = 0.5  # as rayfarm.worker.loop: how often a worker re-reads the active jobs
-POLL_S = 0.005  # a worker's sleep after a claim that found nothing
+POLL_S = 0.05  # as rayfarm.worker.loop.Worker's poll_s: its wait after a claim that found nothing
 TCP_DB = 15
 BLOB = encode_tile(np.zeros((8, 8, 4), np.float32), {"rays": 0})
 
@@ -128,14 +128,25 @@ class JobsView:
             self.refresh()
 
 
-def sim_worker(url: str, mode: str, wid: str, view: JobsView, render_s: float, stop, deadline, out: list) -> None:
+def sim_worker(url: str, mode: str, wid: str, view: JobsView, render_s: float, gates: tuple, max_s: float,
+               out: list) -> None:
     """One simulated worker: claim (timed), "render" (sleep ``render_s`` +-50 %, so the
-    workers do not claim in lockstep), store a tiny tile; repeat. Appends (claim start,
-    claim seconds, job id or None) to ``out``."""
+    workers do not claim in lockstep), store a tiny tile; repeat; after a claim that
+    found nothing, wait as ``rayfarm worker`` does (POLL_S). Appends (claim start, claim
+    seconds, job id or None) to ``out``. Connects and loads the scripts first, then waits
+    for the go gate, so neither is in the first claim's time."""
+    ready, go, stop = gates
     client = connect(url)
     farm = q.FarmQueue(client)
     claims = farm if mode == "new" else OldClaims(client)
+    client.script_load(q.STORE_TILE)
+    client.script_load(q.CLAIM_TILE if mode == "new" else OLD_CLAIM_TILE)
     rng = np.random.default_rng(zlib.crc32(wid.encode()))
+    ready.release()
+    go.wait()
+    deadline = time.monotonic() + max_s
+    if render_s:  # paced: workers come in over one render time, as on a farm already running
+        stop.wait(render_s * rng.uniform(0.0, 1.0))
     while not stop.is_set() and time.monotonic() < deadline:
         ids = view.ids
         t0 = time.monotonic()
@@ -149,37 +160,44 @@ def sim_worker(url: str, mode: str, wid: str, view: JobsView, render_s: float, s
         farm.store(claim, BLOB, TILES_PER_FRAME, 0, 0.0)
 
 
-def ping_probe(url: str, stop, out: list) -> None:
+def ping_probe(url: str, gates: tuple, out: list) -> None:
     """The control beside the claims: the time of a PING from the same process, every 10 ms."""
+    ready, go, stop = gates
     client = connect(url)
+    ready.release()
+    go.wait()
     while not stop.wait(0.01):
         t0 = time.monotonic()
         client.ping()
-        out.append(time.monotonic() - t0)
+        out.append((t0, time.monotonic() - t0))
 
 
 def sim_process(url: str, mode: str, name: str, threads: int, render_ms: float, max_s: float, out_path: str) -> None:
-    """A process of ``threads`` simulated workers: starts on "go" on stdin, stops on
-    "stop" (or after ``max_s``), then writes its claim records to ``out_path`` as JSON."""
+    """A process of ``threads`` simulated workers: prints "ready" once they are connected,
+    starts on "go" on stdin, stops on "stop" (or after ``max_s``), then writes its claim
+    records to ``out_path`` as JSON."""
     view = JobsView(connect(url))
-    stop = threading.Event()
-    print("ready", flush=True)
-    if sys.stdin.readline().strip() != "go":
-        return
-    deadline = time.monotonic() + max_s
+    gates = (threading.Semaphore(0), threading.Event(), threading.Event())  # ready, go, stop
     records = [[] for _ in range(threads)]
     pings = []
-    pool = [threading.Thread(target=view.run, args=(stop,), daemon=True),
-            threading.Thread(target=ping_probe, args=(url, stop, pings), daemon=True)]
+    pool = [threading.Thread(target=ping_probe, args=(url, gates, pings), daemon=True)]
     pool += [threading.Thread(target=sim_worker, daemon=True,
-                              args=(url, mode, f"{name}-{i}", view, render_ms / 1000, stop, deadline, records[i]))
+                              args=(url, mode, f"{name}-{i}", view, render_ms / 1000, gates, max_s, records[i]))
              for i in range(threads)]
     for t in pool:
         t.start()
-    threading.Thread(target=lambda: (sys.stdin.readline(), stop.set()), daemon=True).start()
-    for t in pool[2:]:
+    for _ in pool:
+        gates[0].acquire()
+    print("ready", flush=True)
+    if sys.stdin.readline().strip() != "go":
+        gates[2].set()
+        return
+    gates[1].set()
+    threading.Thread(target=view.run, args=(gates[2],), daemon=True).start()
+    threading.Thread(target=lambda: (sys.stdin.readline(), gates[2].set()), daemon=True).start()
+    for t in pool[1:]:
         t.join(max_s + 30)
-    stop.set()
+    gates[2].set()
     rows = [r for rs in records for r in rs]
     jobs = sorted({r[2] for r in rows if r[2]})
     index = {j: i for i, j in enumerate(jobs)}
@@ -280,19 +298,24 @@ def merge(parts: list) -> dict:
         t0 += part["t0"]
         dt += part["dt"]
         job += [part["jobs"][i] if i >= 0 else None for i in part["job"]]
-        ping += part["ping"]
+        ping += [tuple(p) for p in part["ping"]]
         for j, t in part["seen"].items():
             seen[j] = max(seen.get(j, t), t)
     order = np.argsort(t0)
     return {"t0": np.asarray(t0)[order], "dt": np.asarray(dt)[order], "job": [job[i] for i in order],
-            "ping": np.asarray(ping), "seen": seen}
+            "ping": np.asarray(ping).reshape(-1, 2), "seen": seen}
 
 
 def metrics(rec: dict, t_go: float, wall: float, live: list, priority: dict, submitted: dict) -> dict:
     """Claims/s, latency percentiles, the priority order and the waits for a first claim."""
     t0, dt, job = rec["t0"], rec["dt"], rec["job"]
     got = np.array([j is not None for j in job])
-    ms = 1000 * dt
+    # Latency while there was work: up to the last claim that got a tile (after it, 200
+    # idle workers polling is another load, not the one measured here).
+    busy = t0 <= t0[got].max()
+    ms = 1000 * dt[busy]
+    ping = rec["ping"]
+    ping_ms = 1000 * ping[ping[:, 0] <= t0[got].max(), 1]
     first, last_start = {}, {}
     for t, j in zip(t0, job):
         if j is not None:
@@ -320,11 +343,11 @@ def metrics(rec: dict, t_go: float, wall: float, live: list, priority: dict, sub
     waits = {p: max(first.get(j, t_go + wall) - t_go for j in initial if priority[j] == p)
              for p in sorted({priority[j] for j in initial}, reverse=True)}
     return {
-        "claims": int(got.sum()), "empty": int((~got).sum()), "per_s": int(got.sum()) / wall,
+        "claims": int(got.sum()), "empty": int((~got).sum()), "empty_busy": int((~got & busy).sum()),
+        "per_s": int(got.sum()) / wall,
         "p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99)),
-        "p99_got": float(np.percentile(ms[got], 99)) if got.any() else float("nan"),
-        "ping_p50": float(np.percentile(1000 * rec["ping"], 50)) if len(rec["ping"]) else float("nan"),
-        "ping_p99": float(np.percentile(1000 * rec["ping"], 99)) if len(rec["ping"]) else float("nan"),
+        "ping_p50": float(np.percentile(ping_ms, 50)) if len(ping_ms) else float("nan"),
+        "ping_p99": float(np.percentile(ping_ms, 99)) if len(ping_ms) else float("nan"),
         "violations": violations, "late_wait": late_wait, "others_during_late": others_during_late,
         "first_wait": waits,
         "windows": windows(t0[got] - t_go, [priority[j] for j in np.asarray(job, dtype=object)[got]], wall),
@@ -354,29 +377,33 @@ def local_redis_url():
 # --- the cost of one claim, alone -------------------------------------------------------
 
 
-def claim_cost(mode: str, ahead: int, claims: int, tmp: Path) -> dict:
+def claim_cost(ahead: int, claims: int, rounds: int, tmp: Path) -> dict:
     """One claimer on a fresh embedded server, ``ahead`` jobs with every tile leased before
-    the one job with tiles: the server's microseconds per claim (INFO commandstats, only
-    claims run) and the p50/p99 of the call."""
-    with EmbeddedRedis(tmp / f"cost-{mode}-{ahead}") as emb:
+    the one job with tiles. Old and new take turns, ``rounds`` rounds of ``claims`` each
+    on the same jobs: {mode: the median over rounds of the server's microseconds per
+    claim (INFO commandstats; only claims run), and the p50/p99 of the call}."""
+    with EmbeddedRedis(tmp / f"cost-{ahead}") as emb:
         client = connect(emb.url)
         farm = q.FarmQueue(client)
         held = [add_job(farm, f"held{i}", HELD_PRIORITY, 4) for i in range(ahead)]
         for job_id in held:
             lease_all(client, job_id, 4)
-        ids = held + [add_job(farm, "live", 50, claims + 1)]
-        claimer = farm if mode == "new" else OldClaims(client)
-        claimer.claim_next(ids, "w")  # loads the script
-        before = client.info("commandstats")["cmdstat_evalsha"]
-        times = []
-        for _ in range(claims):
-            t0 = time.perf_counter()
-            assert claimer.claim_next(ids, "w") is not None
-            times.append(time.perf_counter() - t0)
-        after = client.info("commandstats")["cmdstat_evalsha"]
-    ms = 1000 * np.asarray(times)
-    return {"usec": (after["usec"] - before["usec"]) / (after["calls"] - before["calls"]),
-            "p50": float(np.percentile(ms, 50)), "p99": float(np.percentile(ms, 99))}
+        ids = held + [add_job(farm, "live", 50, 2 * (rounds * claims + 1))]
+        claimers = {"old": OldClaims(client), "new": farm}
+        usec, times = {m: [] for m in claimers}, {m: [] for m in claimers}
+        for mode, claimer in claimers.items():
+            claimer.claim_next(ids, "w")  # loads the script
+        for _ in range(rounds):
+            for mode, claimer in claimers.items():
+                before = client.info("commandstats")["cmdstat_evalsha"]
+                for _ in range(claims):
+                    t0 = time.perf_counter()
+                    assert claimer.claim_next(ids, "w") is not None
+                    times[mode].append(time.perf_counter() - t0)
+                after = client.info("commandstats")["cmdstat_evalsha"]
+                usec[mode].append((after["usec"] - before["usec"]) / (after["calls"] - before["calls"]))
+    return {m: {"usec": float(np.median(usec[m])), "p50": float(np.percentile(1000 * np.asarray(times[m]), 50)),
+                "p99": float(np.percentile(1000 * np.asarray(times[m]), 99))} for m in claimers}
 
 
 # --- report --------------------------------------------------------------------------
@@ -397,7 +424,7 @@ def load_table(rows: list) -> str:
     """Markdown: one row per (server, load, claim)."""
     lines = [
         "| server | load | active jobs | claim | tiles stored | claims/s | claim p50 ms | claim p99 ms "
-        "| PING beside it p50 / p99 ms | empty claims | order violations | late job: first claim after s "
+        "| PING beside it p50 / p99 ms | claims that found nothing | order violations | late job: first claim after s "
         "| other claims while it drained | Redis CPU s (µs per claim call) | Redis memory + MiB |",
         "|---|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -406,7 +433,7 @@ def load_table(rows: list) -> str:
         per_call = 1e6 * r["redis_cpu"] / max(r["claims"] + r["empty"], 1)
         lines.append(
             f"| {server} | {load} | {r['jobs']} | {r['mode']} | {r['stored']}/{r['total']} | {r['per_s']:.0f} | "
-            f"{r['p50']:.2f} | {r['p99']:.2f} | {r['ping_p50']:.2f} / {r['ping_p99']:.2f} | {r['empty']} | "
+            f"{r['p50']:.2f} | {r['p99']:.2f} | {r['ping_p50']:.2f} / {r['ping_p99']:.2f} | {r['empty_busy']} | "
             f"{r['violations']} | {late} | {r['others_during_late']} | {r['redis_cpu']:.1f} ({per_call:.0f}) | "
             f"{r['mem_mib']:.1f} |")
     return "\n".join(lines)
@@ -467,8 +494,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="bench-load-") as tmpdir:
         tmp = Path(tmpdir)
         for ahead in (0, 20, 100, 500, 1000):
-            for mode in ("old", "new"):
-                costs[(mode, ahead)] = claim_cost(mode, ahead, 2000, tmp)
+            for mode, cost in claim_cost(ahead, 700, 3, tmp).items():
+                costs[(mode, ahead)] = cost
             print(f"{ahead} jobs ahead: {costs[('old', ahead)]['usec']:.0f} -> {costs[('new', ahead)]['usec']:.0f} "
                   "µs per claim", flush=True)
         for server, url in servers:
@@ -500,8 +527,10 @@ def main(argv=None) -> int:
         "",
         "One claimer, no other load, a fresh embedded server; the candidates are N jobs whose tiles are all "
         "leased (ahead in the order, as higher-priority jobs rendering on other workers), then one job with "
-        "tiles; 2,000 claims. Server µs = INFO commandstats for EVALSHA (only claims run); call = the time "
-        "of `claim_next` in the client (building and sending the keys, the round trip, the script).",
+        "tiles. Old and new take turns on the same jobs, 3 rounds of 700 claims each. Server µs = INFO "
+        "commandstats for EVALSHA (only claims run), the median of the rounds; call = the time of "
+        "`claim_next` in the client (building and sending the keys, the round trip, the script), over all "
+        "rounds.",
         "",
         cost_table(costs),
         "",
@@ -518,9 +547,11 @@ def main(argv=None) -> int:
         "every job: HGET, EXISTS, XREADGROUP); *new*: this change (jobs found with every tile leased are "
         "skipped with one SMISMEMBER; rayfarm/queue/scripts.py CLAIM_TILE).",
         "",
-        "Claim latency is the time of the claim call in the worker, over every call (claims/s counts those "
-        "that got a tile). PING: the same, for a PING every 10 ms from each worker process, as a control: "
-        "what any command waits on this machine under this load. Order violations: claims that ended before "
+        "Claim latency is the time of the claim call in the worker, over every call while there was work (up "
+        "to the last claim that got a tile; a worker that finds nothing waits 50 ms, as `rayfarm worker`); "
+        "claims/s counts those that got a tile. PING: the same, for a PING every 10 ms from each worker "
+        "process, as a control: what any command waits for on this machine under this load. Order "
+        "violations: claims that ended before "
         "the last claim of a job ahead of theirs began (that job still had a tile to hand out); must be 0. "
         "Other claims while it drained: claims of other jobs between the moment every process had seen the "
         "late job and its last claim; must be 0. Redis CPU: INFO used_cpu_user + used_cpu_sys over the run; "
