@@ -29,17 +29,6 @@ def _drained(farm, job_id: str) -> bool:
     return bool(farm.r.sismember(q.drained_streams_key(), q.tiles_stream(job_id)))
 
 
-def _claim_within(farm, job_ids, consumer, seconds):
-    """Claim until one succeeds, for at most ``seconds`` (a writer that does not clear the
-    drained set delays its tiles by DRAINED_S at most)."""
-    deadline = time.monotonic() + seconds
-    while True:
-        claim = farm.claim_next(job_ids, consumer)
-        if claim is not None or time.monotonic() > deadline:
-            return claim
-        time.sleep(0.01)
-
-
 def test_claims_keep_the_given_order_and_skip_jobs_with_every_tile_leased(redis_url):
     farm = q.FarmQueue(connect(redis_url))
     high, mid, low = _job(farm, 1, priority=90), _job(farm, 2, priority=50), _job(farm, 2, priority=10)
@@ -91,22 +80,21 @@ def test_a_drained_job_is_picked_up_again_when_its_tiles_are_requeued_reclaimed_
     job_id = _job(farm, 1, max_attempts=3)
     claim = farm.claim_next([job_id], "w")
     assert farm.claim_next([job_id], "w") is None and _drained(farm, job_id)
-    patience = 20 * q.DRAINED_S
 
     farm.requeue(claim, error="RuntimeError: boom")  # a failed tile
-    claim = _claim_within(farm, [job_id], "w", patience)
+    claim = farm.claim_next([job_id], "w")
     assert claim is not None and claim.attempts == 2
     assert farm.claim_next([job_id], "w") is None and _drained(farm, job_id)
 
     time.sleep(0.06)  # the worker died holding it: its lease expires and a scheduler requeues it
     assert farm.reclaim_expired(job_id, 0.05, max_attempts=3) == (1, 0)
-    claim = _claim_within(farm, [job_id], "w", patience)
+    claim = farm.claim_next([job_id], "w")
     assert claim is not None and claim.attempts == 3
     assert farm.claim_next([job_id], "w") is None and _drained(farm, job_id)
 
     farm.dead_letter(claim, "RuntimeError: boom", claim.attempts)
     assert farm.retry(job_id) == 1  # dead tiles queued again
-    claim = _claim_within(farm, [job_id], "w", patience)
+    claim = farm.claim_next([job_id], "w")
     assert claim is not None and claim.attempts == 1
 
 

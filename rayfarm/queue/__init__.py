@@ -20,7 +20,9 @@ Nothing outside this module formats a Redis key. The data model, per job ``J``:
   ``assemblers``), exactly once.
 
 Global: ``rayfarm:jobs`` (zset of job ids by submit order), ``rayfarm:active``
-(zset of jobs with tiles to render), ``rayfarm:submitted`` (stream, group
+(zset of jobs with tiles to render), ``rayfarm:drained-streams`` (set of the tiles
+streams a claim found with every entry leased: claims skip them until tiles are queued
+again), ``rayfarm:submitted`` (stream, group
 ``schedulers``: jobs to expand into tiles), ``rayfarm:scene:H`` (scene blobs by the
 sha256 of their bytes, stored once), ``rayfarm:worker:W`` (heartbeat hash with a TTL)
 and ``rayfarm:workers`` (zset of worker ids by last heartbeat).

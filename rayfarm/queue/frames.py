@@ -16,9 +16,9 @@ import redis
 from rayfarm.failure import FRAME_RETRY_BASE_S, FRAME_RETRY_CAP_S, FRAME_WRITE_ATTEMPTS, frame_retry_s  # noqa: F401
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
-    ASSEMBLERS_GROUP, FRAME_CLAIM_S, WORKERS_GROUP, attempts_key, ensure_group, frame_claim_key,
-    frame_errors_key, frame_tiles_key, frames_stream, job_key, outputs_key, stores_key, tile_id,
-    tile_result_key, tiles_stream, written_key
+    ASSEMBLERS_GROUP, FRAME_CLAIM_S, WORKERS_GROUP, attempts_key, drained_streams_key, ensure_group,
+    frame_claim_key, frame_errors_key, frame_tiles_key, frames_stream, job_key, outputs_key, stores_key,
+    tile_id, tile_result_key, tiles_stream, written_key
 )
 from rayfarm.queue.tiles import tile_entry
 
@@ -111,6 +111,7 @@ class FramesMixin:
             pipe.hdel(attempts_key(job_id), tid)
             pipe.hincrby(job_key(job_id), "tiles_done", -1)
             pipe.xadd(stream, tile_entry(payload))
+        pipe.srem(drained_streams_key(), stream)  # claims take them at once (CLAIM_TILE)
         pipe.delete(frame_claim_key(job_id, frame))
         pipe.hdel(frame_errors_key(job_id), frame)  # announced again when rendered: a fresh start
         pipe.xack(frames_stream(), ASSEMBLERS_GROUP, ready.entry_id)

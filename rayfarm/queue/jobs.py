@@ -16,8 +16,8 @@ from rayfarm.limits import EXPAND_BATCH, MAX_QUEUED_TILES, MAX_SCENE_BYTES
 from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
     DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
-    ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key, jobs_key,
-    outputs_index_key, renders_key, scene_key, scenes_seen_key, stores_key, submitted_stream,
+    drained_streams_key, ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key,
+    jobs_key, outputs_index_key, renders_key, scene_key, scenes_seen_key, stores_key, submitted_stream,
     tiles_stream, written_key
 )
 from rayfarm.queue.tiles import tile_entry
@@ -310,6 +310,7 @@ class JobsMixin:
         pipe.hset(job_key(job_id), "tiles_done", per_frame * len(self.written_frames(job_id)))
         for payload in payloads:
             pipe.xadd(stream, tile_entry(payload))
+        pipe.srem(drained_streams_key(), stream)  # claims take them at once (CLAIM_TILE)
         pipe.zadd(active_key(), {job_id: int(seq)})
         pipe.execute()
         self.transition(job_id, QUEUED)
@@ -335,6 +336,7 @@ class JobsMixin:
             pipe.xadd(stream, tile_entry(record["tile"]))
             pipe.hdel(dead_key(job_id), tid)
             pipe.hdel(attempts_key(job_id), tid)
+        pipe.srem(drained_streams_key(), stream)  # claims take them at once (CLAIM_TILE)
         pipe.zadd(active_key(), {job_id: int(seq)})
         pipe.execute()
         if state == INCOMPLETE:

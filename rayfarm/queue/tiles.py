@@ -128,6 +128,7 @@ class TilesMixin:
         pipe = self.r.pipeline(transaction=True)
         if self.r.exists(stream):  # a cancelled job's stream is gone: do not recreate it
             pipe.xadd(stream, tile_entry(claim.tile))
+            pipe.srem(drained_streams_key(), stream)  # claims take it at once (CLAIM_TILE)
         pipe.xack(stream, WORKERS_GROUP, claim.entry_id)
         pipe.xdel(stream, claim.entry_id)
         if error is not None:
