@@ -136,6 +136,8 @@ def unpack(blob, kind: str, what: str = "blob"):
     try:
         (header_len,) = struct.unpack_from("<Q", body, 0)
         header = json.loads(bytes(body[8 : 8 + header_len]))
+        if not isinstance(header, dict):
+            raise ValueError("the header is not a JSON object")
         if header.get("kind") != kind:
             raise ValueError(f"kind {header.get('kind')!r}, expected {kind!r}")
         data = body[8 + header_len :]
@@ -146,6 +148,6 @@ def unpack(blob, kind: str, what: str = "blob"):
                 raise ValueError(f"array {entry['name']!r} runs past the end")
             dtype = _dtype_from_json(entry["dtype"])
             arrays[entry["name"]] = np.frombuffer(data[start : start + nbytes], dtype=dtype).reshape(entry["shape"])
-    except (ValueError, KeyError, TypeError, struct.error) as exc:
+        return header["meta"], arrays
+    except (ValueError, KeyError, TypeError, AttributeError, struct.error) as exc:
         raise CacheIntegrityError(f"{what}: malformed header ({exc})") from None
-    return header["meta"], arrays

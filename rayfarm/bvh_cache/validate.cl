@@ -154,9 +154,11 @@ __kernel void rf_order_check(__global const int* order_base, uint order_off, uin
 }
 
 // Rule leaf_triangle: leaf j's box holds the three vertices of triangle order[j]
-// (triangles in input order, 9 floats each).
+// (triangles in input order, 9 floats each); and rf_order_check's test, in the
+// same pass over order.
 __kernel void rf_check_triangles(__global const uint* base, uint off, uint n_nodes, uint n,
-                                 __global const uint* leaf_node, __global const int* order_base, uint order_off,
+                                 __global const uint* leaf_node, __global const uint* slot,
+                                 __global const int* order_base, uint order_off,
                                  __global const float* tris_base, uint tris_off, __global volatile uint* fail)
 {
     uint j = get_global_id(0);
@@ -165,10 +167,14 @@ __kernel void rf_check_triangles(__global const uint* base, uint off, uint n_nod
     __global const float* tris = tris_base + tris_off;
     if (j >= n)
         return;
-    uint node = leaf_node[j];
     int t = order[j];
-    if (node >= n_nodes || t < 0 || (uint)t >= n)
-        return;  // reported by the other rules
+    if (t < 0 || (uint)t >= n)
+        return;  // reported by rf_order_scatter
+    if (slot[t] != j)
+        rf_flag(fail, RF_RULE_ORDER);
+    uint node = leaf_node[j];
+    if (node >= n_nodes)
+        return;  // no leaf holds index j: reported by rf_scan_blocks
     float4 lo = as_float4(rf_lo_words(w, node)), hi = as_float4(rf_hi_words(w, node));
     __global const float* v = tris + 9u * (uint)t;
     int ok = 1;

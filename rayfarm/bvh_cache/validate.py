@@ -107,9 +107,11 @@ def check_bvh(nodes, tri_order, n_triangles: int, triangles=None, what: str = "B
     the mesh's triangle count; ``triangles`` (optional, ``(n, 3, 3)``, the input order)
     adds the ``leaf_triangle`` rule. ``what`` starts the message (e.g. the cache key).
 
-    Speed, 1M triangles (2M nodes, a 68 MB cache entry), this 2-core container: the
-    kernel path about 12 ms with triangles (the entry's sha256 check: 35 ms);
-    the numpy reference about 300 ms.
+    Speed on the 2-core dev container (PoCL, best of 11), against the entry's own
+    sha256 check: Conference (331k triangles, a 22.5 MB entry) 8 ms for the nodes,
+    10.5 ms with the triangles, sha256 11 ms; a million random triangles (68 MB) 20
+    and 36 ms, sha256 31 ms (random triangles make the leaf check a random gather).
+    The numpy reference is 10-20 times slower.
     """
     _check_sizes(nodes, tri_order, n_triangles, what)
     if len(nodes) >= DEVICE_MIN_NODES and not _no_device:
@@ -372,20 +374,22 @@ def _launch(cl, queue, kernels, align: int, nodes, order, tris, n: int):
         views.append(_host_view(tris.reshape(-1), align))
     bufs = [cl.Buffer(ctx, use, hostbuf=view) for view, _, _ in views]
     offs = [np.uint32(off) for _, _, off in views]
-    scratch = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)  # leaf_node, then slot
+    slot = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
+    leaf_node = cl.Buffer(ctx, mf.READ_WRITE, 4 * n) if tris is not None else slot
     fail_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * len(_DEVICE_RULES))
     depth_buf = cl.Buffer(ctx, mf.WRITE_ONLY, 4 * _SCAN_BLOCKS)
     u32 = np.uint32
     cl.enqueue_fill_buffer(queue, fail_buf, np.zeros(1, np.uint32), 0, 4 * len(_DEVICE_RULES))
     if tris is not None:
-        cl.enqueue_fill_buffer(queue, scratch, np.full(1, 0xFFFFFFFF, np.uint32), 0, 4 * n)
+        cl.enqueue_fill_buffer(queue, leaf_node, np.full(1, 0xFFFFFFFF, np.uint32), 0, 4 * n)
     kernels["rf_scan_blocks"](queue, (_SCAN_BLOCKS,), (1,), bufs[0], offs[0], u32(total), u32(n),
-                              u32(-(-total // _SCAN_BLOCKS)), u32(tris is not None), scratch, depth_buf, fail_buf)
-    if tris is not None:
-        kernels["rf_check_triangles"](queue, (n,), None, bufs[0], offs[0], u32(total), u32(n), scratch, bufs[1],
-                                      offs[1], bufs[2], offs[2], fail_buf)
-    kernels["rf_order_scatter"](queue, (n,), None, bufs[1], offs[1], u32(n), scratch, fail_buf)
-    kernels["rf_order_check"](queue, (n,), None, bufs[1], offs[1], u32(n), scratch, fail_buf)
+                              u32(-(-total // _SCAN_BLOCKS)), u32(tris is not None), leaf_node, depth_buf, fail_buf)
+    kernels["rf_order_scatter"](queue, (n,), None, bufs[1], offs[1], u32(n), slot, fail_buf)
+    if tris is None:
+        kernels["rf_order_check"](queue, (n,), None, bufs[1], offs[1], u32(n), slot, fail_buf)
+    else:
+        kernels["rf_check_triangles"](queue, (n,), None, bufs[0], offs[0], u32(total), u32(n), leaf_node, slot,
+                                      bufs[1], offs[1], bufs[2], offs[2], fail_buf)
     fail = np.empty(len(_DEVICE_RULES), np.uint32)
     depths = np.empty(_SCAN_BLOCKS, np.int32)
     cl.enqueue_copy(queue, fail, fail_buf)

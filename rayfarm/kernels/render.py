@@ -27,7 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from rayfarm.bvh_cache import layout
-from rayfarm.bvh_cache.sah import tree_depth
 from rayfarm.bvh_cache.tlas import MeshSlot
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
@@ -181,7 +180,7 @@ def _upload(device_or_queue, meshes, bvhs, world: bool) -> SceneBuffers:
         tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
         if len(triangles) == 0:
             raise SceneError("the scene has no triangles to render")
-        _check_bvh(nodes, tri_order, len(triangles))
+        bvh_depth = _check_bvh(nodes, tri_order, len(triangles))
         centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
         slots.append(MeshSlot(node_off, len(nodes), tri_off, len(triangles), nodes["bmin"][0].copy(),
                               nodes["bmax"][0].copy(), centre))
@@ -191,7 +190,7 @@ def _upload(device_or_queue, meshes, bvhs, world: bool) -> SceneBuffers:
         order_all.append(tri_order)
         node_off += len(nodes)
         tri_off += len(triangles)
-        depth = max(depth, tree_depth(nodes))
+        depth = max(depth, bvh_depth)
     host = [np.concatenate(nodes_all), np.concatenate(tris_all), np.concatenate(albedo_all)]
     flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
     bufs = [cl.Buffer(ctx, flags, hostbuf=a) for a in host]

@@ -53,7 +53,7 @@ def run(args) -> int:
     renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client,
                               shared_tier=not args.no_shared_cache)
     # refuse to start, rather than fail every tile claimed (rayfarm.worker.selfcheck)
-    self_check(renderer.queue, renderer.cache.disk.dir)
+    self_check(renderer.queue, renderer.cache.disk.root)
     stop = threading.Event()
     install_stop_handlers(stop)
     worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop)

@@ -57,28 +57,12 @@ def check_device(queue) -> None:
 
 
 def check_cache_dir(path) -> None:
-    """The BVH disk cache directory is usable: created if missing, a probe file written,
-    fsynced, read back and removed; else a SetupError naming the path."""
-    import os
-    import pathlib
+    """The BVH disk cache directory is usable where the disk tier writes (``<dir>/bvh``):
+    the tier's own probe (:func:`rayfarm.bvh_cache.disk_tier.check_cache_dir`), a
+    SetupError naming the path otherwise."""
+    from rayfarm.bvh_cache.disk_tier import check_cache_dir as probe
 
-    from rayfarm.errors import SetupError
-
-    path = pathlib.Path(path)
-    probe = path / f".selfcheck-{os.getpid()}"
-    data = b"rayfarm self-check\n"
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        with open(probe, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        if probe.read_bytes() != data:
-            raise OSError(f"read back {probe} differs from what was written")
-        probe.unlink()
-    except OSError as exc:
-        raise SetupError(f"self-check: the BVH cache directory {path} is not usable: {exc}; "
-                                  "pass --cache-dir DIR on a writable disk") from exc
+    probe(path)
 
 
 def self_check(queue, cache_dir) -> None:

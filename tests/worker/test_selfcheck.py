@@ -36,7 +36,8 @@ def test_a_cache_dir_under_a_regular_file_is_refused(tmp_path):
     with pytest.raises(SetupError, match="Not a directory"):
         selfcheck.check_cache_dir(tmp_path / "file" / "cache")
     selfcheck.check_cache_dir(tmp_path / "ok")
-    assert list((tmp_path / "ok").iterdir()) == []  # the probe is cleaned up
+    assert list((tmp_path / "ok").iterdir()) == [tmp_path / "ok" / "bvh"]  # where the tier writes
+    assert list((tmp_path / "ok" / "bvh").iterdir()) == []  # the probe is cleaned up
 
 
 def test_rayfarm_worker_refuses_to_start_with_an_unusable_cache_dir(redis_url, tmp_path):
@@ -44,4 +45,4 @@ def test_rayfarm_worker_refuses_to_start_with_an_unusable_cache_dir(redis_url, t
     cmd = [sys.executable, "-m", "rayfarm.cli", "worker", "--redis", redis_url, "--cache-dir", str(tmp_path / "file")]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == SetupError.exit_code, done.stderr
-    assert "self-check" in done.stderr and "Traceback" not in done.stderr
+    assert "BVH cache directory" in done.stderr and "--cache-dir" in done.stderr and "Traceback" not in done.stderr
