@@ -91,21 +91,11 @@ def frame_base(out_root: Path, frame: int) -> Path:
 def reference(namespaces, tmp_path_factory):
     """frame -> float32 (H, W, 4): render_tile of the whole frame + box_downsample, in this
     process (as tests/scheduler/test_farm_real.py's reference)."""
-    from rayfarm.bvh_cache.builders import build_bvh
-    from rayfarm.downsample import box_downsample
-    from rayfarm.kernels.pipeline import prepare_scene
-    from rayfarm.kernels.settings import Tile
-    from rayfarm.scene.instancing import load_scene
     from rayfarm.scene.jobspec import load_job
+    from tests.scheduler.farm_helpers import single_process_frames
 
     job = load_job(write_job(tmp_path_factory.mktemp("lan-ref")))
-    meshes, layout = load_scene(job)
-    scene = prepare_scene(None, meshes, lambda m: build_bvh(m.local, job.bvh["builder"], job.bvh["bins"]))
-    s = job.render
-    out = {}
-    for f in job.frames:
-        rgba, _ = scene.render(layout, job.camera_at(f), s, Tile(0, 0, s.width, s.height), f)
-        out[f] = box_downsample(rgba, s.supersampling)
+    out = single_process_frames(job)
     assert sorted(out) == list(range(1, FRAMES + 1))
     return out
 

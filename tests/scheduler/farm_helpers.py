@@ -200,5 +200,24 @@ def main(argv=None) -> int:
     return 0
 
 
+
+def single_process_frames(job) -> dict:
+    """frame -> float32 (H, W, 4): each frame of ``job`` rendered as one tile in this
+    process through the render pipeline, box-downsampled: the farm's reference."""
+    from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.downsample import box_downsample
+    from rayfarm.kernels.pipeline import prepare_scene
+    from rayfarm.kernels.settings import Tile
+    from rayfarm.scene.instancing import load_scene
+
+    meshes, layout = load_scene(job)
+    scene = prepare_scene(None, meshes, lambda m: build_bvh(m.local, job.bvh["builder"], job.bvh["bins"]))
+    s = job.render
+    out = {}
+    for f in job.frames:
+        rgba, _ = scene.render(layout, job.camera_at(f), s, Tile(0, 0, s.width, s.height), f)
+        out[f] = box_downsample(rgba, s.supersampling)
+    return out
+
 if __name__ == "__main__":
     sys.exit(main())

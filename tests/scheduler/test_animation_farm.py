@@ -99,20 +99,9 @@ def load(path: Path, out_root: Path):
 
 def reference(job) -> dict:
     """frame -> float32 (H, W, 4): the whole frame as one tile in this process, box-downsampled."""
-    from rayfarm.bvh_cache.builders import build_bvh
-    from rayfarm.kernels.pipeline import prepare_scene
-    from rayfarm.kernels.settings import Tile
-    from rayfarm.scene.instancing import load_scene
-    from rayfarm.downsample import box_downsample
+    from tests.scheduler.farm_helpers import single_process_frames
 
-    meshes, layout = load_scene(job)
-    scene = prepare_scene(None, meshes, lambda m: build_bvh(m.local, job.bvh["builder"], job.bvh["bins"]))
-    s = job.render
-    out = {}
-    for f in job.frames:
-        rgba, _ = scene.render(layout, job.camera_at(f), s, Tile(0, 0, s.width, s.height), f)
-        out[f] = box_downsample(rgba, s.supersampling)
-    return out
+    return single_process_frames(job)
 
 
 def check_frames(out_root: Path, name: str, ref: dict) -> None:

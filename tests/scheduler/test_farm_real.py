@@ -69,22 +69,10 @@ def reference_slow(tmp_path_factory):
 
 def _reference(tmp: Path, samples: int) -> dict:
     """frame -> float32 (H, W, 4): whole-frame render_tile + box_downsample, in this process."""
-    from rayfarm.bvh_cache.builders import build_bvh
-    from rayfarm.kernels.pipeline import prepare_scene
-    from rayfarm.kernels.settings import Tile
-    from rayfarm.scene.instancing import load_scene
     from rayfarm.scene.jobspec import load_job
-    from rayfarm.downsample import box_downsample
+    from tests.scheduler.farm_helpers import single_process_frames
 
-    job = load_job(_write_job(tmp, 4096, samples))
-    meshes, layout = load_scene(job)
-    scene = prepare_scene(None, meshes, lambda m: build_bvh(m.local, job.bvh["builder"], job.bvh["bins"]))
-    s = job.render
-    out = {}
-    for f in job.frames:
-        rgba, _ = scene.render(layout, job.camera_at(f), s, Tile(0, 0, s.width, s.height), f)
-        out[f] = box_downsample(rgba, s.supersampling)
-    return out
+    return single_process_frames(load_job(_write_job(tmp, 4096, samples)))
 
 
 def _check_files(out_root: Path, reference: dict):
