@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "rayfarm.bvh_cache.cache_commands",  # cache ls|stats|clear
     "rayfarm.kernels.commands",  # devices, render-still
     "rayfarm.scheduler.commands",  # render, submit, scheduler, status, cancel, retry
+    "rayfarm.tradeoff.commands",  # tradeoff
     "rayfarm.worker.commands",  # worker
 )
 
