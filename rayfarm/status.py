@@ -23,7 +23,25 @@ def job_summary(farm, job_id: str) -> dict:
     p["activity"] = "rendering" if p["state"] == q.QUEUED and p["running"] > 0 else p["state"]
     # frames whose write failed (disk full, read-only, ...): retried with backoff, reason shown
     p["frame_errors"] = {str(f): rec for f, rec in sorted(farm.frame_errors(job_id).items())}
+    p["quality"] = quality_summary(farm.frame_quality(job_id))
     return p
+
+
+def quality_summary(frames: dict):
+    """The achieved error estimate over a job's written frames rendered to a target, or
+    None: frames counted, mean of their RMS error estimates, the worst p95, mean of the
+    per-pixel means, and rays per frame."""
+    if not frames:
+        return None
+    recs = list(frames.values())
+    n = len(recs)
+    return {
+        "frames": n,
+        "error_rms": round(sum(r["error_rms"] for r in recs) / n, 6),
+        "error_mean": round(sum(r["error_mean"] for r in recs) / n, 6),
+        "error_p95": round(max(r["error_p95"] for r in recs), 6),
+        "rays_per_frame": int(round(sum(r["rays"] for r in recs) / n)),
+    }
 
 
 def worker_summary(rec: dict, now: float) -> dict:
@@ -58,6 +76,11 @@ def format_status(jobs: list, workers: list) -> str:
             f"tiles {p['tiles_done']}/{p['tiles_total']} queued {p['queued']} running {p['running']} "
             f"dead {p['dead']}  {_bvh_text(p['bvh'])}"
         )
+        if p.get("quality"):
+            qa = p["quality"]
+            lines.append(f"      error estimate over {qa['frames']} frame(s): rms {qa['error_rms']:.4f} "
+                         f"mean {qa['error_mean']:.4f} p95 {qa['error_p95']:.4f}, "
+                         f"{qa['rays_per_frame']:,} rays per frame")
         if p.get("failure"):
             lines.append(f"      failed: {p['failure']}")
         for warning in p.get("warnings") or []:
@@ -104,4 +127,5 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
         ],
         "outputs": outputs,
         "failure": p["failure"],
+        "quality": quality_summary(farm.frame_quality(job_id)),
     }

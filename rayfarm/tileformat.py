@@ -4,7 +4,9 @@ Layout (the one definition): ``MAGIC`` (4 bytes), a little-endian uint32 header
 length, a JSON header ``{"v", "h", "w", "channels", "dtype", "sha256", "stats"}``,
 then the zlib-compressed float32 pixels, row-major ``(h, w, 4)``.
 
-The pixels are the tile *after* box-downsampling (output resolution). Tile edges
+The pixels are the tile *after* box-downsampling (output resolution). A tile
+rendered to an error target (:mod:`rayfarm.kernels.adaptive`) carries a fifth
+channel, each pixel's standard error estimate (``channels`` = 5). Tile edges
 fall on output pixels, so downsampling per tile gives the same floats as
 downsampling the whole frame, and it sends k^2 times fewer bytes. The raw size is
 capped (:data:`MAX_RAW_BYTES`) and decompression never inflates past it.
@@ -30,11 +32,12 @@ from rayfarm.errors import CacheIntegrityError
 
 MAGIC = b"RFT1"
 VERSION = 1
-CHANNELS = 4
+CHANNELS = 4  # RGBA
+ERROR_CHANNELS = 5  # RGBA + the per-pixel standard error of an error-target render
 DTYPE = "<f4"
-# 2048 x 2048 RGBA float32 (64 MiB): the job spec caps a tile at 2048^2 subpixels, so
+# 2048 x 2048 x 5 float32 (80 MiB): the job spec caps a tile at 2048^2 subpixels, so
 # no valid job's downsampled tile is larger; anything bigger is refused, never inflated.
-MAX_RAW_BYTES = 2048 * 2048 * CHANNELS * 4
+MAX_RAW_BYTES = 2048 * 2048 * ERROR_CHANNELS * 4
 ZLIB_LEVEL = 1  # float noise barely compresses; level 1 is ~5x faster than 6 for ~the same size
 
 
@@ -53,12 +56,13 @@ def non_finite_summary(pixels: np.ndarray):
 
 
 def encode_tile(rgba: np.ndarray, stats: dict) -> bytes:
-    """The blob for one downsampled tile (float32 ``(h, w, 4)``) and its stats.
+    """The blob for one downsampled tile (float32 ``(h, w, 4)``, or ``(h, w, 5)`` with
+    the error channel) and its stats.
 
     Raises :class:`NonFiniteTileError` when a pixel is NaN or Inf.
     """
-    if rgba.ndim != 3 or rgba.shape[2] != CHANNELS:
-        raise ValueError(f"tile must be (h, w, {CHANNELS}), got {rgba.shape}")
+    if rgba.ndim != 3 or rgba.shape[2] not in (CHANNELS, ERROR_CHANNELS):
+        raise ValueError(f"tile must be (h, w, {CHANNELS}) or (h, w, {ERROR_CHANNELS}), got {rgba.shape}")
     pixels = np.ascontiguousarray(rgba, dtype=DTYPE)
     problem = non_finite_summary(pixels)
     if problem is not None:
@@ -70,7 +74,7 @@ def encode_tile(rgba: np.ndarray, stats: dict) -> bytes:
         "v": VERSION,
         "h": int(rgba.shape[0]),
         "w": int(rgba.shape[1]),
-        "channels": CHANNELS,
+        "channels": int(rgba.shape[2]),
         "dtype": DTYPE,
         "sha256": hashlib.sha256(raw).hexdigest(),
         "stats": stats,
@@ -90,6 +94,8 @@ def decode_tile(blob: bytes):
         expected = header["h"] * header["w"] * header["channels"] * 4
     except (ValueError, KeyError, TypeError) as exc:
         raise CacheIntegrityError(f"tile result header is unreadable: {exc}") from exc
+    if header["channels"] not in (CHANNELS, ERROR_CHANNELS):
+        raise CacheIntegrityError(f"tile result has {header['channels']!r} channels, not {CHANNELS} or {ERROR_CHANNELS}")
     if expected > MAX_RAW_BYTES:
         raise CacheIntegrityError(f"tile result claims {expected} bytes, over the cap")
     inflater = zlib.decompressobj()

@@ -36,8 +36,14 @@ def register(subparsers) -> None:
     p.add_argument("--width", type=int, default=DEFAULTS.width)
     p.add_argument("--height", type=int, default=DEFAULTS.height)
     p.add_argument("--supersampling", type=int, default=DEFAULTS.supersampling)
-    p.add_argument("--samples", type=int, default=DEFAULTS.samples, help="AO samples per subpixel")
-    p.add_argument("--sampler", default=DEFAULTS.sampler, help="ring | ring-jittered | cosine | uniform | fibonacci")
+    p.add_argument("--samples", type=int, help=f"AO samples per subpixel (per pass with a target; "
+                                                f"default {DEFAULTS.samples})")
+    p.add_argument("--sampler", help=f"ring | ring-jittered | cosine | uniform | fibonacci | sobol "
+                                     f"(default {DEFAULTS.sampler}, sobol with a target)")
+    p.add_argument("--quality", help="draft | preview | final: an error target (docs/jobs.md)")
+    p.add_argument("--target-error", type=float, help="render each pixel to this standard error (AO units)")
+    p.add_argument("--max-samples", type=int, help="cap on AO samples per subpixel with a target")
+    p.add_argument("--pixel-jitter", action="store_true", help="primary rays at random points of each subpixel")
     p.add_argument("--radius", type=float, help="AO radius in scene units (inf = sky light)")
     p.add_argument("--albedo", help="one grey value for everything (default: material Kd)")
     p.add_argument("--background", type=float, nargs=3, metavar=("R", "G", "B"), default=DEFAULTS.background)
@@ -155,9 +161,13 @@ def _settings(args, entry) -> RenderSettings:
                            source="render-still options") from None
     table = dict(
         width=args.width, height=args.height, supersampling=args.supersampling, tile=args.tile,
-        samples=args.samples, sampler=args.sampler, ao_radius=radius, albedo=albedo,
-        background=list(args.background), seed=args.seed, traversal=args.traversal,
+        ao_radius=radius, albedo=albedo, background=list(args.background), seed=args.seed,
+        traversal=args.traversal, pixel_jitter=bool(args.pixel_jitter),
     )
+    # only the sampling options given, so a preset or a target can fill in the rest
+    optional = dict(samples=args.samples, sampler=args.sampler, quality=args.quality,
+                    target_error=args.target_error, max_samples=args.max_samples)
+    table.update({key: value for key, value in optional.items() if value is not None})
     labels = {key: "--" + key.replace("_", "-") for key in table}
     labels["ao_radius"] = "--radius"
     return render_settings(table, labels, source="render-still options")
@@ -173,6 +183,7 @@ def cmd_render_still(args) -> int:
     from rayfarm.scene.instancing import SceneLayout
     from rayfarm.scene.mesh import load_mesh
     from rayfarm.downsample import box_downsample
+    from rayfarm.kernels.adaptive import ERROR_CHANNEL, error_summary
 
     output = check_output_path(args.output)
     camera, entry = _camera_and_entry(args)
@@ -188,10 +199,15 @@ def cmd_render_still(args) -> int:
     scene = prepare_scene(device, [mesh], lambda m: build_bvh(m.local, args.builder), args.builder)
     layout = SceneLayout.single(mesh.content_hash(), [args.frame], len(mesh))
     image, stats = render_tiles(scene, layout, camera, settings, args.frame)
-    write_still(box_downsample(image, settings.supersampling), output)
+    pixels = box_downsample(image, settings.supersampling)
+    quality = error_summary(pixels[..., ERROR_CHANNEL]) if pixels.shape[-1] > 4 else {}
+    write_still(pixels[..., :4], output, {k: round(v, 6) for k, v in quality.items()})
     seconds = sum(s.seconds for s in stats)
     rays = sum(s.rays for s in stats)
+    sampling = (f"error estimate rms {quality['error_rms']:.4f} mean {quality['error_mean']:.4f} "
+                f"p95 {quality['error_p95']:.4f} (target {settings.target_error})" if quality
+                else f"{stats[0].samples_per_hit} AO samples/hit")
     print(f"{output}: {settings.width}x{settings.height} k={settings.supersampling}, "
           f"{len(mesh)} triangles, {rays} rays in {seconds:.2f} s "
-          f"({rays / max(seconds, 1e-9) / 1e6:.2f} Mrays/s), {stats[0].samples_per_hit} AO samples/hit")
+          f"({rays / max(seconds, 1e-9) / 1e6:.2f} Mrays/s), {sampling}")
     return 0

@@ -11,6 +11,7 @@ settings and its scene:
   (two-level only: a translation keeps the ray's direction and its precomputation);
 * ``radius_finite``: AO rays end at ``ao_radius`` or at infinity;
 * ``grey``: one grey albedo or per-triangle material colours;
+* ``pixel_jitter``: primary rays at a random point of each subpixel or at its centre;
 * ``sampler``: the AO sampler (its own defines, :mod:`rayfarm.kernels.samplers`);
 * ``traversal`` / ``any_traversal``: closest-hit and any-hit traversal, B
   (``ordered``) or A (``skip``);
@@ -43,6 +44,7 @@ class KernelFeatures:
     affine: bool = False
     radius_finite: bool = False
     grey: bool = False
+    pixel_jitter: bool = False
     stack_size: int = 64
     tlas_stack_size: int = MIN_STACK
 
@@ -66,6 +68,7 @@ class KernelFeatures:
             f"#define RF_TLAS_STACK_SIZE {int(self.tlas_stack_size)}",
             f"#define RF_RADIUS_FINITE {int(bool(self.radius_finite))}",
             f"#define RF_GREY_ALBEDO {int(bool(self.grey))}",
+            f"#define RF_PIXEL_JITTER {int(bool(self.pixel_jitter))}",
             f"#define RF_TWO_LEVEL {int(bool(self.two_level))}",
             f"#define RF_AFFINE {int(bool(self.affine))}",
         ]
@@ -73,4 +76,4 @@ class KernelFeatures:
     def cache_key(self) -> tuple:
         """The fields as a tuple: equal keys mean the same program."""
         return (self.sampler, self.traversal, self.any_traversal, self.two_level, self.affine,
-                self.radius_finite, self.grey, int(self.stack_size), int(self.tlas_stack_size))
+                self.radius_finite, self.grey, self.pixel_jitter, int(self.stack_size), int(self.tlas_stack_size))

@@ -94,9 +94,11 @@ def prepare_scene(device_or_queue, meshes, bvh_for, builder="sweep", bins=32, me
 
 
 def render_tiles(prepared: PreparedScene, layout, camera, settings, frame: int = 0):
-    """Every tile of a frame assembled: (supersampled (H·k, W·k, 4) image, TileStats list)."""
+    """Every tile of a frame assembled: (supersampled (H·k, W·k, C) image, TileStats list);
+    C = 4, or 5 with an error target (the last channel is each pixel's error estimate)."""
     k = settings.supersampling
-    image = np.empty((settings.height * k, settings.width * k, 4), dtype=np.float32)
+    channels = 5 if settings.target_error > 0 else 4
+    image = np.empty((settings.height * k, settings.width * k, channels), dtype=np.float32)
     stats = []
     for tile in split_tiles(settings.width, settings.height, settings.tile):
         rgba, st = prepared.render(layout, camera, settings, tile, frame)

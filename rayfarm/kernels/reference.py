@@ -17,14 +17,17 @@ from rayfarm.kernels import samplers
 RELATIVE_OFFSET = 1e-9
 
 
-def subpixel_rays(camera, settings, px: int, py: int):
-    """(X, Y) subpixel coordinates and float64 unit directions for output pixel (px, py)."""
+def subpixel_rays(camera, settings, px: int, py: int, frame=0):
+    """(X, Y) subpixel coordinates and float64 unit directions for output pixel (px, py)
+    (at each subpixel's centre, or its jittered point with ``pixel_jitter``)."""
     k = settings.supersampling
     sy, sx = np.mgrid[0:k, 0:k]
     X = (px * k + sx).ravel()
     Y = (py * k + sy).ravel()
-    s = (X + 0.5) / (settings.width * k)
-    t = (Y + 0.5) / (settings.height * k)
+    key = samplers.subpixel_key(settings.seed % 2**32, frame, X, Y, k)
+    ox, oy = samplers.subpixel_offset(key, bool(getattr(settings, "pixel_jitter", False)))
+    s = (X + ox) / (settings.width * k)
+    t = (Y + oy) / (settings.height * k)
     return X, Y, camera.ray_directions(s, t, settings.width / settings.height)
 
 
@@ -64,7 +67,7 @@ def reference_pixels(triangles, albedo, camera, settings, pixels, frame=0):
     alb = np.asarray(albedo, dtype=np.float64).reshape(-1, 3)
     out = np.zeros((len(pixels), 3))
     for i, (px, py) in enumerate(pixels):
-        X, Y, dirs = subpixel_rays(camera, settings, px, py)
+        X, Y, dirs = subpixel_rays(camera, settings, px, py, frame)
         values = [subpixel_value(tris, alb, camera, settings, x, y, d, frame) for x, y, d in zip(X, Y, dirs)]
         out[i] = np.mean(values, axis=0)
     return out

@@ -7,6 +7,7 @@
  *
  * Kernels:
  *   render_tile      one work-item per subpixel of a tile: the farm's path.
+ *   render_pass      one pass of an error-target render (adaptive.py).
  *   closest_hit_rays ray queries for tests and benchmarks (same traversal code).
  *   any_hit_rays     any-hit queries (A; B with RF_ANY_ORDERED), origin.w = tmax.
  *   export_rays      the exact primary and AO rays render_tile traces.
@@ -17,13 +18,33 @@
  * cam_o = position, cam_f = forward, cam_r = r * tan(fov/2) * W/H,
  * cam_u = u * tan(fov/2) (see rayfarm/scene/camera.py and docs/camera.md). */
 
-/* Primary ray through the centre of subpixel (X, Y) of a (WS x HS) subpixel frame. */
-inline float3 rf_camera_dir(float4 cam_f, float4 cam_r, float4 cam_u, uint X, uint Y, uint WS, uint HS)
+/* Where inside its subpixel a primary ray passes, in [0, 1)^2: the centre, or with
+ * RF_PIXEL_JITTER a uniform position drawn from the subpixel's key. The k x k
+ * subpixels are the strata of the pixel, so jittered images converge to the
+ * pixel-area average instead of aliasing at the subpixel centres. */
+inline float2 rf_subpixel_offset(uint key)
 {
-    float s = ((float)X + 0.5f) / (float)WS;
-    float t = ((float)Y + 0.5f) / (float)HS;
+#if RF_PIXEL_JITTER
+    return (float2)(rf_uniform(key, RF_JITTER_SAMPLE, 0u), rf_uniform(key, RF_JITTER_SAMPLE, 1u));
+#else
+    return (float2)(0.5f, 0.5f);
+#endif
+}
+
+/* Primary ray through point `at` of subpixel (X, Y) of a (WS x HS) subpixel frame. */
+inline float3 rf_camera_dir(float4 cam_f, float4 cam_r, float4 cam_u, uint X, uint Y, uint WS, uint HS,
+                            float2 at)
+{
+    float s = ((float)X + at.x) / (float)WS;
+    float t = ((float)Y + at.y) / (float)HS;
     float3 d = cam_f.xyz + (2.0f * s - 1.0f) * cam_r.xyz + (1.0f - 2.0f * t) * cam_u.xyz;
     return normalize(d);
+}
+
+/* The key of subpixel (X, Y) at supersampling k. */
+inline uint rf_subpixel_key(uint seed, uint frame, uint X, uint Y, uint k)
+{
+    return rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
 }
 
 /* gamma(n) = n eps / (1 - n eps), eps = 2^-24: pbrt-v4's rounding-error factor. */
@@ -69,8 +90,9 @@ inline float3 rf_to_world(float4 s, float3 b1, float3 b2, float3 n)
     return s.x * b1 + s.y * b2 + s.z * n;
 }
 
-/* Ambient occlusion at p (offset origin o) with normal n: the sampler's estimator. */
-inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key, uint n_samples,
+/* Ambient occlusion at p (offset origin o) with normal n: the sampler's estimator over
+ * samples first .. first + n_samples (first > 0 only for extensible samplers). */
+inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key, uint first, uint n_samples,
                                   __global const float* cells, float radius)
 {
     float3 b1, b2;
@@ -78,7 +100,7 @@ inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key,
     float tmax = rf_ao_tmax(radius);
     float acc = 0.0f;
     for (uint i = 0u; i < n_samples; ++i) {
-        float4 s = rf_sample(i, n_samples, key, cells);
+        float4 s = rf_sample(first + i, n_samples, key, cells);
         rf_ray ray = rf_make_ray(o, rf_to_world(s, b1, b2, n));
         int occluded = rf_scene_any(RF_SCENE_ARGS, &ray, tmax);
 #if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
@@ -107,9 +129,37 @@ inline float3 rf_albedo(__global const float4* albedo, uint leaf, float grey)
 #endif
 }
 
+/* Shade subpixel (X, Y) with AO samples first .. first + n_samples of the stream of
+ * `key`: albedo x AO in xyz and AO in w, or the background (w = 0) on a miss; returns
+ * whether the primary ray hit. */
+inline int rf_shade_subpixel(RF_SCENE_PARAMS, __global const float4* albedo, __global const float* cells,
+                             uint n_samples, float4 cam_o, float4 cam_f, float4 cam_r, float4 cam_u,
+                             uint X, uint Y, uint WS, uint HS, uint key, uint first, float radius, float grey,
+                             float4 background, float4* value)
+{
+    /* a later pass of an error-target render jitters anew, so its estimate converges to
+     * the pixel-area average (pass 0 is the fixed-count render's point) */
+    uint point_key = first == 0u ? key : rf_mix(key ^ first);
+    float3 dir = rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS, rf_subpixel_offset(point_key));
+    rf_ray ray = rf_make_ray(cam_o.xyz, dir);
+    float best_t = INFINITY;
+    uint slot;
+    uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
+    if (leaf == RF_NO_HIT) {
+        *value = (float4)(background.xyz, 0.0f);
+        return 0;
+    }
+    float3 p, p_abs, n;
+    rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
+    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, rf_offset_ray(p, p_abs, n), n, key, first, n_samples, cells,
+                                    radius);
+    *value = (float4)(rf_albedo(albedo, leaf, grey) * ao, ao);
+    return 1;
+}
+
 /* One subpixel per work-item. (x0s, y0s) is the tile origin and (ws, hs) its
  * size, both in subpixels; (WS, HS) is the whole frame in subpixels; k is the
- * supersampling factor. out is (hs, ws) float4, hit is (hs, ws) bytes. */
+ * supersampling factor. out is (hs, ws) float4 with alpha 1, hit is (hs, ws) bytes. */
 __kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
                           __global const float* cells, const uint n_samples,
                           const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
@@ -122,22 +172,38 @@ __kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
     if (i >= ws || j >= hs)
         return;
     uint X = x0s + i, Y = y0s + j;
-    rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS));
-    float best_t = INFINITY;
-    uint slot;
-    uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
+    float4 value;
     uint idx = j * ws + i;
-    if (leaf == RF_NO_HIT) {
-        out[idx] = (float4)(background.xyz, 1.0f);
-        hit[idx] = 0;
+    hit[idx] = (uchar)rf_shade_subpixel(RF_SCENE_ARGS, albedo, cells, n_samples, cam_o, cam_f, cam_r, cam_u,
+                                        X, Y, WS, HS, rf_subpixel_key(seed, frame, X, Y, k), 0u, radius, grey,
+                                        background, &value);
+    out[idx] = (float4)(value.xyz, 1.0f);
+}
+
+/* One pass of an error-target render (rayfarm/kernels/adaptive.py): like render_tile,
+ * with AO samples first .. first + n_samples of each subpixel's sequence, only for
+ * subpixels of output pixels still `active` ((hs/k, ws/k) bytes), and AO in out.w
+ * (0 on a miss) for the pixel's error estimate. */
+__kernel void render_pass(RF_SCENE_PARAMS, __global const float4* albedo,
+                          __global const float* cells, const uint n_samples,
+                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
+                          const uint x0s, const uint y0s, const uint ws, const uint hs,
+                          const uint WS, const uint HS, const uint k,
+                          const uint seed, const uint frame, const float radius, const float grey,
+                          const float4 background, const uint first, __global const uchar* active,
+                          __global float4* out, __global uchar* hit)
+{
+    uint i = get_global_id(0), j = get_global_id(1);
+    if (i >= ws || j >= hs || !active[(j / k) * (ws / k) + i / k])
         return;
-    }
-    float3 p, p_abs, n;
-    rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
-    uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
-    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, rf_offset_ray(p, p_abs, n), n, key, n_samples, cells, radius);
-    out[idx] = (float4)(rf_albedo(albedo, leaf, grey) * ao, 1.0f);
-    hit[idx] = 1;
+    uint X = x0s + i, Y = y0s + j;
+    float4 value;
+    uint idx = j * ws + i;
+    hit[idx] = (uchar)rf_shade_subpixel(RF_SCENE_ARGS, albedo, cells, n_samples, cam_o, cam_f, cam_r, cam_u,
+                                        X, Y, WS, HS, rf_subpixel_key(seed, frame, X, Y, k), first, radius,
+                                        grey,
+                                        background, &value);
+    out[idx] = value;
 }
 
 /* Closest hit of arbitrary rays: t (INFINITY on a miss), global leaf (RF_NO_HIT)
@@ -183,7 +249,8 @@ __kernel void export_rays(RF_SCENE_PARAMS, __global const float* cells, const ui
         return;
     uint X = x0s + i, Y = y0s + j;
     uint idx = j * ws + i;
-    rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS));
+    uint key = rf_subpixel_key(seed, frame, X, Y, k);
+    rf_ray ray = rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS, rf_subpixel_offset(key)));
     prim_dir[idx] = (float4)(ray.d, 0.0f);
     float best_t = INFINITY;
     uint slot;
@@ -199,7 +266,6 @@ __kernel void export_rays(RF_SCENE_PARAMS, __global const float* cells, const ui
     rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
     float3 o = rf_offset_ray(p, p_abs, n);
     rf_tangent_frame(n, &b1, &b2);
-    uint key = rf_pixel_key(seed, frame, X / k, Y / k, (Y % k) * k + (X % k));
     for (uint s = 0u; s < n_samples; ++s) {
         float4 smp = rf_sample(s, n_samples, key, cells);
         ao_orig[idx * n_samples + s] = (float4)(o, rf_ao_tmax(radius));

@@ -30,7 +30,7 @@ from rayfarm.bvh_cache import layout
 from rayfarm.bvh_cache.tlas import MeshSlot
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
-from rayfarm.kernels import samplers
+from rayfarm.kernels import adaptive, samplers
 from rayfarm.kernels.features import TRAVERSALS, KernelFeatures, stack_bucket
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
@@ -60,7 +60,8 @@ class TileStats:
     primary_rays: int
     ao_rays: int
     seconds: float
-    samples_per_hit: int
+    samples_per_hit: int  # AO samples per hit subpixel (per pass with an error target)
+    passes_mean: float = None  # error target only: mean passes per output pixel
 
     @property
     def rays(self) -> int:
@@ -274,6 +275,7 @@ def settings_features(settings) -> dict:
         traversal=settings.traversal,
         radius_finite=math.isfinite(settings.ao_radius),
         grey=_grey_albedo(settings) is not None,
+        pixel_jitter=bool(settings.pixel_jitter),
     )
 
 
@@ -383,6 +385,10 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
                 translate=None):
     """Render one tile: float32 RGBA (h·k, w·k, 4) of subpixels and :class:`TileStats`.
 
+    With ``settings.target_error`` the tile is rendered in passes to that error
+    (:mod:`rayfarm.kernels.adaptive`) and carries a fifth channel, each pixel's
+    standard error estimate.
+
     ``instances``: the frame's top level (two-level); without it mesh 0 is rendered
     alone, translated by ``translate`` (world units, default none).
     Subpixel values depend only on (scene, camera, settings, frame, subpixel
@@ -391,6 +397,8 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
     cl = _cl()
     check_settings(settings)
     _check_tile(settings, tile)
+    if settings.target_error > 0:
+        return _render_to_error(scene, camera, settings, tile, frame, instances, translate)
     k = settings.supersampling
     ws, hs = tile.w * k, tile.h * k
     start = time.perf_counter()
@@ -417,6 +425,47 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
         samples_per_hit=used,
     )
     return rgba, stats
+
+
+def _render_to_error(scene, camera, settings, tile, frame, instances, translate):
+    """render_tile with a target: passes of ``render_pass`` until every pixel of the
+    tile is done (adaptive.PixelPasses); float32 (h·k, w·k, 5) and TileStats."""
+    cl = _cl()
+    k = settings.supersampling
+    ws, hs = tile.w * k, tile.h * k
+    start = time.perf_counter()
+    kernel = kernel_for(scene.device, "render_pass", scene_features(scene, instances, **settings_features(settings)))
+    used = samplers.samples_used(settings.sampler, settings.samples)
+    passes = adaptive.PixelPasses(tile.h, tile.w, k, settings.target_error,
+                                  adaptive.max_passes(used, settings.max_samples), used)
+    out = np.empty((hs, ws, 4), dtype=np.float32)
+    hits = np.empty((hs, ws), dtype=np.uint8)
+    mf = cl.mem_flags
+    out_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, out.nbytes)
+    hit_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, hits.nbytes)
+    active_buf = cl.Buffer(scene.context, mf.READ_ONLY, tile.w * tile.h)
+    grey = _grey_albedo(settings)
+    background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
+    args = scene_args(scene, instances) + [scene.albedo]
+    args += _frame_args(scene, camera, settings, tile, frame, kernel_origin(scene, camera, instances, translate))
+    args += [np.float32(1.0 if grey is None else grey), background]
+    primary = ao = 0
+    for pass_index in range(passes.limit):
+        if not passes.active.any():
+            break
+        cl.enqueue_copy(scene.queue, active_buf, np.ascontiguousarray(passes.active, dtype=np.uint8))
+        with _launch_lock:
+            kernel(scene.queue, (ws, hs), None, *args, np.uint32(pass_index * used), active_buf, out_buf, hit_buf)
+        cl.enqueue_copy(scene.queue, out, out_buf)
+        cl.enqueue_copy(scene.queue, hits, hit_buf)
+        scene.queue.finish()
+        traced = passes.subpixel_mask()
+        primary += int(np.count_nonzero(traced))
+        ao += int(np.count_nonzero(hits.astype(bool) & traced)) * used
+        passes.add(pass_index, out)
+    stats = TileStats(primary_rays=primary, ao_rays=ao, seconds=time.perf_counter() - start,
+                      samples_per_hit=used, passes_mean=float(passes.n.mean()))
+    return passes.image(), stats
 
 
 # --------------------------------------------------------------- ray queries

@@ -45,6 +45,39 @@ inline float rf_uniform(uint key, uint sample, uint dim)
     return (float)(h >> 8) * 0x1.0p-24f;
 }
 
+/* 32-bit reversal (OpenCL C has no builtin). */
+inline uint rf_reverse_bits(uint x)
+{
+    x = ((x >> 1u) & 0x55555555u) | ((x & 0x55555555u) << 1u);
+    x = ((x >> 2u) & 0x33333333u) | ((x & 0x33333333u) << 2u);
+    x = ((x >> 4u) & 0x0f0f0f0fu) | ((x & 0x0f0f0f0fu) << 4u);
+    x = ((x >> 8u) & 0x00ff00ffu) | ((x & 0x00ff00ffu) << 8u);
+    return (x >> 16u) | (x << 16u);
+}
+
+/* Owen scrambling by hashing (Burley, "Practical Hash-based Owen Scrambling",
+ * JCGT 2020): a Laine-Karras permutation of the reversed bits. */
+inline uint rf_owen_scramble(uint x, uint seed)
+{
+    x = rf_reverse_bits(x);
+    x += seed;
+    x ^= x * 0x6c50b47cu;
+    x ^= x * 0xb82f1e52u;
+    x ^= x * 0xc7afe638u;
+    x ^= x * 0x8d22f6e6u;
+    return rf_reverse_bits(x);
+}
+
+/* Sobol's second dimension (the Pascal matrix): direction v_{j+1} = v_j ^ (v_j >> 1). */
+inline uint rf_sobol1(uint i)
+{
+    uint v = 0x80000000u, x = 0u;
+    for (; i != 0u; i >>= 1u, v ^= v >> 1u)
+        if (i & 1u)
+            x ^= v;
+    return x;
+}
+
 /* Orthonormal basis around unit n, robust for every n (Duff et al., JCGT 2017). */
 inline void rf_tangent_frame(float3 n, float3* b1, float3* b2)
 {
@@ -98,6 +131,12 @@ inline float4 rf_sample(uint i, uint n, uint key, __global const float* cells)
     u1 -= floor(u1);
     u2 -= floor(u2);
     return (float4)(rf_cosine_map(u1, u2), 1.0f / (float)n);
+#elif RF_SAMPLER == RF_SAMPLER_SOBOL
+    /* point i of a 2-D Sobol sequence, Owen-scrambled per key: any prefix is well
+     * stratified, so a render to an error target can continue it pass by pass */
+    uint a = rf_owen_scramble(rf_reverse_bits(i), rf_mix(key ^ RF_SOBOL_SALT0));
+    uint b = rf_owen_scramble(rf_sobol1(i), rf_mix(key ^ RF_SOBOL_SALT1));
+    return (float4)(rf_cosine_map((float)(a >> 8) * 0x1.0p-24f, (float)(b >> 8) * 0x1.0p-24f), 1.0f / (float)n);
 #else
 #error "unknown RF_SAMPLER"
 #endif

@@ -18,6 +18,11 @@ local frame (z along the normal) and a weight. The OpenCL code is in
 * ``uniform``: independent uniform hemisphere directions, weight 2 cos θ / n.
 * ``fibonacci``: a randomly shifted rank-1 Fibonacci lattice on the unit square
   mapped to the cosine hemisphere; AO = unoccluded fraction.
+* ``sobol``: the first two Sobol dimensions, Owen-scrambled per subpixel by hashing
+  (Burley, JCGT 2020), cosine-mapped; AO = unoccluded fraction. Unlike the lattice,
+  the sequence is *extensible*: samples ``first .. first + n`` continue it, so a
+  render to an error target (:mod:`rayfarm.kernels.adaptive`) keeps QMC's
+  convergence pass after pass.
 
 The requested sample count maps to a ring layout deterministically:
 :func:`ring_layout` takes the most rings whose cell count does not exceed the
@@ -25,6 +30,9 @@ request (at least one ring); :func:`samples_used` reports the count traced.
 
 Randomness is a counter-based hash of (seed, frame, pixel x, pixel y, subpixel,
 sample, dimension): :func:`pixel_key` and :func:`uniform` mirror ``samplers.cl``.
+Two reserved sample counters sit above any real sample index: the per-pixel
+rotation/shift (``ROTATION_SAMPLE``) and the subpixel jitter of the primary ray
+(``JITTER_SAMPLE``).
 """
 
 from dataclasses import dataclass
@@ -44,6 +52,7 @@ class Sampler:
     estimator: str  # "occluded-weight" | "count" | "weighted"
     random: bool  # does the pattern change per pixel?
     doc: str
+    extensible: bool = False  # can later passes continue it (samples first .. first + n)?
 
 
 SAMPLERS = {
@@ -51,11 +60,17 @@ SAMPLERS = {
     for s in (
         Sampler("ring", 0, "occluded-weight", False, "the seed's rings, fixed pattern (biased)"),
         Sampler("ring-jittered", 1, "occluded-weight", True, "rings jittered in each cell, rotated per pixel"),
-        Sampler("cosine", 2, "count", True, "i.i.d. cosine-weighted directions"),
-        Sampler("uniform", 3, "weighted", True, "i.i.d. uniform directions, weight 2 cos(theta)/n"),
+        Sampler("cosine", 2, "count", True, "i.i.d. cosine-weighted directions", True),
+        Sampler("uniform", 3, "weighted", True, "i.i.d. uniform directions, weight 2 cos(theta)/n", True),
         Sampler("fibonacci", 4, "count", True, "shifted Fibonacci lattice, cosine-mapped"),
+        Sampler("sobol", 5, "count", True, "Owen-scrambled Sobol (0,2)-sequence, cosine-mapped", True),
     )
 }
+
+
+ROTATION_SAMPLE = 0xFFFFFFFF  # samplers.cl uses it for the per-pixel rotation or shift
+JITTER_SAMPLE = 0xFFFFFFFE  # the primary ray's position inside its subpixel
+SOBOL_SALTS = (0x68E31DA4, 0xB5297A4D)  # one Owen scramble seed per Sobol dimension
 
 
 def get_sampler(name: str) -> Sampler:
@@ -70,6 +85,8 @@ def opencl_defines(name: str) -> str:
     """``#define`` lines for every sampler id plus ``RF_SAMPLER`` for ``name``."""
     lines = [f"#define RF_SAMPLER_{s.name.upper().replace('-', '_')} {s.code}" for s in SAMPLERS.values()]
     lines.append(f"#define RF_SAMPLER {get_sampler(name).code}")
+    lines.append(f"#define RF_JITTER_SAMPLE {JITTER_SAMPLE:#x}u")
+    lines += [f"#define RF_SOBOL_SALT{d} {salt:#x}u" for d, salt in enumerate(SOBOL_SALTS)]
     return "\n".join(lines) + "\n"
 
 
@@ -163,6 +180,22 @@ def pixel_key(seed, frame, px, py, sub):
     return h
 
 
+def subpixel_key(seed, frame, X, Y, k):
+    """Key of subpixel (X, Y) at supersampling k (mirror of rf_subpixel_key)."""
+    X = np.asarray(X, dtype=np.int64)
+    Y = np.asarray(Y, dtype=np.int64)
+    return pixel_key(seed, frame, X // k, Y // k, (Y % k) * k + (X % k))
+
+
+def subpixel_offset(key, jitter: bool):
+    """(ox, oy) float64 in [0, 1): where the primary ray crosses its subpixel (mirror of
+    rf_subpixel_offset): the centre, or a uniform point drawn from the key."""
+    if not jitter:
+        shape = np.shape(key)
+        return np.full(shape, 0.5), np.full(shape, 0.5)
+    return uniform(key, JITTER_SAMPLE, 0), uniform(key, JITTER_SAMPLE, 1)
+
+
 def uniform(key, sample, dim):
     """Uniform [0, 1) float64 for (key, sample, dim) (mirror of rf_uniform)."""
     key = np.asarray(key, dtype=np.uint32)
@@ -175,7 +208,6 @@ def uniform(key, sample, dim):
 
 # ------------------------------------------------------ reference directions
 
-_ROTATION_SAMPLE = 0xFFFFFFFF
 _GOLDEN_FRAC = 0.6180339887498949
 
 
@@ -186,11 +218,50 @@ def _cosine_map(u1, u2):
     return np.stack([r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(0.0, 1.0 - u1))], axis=-1)
 
 
-def local_directions(name: str, requested: int, key):
-    """float64 (n, 3) local directions and (n,) weights for one subpixel key."""
+def reverse_bits(x):
+    """32-bit reversal of uint32 values (mirror of rf_reverse_bits)."""
+    x = np.asarray(x, dtype=np.uint32)
+    out = np.zeros_like(x)
+    for bit in range(32):
+        out |= ((x >> np.uint32(bit)) & np.uint32(1)) << np.uint32(31 - bit)
+    return out
+
+
+def owen_scramble(x, seed):
+    """Hash-based Owen scrambling (mirror of rf_owen_scramble)."""
+    x = reverse_bits(x)
+    with np.errstate(over="ignore"):
+        x = x + np.asarray(seed, dtype=np.uint32)
+        for m in (0x6C50B47C, 0xB82F1E52, 0xC7AFE638, 0x8D22F6E6):
+            x = x ^ (x * np.uint32(m))
+    return reverse_bits(x)
+
+
+def sobol1(i):
+    """Sobol's second dimension for indices ``i`` (mirror of rf_sobol1)."""
+    i = np.asarray(i, dtype=np.uint32)
+    out = np.zeros_like(i)
+    v = 0x80000000
+    for bit in range(32):
+        out ^= np.where((i >> np.uint32(bit)) & np.uint32(1), np.uint32(v), np.uint32(0))
+        v ^= v >> 1
+    return out
+
+
+def sobol_points(key, i):
+    """(u1, u2) float64 of Owen-scrambled Sobol points ``i`` for one key."""
+    key = np.uint32(key)
+    a = owen_scramble(reverse_bits(i), mix(key ^ np.uint32(SOBOL_SALTS[0])))
+    b = owen_scramble(sobol1(i), mix(key ^ np.uint32(SOBOL_SALTS[1])))
+    return (a >> np.uint32(8)) * 2.0**-24, (b >> np.uint32(8)) * 2.0**-24
+
+
+def local_directions(name: str, requested: int, key, first: int = 0):
+    """float64 (n, 3) local directions and (n,) weights for one subpixel key; an
+    extensible sampler's samples ``first .. first + n``."""
     sampler = get_sampler(name)
     n = samples_used(name, requested)
-    i = np.arange(n)
+    i = np.arange(n) + (first if sampler.extensible else 0)
     if sampler.name == "ring":
         cells = ring_layout(requested).cells
         return cells[:, 5:8].copy(), cells[:, 4].copy()
@@ -198,7 +269,7 @@ def local_directions(name: str, requested: int, key):
         cells = ring_layout(requested).cells
         z2lo, z2hi = cells[:, 0] ** 2, cells[:, 1] ** 2
         z = np.sqrt(z2lo + uniform(key, i, 0) * (z2hi - z2lo))
-        rotation = uniform(key, _ROTATION_SAMPLE, 0)
+        rotation = uniform(key, ROTATION_SAMPLE, 0)
         phi = cells[:, 2] + uniform(key, i, 1) * cells[:, 3] + 2.0 * np.pi * rotation
         s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
         return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=-1), cells[:, 4].copy()
@@ -209,9 +280,11 @@ def local_directions(name: str, requested: int, key):
         s = np.sqrt(np.maximum(0.0, 1.0 - z * z))
         phi = 2.0 * np.pi * uniform(key, i, 1)
         return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=-1), 2.0 * z / n
+    if sampler.name == "sobol":
+        return _cosine_map(*sobol_points(key, i)), np.full(n, 1.0 / n)
     # fibonacci
-    u1 = np.mod((i + 0.5) / n + uniform(key, _ROTATION_SAMPLE, 0), 1.0)
-    u2 = np.mod(i * _GOLDEN_FRAC + uniform(key, _ROTATION_SAMPLE, 1), 1.0)
+    u1 = np.mod((i + 0.5) / n + uniform(key, ROTATION_SAMPLE, 0), 1.0)
+    u2 = np.mod(i * _GOLDEN_FRAC + uniform(key, ROTATION_SAMPLE, 1), 1.0)
     return _cosine_map(u1, u2), np.full(n, 1.0 / n)
 
 

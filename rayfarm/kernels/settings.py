@@ -25,6 +25,14 @@ class RenderSettings:
     background: tuple = (0.0, 0.0, 0.0)
     seed: int = 1
     traversal: str = "ordered"  # closest-hit traversal: "ordered" (B) or "skip" (A)
+    # Primary rays at a stratified random point of each subpixel (converges to the
+    # pixel-area average) instead of its centre (aliases at edges).
+    pixel_jitter: bool = False
+    # Error target (rayfarm/kernels/adaptive.py): 0 renders `samples` AO samples per
+    # subpixel; E > 0 renders passes of `samples` until each pixel's estimated standard
+    # error is <= E (AO units) or its subpixels have `max_samples` samples.
+    target_error: float = 0.0
+    max_samples: int = 1024
 
     def to_dict(self) -> dict:
         """JSON-safe dict (inf as the string "inf")."""

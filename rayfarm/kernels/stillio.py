@@ -20,10 +20,11 @@ def check_output_path(path) -> Path:
     return path
 
 
-def write_still(rgba, path) -> Path:
-    """Write float32 RGBA (H, W, 4) to ``path`` (.exr float, .png 8-bit sRGB), verified."""
+def write_still(rgba, path, metadata=None) -> Path:
+    """Write float32 RGBA (H, W, 4) to ``path`` (.exr float, .png 8-bit sRGB), verified;
+    ``metadata`` becomes ``rayfarm:<key>`` header attributes."""
     from rayfarm import images  # OpenImageIO is heavy: loaded only when writing
 
     path = check_output_path(path)
     build = images.srgb_png_image if path.suffix.lower() == ".png" else images.exr_image
-    return images.write_images([build(rgba, path)])[0]
+    return images.write_images([build(rgba, path, metadata)])[0]

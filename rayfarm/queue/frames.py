@@ -17,7 +17,7 @@ from rayfarm.failure import FRAME_RETRY_BASE_S, FRAME_RETRY_CAP_S, FRAME_WRITE_A
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
     ASSEMBLERS_GROUP, FRAME_CLAIM_S, WORKERS_GROUP, attempts_key, drained_streams_key, ensure_group,
-    frame_claim_key, frame_errors_key, frame_tiles_key, frames_stream, job_key, outputs_key, stores_key,
+    frame_claim_key, frame_errors_key, frame_quality_key, frame_tiles_key, frames_stream, job_key, outputs_key, stores_key,
     tile_id, tile_result_key, tiles_stream, written_key
 )
 from rayfarm.queue.tiles import tile_entry
@@ -80,8 +80,9 @@ class FramesMixin:
         return self.r.mget([tile_result_key(job_id, t) for t in tile_ids])
 
     def mark_written(self, ready: ReadyFrame, tile_ids: list, outputs: list, seconds: float,
-                     write_seconds: float = 0.0) -> bool:
-        """Record a written frame once and delete its tile results."""
+                     write_seconds: float = 0.0, quality: dict = None) -> bool:
+        """Record a written frame once (with its achieved error estimate, ``quality``,
+        when it was rendered to a target) and delete its tile results."""
         job_id, frame = ready.job_id, ready.frame
         keys = [
             written_key(job_id),
@@ -90,8 +91,10 @@ class FramesMixin:
             frame_tiles_key(job_id, frame),
             frames_stream(),
             frame_claim_key(job_id, frame),
+            frame_quality_key(job_id),
         ]
-        args = [frame, encode(outputs), ready.entry_id, ASSEMBLERS_GROUP, float(seconds), float(write_seconds)]
+        args = [frame, encode(outputs), ready.entry_id, ASSEMBLERS_GROUP, float(seconds), float(write_seconds),
+                encode(quality) if quality else ""]
         args += [tile_result_key(job_id, t) for t in tile_ids]
         written = bool(self._mark_written(keys=keys, args=args))
         self.clear_frame_error(job_id, frame)  # written now (or before): nothing to retry
@@ -180,6 +183,11 @@ class FramesMixin:
         for entry in pending:
             pipe.xrange(stream, entry["message_id"], entry["message_id"])
         return sorted({decode(reply[0][1][b"tile"])["frame"] for reply in pipe.execute() if reply})
+
+    def frame_quality(self, job_id: str) -> dict:
+        """{frame: {error_rms, error_mean, error_p95, rays}} of the frames written with an
+        error target."""
+        return {int(text(f)): decode(v) for f, v in self.r.hgetall(frame_quality_key(job_id)).items()}
 
     def outputs(self, job_id: str) -> dict:
         """frame -> list of files written, for the frames written so far."""

@@ -111,6 +111,12 @@ def written_key(job_id: str) -> str:
     return f"{PREFIX}:job:{job_id}:written"
 
 
+def frame_quality_key(job_id: str) -> str:
+    """Hash frame -> JSON {error_rms, error_mean, error_p95, rays} of each written frame
+    rendered to an error target (its achieved error estimate)."""
+    return f"{PREFIX}:job:{job_id}:quality"
+
+
 def outputs_key(job_id: str) -> str:
     """Hash frame -> JSON list of the files written for it."""
     return f"{PREFIX}:job:{job_id}:outputs"

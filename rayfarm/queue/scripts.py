@@ -118,9 +118,11 @@ return nil
 """)
 
 # Mark a frame written, once: record outputs, drop its tile results, count it.
-# KEYS: written set, job hash, outputs hash, frame tiles set, frames stream, claim key
+# KEYS: written set, job hash, outputs hash, frame tiles set, frames stream, claim key,
+#       frame quality hash
 # ARGV: frame, outputs JSON, frames-stream entry id, group, frame seconds, of which writing
-#       the files, then tile keys
+#       the files, the frame's error estimate JSON ('' without an error target), then
+#       tile keys
 # Returns 1 if this call marked it, 0 if it was already written.
 MARK_WRITTEN = """
 redis.call('XACK', KEYS[5], ARGV[4], ARGV[3])
@@ -132,7 +134,8 @@ redis.call('HINCRBY', KEYS[2], 'frames_done', 1)
 redis.call('HINCRBYFLOAT', KEYS[2], 'assemble_seconds', ARGV[5])
 redis.call('HINCRBYFLOAT', KEYS[2], 'write_seconds', ARGV[6])
 redis.call('DEL', KEYS[4])
-for i = 7, #ARGV do redis.call('DEL', ARGV[i]) end
+if ARGV[7] ~= '' then redis.call('HSET', KEYS[7], ARGV[1], ARGV[7]) end
+for i = 8, #ARGV do redis.call('DEL', ARGV[i]) end
 return 1
 """
 

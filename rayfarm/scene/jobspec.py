@@ -61,7 +61,7 @@ DEFAULT_OBJECT_INTERPOLATION = "linear"
 
 # Used when the registries (rayfarm.kernels.samplers, rayfarm.bvh_cache.builders) are
 # not importable yet; the registries are the source of truth once they exist.
-FALLBACK_SAMPLERS = ("ring", "ring-jittered", "cosine", "uniform", "fibonacci")
+FALLBACK_SAMPLERS = ("ring", "ring-jittered", "cosine", "uniform", "fibonacci", "sobol")
 FALLBACK_BUILDERS = ("sweep", "binned", "median")
 TRAVERSALS = ("ordered", "skip")
 
@@ -88,7 +88,7 @@ def _render_defaults() -> dict:
 SECTION_KEYS = {
     "job": ("name", "frames", "output", "priority"),
     "scene": ("mesh", "transform"),
-    "render": tuple(f.name for f in dataclasses.fields(RenderSettings)),
+    "render": tuple(f.name for f in dataclasses.fields(RenderSettings)) + ("quality",),
     "bvh": ("builder", "bins"),
     "camera": ("fov", "up", "interpolation", "keys"),
 }
@@ -824,6 +824,14 @@ def _render_albedo(problems, where, value):
     return _check_number(problems, where, value, lo=0.0, hi=1.0)
 
 
+def _check_bool(problems, where, value):
+    """true or false, or ``_BAD``."""
+    if not isinstance(value, bool):
+        problems.append(f"{where} must be true or false, not {_type_name(value)} {value!r}")
+        return _BAD
+    return value
+
+
 RENDER_CHECKS = {
     "width": lambda p, w, v: _check_int(p, w, v, 1, MAX_WIDTH, "MAX_WIDTH"),
     "height": lambda p, w, v: _check_int(p, w, v, 1, MAX_HEIGHT, "MAX_HEIGHT"),
@@ -836,7 +844,55 @@ RENDER_CHECKS = {
     "background": lambda p, w, v: _check_vec3(p, w, v, nonnegative=True),
     "seed": lambda p, w, v: _check_int(p, w, v, 0, MAX_SEED, "MAX_SEED"),
     "traversal": lambda p, w, v: _check_choice(p, w, v, TRAVERSALS),
+    "pixel_jitter": _check_bool,
+    "target_error": lambda p, w, v: _check_number(p, w, v, lo=0.0, hi=1.0),
+    "max_samples": lambda p, w, v: _check_int(p, w, v, 1, MAX_SAMPLES, "MAX_SAMPLES"),
 }
+
+
+def _with_preset(problems, t, labels):
+    """``t`` with its ``quality`` preset expanded (explicit keys win) and the defaults
+    an error target implies (the ``sobol`` sampler, PASS_SAMPLES per pass); None if
+    the preset name is bad."""
+    from rayfarm.kernels.adaptive import PASS_SAMPLES, QUALITY_PRESETS
+
+    t = dict(t)
+    if "quality" in t:
+        where = (labels or {}).get("quality", "[render].quality")
+        name = _check_choice(problems, where, t.pop("quality"), QUALITY_PRESETS)
+        if name is _BAD:
+            return None
+        t = {**QUALITY_PRESETS[name], **t}
+    target = t.get("target_error")
+    if isinstance(target, (int, float)) and not isinstance(target, bool) and target > 0:
+        t.setdefault("sampler", "sobol")
+        t.setdefault("samples", PASS_SAMPLES)
+    return t
+
+
+def _check_error_target(problems, settings, given, labels) -> None:
+    """The combinations an error target rules out (each is a spec error)."""
+    from rayfarm.kernels.adaptive import BLOCKS
+    from rayfarm.kernels.samplers import SAMPLERS
+
+    def name(key):
+        return (labels or {}).get(key, f"[render].{key}")
+
+    if settings.target_error == 0:
+        if "max_samples" in given:
+            problems.append(f"{name('max_samples')} caps a render to an error target: set "
+                            f"{name('target_error')} or {name('quality')}, or drop it")
+        return
+    sampler = SAMPLERS.get(settings.sampler)
+    if sampler is not None and not sampler.extensible:
+        why = ("is deterministic: its error is a bias that passes cannot estimate" if not sampler.random
+               else "is fixed by its sample count, so passes cannot continue it")
+        problems.append(f"{name('sampler')} = {settings.sampler!r} {why}; with an error target use "
+                        f"sobol (the default with a target), cosine or uniform")
+    if settings.max_samples < settings.samples * BLOCKS:
+        problems.append(f"{name('max_samples')} = {settings.max_samples} is below one round of {BLOCKS} passes of "
+                        f"{settings.samples} samples ({settings.samples * BLOCKS}): raise it or lower "
+                        f"{name('samples')}")
 
 
 def _render_settings(problems, t, labels=None):
@@ -844,6 +900,10 @@ def _render_settings(problems, t, labels=None):
 
     ``labels`` maps a key to the name problems call it by (default ``[render].key``).
     """
+    given = t
+    t = _with_preset(problems, t, labels)
+    if t is None:
+        return _BAD
     values, ok = {}, True
     for key, default in _render_defaults().items():
         if key not in t:
@@ -854,7 +914,11 @@ def _render_settings(problems, t, labels=None):
         value = check(problems, where, t[key]) if check else t[key]
         ok = ok and value is not _BAD
         values[key] = value
-    return RenderSettings(**values) if ok else _BAD
+    if not ok:
+        return _BAD
+    settings = RenderSettings(**values)
+    _check_error_target(problems, settings, given, labels)
+    return settings
 
 
 def render_settings(table: dict, labels=None, source="render settings") -> RenderSettings:

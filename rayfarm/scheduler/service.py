@@ -41,6 +41,7 @@ import redis
 from rayfarm import queue as q
 from rayfarm.errors import CacheIntegrityError, JobSpecError, OutputError, QueueError, RayfarmError
 from rayfarm.failure import TRANSIENT, backoff_s, classify
+from rayfarm.kernels.adaptive import error_summary
 from rayfarm.kernels.settings import RenderSettings
 from rayfarm.queue.frames import FRAME_WRITE_ATTEMPTS, ReadyFrame
 from rayfarm.tileformat import decode_tile
@@ -76,10 +77,13 @@ def tile_payloads(frames, settings: RenderSettings) -> list:
 def assemble_frame(settings: RenderSettings, tiles: list, blobs: list):
     """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled).
 
-    Returns (frame, totals, damaged): the summed tile stats (render seconds, rays) and
-    the indices of tiles whose blob is missing or fails its checks (never placed).
+    Returns (frame, totals, damaged): the summed tile stats (render seconds, rays; with
+    an error target also the frame's achieved error estimate, ``error_rms``,
+    ``error_mean``, ``error_p95``) and the indices of tiles whose blob is missing or
+    fails its checks (never placed).
     """
     frame = np.zeros((settings.height, settings.width, 4), dtype=np.float32)
+    errors = np.zeros((settings.height, settings.width), dtype=np.float32) if settings.target_error > 0 else None
     totals = {"seconds": 0.0, "rays": 0}
     damaged = []
     for index, (tile, blob) in enumerate(zip(tiles, blobs)):
@@ -89,14 +93,19 @@ def assemble_frame(settings: RenderSettings, tiles: list, blobs: list):
             log.warning("tile %d at (%d,%d): %s; rendering it again", index, tile.x0, tile.y0, exc)
             damaged.append(index)
             continue
-        if pixels.shape[:2] != (tile.h, tile.w):
-            log.warning("tile %d is %s, expected %s; rendering it again", index, pixels.shape[:2], (tile.h, tile.w))
+        expected = (tile.h, tile.w, 4 if errors is None else 5)
+        if pixels.shape != expected:
+            log.warning("tile %d is %s, expected %s; rendering it again", index, pixels.shape, expected)
             damaged.append(index)
             continue
-        frame[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels
+        frame[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels[..., :4]
+        if errors is not None:
+            errors[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels[..., 4]
         stats = header.get("stats") or {}
         totals["seconds"] += float(stats.get("seconds", 0.0) or 0.0)
         totals["rays"] += int(stats.get("rays", 0) or 0)
+    if errors is not None and not damaged:
+        totals.update(error_summary(errors))
     return frame, totals, damaged
 
 
@@ -442,7 +451,10 @@ class Scheduler:
         paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
         write_seconds = time.perf_counter() - t1
         seconds = time.perf_counter() - t0
-        if self.farm.mark_written(ready, tile_ids, paths, seconds, write_seconds):
+        quality = {k: v for k, v in totals.items() if k.startswith("error_")}
+        if quality:
+            quality["rays"] = totals["rays"]
+        if self.farm.mark_written(ready, tile_ids, paths, seconds, write_seconds, quality=quality):
             self.written.append((ready.job_id, ready.frame, paths))
             return 1
         return 0
@@ -497,6 +509,7 @@ class Scheduler:
             "rayfarm:tiles": n_tiles,
             "rayfarm:render_seconds": round(totals["seconds"], 6),  # summed over tiles, all workers
             "rayfarm:rays": totals["rays"],
+            **{f"rayfarm:{k}": round(v, 6) for k, v in totals.items() if k.startswith("error_")},
         }
 
     def settle_finished(self) -> int:

@@ -8,7 +8,8 @@ queue protocol is tested on its own. A renderer has three methods:
   :func:`rayfarm.queue.scene_hashes` order) and their BVHs once per scene and build
   setting (the worker keeps the result);
 * ``render(handle, meta, frame, tile) -> (rgba, stats)``: ``rgba`` is float32
-  ``(h*k, w*k, 4)``, the supersampled tile; ``stats`` a dict with ``rays``;
+  ``(h*k, w*k, 4)``, the supersampled tile (5 channels with an error target: the
+  last is each pixel's error estimate); ``stats`` a dict with ``rays``;
 * ``held_keys() -> list``: the BVH keys this worker holds (memory and disk), which
   it reports in its heartbeat for affinity (optionally ``held_keys_by_tier()``).
 
@@ -358,7 +359,8 @@ class Worker:
         seconds = time.perf_counter() - t0
         self._record_tlas(meta, getattr(prepared.handle, "tlas_builds", 0) - built)
         k = int(meta["settings"]["supersampling"])
-        expected = (t["h"] * k, t["w"] * k, 4)
+        channels = 5 if float(meta["settings"].get("target_error") or 0) > 0 else 4  # + the error channel
+        expected = (t["h"] * k, t["w"] * k, channels)
         if tuple(rgba.shape) != expected:
             raise ValueError(f"renderer returned {tuple(rgba.shape)} for a tile needing {expected}")
         stats = stats_dict(stats)

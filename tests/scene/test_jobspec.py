@@ -193,7 +193,7 @@ def test_from_dict_does_not_need_the_mesh_files(scene_dir):
 
 
 def test_registry_names_are_the_documented_ones():
-    assert set(jobspec.sampler_names()) == {"ring", "ring-jittered", "cosine", "uniform", "fibonacci"}
+    assert set(jobspec.sampler_names()) == {"ring", "ring-jittered", "cosine", "uniform", "fibonacci", "sobol"}
     assert set(jobspec.builder_names()) == {"sweep", "binned", "median"}
 
 
