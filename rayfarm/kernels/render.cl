@@ -7,7 +7,8 @@
  *
  * Kernels:
  *   render_tile      one work-item per subpixel of a tile: the farm's path.
- *   render_pass      one pass of an error-target render (adaptive.py).
+ *   primary_pass,    the passes of an error-target render (adaptive.py).
+ *   ao_pass
  *   closest_hit_rays ray queries for tests and benchmarks (same traversal code).
  *   any_hit_rays     any-hit queries (A; B with RF_ANY_ORDERED), origin.w = tmax.
  *   export_rays      the exact primary and AO rays render_tile traces.
@@ -129,32 +130,39 @@ inline float3 rf_albedo(__global const float4* albedo, uint leaf, float grey)
 #endif
 }
 
-/* Shade subpixel (X, Y) with AO samples first .. first + n_samples of the stream of
- * `key`: albedo x AO in xyz and AO in w, or the background (w = 0) on a miss; returns
- * whether the primary ray hit. */
-inline int rf_shade_subpixel(RF_SCENE_PARAMS, __global const float4* albedo, __global const float* cells,
-                             uint n_samples, float4 cam_o, float4 cam_f, float4 cam_r, float4 cam_u,
-                             uint X, uint Y, uint WS, uint HS, uint key, uint first, float radius, float grey,
-                             float4 background, float4* value)
+/* The primary hit of subpixel (X, Y) through the point `point_key` picks in it: the
+ * AO ray origin (w = 1) and the unit normal facing the ray, and the albedo; on a miss
+ * origin.w = 0 and the colour is the background. Returns whether it hit. */
+inline int rf_primary_hit(RF_SCENE_PARAMS, __global const float4* albedo, float4 cam_o, float4 cam_f, float4 cam_r,
+                          float4 cam_u, uint X, uint Y, uint WS, uint HS, uint point_key, float grey,
+                          float4 background, float4* origin, float4* normal, float4* colour)
 {
-    /* a later pass of an error-target render jitters anew, so its estimate converges to
-     * the pixel-area average (pass 0 is the fixed-count render's point) */
-    uint point_key = first == 0u ? key : rf_mix(key ^ first);
     float3 dir = rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS, rf_subpixel_offset(point_key));
     rf_ray ray = rf_make_ray(cam_o.xyz, dir);
     float best_t = INFINITY;
     uint slot;
     uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
     if (leaf == RF_NO_HIT) {
-        *value = (float4)(background.xyz, 0.0f);
+        *origin = (float4)(0.0f);
+        *normal = (float4)(0.0f, 0.0f, 1.0f, 0.0f);
+        *colour = (float4)(background.xyz, 0.0f);
         return 0;
     }
     float3 p, p_abs, n;
     rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
-    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, rf_offset_ray(p, p_abs, n), n, key, first, n_samples, cells,
-                                    radius);
-    *value = (float4)(rf_albedo(albedo, leaf, grey) * ao, ao);
+    *origin = (float4)(rf_offset_ray(p, p_abs, n), 1.0f);
+    *normal = (float4)(n, 0.0f);
+    *colour = (float4)(rf_albedo(albedo, leaf, grey), 1.0f);
     return 1;
+}
+
+/* The point key of pass `first` (its first AO sample): pass 0 uses the subpixel's key,
+ * so a fixed-count render and an error target's first pass see the same point; a later
+ * pass jitters anew (with RF_PIXEL_JITTER), so the estimate converges to the pixel-area
+ * average. */
+inline uint rf_point_key(uint key, uint first)
+{
+    return first == 0u ? key : rf_mix(key ^ first);
 }
 
 /* One subpixel per work-item. (x0s, y0s) is the tile origin and (ws, hs) its
@@ -172,38 +180,65 @@ __kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
     if (i >= ws || j >= hs)
         return;
     uint X = x0s + i, Y = y0s + j;
-    float4 value;
     uint idx = j * ws + i;
-    hit[idx] = (uchar)rf_shade_subpixel(RF_SCENE_ARGS, albedo, cells, n_samples, cam_o, cam_f, cam_r, cam_u,
-                                        X, Y, WS, HS, rf_subpixel_key(seed, frame, X, Y, k), 0u, radius, grey,
-                                        background, &value);
-    out[idx] = (float4)(value.xyz, 1.0f);
+    uint key = rf_subpixel_key(seed, frame, X, Y, k);
+    float4 origin, normal, colour;
+    if (!rf_primary_hit(RF_SCENE_ARGS, albedo, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, key, grey, background,
+                        &origin, &normal, &colour)) {
+        out[idx] = (float4)(colour.xyz, 1.0f);
+        hit[idx] = 0;
+        return;
+    }
+    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normal.xyz, key, 0u, n_samples, cells, radius);
+    out[idx] = (float4)(colour.xyz * ao, 1.0f);
+    hit[idx] = 1;
 }
 
-/* One pass of an error-target render (rayfarm/kernels/adaptive.py): like render_tile,
- * with AO samples first .. first + n_samples of each subpixel's sequence, only for
- * subpixels of output pixels still `active` ((hs/k, ws/k) bytes), and AO in out.w
- * (0 on a miss) for the pixel's error estimate. */
-__kernel void render_pass(RF_SCENE_PARAMS, __global const float4* albedo,
-                          __global const float* cells, const uint n_samples,
-                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
-                          const uint x0s, const uint y0s, const uint ws, const uint hs,
-                          const uint WS, const uint HS, const uint k,
-                          const uint seed, const uint frame, const float radius, const float grey,
-                          const float4 background, const uint first, __global const uchar* active,
-                          __global float4* out, __global uchar* hit)
+/* Error-target passes (rayfarm/kernels/adaptive.py), for the subpixels of output
+ * pixels still `active` ((hs/k, ws/k) bytes). primary_pass stores each subpixel's
+ * primary hit (rf_primary_hit) in origins / normals / colours: once per tile, or once
+ * per pass with RF_PIXEL_JITTER. ao_pass then adds AO samples first .. first + n_samples
+ * of each subpixel's sequence: out = (colour x AO, AO), or (background, 0) on a miss. */
+__kernel void primary_pass(RF_SCENE_PARAMS, __global const float4* albedo,
+                           const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
+                           const uint x0s, const uint y0s, const uint ws, const uint hs,
+                           const uint WS, const uint HS, const uint k, const uint seed, const uint frame,
+                           const float grey, const float4 background, const uint first,
+                           __global const uchar* active, __global float4* origins, __global float4* normals,
+                           __global float4* colours)
 {
     uint i = get_global_id(0), j = get_global_id(1);
     if (i >= ws || j >= hs || !active[(j / k) * (ws / k) + i / k])
         return;
     uint X = x0s + i, Y = y0s + j;
-    float4 value;
     uint idx = j * ws + i;
-    hit[idx] = (uchar)rf_shade_subpixel(RF_SCENE_ARGS, albedo, cells, n_samples, cam_o, cam_f, cam_r, cam_u,
-                                        X, Y, WS, HS, rf_subpixel_key(seed, frame, X, Y, k), first, radius,
-                                        grey,
-                                        background, &value);
-    out[idx] = value;
+    float4 origin, normal, colour;
+    uint key = rf_subpixel_key(seed, frame, X, Y, k);
+    rf_primary_hit(RF_SCENE_ARGS, albedo, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, rf_point_key(key, first), grey,
+                   background, &origin, &normal, &colour);
+    origins[idx] = origin;
+    normals[idx] = normal;
+    colours[idx] = colour;
+}
+
+__kernel void ao_pass(RF_SCENE_PARAMS, __global const float* cells, const uint n_samples,
+                      const uint x0s, const uint y0s, const uint ws, const uint hs, const uint k,
+                      const uint seed, const uint frame, const float radius, const uint first,
+                      __global const uchar* active, __global const float4* origins,
+                      __global const float4* normals, __global const float4* colours, __global float4* out)
+{
+    uint i = get_global_id(0), j = get_global_id(1);
+    if (i >= ws || j >= hs || !active[(j / k) * (ws / k) + i / k])
+        return;
+    uint idx = j * ws + i;
+    float4 origin = origins[idx], colour = colours[idx];
+    if (origin.w == 0.0f) {
+        out[idx] = (float4)(colour.xyz, 0.0f);
+        return;
+    }
+    uint key = rf_subpixel_key(seed, frame, x0s + i, y0s + j, k);
+    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normals[idx].xyz, key, first, n_samples, cells, radius);
+    out[idx] = (float4)(colour.xyz * ao, ao);
 }
 
 /* Closest hit of arbitrary rays: t (INFINITY on a miss), global leaf (RF_NO_HIT)

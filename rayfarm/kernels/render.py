@@ -428,40 +428,55 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
 
 
 def _render_to_error(scene, camera, settings, tile, frame, instances, translate):
-    """render_tile with a target: passes of ``render_pass`` until every pixel of the
-    tile is done (adaptive.PixelPasses); float32 (h·k, w·k, 5) and TileStats."""
+    """render_tile with a target: ``ao_pass`` after ``ao_pass`` until every pixel of the
+    tile is done (adaptive.PixelPasses); the primary hits come from ``primary_pass``,
+    once, or every pass with pixel jitter. float32 (h·k, w·k, 5) and TileStats."""
     cl = _cl()
     k = settings.supersampling
     ws, hs = tile.w * k, tile.h * k
     start = time.perf_counter()
-    kernel = kernel_for(scene.device, "render_pass", scene_features(scene, instances, **settings_features(settings)))
+    features = scene_features(scene, instances, **settings_features(settings))
+    primary_kernel = kernel_for(scene.device, "primary_pass", features)
+    ao_kernel = kernel_for(scene.device, "ao_pass", features)
     used = samplers.samples_used(settings.sampler, settings.samples)
     passes = adaptive.PixelPasses(tile.h, tile.w, k, settings.target_error,
                                   adaptive.max_passes(used, settings.max_samples), used)
     out = np.empty((hs, ws, 4), dtype=np.float32)
-    hits = np.empty((hs, ws), dtype=np.uint8)
+    hits = np.empty((hs, ws, 4), dtype=np.float32)
     mf = cl.mem_flags
     out_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, out.nbytes)
-    hit_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, hits.nbytes)
+    origins, normals, colours = (cl.Buffer(scene.context, mf.READ_WRITE, out.nbytes) for _ in range(3))
     active_buf = cl.Buffer(scene.context, mf.READ_ONLY, tile.w * tile.h)
     grey = _grey_albedo(settings)
     background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
-    args = scene_args(scene, instances) + [scene.albedo]
-    args += _frame_args(scene, camera, settings, tile, frame, kernel_origin(scene, camera, instances, translate))
-    args += [np.float32(1.0 if grey is None else grey), background]
+    cam = camera_vectors(camera, settings.width, settings.height, kernel_origin(scene, camera, instances, translate))
+    n = np.uint32
+    where = [n(tile.x0 * k), n(tile.y0 * k), n(ws), n(hs)]
+    keys = [n(settings.seed % 2**32), n(frame % 2**32)]
+    radius = np.float32(settings.ao_radius if math.isfinite(settings.ao_radius) else 0.0)
+    head = scene_args(scene, instances)
+    primary_args = head + [scene.albedo, *cam, *where, n(settings.width * k), n(settings.height * k), n(k), *keys,
+                           np.float32(1.0 if grey is None else grey), background]
+    ao_args = head + [_cells_buffer(scene.context, settings.sampler, settings.samples), n(used), *where, n(k), *keys,
+                      radius]
     primary = ao = 0
     for pass_index in range(passes.limit):
         if not passes.active.any():
             break
+        first = n(pass_index * used)
         cl.enqueue_copy(scene.queue, active_buf, np.ascontiguousarray(passes.active, dtype=np.uint8))
-        with _launch_lock:
-            kernel(scene.queue, (ws, hs), None, *args, np.uint32(pass_index * used), active_buf, out_buf, hit_buf)
-        cl.enqueue_copy(scene.queue, out, out_buf)
-        cl.enqueue_copy(scene.queue, hits, hit_buf)
-        scene.queue.finish()
         traced = passes.subpixel_mask()
-        primary += int(np.count_nonzero(traced))
-        ao += int(np.count_nonzero(hits.astype(bool) & traced)) * used
+        with _launch_lock:
+            if pass_index == 0 or settings.pixel_jitter:
+                primary_kernel(scene.queue, (ws, hs), None, *primary_args, first, active_buf, origins, normals,
+                               colours)
+                primary += int(np.count_nonzero(traced))
+            ao_kernel(scene.queue, (ws, hs), None, *ao_args, first, active_buf, origins, normals, colours, out_buf)
+        if pass_index == 0 or settings.pixel_jitter:
+            cl.enqueue_copy(scene.queue, hits, origins)
+        cl.enqueue_copy(scene.queue, out, out_buf)
+        scene.queue.finish()
+        ao += int(np.count_nonzero((hits[..., 3] > 0) & traced)) * used
         passes.add(pass_index, out)
     stats = TileStats(primary_rays=primary, ao_rays=ao, seconds=time.perf_counter() - start,
                       samples_per_hit=used, passes_mean=float(passes.n.mean()))
