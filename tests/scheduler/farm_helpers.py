@@ -203,7 +203,8 @@ def main(argv=None) -> int:
 
 def single_process_frames(job) -> dict:
     """frame -> float32 (H, W, 4): each frame of ``job`` rendered as one tile in this
-    process through the render pipeline, box-downsampled: the farm's reference."""
+    process through the render pipeline, box-downsampled: the farm's reference (with an
+    error target, (H, W, 5): the last channel is each pixel's error estimate)."""
     from rayfarm.bvh_cache.builders import build_bvh
     from rayfarm.downsample import box_downsample
     from rayfarm.kernels.pipeline import prepare_scene

@@ -140,6 +140,45 @@ def test_render_command_is_invariant_to_tiles_and_workers(tmp_path, reference, t
     _check_files(tmp_path, reference)
 
 
+def test_an_error_target_job_equals_one_process_and_reports_its_achieved_error(tmp_path):
+    """A job with [render] target_error through two workers and 16-px tiles: the files
+    equal the single-process render, and the EXR headers, the --json summary and the
+    written frames' records carry the achieved error of the frames that were written."""
+    from rayfarm.kernels.adaptive import error_summary
+    from rayfarm.scene.jobspec import load_job
+    from rayfarm.scheduler.output import read_attributes
+    from tests.scheduler.farm_helpers import single_process_frames
+
+    job = tmp_path / "target.toml"
+    job.write_text(JOB_TOML.format(mesh=MESH.as_posix(), tile=16, samples=4)
+                   .replace('sampler = "cosine"', 'sampler = "sobol"\ntarget_error = 0.05'))
+    reference = single_process_frames(load_job(job))
+    assert all(ref.shape[-1] == 5 for ref in reference.values())
+    cmd = [sys.executable, "-m", "rayfarm.cli", "render", str(job), "--workers", "2", "--out-root", str(tmp_path),
+           "--json", "--cache-dir", str(tmp_path / "cache")]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=150)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    _check_files(tmp_path, {f: ref[..., :4] for f, ref in reference.items()})
+    rays, rms, means, p95 = 0, [], [], []
+    for f, ref in reference.items():
+        header = read_attributes(tmp_path / "out" / "real" / f"frame_{f:04d}.exr")
+        want = error_summary(ref[..., 4])
+        for key in ("error_rms", "error_mean", "error_p95"):
+            assert json.loads(header[key]) == pytest.approx(want[key], abs=1e-6), (f, key)
+        assert 0 < want["error_rms"] <= 0.05
+        rays += json.loads(header["rays"])
+        rms.append(want["error_rms"])
+        means.append(want["error_mean"])
+        p95.append(want["error_p95"])
+    quality = summary["quality"]
+    assert quality["frames"] == 3
+    assert quality["error_rms"] == pytest.approx(np.mean(rms), abs=2e-6)
+    assert quality["error_mean"] == pytest.approx(np.mean(means), abs=2e-6)
+    assert quality["error_p95"] == pytest.approx(max(p95), abs=2e-6)
+    assert quality["rays_per_frame"] == round(rays / 3) and rays == summary["rays"]
+
+
 def test_no_shared_cache_keeps_bvhs_out_of_redis(redis_url, tmp_path, reference):
     client = connect(redis_url)
     # the second run writes the first's frames again: that takes --overwrite

@@ -109,3 +109,25 @@ def test_render_gives_workers_the_redis_url_in_the_environment_not_argv(tmp_path
     assert len(started) == 2
     for cmd, env in started:
         assert not any("s3cret" in str(a) for a in cmd) and env["RAYFARM_REDIS"] == url
+
+
+def test_status_shows_the_achieved_error_of_frames_written_to_a_target(redis_url, tmp_path):
+    """The frames' records (as mark_written stores them) summarised in the read model
+    and printed by `status`: mean RMS and mean error, the worst p95, rays per frame."""
+    from rayfarm.queue.codec import encode
+    from rayfarm.queue.keys import frame_quality_key
+    from rayfarm.status import format_status
+
+    client = connect(redis_url)
+    farm = q.FarmQueue(client)
+    job_id = submit_job(farm, make_job(tmp_path, frames="1-2"))
+    assert job_summary(farm, job_id)["quality"] is None
+    client.hset(frame_quality_key(job_id), mapping={
+        1: encode({"error_rms": 0.01, "error_mean": 0.008, "error_p95": 0.02, "rays": 1000}),
+        2: encode({"error_rms": 0.02, "error_mean": 0.012, "error_p95": 0.03, "rays": 3001}),
+    })
+    p = job_summary(farm, job_id)
+    assert p["quality"] == {"frames": 2, "error_rms": 0.015, "error_mean": 0.01, "error_p95": 0.03,
+                            "rays_per_frame": 2000}
+    text = format_status([p], [])
+    assert "error estimate over 2 frame(s): rms 0.0150 mean 0.0100 p95 0.0300, 2,000 rays per frame" in text
