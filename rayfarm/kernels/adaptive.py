@@ -72,7 +72,11 @@ class PixelPasses:
 
     ``h, w`` output pixels at supersampling ``k``; ``target`` is E; ``limit`` the
     passes a pixel may take (whole rounds); ``samples`` AO samples per subpixel per pass.
-    Pass values are kept per pass (``limit`` floats per pixel) for the block means.
+    Pixels are kept flat (``py * w + px``) and subpixels flat in the tile
+    (``j * w·k + i``, the kernels' order). Only the active pixels are traced and
+    updated, so a pass costs what its active pixels cost; they all have taken the
+    same number of passes (every pixel starts at pass 0 and is traced each pass until
+    it retires), which is why one check every BLOCKS passes serves them all.
     """
 
     def __init__(self, h: int, w: int, k: int, target: float, limit: int, samples: int):
@@ -80,54 +84,63 @@ class PixelPasses:
         self.target = float(target)
         self.limit = int(limit)
         self.pixel_samples = int(samples) * self.k * self.k  # per pixel per pass
-        self.rgb_sum = np.zeros((self.h * self.k, self.w * self.k, 3))  # per subpixel, float64
-        self.values = np.zeros((self.h, self.w, self.limit))  # each pass's pixel value
-        self.n = np.zeros((self.h, self.w), dtype=np.int64)  # passes taken
-        self.active = np.ones((self.h, self.w), dtype=bool)
+        pixels = self.h * self.w
+        self.rgb_sum = np.zeros((pixels * self.k * self.k, 3))  # per subpixel, float64
+        self.cum = np.zeros((pixels, self.limit + 1))  # prefix sums of each pixel's pass values
+        self.n = np.zeros(pixels, dtype=np.int64)  # passes taken
+        self.err = np.full(pixels, np.inf)  # the latest error estimate
+        self.active = np.arange(pixels)  # pixels still rendering
+        py, px = np.divmod(np.arange(pixels), self.w)
+        sy, sx = (a.ravel() for a in np.mgrid[0 : self.k, 0 : self.k])
+        # each pixel's k*k subpixels, pixel-major: the order of every pass's items
+        self.subpixels_of = ((py[:, None] * self.k + sy) * (self.w * self.k) + px[:, None] * self.k + sx).astype(
+            np.uint32)
 
-    def subpixel_mask(self, pixels=None) -> np.ndarray:
-        """A per-pixel array (default: the active mask) spread over each k×k block."""
-        pixels = self.active if pixels is None else pixels
-        return np.repeat(np.repeat(pixels, self.k, axis=0), self.k, axis=1)
+    def items(self) -> np.ndarray:
+        """uint32 subpixel indices of the active pixels, pixel-major (the kernels' items)."""
+        return np.ascontiguousarray(self.subpixels_of[self.active].ravel())
 
     def add(self, pass_index: int, out: np.ndarray) -> None:
-        """Take pass ``pass_index``'s ``(h·k, w·k, 4)`` output (RGB, AO in w) for the
-        active pixels; every BLOCKS passes, retire the pixels that are done."""
+        """Take pass ``pass_index``'s output for the active pixels: ``(len(items()), 4)``
+        float32 (RGB, AO in w) in items() order; every BLOCKS passes, retire the pixels
+        that are done."""
         a = self.active
-        values = np.asarray(out[..., 3], dtype=np.float64).reshape(self.h, self.k, self.w, self.k).mean(axis=(1, 3))
-        self.values[a, pass_index] = values[a]
-        self.n[a] += 1
-        sub = self.subpixel_mask(a)
-        self.rgb_sum[sub] += out[..., :3][sub]
-        if (pass_index + 1) % BLOCKS == 0:
-            self.active = a & ~self.done()
+        values = np.asarray(out[:, 3], dtype=np.float64).reshape(len(a), self.k * self.k).mean(axis=1)
+        n = pass_index + 1
+        self.cum[a, n] = self.cum[a, n - 1] + values
+        self.n[a] = n
+        self.rgb_sum[self.subpixels_of[a].ravel()] += out[:, :3]
+        if n % BLOCKS == 0:
+            err = self.block_stderr(a, n)
+            self.err[a] = err
+            done = (err <= STOP_FRACTION * self.target) | (n >= self.limit)
+            self.active = a[~done]
+
+    def block_stderr(self, pixels: np.ndarray, n: int) -> np.ndarray:
+        """The error estimate (module doc) of ``pixels`` after ``n`` passes (a multiple of
+        BLOCKS): BLOCKS consecutive block means from the prefix sums."""
+        q = n // BLOCKS
+        edges = self.cum[pixels][:, [b * q for b in range(BLOCKS + 1)]]
+        blocks = np.diff(edges, axis=1) / q
+        var = np.var(blocks, axis=1, ddof=1)
+        m = n * self.pixel_samples
+        return np.sqrt(var / BLOCKS + (FLOOR / m) ** 2)
 
     def stderr(self) -> np.ndarray:
-        """Each pixel's standard error estimate (module doc); inf before BLOCKS passes."""
-        err = np.full((self.h, self.w), np.inf)
-        for n in np.unique(self.n):
-            if n < BLOCKS:
-                continue
-            at = self.n == n
-            blocks = self.values[at, : n - n % BLOCKS].reshape(-1, BLOCKS, n // BLOCKS).mean(axis=-1)
-            var = np.var(blocks, axis=-1, ddof=1)
-            m = n * self.pixel_samples
-            err[at] = np.sqrt(var / BLOCKS + (FLOOR / m) ** 2)
-        return err
-
-    def done(self) -> np.ndarray:
-        """Pixels that may stop: a small enough error, or the cap."""
-        return (self.stderr() <= STOP_FRACTION * self.target) | (self.n >= self.limit)
+        """Each pixel's latest error estimate, (h, w); inf before its first check."""
+        return self.err.reshape(self.h, self.w)
 
     def image(self) -> np.ndarray:
         """float32 ``(h·k, w·k, 5)``: each subpixel's mean RGB over its pixel's passes,
         alpha 1, and the pixel's standard error in channel ERROR_CHANNEL (the same in
         all its subpixels, so the box filter keeps it)."""
-        out = np.empty((self.h * self.k, self.w * self.k, 5), dtype=np.float32)
-        out[..., :3] = self.rgb_sum / self.subpixel_mask(self.n)[..., None]
-        out[..., 3] = 1.0
-        out[..., ERROR_CHANNEL] = self.subpixel_mask(self.stderr())
-        return out
+        kk = self.k * self.k
+        out = np.empty((self.h * self.k * self.w * self.k, 5), dtype=np.float32)
+        order = self.subpixels_of.ravel()
+        out[order, :3] = self.rgb_sum[order] / np.repeat(self.n, kk)[:, None]
+        out[:, 3] = 1.0
+        out[order, ERROR_CHANNEL] = np.repeat(self.err, kk)
+        return out.reshape(self.h * self.k, self.w * self.k, 5)
 
 
 def error_summary(stderr: np.ndarray) -> dict:

@@ -194,24 +194,26 @@ __kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
     hit[idx] = 1;
 }
 
-/* Error-target passes (rayfarm/kernels/adaptive.py), for the subpixels of output
- * pixels still `active` ((hs/k, ws/k) bytes). primary_pass stores each subpixel's
- * primary hit (rf_primary_hit) in origins / normals / colours: once per tile, or once
- * per pass with RF_PIXEL_JITTER. ao_pass then adds AO samples first .. first + n_samples
- * of each subpixel's sequence: out = (colour x AO, AO), or (background, 0) on a miss. */
+/* Error-target passes (rayfarm/kernels/adaptive.py), one work-item per entry of
+ * `items`: the subpixels (j * ws + i in the tile) of the output pixels still active,
+ * so a pass costs what its active pixels cost. primary_pass stores each listed
+ * subpixel's primary hit (rf_primary_hit) in origins / normals / colours (indexed by
+ * subpixel): once per tile, or every pass with RF_PIXEL_JITTER. ao_pass adds AO
+ * samples first .. first + n_samples of each listed subpixel's sequence:
+ * out[g] = (colour x AO, AO), or (background, 0) on a miss. */
 __kernel void primary_pass(RF_SCENE_PARAMS, __global const float4* albedo,
                            const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
-                           const uint x0s, const uint y0s, const uint ws, const uint hs,
+                           const uint x0s, const uint y0s, const uint ws,
                            const uint WS, const uint HS, const uint k, const uint seed, const uint frame,
                            const float grey, const float4 background, const uint first,
-                           __global const uchar* active, __global float4* origins, __global float4* normals,
-                           __global float4* colours)
+                           __global const uint* items, const uint n_items,
+                           __global float4* origins, __global float4* normals, __global float4* colours)
 {
-    uint i = get_global_id(0), j = get_global_id(1);
-    if (i >= ws || j >= hs || !active[(j / k) * (ws / k) + i / k])
+    uint g = get_global_id(0);
+    if (g >= n_items)
         return;
-    uint X = x0s + i, Y = y0s + j;
-    uint idx = j * ws + i;
+    uint idx = items[g];
+    uint X = x0s + idx % ws, Y = y0s + idx / ws;
     float4 origin, normal, colour;
     uint key = rf_subpixel_key(seed, frame, X, Y, k);
     rf_primary_hit(RF_SCENE_ARGS, albedo, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, rf_point_key(key, first), grey,
@@ -222,23 +224,23 @@ __kernel void primary_pass(RF_SCENE_PARAMS, __global const float4* albedo,
 }
 
 __kernel void ao_pass(RF_SCENE_PARAMS, __global const float* cells, const uint n_samples,
-                      const uint x0s, const uint y0s, const uint ws, const uint hs, const uint k,
+                      const uint x0s, const uint y0s, const uint ws, const uint k,
                       const uint seed, const uint frame, const float radius, const uint first,
-                      __global const uchar* active, __global const float4* origins,
+                      __global const uint* items, const uint n_items, __global const float4* origins,
                       __global const float4* normals, __global const float4* colours, __global float4* out)
 {
-    uint i = get_global_id(0), j = get_global_id(1);
-    if (i >= ws || j >= hs || !active[(j / k) * (ws / k) + i / k])
+    uint g = get_global_id(0);
+    if (g >= n_items)
         return;
-    uint idx = j * ws + i;
+    uint idx = items[g];
     float4 origin = origins[idx], colour = colours[idx];
     if (origin.w == 0.0f) {
-        out[idx] = (float4)(colour.xyz, 0.0f);
+        out[g] = (float4)(colour.xyz, 0.0f);
         return;
     }
-    uint key = rf_subpixel_key(seed, frame, x0s + i, y0s + j, k);
+    uint key = rf_subpixel_key(seed, frame, x0s + idx % ws, y0s + idx / ws, k);
     float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normals[idx].xyz, key, first, n_samples, cells, radius);
-    out[idx] = (float4)(colour.xyz * ao, ao);
+    out[g] = (float4)(colour.xyz * ao, ao);
 }
 
 /* Closest hit of arbitrary rays: t (INFINITY on a miss), global leaf (RF_NO_HIT)

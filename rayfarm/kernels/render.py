@@ -441,17 +441,17 @@ def _render_to_error(scene, camera, settings, tile, frame, instances, translate)
     used = samplers.samples_used(settings.sampler, settings.samples)
     passes = adaptive.PixelPasses(tile.h, tile.w, k, settings.target_error,
                                   adaptive.max_passes(used, settings.max_samples), used)
-    out = np.empty((hs, ws, 4), dtype=np.float32)
-    hits = np.empty((hs, ws, 4), dtype=np.float32)
     mf = cl.mem_flags
-    out_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, out.nbytes)
-    origins, normals, colours = (cl.Buffer(scene.context, mf.READ_WRITE, out.nbytes) for _ in range(3))
-    active_buf = cl.Buffer(scene.context, mf.READ_ONLY, tile.w * tile.h)
+    subpixels = ws * hs
+    origins, normals, colours = (cl.Buffer(scene.context, mf.READ_WRITE, subpixels * 16) for _ in range(3))
+    out_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, subpixels * 16)
+    items_buf = cl.Buffer(scene.context, mf.READ_ONLY, subpixels * 4)
+    hit_w = np.empty((subpixels, 4), dtype=np.float32)
     grey = _grey_albedo(settings)
     background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
     cam = camera_vectors(camera, settings.width, settings.height, kernel_origin(scene, camera, instances, translate))
     n = np.uint32
-    where = [n(tile.x0 * k), n(tile.y0 * k), n(ws), n(hs)]
+    where = [n(tile.x0 * k), n(tile.y0 * k), n(ws)]
     keys = [n(settings.seed % 2**32), n(frame % 2**32)]
     radius = np.float32(settings.ao_radius if math.isfinite(settings.ao_radius) else 0.0)
     head = scene_args(scene, instances)
@@ -460,23 +460,28 @@ def _render_to_error(scene, camera, settings, tile, frame, instances, translate)
     ao_args = head + [_cells_buffer(scene.context, settings.sampler, settings.samples), n(used), *where, n(k), *keys,
                       radius]
     primary = ao = 0
+    items = None
     for pass_index in range(passes.limit):
-        if not passes.active.any():
+        if passes.active.size == 0:
             break
-        first = n(pass_index * used)
-        cl.enqueue_copy(scene.queue, active_buf, np.ascontiguousarray(passes.active, dtype=np.uint8))
-        traced = passes.subpixel_mask()
+        if items is None or len(items) != passes.active.size * k * k:  # the active set changed
+            items = passes.items()
+            cl.enqueue_copy(scene.queue, items_buf, items)
+        count, first = len(items), n(pass_index * used)
+        out = np.empty((count, 4), dtype=np.float32)
+        retrace = pass_index == 0 or settings.pixel_jitter
         with _launch_lock:
-            if pass_index == 0 or settings.pixel_jitter:
-                primary_kernel(scene.queue, (ws, hs), None, *primary_args, first, active_buf, origins, normals,
-                               colours)
-                primary += int(np.count_nonzero(traced))
-            ao_kernel(scene.queue, (ws, hs), None, *ao_args, first, active_buf, origins, normals, colours, out_buf)
-        if pass_index == 0 or settings.pixel_jitter:
-            cl.enqueue_copy(scene.queue, hits, origins)
+            if retrace:
+                primary_kernel(scene.queue, (count,), None, *primary_args, first, items_buf, n(count), origins,
+                               normals, colours)
+            ao_kernel(scene.queue, (count,), None, *ao_args, first, items_buf, n(count), origins, normals, colours,
+                      out_buf)
+        if retrace:
+            cl.enqueue_copy(scene.queue, hit_w, origins)
+            primary += count
         cl.enqueue_copy(scene.queue, out, out_buf)
         scene.queue.finish()
-        ao += int(np.count_nonzero((hits[..., 3] > 0) & traced)) * used
+        ao += int(np.count_nonzero(hit_w[items, 3] > 0)) * used
         passes.add(pass_index, out)
     stats = TileStats(primary_rays=primary, ao_rays=ao, seconds=time.perf_counter() - start,
                       samples_per_hit=used, passes_mean=float(passes.n.mean()))

@@ -33,46 +33,49 @@ CORNELL_CAMERA = Camera((0.0, 1.0, 3.4), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0), 45.0)
 # ------------------------------------------------------------- statistics
 
 
+def _pass_output(passes, ao, red=0.0):
+    """One pass's compact output for the active pixels: AO per subpixel from ``ao``
+    ((h, w) per pixel), red channel ``red``."""
+    items = passes.items()
+    py = items // (passes.w * passes.k) // passes.k
+    px = items % (passes.w * passes.k) // passes.k
+    out = np.zeros((len(items), 4), dtype=np.float32)
+    out[:, 3] = np.asarray(ao)[py, px]
+    out[:, 0] = red
+    return out
+
+
 def test_stderr_is_the_spread_of_four_block_means_plus_the_floor():
     rng = np.random.default_rng(3)
     passes = adaptive.PixelPasses(2, 3, 1, target=1e-9, limit=16, samples=4)
-    values = rng.random((16, 2, 3))
+    values = rng.random((16, 2, 3)).astype(np.float32)
     for p in range(12):
-        out = np.zeros((2, 3, 4), dtype=np.float32)
-        out[..., 3] = values[p]
-        passes.add(p, out)
-    v = passes.values[..., :12].reshape(2, 3, 4, 3).mean(axis=-1)  # 4 blocks of 3 passes
-    want = np.sqrt(np.var(v.astype(np.float64), axis=-1, ddof=1) / 4 + (adaptive.FLOOR / (12 * 4)) ** 2)
-    np.testing.assert_allclose(passes.stderr(), want, rtol=1e-12)
-    np.testing.assert_array_equal(passes.values[..., :12], np.moveaxis(values[:12], 0, -1).astype(np.float32))
+        passes.add(p, _pass_output(passes, values[p]))
+    v = values[:12].astype(np.float64).reshape(4, 3, 2, 3).mean(axis=1)  # 4 blocks of 3 passes
+    want = np.sqrt(np.var(v, axis=0, ddof=1) / 4 + (adaptive.FLOOR / (12 * 4)) ** 2)
+    np.testing.assert_allclose(passes.stderr(), want, rtol=1e-9)
 
 
 def test_pixels_stop_at_the_target_or_the_cap_and_only_after_whole_rounds():
     passes = adaptive.PixelPasses(1, 2, 1, target=0.01, limit=8, samples=256)
-    out = np.zeros((1, 2, 4), dtype=np.float32)
-    out[0, 1, 3] = 0.5  # pixel 0 constant 0 (stops at the floor 0.5/1024); pixel 1 alternates
+    # pixel 0 is constant 0 (it stops at the floor 0.5/1024); pixel 1 alternates
     for p in range(3):
-        out[0, 1, 3] = 0.5 if p % 2 else 0.25
-        passes.add(p, out)
-        assert passes.active.all()  # no decision inside a round
-    passes.add(3, out)
-    assert passes.active.tolist() == [[False, True]]
+        passes.add(p, _pass_output(passes, [[0.0, 0.5 if p % 2 else 0.25]]))
+        assert passes.active.tolist() == [0, 1]  # no decision inside a round
+    passes.add(3, _pass_output(passes, [[0.0, 0.5]]))
+    assert passes.active.tolist() == [1]
     for p in range(4, 8):
-        out[0, 1, 3] = 0.5 if p % 2 else 0.25
-        passes.add(p, out)
-    assert not passes.active.any()  # the cap
-    assert passes.n.tolist() == [[4, 8]]
+        passes.add(p, _pass_output(passes, [[0.0, 0.5 if p % 2 else 0.25]]))
+    assert passes.active.size == 0  # the cap
+    assert passes.n.tolist() == [4, 8]
 
 
 def test_the_image_is_each_subpixels_mean_over_its_passes_with_the_error_channel():
-    passes = adaptive.PixelPasses(1, 1, 2, target=1.0, limit=4, samples=4)
+    passes = adaptive.PixelPasses(1, 2, 2, target=1.0, limit=4, samples=4)
     for p in range(4):
-        out = np.zeros((2, 2, 4), dtype=np.float32)
-        out[..., 0] = p  # red varies by pass, AO constant
-        out[..., 3] = 0.5
-        passes.add(p, out)
+        passes.add(p, _pass_output(passes, [[0.5, 0.25]], red=p))  # red varies by pass, AO constant
     image = passes.image()
-    assert image.shape == (2, 2, 5)
+    assert image.shape == (2, 4, 5)
     np.testing.assert_array_equal(image[..., 0], 1.5)
     np.testing.assert_array_equal(image[..., 3], 1.0)
     np.testing.assert_allclose(image[..., adaptive.ERROR_CHANNEL], adaptive.FLOOR / (4 * 16), rtol=1e-6)
