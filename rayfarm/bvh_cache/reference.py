@@ -18,7 +18,9 @@ tests can hold the fast paths against it:
 
 Conventions: a ray is ``origin + t * direction`` with ``t > 0``; a miss is triangle
 ``-1`` and ``t = inf``. Closest-hit ties (equal t) go to the lowest triangle index
-in brute force and to the first leaf visited in traversal.
+in brute force and to the first leaf visited in traversal. Any hit counts hits in
+``(0, tmax]``, closed at tmax, as the device's ``rf_triangle`` does (intersect.cl)
+and Embree's ``tfar`` does: a triangle exactly at the AO radius occludes.
 """
 
 import numpy as np
@@ -100,14 +102,17 @@ def brute_closest_hit(tris, origins, dirs):
 
 
 def brute_any_hit(tris, origins, dirs, tmax):
-    """Does each ray hit any triangle with ``0 < t < tmax``? bool (m,)."""
+    """Does each ray hit any triangle with ``0 < t <= tmax``? bool (m,).
+
+    The interval is closed at tmax, the device's (``rf_triangle``: ``t <= tmax``).
+    """
     o, _ = _as_rays(origins, dirs)
     tmax = np.broadcast_to(np.asarray(tmax, dtype=np.float64), (len(o),))
     out = np.zeros(len(o), dtype=bool)
     if len(np.asarray(tris).reshape(-1, 9)) == 0:
         return out
     for sl, t in intersect_rays_triangles(tris, origins, dirs):
-        out[sl] = (t < tmax[sl, None]).any(axis=1)
+        out[sl] = (np.isfinite(t) & (t <= tmax[sl, None])).any(axis=1)  # a miss is t = inf
     return out
 
 
