@@ -206,7 +206,12 @@ inline void rf_scene_surface(RF_SCENE_PARAMS, uint slot, uint leaf, const rf_ray
     float3 uvw = rf_hit_uvw(tris, leaf, &r);
     float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
     float3 po = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
-    float3 ao = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2);
+    /* plus RF_EXTENT_SHARE of the triangle's extent, as the single level's rf_surface:
+     * a plane tilted slightly off a coordinate plane otherwise self-hits (1.25 % of AO
+     * rays at a 1e-3 tilt, bench/extremes/contact.py) */
+    float3 ext = fmax(fmax(fabs(v0 - po), fabs(v1 - po)), fabs(v2 - po));
+    float3 ao = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2) +
+                (float3)(RF_EXTENT_SHARE * fmax(fmax(ext.x, ext.y), ext.z));
     float3 no = cross(v1 - v0, v2 - v0);
     __global const float4* m = inst + RF_INSTANCE_FLOAT4S * slot;
     float4 f0 = m[RF_INSTANCE_ROW_FORWARD], f1 = m[RF_INSTANCE_ROW_FORWARD + 1u], f2 = m[RF_INSTANCE_ROW_FORWARD + 2u];

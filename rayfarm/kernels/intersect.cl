@@ -6,8 +6,9 @@
  * Traversal B (ordered): near child first by the split axis stored in `extra`,
  * with a small stack sized at build time to the tree's depth (RF_STACK_SIZE).
  *
- * Closest hits break ties in t by the smaller leaf index, so both traversals
- * return the same (t, leaf) for every ray, whatever order they visit leaves in.
+ * A closest hit's key is max(triangle t, its leaf box's entry distance), ties going
+ * to the smaller leaf index, so both traversals return the same (key, leaf) for every
+ * ray, whatever order they visit leaves in (the derivation is at RF_CULL_SCALE).
  */
 
 /* No contraction of a*b - c*d into fma: the watertight edge functions of two
@@ -29,13 +30,34 @@ typedef char rf_check_node_words_extra[(RF_NODE_WORD_EXTRA == 7) ? 1 : -1];
  * factor that makes a float32 slab exit distance conservative (pbrt-v4). */
 #define RF_SLAB_FAR_SCALE 1.0000003576278687f
 
-/* Box culling compares a box's entry distance with the best hit so far. Both are
- * rounded, differently: a flat box's computed entry can exceed the computed t of
- * the very triangle it holds by a few ulps (seen on Conference: 2 ulps at
- * t = 1554). Culling against tmax * (1 + 2^-16) keeps every triangle whose t ties
- * or beats the best within 128 ulps, so A and B both return the lexicographic
- * minimum (t, leaf) and give bit-identical images. The triangle test itself
- * still uses the exact tmax. */
+/* Box culling compares a box's computed entry distance tn with the best key so far
+ * (times this scale). Why A and B return the same closest hit within a mesh, with any
+ * scale >= 1:
+ * 1. A hit's key is max(t, tn of its leaf box) (rf_hit_key): both are functions of the
+ *    ray and the leaf alone, so the minimal (key, leaf) over the leaves the walk can
+ *    reach is one pair, whatever the order.
+ * 2. Every node box holds its children's exactly (unions of float32 corners; check_bvh's
+ *    "contain" rule refuses a tree where one does not), and tn only grows from a box to
+ *    the boxes inside it: per axis fl(fl(near - o) * inv_d) is monotone in the near plane
+ *    (IEEE rounding is monotone), a NaN axis (0 * inf) is dropped from the max, and the
+ *    max of smaller terms is smaller. So every ancestor of the minimal leaf has
+ *    tn <= its tn <= the minimal key <= the best key so far: never culled by tmax,
+ *    in A's skip test, B's descent or B's pop. The other half of the slab test
+ *    (tn <= tf * RF_SLAB_FAR_SCALE) does not depend on the walk: it decides which leaves
+ *    can be reached at all, the same for both.
+ * 3. So both walks reach the minimal leaf, take it, and keep it.
+ * With the triangle's t as the key (before) no scale was enough: a computed t is off by
+ * ~eps |v - o| / |d| on triangles much larger than t, not by a share of t. This scale
+ * was fitted to 2 ulps seen on Conference; measured since (bench/extremes/degenerate.py,
+ * coplanar overlapping squares 1e2 to 1e5 times the origin's distance): t as the key gave
+ * A != B on 22 % of single-level rays at this scale (38 % at 1), 3.7 % of two-level
+ * rays and 1.2 % of subpixels of an image; the key gives 0 at this scale and at 1.
+ * What the scale still does: the top level (instances.cl) does not fold an instance
+ * box's entry into the key, so across instances A = B rests on this margin and the
+ * world boxes' 2^-20 padding (tlas.BOX_PAD): measured, not derived: 0 A != B on six
+ * coplanar instances turned in a tilted plane, at this scale and at 1. Any-hit culling
+ * uses it too (a box entered just past tmax is still tested); the triangle test itself
+ * uses the exact tmax. */
 #define RF_CULL_SCALE 1.0000152587890625f
 
 #define RF_NO_HIT 0xffffffffu
@@ -130,7 +152,7 @@ inline int rf_slab_t(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t
  * Traversal A uses this one: measured by process CPU time on the benchmark
  * rays, +17% for closest hit and +10% for AO; in traversal B the float4 form
  * was 33% slower, so B tests its two children with rf_slab2 below. */
-inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
+RF_INLINE int rf_slab_enter(float4 lo, float4 hi, const rf_ray* r, float tmax, float* t_enter)
 {
     int4 m = (int4)(r->neg, 0);
     float4 o4 = (float4)(r->o, 0.0f), inv4 = (float4)(r->inv_d, 0.0f);
@@ -145,7 +167,15 @@ inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
     tf = rf_min_nan(tf, tf4.y);
     tf = rf_min_nan(tf, tf4.z);
     tf = rf_min_nan(tmax * RF_CULL_SCALE, tf * RF_SLAB_FAR_SCALE);
+    *t_enter = tn;
     return tn <= tf;
+}
+
+/* rf_slab_enter without the entry distance (any hit, and the top level's walks). */
+inline int rf_slab(float4 lo, float4 hi, const rf_ray* r, float tmax)
+{
+    float tn;
+    return rf_slab_enter(lo, hi, r, tmax, &tn);
 }
 
 /* (v[kx], v[ky], v[kz]) by a branch on the ray's constant permutation id: one
@@ -165,6 +195,10 @@ inline float3 rf_permute(float3 v, int perm)
 /* Watertight ray/triangle test (Woop, Benthin, Wald, JCGT 2013). Returns 1 and
  * t when the ray hits triangle `leaf` with 0 < t <= tmax. Edge functions that
  * are exactly 0 count as inside for both neighbours, so nothing slips through.
+ * The interval (0, tmax] is closed at tmax on purpose: closest hit keeps a tie at
+ * t == best_t for its leaf tie-break, and any hit (AO) counts a triangle exactly at
+ * the radius as occluding, as the float64 reference (brute_any_hit) and Embree's
+ * tfar do; t = 0 (a ray starting on the surface) is never a hit.
  * The three vertices are processed as lanes of float3s (X, Y, Z = sheared x, y,
  * z of A, B, C); each lane's rounding is the paper's scalar rounding. */
 inline int rf_triangle(__global const float4* tris, uint leaf, const rf_ray* r, float tmax,
@@ -193,6 +227,14 @@ inline int rf_triangle(__global const float4* tris, uint leaf, const rf_ray* r, 
     return 1;
 }
 
+/* The closest-hit key of a triangle hit at computed t whose leaf box the ray enters
+ * at computed t_leaf: the later of the two (see RF_CULL_SCALE). Both numbers depend
+ * on the ray and the leaf only, never on the walk, so the key does not either. */
+inline float rf_hit_key(float t, float t_leaf)
+{
+    return t_leaf > t ? t_leaf : t;
+}
+
 /* Keep (t, leaf) if it is nearer, or equally near with a smaller leaf index. */
 inline void rf_take_if_nearer(float t, uint leaf, float* best_t, uint* best_leaf)
 {
@@ -204,14 +246,15 @@ inline void rf_take_if_nearer(float t, uint leaf, float* best_t, uint* best_leaf
 
 /* One step of traversal A at node *i: a missed box skips its subtree (node_count
  * nodes, (node_count + 1) / 2 leaves), a hit one is entered. Returns 1 when node
- * *i was a leaf whose box the ray hits, with its leaf index in *hit_leaf. */
-RF_INLINE int rf_skip_step(__global const float4* nodes, const rf_ray* r, float tmax, uint* i, uint* leaf,
-                        uint* hit_leaf)
+ * *i was a leaf whose box the ray hits, with its leaf index in *hit_leaf and the
+ * box's entry distance in *t_enter. */
+RF_INLINE int rf_skip_step_enter(__global const float4* nodes, const rf_ray* r, float tmax, uint* i, uint* leaf,
+                                 uint* hit_leaf, float* t_enter)
 {
     float4 lo, hi;
     rf_load_node(nodes, *i, &lo, &hi);
     uint count = as_uint(lo.w);
-    if (!rf_slab(lo, hi, r, tmax)) {
+    if (!rf_slab_enter(lo, hi, r, tmax, t_enter)) {
         *i += count;
         *leaf += (count + 1u) / 2u;
         return 0;
@@ -222,6 +265,14 @@ RF_INLINE int rf_skip_step(__global const float4* nodes, const rf_ray* r, float 
     *hit_leaf = *leaf;
     *leaf += 1u;
     return 1;
+}
+
+/* rf_skip_step_enter without the entry distance (any hit, the top level's walks). */
+RF_INLINE int rf_skip_step(__global const float4* nodes, const rf_ray* r, float tmax, uint* i, uint* leaf,
+                           uint* hit_leaf)
+{
+    float t_enter;
+    return rf_skip_step_enter(nodes, r, tmax, i, leaf, hit_leaf, &t_enter);
 }
 
 /* Traversal A, any hit: stops at the first triangle hit with t <= tmax. */
@@ -237,17 +288,18 @@ inline int rf_any_hit_skip(__global const float4* nodes, __global const float4* 
     return 0;
 }
 
-/* Traversal A, closest hit: the same walk, shrinking tmax as hits are found. */
+/* Traversal A, closest hit: the same walk, shrinking tmax as hits are found; a
+ * hit's t is its key (rf_hit_key). */
 inline uint rf_closest_skip(__global const float4* nodes, __global const float4* tris, uint n_nodes,
                             const rf_ray* r, float* best_t)
 {
     uint i = 0u, leaf = 0u, hit_leaf, best_leaf = RF_NO_HIT;
-    float t;
+    float t, t_leaf;
     float3 uvw;
     while (i < n_nodes)
-        if (rf_skip_step(nodes, r, *best_t, &i, &leaf, &hit_leaf) &&
+        if (rf_skip_step_enter(nodes, r, *best_t, &i, &leaf, &hit_leaf, &t_leaf) &&
             rf_triangle(tris, hit_leaf, r, *best_t, &t, &uvw))
-            rf_take_if_nearer(t, hit_leaf, best_t, &best_leaf);
+            rf_take_if_nearer(rf_hit_key(t, t_leaf), hit_leaf, best_t, &best_leaf);
     return best_leaf;
 }
 
@@ -288,10 +340,10 @@ inline uint rf_neg_bits(const rf_ray* r)
  * `extra` is the split axis): both children's boxes are tested; the near one (by
  * the split axis and the sign of d along it) is visited first and, when both are
  * hit, the far one is pushed with its entry distance, so it is skipped on pop once
- * a nearer hit is known. Returns 1 with *i the next node, 0 when neither is hit.
- * The stack holds at most one entry per tree level. */
-RF_INLINE int rf_ordered_descend(__global const float4* nodes, const rf_ray* r, float tmax, uint neg_bits, float4 hi,
-                              uint* i, uint* stack, float* stack_t, int* sp)
+ * a nearer hit is known. Returns 1 with *i the next node and *t_i its entry
+ * distance, 0 when neither is hit. The stack holds at most one entry per tree level. */
+RF_INLINE int rf_ordered_descend_enter(__global const float4* nodes, const rf_ray* r, float tmax, uint neg_bits,
+                                       float4 hi, uint* i, float* t_i, uint* stack, float* stack_t, int* sp)
 {
     uint left = *i + 1u;
     float4 llo, lhi, rlo, rhi;
@@ -309,10 +361,20 @@ RF_INLINE int rf_ordered_descend(__global const float4* nodes, const rf_ray* r, 
         stack_t[*sp] = right_first ? tl : tr;
         *sp += 1;
         *i = right_first ? right : left;
+        *t_i = right_first ? tr : tl;
     } else {
         *i = hit_l ? left : right;
+        *t_i = hit_l ? tl : tr;
     }
     return 1;
+}
+
+/* rf_ordered_descend_enter without the entry distance (any hit, the top level's walks). */
+RF_INLINE int rf_ordered_descend(__global const float4* nodes, const rf_ray* r, float tmax, uint neg_bits, float4 hi,
+                                 uint* i, uint* stack, float* stack_t, int* sp)
+{
+    float t_i;
+    return rf_ordered_descend_enter(nodes, r, tmax, neg_bits, hi, i, &t_i, stack, stack_t, sp);
 }
 
 /* The next pushed subtree whose entry distance may still beat tmax, into *i;
@@ -329,9 +391,10 @@ RF_INLINE int rf_ordered_pop(const uint* stack, const float* stack_t, int* sp, f
     return 0;
 }
 
-/* Traversal B, closest hit: near child first (rf_ordered_descend); a leaf's
- * triangle index is its `extra` word. The node is reloaded after each step rather
- * than carried: an L1 hit, and fewer conditional moves (+3-5 % by CPU time). */
+/* Traversal B, closest hit: near child first (rf_ordered_descend_enter); a leaf's
+ * triangle index is its `extra` word, and t_node, the entry distance of node i,
+ * gives the hit's key (rf_hit_key) at a leaf. The node is reloaded after each step
+ * rather than carried: an L1 hit, and fewer conditional moves (+3-5 % by CPU time). */
 inline uint rf_closest_ordered(__global const float4* nodes, __global const float4* tris, uint n_nodes,
                                const rf_ray* r, float* best_t)
 {
@@ -339,24 +402,25 @@ inline uint rf_closest_ordered(__global const float4* nodes, __global const floa
     float stack_t[RF_STACK_SIZE];
     int sp = 0;
     uint i = 0u, best_leaf = RF_NO_HIT, neg_bits = rf_neg_bits(r);
-    float t;
+    float t, t_node;
     float3 uvw;
     float4 lo, hi;
     if (n_nodes == 0u)
         return best_leaf;
     rf_load_node(nodes, i, &lo, &hi);
-    if (!rf_slab_t(lo, hi, r, *best_t, &t))
+    if (!rf_slab_t(lo, hi, r, *best_t, &t_node))
         return best_leaf;
     for (;;) {
         if (as_uint(lo.w) == 1u) {
             if (rf_triangle(tris, as_uint(hi.w), r, *best_t, &t, &uvw))
-                rf_take_if_nearer(t, as_uint(hi.w), best_t, &best_leaf);
-        } else if (rf_ordered_descend(nodes, r, *best_t, neg_bits, hi, &i, stack, stack_t, &sp)) {
+                rf_take_if_nearer(rf_hit_key(t, t_node), as_uint(hi.w), best_t, &best_leaf);
+        } else if (rf_ordered_descend_enter(nodes, r, *best_t, neg_bits, hi, &i, &t_node, stack, stack_t, &sp)) {
             rf_load_node(nodes, i, &lo, &hi);
             continue;
         }
         if (!rf_ordered_pop(stack, stack_t, &sp, *best_t, &i))
             return best_leaf;
+        t_node = stack_t[sp];
         rf_load_node(nodes, i, &lo, &hi);
     }
 }
@@ -415,14 +479,29 @@ inline uint rf_closest(__global const float4* nodes, __global const float4* tris
 #endif
 }
 
+/* RF_EXTENT_SHARE of the triangle's extent from p joins p's error magnitudes, so
+ * rf_offset_ray's gamma(64) lifts the AO origin by gamma(8) of it too: the watertight
+ * test's t for a ray leaving p is off by a few eps times |v - p|, whatever the frame.
+ * Without it a plane tilted 1e-3 from a coordinate plane through the frame's centre
+ * (there |u v0| + |v v1| + |w v2| along n is 1e-3 of its size) self-hit on 12 % of its
+ * AO rays; gamma(1), gamma(2), gamma(4) of the extent left 0.2 %, 3e-5 and 0 of 1.2e7
+ * (bench/extremes/contact.py, "plane 1e-3 from a coordinate plane"). The cost is on
+ * the leaking side: up to gamma(8) of a triangle's size more lift, which matters only
+ * for triangles much larger than their distance to a contact (contact.py, "smallest
+ * correct crease"). */
+#define RF_EXTENT_SHARE 0.125f
+
 /* Hit point from barycentrics (more exact than o + t d), the magnitudes that
- * bound its rounding error, and the unit geometric normal facing the ray. */
+ * bound its rounding error and the watertight t of rays leaving it (above), and
+ * the unit geometric normal facing the ray. */
 inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d,
                        float3* p, float3* p_abs, float3* n)
 {
     float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
     *p = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
-    *p_abs = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2);
+    float3 extent = fmax(fmax(fabs(v0 - *p), fabs(v1 - *p)), fabs(v2 - *p));
+    *p_abs = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2) +
+             (float3)(RF_EXTENT_SHARE * fmax(fmax(extent.x, extent.y), extent.z));
     float3 ng = normalize(cross(v1 - v0, v2 - v0));
     *n = dot(ng, d) > 0.0f ? -ng : ng;
 }

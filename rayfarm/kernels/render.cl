@@ -62,18 +62,27 @@ inline uint rf_subpixel_key(uint seed, uint frame, uint X, uint Y, uint k)
  *    k = 16 still self-hits on a 2e6-wide plane, 32 and 64 never did in 3.7e7
  *    rays (tests/kernels/test_render.py); we take 64 (offset 3.8e-6 |v|);
  * 2. step a further 256*|n| ulps per coordinate away from the surface
- *    (Waechter & Binder, Ray Tracing Gems ch. 6), or 2^-16 n near the origin,
- *    which also covers the rounding of the AO ray's own t. */
+ *    (Waechter & Binder, Ray Tracing Gems ch. 6). Where a coordinate is below
+ *    2^-20 of the largest error magnitude its ulps are too small to count (zero,
+ *    or denormal): there the step is 256 ulps of that threshold instead. W&B use a
+ *    fixed 2^-16 below |p| = 1/32, which is scale-dependent: in a wedge 1e-2 across
+ *    (its centred frame all below 1/32) it lifted the origin 1.5e-5, 15 times its
+ *    distance from the crease, and light leaked into the 30, 5 and 1 degree creases
+ *    (AO 0.93 for 0.067 at 30; bench/extremes/contact.py, "crease 30 deg at scale 1e-6").
+ * Single-level p_abs also carries gamma(8) of the triangle's extent (RF_EXTENT_SHARE
+ * in intersect.cl). The trade against leaking is measured in bench/extremes/contact.py
+ * ("the offset x m"): self-hits on open planes appear at m = 1/4 (451 of 1.5e7 AO rays)
+ * and none from m = 1/2; light leaks under a plate leaning at 5 degrees within a distance
+ * of the contact that grows as m (3.2e-5 of a 2-long plate at m = 1). */
 inline float3 rf_offset_ray(float3 p, float3 p_abs, float3 n)
 {
     float dist = dot(fabs(n), RF_GAMMA(64) * p_abs);
     p = p + dist * n;
-    const float origin = 1.0f / 32.0f;
-    const float float_scale = 1.0f / 65536.0f;
     const float int_scale = 256.0f;
+    float near = 0x1.0p-20f * fmax(fmax(p_abs.x, p_abs.y), p_abs.z);
     int3 of_i = convert_int3(int_scale * n);
     float3 p_i = as_float3(as_int3(p) + select(of_i, -of_i, p < 0.0f));
-    return select(p_i, p + float_scale * n, fabs(p) < origin);
+    return select(p_i, p + (int_scale * 0x1.0p-23f * near) * n, fabs(p) < near);
 }
 
 inline float rf_ao_tmax(float radius)
@@ -91,33 +100,52 @@ inline float3 rf_to_world(float4 s, float3 b1, float3 b2, float3 n)
     return s.x * b1 + s.y * b2 + s.z * n;
 }
 
+/* Compensated (Kahan) summation: *sum + *comp holds the float32 running sum together
+ * with the low-order bits each addition dropped (comp is their negative), so a sum of
+ * n positive terms is off by about 2 ulps instead of growing like sqrt(n) ulps. Plain
+ * float32 `acc +=` over 4096 ring or uniform weights drifted by 5e-6 from the float64
+ * sum (bench/extremes/accumulation.py). Needs IEEE evaluation (no fast-math reassociation):
+ * the programs are built with -cl-std=CL1.2 only. */
+inline void rf_kahan_add(float* sum, float* comp, float x)
+{
+    float y = x - *comp;
+    float t = *sum + y;
+    *comp = (t - *sum) - y;
+    *sum = t;
+}
+
 /* Ambient occlusion at p (offset origin o) with normal n: the sampler's estimator over
- * samples first .. first + n_samples (first > 0 only for extensible samplers). */
+ * samples first .. first + n_samples (first > 0 only for extensible samplers). Weights
+ * are summed with Kahan compensation, counts in an integer (exact), so the estimate is
+ * within a few float32 roundings of its float64 value at any sample count. */
 inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key, uint first, uint n_samples,
                                   __global const float* cells, float radius)
 {
     float3 b1, b2;
     rf_tangent_frame(n, &b1, &b2);
     float tmax = rf_ao_tmax(radius);
-    float acc = 0.0f;
+    float acc = 0.0f, comp = 0.0f;
+    uint unoccluded = 0u;
     for (uint i = 0u; i < n_samples; ++i) {
         float4 s = rf_sample(first + i, n_samples, key, cells);
         rf_ray ray = rf_make_ray(o, rf_to_world(s, b1, b2, n));
         int occluded = rf_scene_any(RF_SCENE_ARGS, &ray, tmax);
 #if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
-        acc += occluded ? s.w : 0.0f;
+        if (occluded)
+            rf_kahan_add(&acc, &comp, s.w);
 #elif RF_SAMPLER == RF_SAMPLER_UNIFORM
-        acc += occluded ? 0.0f : s.w;
+        if (!occluded)
+            rf_kahan_add(&acc, &comp, s.w);
 #else
-        acc += occluded ? 0.0f : 1.0f;
+        unoccluded += occluded ? 0u : 1u;
 #endif
     }
 #if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
-    return fmax(0.0f, 1.0f - acc);
+    return fmax(0.0f, (1.0f - acc) + comp);  /* 1 - (acc - comp) */
 #elif RF_SAMPLER == RF_SAMPLER_UNIFORM
-    return acc;
+    return acc - comp;
 #else
-    return acc / (float)n_samples;
+    return (float)unoccluded / (float)n_samples;
 #endif
 }
 
@@ -226,21 +254,28 @@ __kernel void primary_pass(RF_SCENE_PARAMS, __global const float4* albedo,
 __kernel void ao_pass(RF_SCENE_PARAMS, __global const float* cells, const uint n_samples,
                       const uint x0s, const uint y0s, const uint ws, const uint k,
                       const uint seed, const uint frame, const float radius, const uint first,
-                      __global const uint* items, const uint n_items, __global const float4* origins,
-                      __global const float4* normals, __global const float4* colours, __global float4* out)
+                      const uint n_passes, __global const uint* items, const uint n_items,
+                      __global const float4* origins, __global const float4* normals,
+                      __global const float4* colours, __global float4* out)
 {
+    /* n_passes consecutive passes in one launch (a round: the active set only changes
+     * between rounds, so this traces nothing a pass-by-pass loop would not);
+     * out[g * n_passes + p] is pass p's value */
     uint g = get_global_id(0);
     if (g >= n_items)
         return;
     uint idx = items[g];
     float4 origin = origins[idx], colour = colours[idx];
-    if (origin.w == 0.0f) {
-        out[g] = (float4)(colour.xyz, 0.0f);
-        return;
-    }
     uint key = rf_subpixel_key(seed, frame, x0s + idx % ws, y0s + idx / ws, k);
-    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normals[idx].xyz, key, first, n_samples, cells, radius);
-    out[g] = (float4)(colour.xyz * ao, ao);
+    for (uint p = 0u; p < n_passes; ++p) {
+        if (origin.w == 0.0f) {
+            out[g * n_passes + p] = (float4)(colour.xyz, 0.0f);
+            continue;
+        }
+        float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normals[idx].xyz, key, first + p * n_samples,
+                                        n_samples, cells, radius);
+        out[g * n_passes + p] = (float4)(colour.xyz * ao, ao);
+    }
 }
 
 /* Closest hit of arbitrary rays: t (INFINITY on a miss), global leaf (RF_NO_HIT)

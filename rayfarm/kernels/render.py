@@ -444,7 +444,7 @@ def _render_to_error(scene, camera, settings, tile, frame, instances, translate)
     mf = cl.mem_flags
     subpixels = ws * hs
     origins, normals, colours = (cl.Buffer(scene.context, mf.READ_WRITE, subpixels * 16) for _ in range(3))
-    out_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, subpixels * 16)
+    out_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, subpixels * 16 * adaptive.BLOCKS)
     items_buf = cl.Buffer(scene.context, mf.READ_ONLY, subpixels * 4)
     hit_w = np.empty((subpixels, 4), dtype=np.float32)
     grey = _grey_albedo(settings)
@@ -459,30 +459,32 @@ def _render_to_error(scene, camera, settings, tile, frame, instances, translate)
                            np.float32(1.0 if grey is None else grey), background]
     ao_args = head + [_cells_buffer(scene.context, settings.sampler, settings.samples), n(used), *where, n(k), *keys,
                       radius]
+    # One launch per round of BLOCKS passes (the active set changes only between rounds);
+    # with pixel jitter every pass has its own primary rays, so one launch per pass.
+    batch = 1 if settings.pixel_jitter else adaptive.BLOCKS
     primary = ao = 0
-    items = None
-    for pass_index in range(passes.limit):
+    for start_pass in range(0, passes.limit, batch):
         if passes.active.size == 0:
             break
-        if items is None or len(items) != passes.active.size * k * k:  # the active set changed
-            items = passes.items()
-            cl.enqueue_copy(scene.queue, items_buf, items)
-        count, first = len(items), n(pass_index * used)
-        out = np.empty((count, 4), dtype=np.float32)
-        retrace = pass_index == 0 or settings.pixel_jitter
+        items = passes.items()
+        cl.enqueue_copy(scene.queue, items_buf, items)
+        count, first = len(items), n(start_pass * used)
+        out = np.empty((count, batch, 4), dtype=np.float32)
+        retrace = start_pass == 0 or settings.pixel_jitter
         with _launch_lock:
             if retrace:
                 primary_kernel(scene.queue, (count,), None, *primary_args, first, items_buf, n(count), origins,
                                normals, colours)
-            ao_kernel(scene.queue, (count,), None, *ao_args, first, items_buf, n(count), origins, normals, colours,
-                      out_buf)
+            ao_kernel(scene.queue, (count,), None, *ao_args, first, n(batch), items_buf, n(count), origins,
+                      normals, colours, out_buf)
         if retrace:
             cl.enqueue_copy(scene.queue, hit_w, origins)
             primary += count
         cl.enqueue_copy(scene.queue, out, out_buf)
         scene.queue.finish()
-        ao += int(np.count_nonzero(hit_w[items, 3] > 0)) * used
-        passes.add(pass_index, out)
+        ao += int(np.count_nonzero(hit_w[items, 3] > 0)) * used * batch
+        for p in range(batch):
+            passes.add(start_pass + p, out[:, p])
     stats = TileStats(primary_rays=primary, ao_rays=ao, seconds=time.perf_counter() - start,
                       samples_per_hit=used, passes_mean=float(passes.n.mean()))
     return passes.image(), stats
