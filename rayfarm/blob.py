@@ -75,12 +75,13 @@ def _dtype_to_json(dtype: np.dtype):
 
 
 def _dtype_from_json(spec) -> np.dtype:
-    """The dtype described by :func:`_dtype_to_json` (no eval of arbitrary objects)."""
+    """The dtype described by :func:`_dtype_to_json` (no eval of arbitrary objects);
+    ValueError for anything else."""
     if isinstance(spec, str):
-        return np.dtype(spec)
+        return _np_dtype(spec)
     if not isinstance(spec, dict):
-        raise ValueError(f"bad dtype description {spec!r}")
-    return np.dtype(
+        raise ValueError(f"bad dtype description {str(spec)[:80]}")
+    return _np_dtype(
         {
             "names": [str(n) for n in spec["names"]],
             "formats": [str(f) for f in spec["formats"]],
@@ -88,6 +89,15 @@ def _dtype_from_json(spec) -> np.dtype:
             "itemsize": int(spec["itemsize"]),
         }
     )
+
+
+def _np_dtype(spec) -> np.dtype:
+    """``np.dtype(spec)``, any failure a ValueError: numpy parses a subarray shape such as
+    ``"(01,)<f4"`` with ``ast.literal_eval`` and lets its SyntaxError out (found by atheris)."""
+    try:
+        return np.dtype(spec)
+    except Exception as exc:  # noqa: BLE001 - numpy's parser raises TypeError, ValueError, SyntaxError, ...
+        raise ValueError(f"bad dtype {str(spec)[:80]!r}: {type(exc).__name__}") from None
 
 
 def _little_endian(array: np.ndarray) -> np.ndarray:
@@ -124,7 +134,8 @@ def unpack(blob, kind: str, what: str = "blob"):
 
     Arrays are read-only views into ``blob`` (zero copy). Raises
     :class:`CacheIntegrityError` naming ``what`` on a bad magic, a digest mismatch, a
-    truncation or a malformed header.
+    truncation or a malformed header, and nothing else for any bytes. ``meta`` is
+    whatever JSON the header holds: the caller checks its fields.
     """
     view = memoryview(blob)
     if len(view) < _PREFIX or bytes(view[: len(MAGIC)]) != MAGIC:
@@ -149,5 +160,6 @@ def unpack(blob, kind: str, what: str = "blob"):
             dtype = _dtype_from_json(entry["dtype"])
             arrays[entry["name"]] = np.frombuffer(data[start : start + nbytes], dtype=dtype).reshape(entry["shape"])
         return header["meta"], arrays
-    except (ValueError, KeyError, TypeError, AttributeError, struct.error) as exc:
-        raise CacheIntegrityError(f"{what}: malformed header ({exc})") from None
+    except (ValueError, KeyError, TypeError, AttributeError, OverflowError, RecursionError, struct.error) as exc:
+        # OverflowError: an offset of 1e400 or Infinity; RecursionError: JSON nested too deep
+        raise CacheIntegrityError(f"{what}: malformed header ({type(exc).__name__}: {str(exc)[:200]})") from None

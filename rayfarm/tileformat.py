@@ -83,19 +83,44 @@ def encode_tile(rgba: np.ndarray, stats: dict) -> bytes:
     return MAGIC + struct.pack("<I", len(head)) + head + zlib.compress(raw, ZLIB_LEVEL)
 
 
-def decode_tile(blob: bytes):
-    """(float32 ``(h, w, 4)``, header) from a blob; CacheIntegrityError if it is damaged
-    or holds a NaN or Inf pixel."""
-    if blob is None or blob[:4] != MAGIC or len(blob) < 8:
-        raise CacheIntegrityError("tile result is missing or not a rayfarm tile blob")
+def _read_header(blob: bytes):
+    """(header, header length) of a tile blob, its sizes checked before any arithmetic.
+
+    The header is only as trustworthy as whoever wrote the Redis key: ``h`` and ``w``
+    must be positive integers and ``channels`` 4 or 5 (a string ``h`` once made
+    ``h * w * 4`` a gigabyte string), ``sha256`` a string, and a header nested past
+    the JSON parser's recursion limit is unreadable, not a crash.
+    """
     (head_len,) = struct.unpack("<I", blob[4:8])
     try:
         header = json.loads(blob[8 : 8 + head_len])
-        expected = header["h"] * header["w"] * header["channels"] * 4
-    except (ValueError, KeyError, TypeError) as exc:
-        raise CacheIntegrityError(f"tile result header is unreadable: {exc}") from exc
+    except (ValueError, RecursionError) as exc:
+        raise CacheIntegrityError(f"tile result header is unreadable: {str(exc)[:200]}") from None
+    if not isinstance(header, dict):
+        raise CacheIntegrityError(f"tile result header is a JSON {type(header).__name__}, not an object")
+    for key in ("h", "w", "channels"):
+        value = header.get(key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise CacheIntegrityError(f"tile result header: {key} = {str(value)[:40]!r} is not a positive integer")
     if header["channels"] not in (CHANNELS, ERROR_CHANNELS):
-        raise CacheIntegrityError(f"tile result has {header['channels']!r} channels, not {CHANNELS} or {ERROR_CHANNELS}")
+        raise CacheIntegrityError(f"tile result has {header['channels']!r} channels, "
+                                  f"not {CHANNELS} or {ERROR_CHANNELS}")
+    if not isinstance(header.get("sha256"), str):
+        raise CacheIntegrityError("tile result header has no sha256")
+    return header, head_len
+
+
+def decode_tile(blob: bytes):
+    """(float32 ``(h, w, 4)``, header) from a blob; CacheIntegrityError if it is damaged
+    or holds a NaN or Inf pixel.
+
+    Any bytes at all give one of those two outcomes, never another exception (the
+    header is checked field by field, :func:`_read_header`).
+    """
+    if blob is None or blob[:4] != MAGIC or len(blob) < 8:
+        raise CacheIntegrityError("tile result is missing or not a rayfarm tile blob")
+    header, head_len = _read_header(blob)
+    expected = header["h"] * header["w"] * header["channels"] * 4
     if expected > MAX_RAW_BYTES:
         raise CacheIntegrityError(f"tile result claims {expected} bytes, over the cap")
     inflater = zlib.decompressobj()

@@ -76,14 +76,22 @@ def cmd_devices(args) -> int:
 
 
 def load_camera_entry(cameras_file, name: str) -> dict:
-    """The named entry of a cameras TOML, with ``mesh`` resolved to an absolute path."""
+    """The named entry of a cameras TOML, with ``mesh`` resolved to an absolute path.
+
+    Raises :class:`JobSpecError` for anything wrong with the file or the entry, never
+    another exception: unreadable or not UTF-8, not TOML, no such camera, or a key that
+    is not what it should be (``position``, ``look_at``, ``up``: 3 finite numbers;
+    ``fov``: a finite number; ``ao_radius``: a positive number or ``inf``, never NaN;
+    ``mesh``: a path).
+    """
+    from rayfarm.scene.jobspec import loads_toml
+
     path = Path(cameras_file)
     try:
-        table = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise JobSpecError(f"cannot read cameras file {path}: {exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise JobSpecError(f"cameras file {path} is not valid TOML: {exc}") from exc
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise JobSpecError(f"cannot read cameras file {path}: {exc}") from None
+    table = loads_toml(text, source=f"cameras file {path}")
     if name not in table:
         raise JobSpecError(f"camera {name!r} is not in {path}; it has: {', '.join(table) or 'nothing'}")
     if not isinstance(table[name], dict):
@@ -92,16 +100,43 @@ def load_camera_entry(cameras_file, name: str) -> dict:
     missing = [k for k in ("position", "look_at") if k not in entry]
     if missing:
         raise JobSpecError(f"camera {name!r} in {path} lacks {', '.join(missing)}")
-    wrong = [f"{k} must be 3 numbers, got {entry[k]!r}" for k in ("position", "look_at", "up")
-             if k in entry and not _is_vec3(entry[k])]
-    if "fov" in entry and not _is_number(entry["fov"]):
-        wrong.append(f"fov must be a number of degrees, got {entry['fov']!r}")
+    wrong = _entry_problems(entry)
     if wrong:
         raise JobSpecError(wrong, source=f"camera {name!r} in {path}")
     if "mesh" in entry:
         # mesh paths are relative to the folder that holds scenes/, i.e. two up
-        entry["mesh"] = str((path.resolve().parent.parent / entry["mesh"]).resolve())
+        try:
+            entry["mesh"] = str((path.resolve().parent.parent / entry["mesh"]).resolve())
+        except (OSError, ValueError) as exc:  # e.g. an embedded NUL byte
+            raise JobSpecError(f"mesh {entry['mesh']!r} is not a usable path: {exc}",
+                               source=f"camera {name!r} in {path}") from None
     return entry
+
+
+def _entry_problems(entry: dict) -> list:
+    """What is wrong with a camera entry's values (TOML writes ``nan`` and ``inf`` too)."""
+    from rayfarm.scene.jobspec import _short
+
+    wrong = [f"{k} must be 3 numbers, got {_short(entry[k])}" for k in ("position", "look_at", "up")
+             if k in entry and not _is_vec3(entry[k])]
+    wrong += [f"{k} must be 3 finite numbers, got {entry[k]!r}" for k in ("position", "look_at", "up")
+              if k in entry and _is_vec3(entry[k]) and not all(map(_is_finite, entry[k]))]
+    if "fov" in entry and not (_is_number(entry["fov"]) and _is_finite(entry["fov"])):
+        wrong.append(f"fov must be a number of degrees (finite), got {_short(entry['fov'])}")
+    radius = entry.get("ao_radius", 1.0)
+    if radius != "inf" and not (_is_number(radius) and radius > 0):  # NaN > 0 is false
+        wrong.append(f'ao_radius must be a positive number, or inf (or "inf") for sky light, got {_short(radius)}')
+    if "mesh" in entry and not (isinstance(entry["mesh"], str) and entry["mesh"].strip()):
+        wrong.append(f"mesh must be a path, got {_short(entry['mesh'])}")
+    return wrong
+
+
+def _is_finite(value) -> bool:
+    """A number that is a finite float (an integer too large for a float is not)."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def _is_number(value) -> bool:
@@ -118,6 +153,7 @@ def _camera_and_entry(args):
     """(Camera, camera entry or {}) from --camera/--cameras or --position/--look-at."""
     from rayfarm.scene.camera import Camera
 
+    _check_finite_options(args)
     entry = {}
     if args.camera:
         if not args.cameras:
@@ -132,6 +168,16 @@ def _camera_and_entry(args):
     camera = Camera(tuple(map(float, position)), tuple(map(float, look_at)), tuple(map(float, up)), float(fov))
     _check_camera(camera)
     return camera, entry
+
+
+def _check_finite_options(args) -> None:
+    """--position, --look-at, --up and --fov finite (argparse's float() takes 'nan' and 'inf')."""
+    given = {"--position": args.position, "--look-at": args.look_at, "--up": args.up,
+             "--fov": None if args.fov is None else [args.fov]}
+    wrong = [f"{flag} {' '.join(map(str, values))}: must be finite (not nan or inf)"
+             for flag, values in given.items() if values is not None and not all(map(math.isfinite, values))]
+    if wrong:
+        raise JobSpecError(wrong, source="render-still options")
 
 
 def _check_camera(camera) -> None:

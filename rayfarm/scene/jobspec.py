@@ -229,7 +229,11 @@ def _copy_transform(t):
 
 
 def load_job(path, out_root=".") -> Job:
-    """Read and validate a TOML job file; every problem goes into one ``JobSpecError``."""
+    """Read and validate a TOML job file; every problem goes into one ``JobSpecError``.
+
+    Any file at all (unreadable, not UTF-8, not TOML, nested too deeply) gives a
+    ``JobSpecError``, never another exception.
+    """
     path = Path(path)
     source = str(path)
     try:
@@ -238,11 +242,24 @@ def load_job(path, out_root=".") -> Job:
         raise JobSpecError([f"job file not found: {path}"], source=source) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise JobSpecError([f"cannot read the job file: {exc}"], source=source) from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise JobSpecError([f"not valid TOML: {exc}"], source=source) from None
+    data = loads_toml(text, source)
     return parse_job(data, base_dir=path.resolve().parent, out_root=out_root, source=source)
+
+
+def loads_toml(text: str, source: str) -> dict:
+    """``tomllib.loads(text)``; a ``JobSpecError`` naming ``source`` if it is not TOML.
+
+    Two failures are not TOMLDecodeErrors: tomllib parses nested arrays and inline
+    tables recursively, so a few hundred levels (``x = [[[...]]]``) exhaust Python's
+    stack (RecursionError), and an integer of over 4300 digits is a plain ValueError
+    from ``int()`` (CPython's limit on converting digit strings).
+    """
+    try:
+        return tomllib.loads(text)
+    except ValueError as exc:  # TOMLDecodeError is a ValueError
+        raise JobSpecError([f"not valid TOML: {str(exc)[:300]}"], source=source) from None
+    except RecursionError:
+        raise JobSpecError(["not valid TOML here: arrays or inline tables nested too deeply"], source=source) from None
 
 
 def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
@@ -376,7 +393,11 @@ def _check_number(problems, where, value, lo=-math.inf, hi=math.inf, lo_open=Fal
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         problems.append(f"{where} must be a number, not {_type_name(value)} {value!r}")
         return _BAD
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # TOML integers have no size limit
+        problems.append(f"{where} = {_short(value)} is too large for a number")
+        return _BAD
     if not math.isfinite(value):
         problems.append(f"{where} must be a finite number, not {value}")
         return _BAD
@@ -387,6 +408,17 @@ def _check_number(problems, where, value, lo=-math.inf, hi=math.inf, lo_open=Fal
         problems.append(f"{where} = {value:g} is out of range: allowed {left}{lo:g}, {hi:g}{right}")
         return _BAD
     return value
+
+
+def option_number(flag: str, value, source: str, lo=-math.inf, lo_open=False) -> float:
+    """A number from the command line checked by the spec's rules: finite (argparse's
+    ``float()`` takes 'nan' and 'inf') and at least ``lo`` (above it, with ``lo_open``);
+    else a ``JobSpecError`` (exit 2) naming ``flag``."""
+    problems = []
+    checked = _check_number(problems, flag, value, lo=lo, lo_open=lo_open)
+    if problems:
+        raise JobSpecError(problems, source=source)
+    return checked
 
 
 def _check_vec3(problems, where, value, nonnegative=False):
@@ -554,7 +586,7 @@ def _scene_meshes(problems, t, base_dir, has_objects=False):
             problems.append(f"[scene].mesh: {item!r} is not a usable path: {exc}")
             ok = False
             continue
-        if not path.is_file():
+        if not _is_file(path):
             problems.append(f"[scene].mesh: file not found: {item!r} (looked for {path})")
             ok = False
         paths.append(path)
@@ -694,6 +726,15 @@ def _object_mesh(problems, where, value, base_dir):
         return _BAD
 
 
+def _is_file(path: Path) -> bool:
+    """``path.is_file()``, False for a path no filesystem takes (``is_file`` raises
+    ENAMETOOLONG for a name over 255 bytes)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
 def _absolute_template(base_dir: Path, template: str) -> str:
     """``template`` made absolute against ``base_dir``.
 
@@ -762,10 +803,10 @@ def _check_object_meshes(problems, meshes, frames) -> None:
         where = f"[[object]][{indices[0]}].mesh"
         shared = f" (used by {len(indices)} objects)" if len(indices) > 1 else ""
         if not obj.is_sequence:
-            if not obj.mesh_path(0).is_file():
+            if not _is_file(obj.mesh_path(0)):
                 problems.append(f"{where}: file not found: {obj.mesh_path(0)}{shared}")
         elif frames is not _BAD:
-            missing = [f for f in frames if not obj.mesh_path(f).is_file()]
+            missing = [f for f in frames if not _is_file(obj.mesh_path(f))]
             if missing:
                 problems.append(
                     f"{where}: sequence {mesh!r} has no file for {len(missing)} of the {len(frames)} "
@@ -1073,7 +1114,9 @@ def camera_problem(camera: Camera):
     look = [float(x) for x in camera.look_at]
     f = [a - b for a, b in zip(look, p)]
     f_len = math.sqrt(sum(x * x for x in f))
-    if f_len == 0.0 or not math.isfinite(f_len):
+    if not math.isfinite(f_len):  # NaN, Inf, or an interpolated key overflowing float64
+        return f"position {tuple(p)} to look_at {tuple(look)} is not a finite distance"
+    if f_len == 0.0:
         return f"position {tuple(p)} equals look_at, so there is no view direction"
     up = [float(x) for x in camera.up]
     cross = [f[1] * up[2] - f[2] * up[1], f[2] * up[0] - f[0] * up[2], f[0] * up[1] - f[1] * up[0]]

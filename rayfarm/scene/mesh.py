@@ -10,12 +10,18 @@ details are in that module). PLY, glTF/GLB, STL and OFF go through trimesh with
 Then, on every format alike:
 
 * **Zero-area triangles are dropped and counted**: a triangle is zero-area when its
-  corners are collinear up to rounding: ``|(v1 - v0) x (v2 - v0)| <= 1e-12 * l_max^2``
-  in float64 on the coordinates as written in the file (``l_max`` the longest edge),
-  or exactly zero on the float32 local corners the renderer sees (see :class:`Mesh`). The relative tolerance is
-  why Sibenik has 11, not 7: three of its triangles are exactly collinear in the
-  file's decimals but come out at 1e-16 relative in binary. The next-thinnest Sibenik
-  triangle is at 3e-6 relative, a real sliver, and is kept. Zero-area triangles can
+  corners are collinear up to the rounding of the file's decimals to float64 (each
+  component of its float64 cross product is within 8 times :func:`decimal_noise`, what
+  moving each coordinate by 2^-53 of itself can make of exactly collinear corners), or when
+  its float32 local corners, the ones the renderer sees (see :class:`Mesh`), are exactly
+  collinear. The rounding bound is why Sibenik has 11, not 8: three of its triangles are
+  exactly collinear in the file's decimals but come out at 0.1 to 0.2 of that bound in
+  binary; the next-thinnest is at 2.5e8 times it (3e-6 of its longest edge squared), a
+  real sliver, and is kept. A triangle whose float64 area is above the bound and whose
+  float32 local corners are not collinear is kept however thin: a sliver of relative
+  area 1e-30 next to the mesh's centre is a triangle the renderer can hit. (The rule
+  before this one, area <= 1e-12 of the longest edge squared, dropped those, and any
+  triangle thinner than 1e-12; bench/extremes/degenerate.py.) Zero-area triangles can
   never be hit and would only add BVH nodes.
 * **Exact duplicates are kept and counted**: triangles with the same three float32
   corners as another, in any order. Dropping them could change what a test expects
@@ -28,13 +34,14 @@ no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file.
 
 import hashlib
 import logging
+import math
 import pathlib
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from rayfarm import blob
-from rayfarm.errors import SceneError
+from rayfarm.errors import CacheIntegrityError, SceneError
 from rayfarm.limits import MAX_MESH_FILE_BYTES
 from rayfarm.scene.materials import WHITE, Material, default_material
 from rayfarm.scene.obj import read_obj
@@ -130,16 +137,29 @@ class Mesh:
 
     @classmethod
     def from_blob(cls, data) -> "Mesh":
-        """Decode :meth:`to_blob` output; :class:`CacheIntegrityError` if corrupt or truncated."""
+        """Decode :meth:`to_blob` output; :class:`CacheIntegrityError` if corrupt, truncated
+        or not a sound mesh. Any bytes at all give one of the two, never another exception.
+
+        The blob's sha256 says the bytes are the ones written, not that the writer wrote
+        a mesh (whoever can write the Redis key can write a matching hash), so the fields
+        are checked as a BVH cache entry's are (:func:`_blob_mesh_problem`).
+        """
         meta, arrays = blob.unpack(data, BLOB_KIND, what="mesh blob")
-        return cls(
-            local=arrays["local"],
-            material_index=arrays["material_index"],
-            materials=[Material.from_json(m) for m in meta["materials"]],
-            stats=MeshStats(**meta["stats"]),
-            sources=tuple(meta["sources"]),
-            centre=tuple(float(c) for c in meta["centre"]),
-        )
+        try:
+            mesh = cls(
+                local=arrays["local"],
+                material_index=arrays["material_index"],
+                materials=[Material.from_json(m) for m in meta["materials"]],
+                stats=MeshStats(**meta["stats"]),
+                sources=tuple(meta["sources"]),
+                centre=tuple(float(c) for c in meta["centre"]),
+            )
+        except (KeyError, TypeError, ValueError, OverflowError, AttributeError, RecursionError) as exc:
+            raise CacheIntegrityError(f"mesh blob: malformed header ({type(exc).__name__}: {str(exc)[:120]})") from None
+        problem = _blob_mesh_problem(mesh, meta)
+        if problem:
+            raise CacheIntegrityError(f"mesh blob: {problem}")
+        return mesh
 
     @classmethod
     def from_world(cls, triangles, material_index=None, materials=None, centre=None, sources=()) -> "Mesh":
@@ -158,9 +178,39 @@ class Mesh:
                    stats, tuple(sources), tuple(float(c) for c in centre))
 
 
-# Relative collinearity tolerance: float64 rounding of decimal coordinates gives
-# ~1e-16; real slivers in the shared scenes start at ~1e-6.
-ZERO_AREA_RTOL = 1e-12
+def _blob_mesh_problem(mesh: Mesh, meta: dict):
+    """Why a decoded blob is not a mesh :func:`load_mesh` could have made, or None.
+
+    Corners float32 ``(n, 3, 3)``, ``n >= 1``, finite; material indices int32 ``(n,)``
+    naming a material; materials with a name, 3 finite Kd values and a texture name or
+    none; sources strings; stats counts; centre 3 finite numbers.
+    """
+    local, index = mesh.local, mesh.material_index
+    if local.dtype != np.float32 or local.ndim != 3 or local.shape[1:] != (3, 3) or len(local) == 0:
+        return f"corners are {local.dtype} {local.shape}, not float32 (n >= 1, 3, 3)"
+    if index.dtype != np.int32 or index.shape != (len(local),):
+        return f"material indices are {index.dtype} {index.shape}, not int32 ({len(local)},)"
+    if not np.isfinite(local).all():
+        return "corners hold NaN or Inf"
+    if not mesh.materials or int(index.min()) < 0 or int(index.max()) >= len(mesh.materials):
+        return f"material indices {int(index.min())}..{int(index.max())} for {len(mesh.materials)} materials"
+    for m in mesh.materials:
+        if len(m.kd) != 3 or not all(map(math.isfinite, m.kd)) or not (m.texture is None or isinstance(m.texture, str)):
+            return f"material {m.name[:40]!r}: kd {str(m.kd)[:60]} is not 3 finite numbers or texture is not a name"
+    if not isinstance(meta["sources"], list) or not all(isinstance(x, str) for x in meta["sources"]):
+        return "sources is not a list of paths"
+    stats = (mesh.stats.source_triangles, mesh.stats.zero_area_dropped, mesh.stats.duplicates)
+    if not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0 for c in stats):
+        return f"stats {str(stats)[:80]} are not counts"
+    if len(mesh.centre) != 3 or not all(map(math.isfinite, mesh.centre)):
+        return f"centre {mesh.centre!r} is not 3 finite numbers"
+    return None
+
+
+# Collinear up to decimal rounding: twice the area within this many times the first-order
+# bound of decimal_noise. Sibenik's three decimal-collinear triangles come out at 0.1-0.2 of
+# the bound, its thinnest real sliver at 2.5e8 times it.
+DECIMAL_NOISE_FACTOR = 8.0
 
 
 def box_centre(triangles64: np.ndarray) -> tuple:
@@ -175,13 +225,32 @@ def triangle_areas_x2(triangles: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
 
 
+def _abs_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Componentwise bound of |a x b| from |a| and |b|: (a_y b_z + a_z b_y, ...)."""
+    return np.stack([a[:, 1] * b[:, 2] + a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] + a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] + a[:, 1] * b[:, 0]], axis=1)
+
+
+def decimal_noise(triangles64: np.ndarray) -> np.ndarray:
+    """Per component, how much of (v1 - v0) x (v2 - v0) rounding each coordinate to float64
+    (by 2^-53 of itself) can make: to first order 2^-53 ((|v0| + |v1|) x |e2| + |e1| x (|v0| +
+    |v2|)) with e1 = v1 - v0, e2 = v2 - v0 (x the componentwise bound :func:`_abs_cross`).
+    It scales with each coordinate, not with the mesh: a 1e-30 sliver at the origin is not
+    noise, a 1e-9 one at 1e7 is. (n, 3)."""
+    t = np.asarray(triangles64, dtype=np.float64)
+    a = np.abs(t)
+    e1, e2 = np.abs(t[:, 1] - t[:, 0]), np.abs(t[:, 2] - t[:, 0])
+    return 2.0**-53 * (_abs_cross(a[:, 0] + a[:, 1], e2) + _abs_cross(e1, a[:, 0] + a[:, 2]))
+
+
 def zero_area_mask(source: np.ndarray, triangles32: np.ndarray) -> np.ndarray:
-    """True for triangles that are degenerate in the file's coordinates or in the float32
-    local corners the renderer sees."""
+    """True for triangles that are degenerate in the file's coordinates (every component of
+    the cross product within DECIMAL_NOISE_FACTOR times its decimal_noise: what exactly
+    collinear decimals can come out as) or in the float32 local corners the renderer sees
+    (exactly collinear)."""
     t = np.asarray(source, dtype=np.float64)
-    edges = np.stack([t[:, 1] - t[:, 0], t[:, 2] - t[:, 1], t[:, 0] - t[:, 2]], axis=1)
-    longest_sq = (edges * edges).sum(axis=2).max(axis=1)
-    collinear = triangle_areas_x2(t) <= ZERO_AREA_RTOL * longest_sq
+    cross = np.abs(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+    collinear = np.all(cross <= DECIMAL_NOISE_FACTOR * decimal_noise(t), axis=1)
     return collinear | (triangle_areas_x2(triangles32) == 0.0)
 
 

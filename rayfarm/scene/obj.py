@@ -175,7 +175,8 @@ def _fan_triangulate(index, sizes, starts):
 def _materials(path, tok: _ObjTokens, face_material: np.ndarray):
     """(materials, per-face index into them): MTL materials in file order, then any extras."""
     defined = []
-    for lib in tok.mtllibs:
+    for lib in dict.fromkeys(tok.mtllibs):  # each library once, however often it is named
+        # (4000 "mtllib m.mtl" lines were 4000 reads: 0.2 s for a 52 KB file, found by fuzzing)
         lib_path = path.parent / lib
         if not lib_path.exists():
             raise SceneError(f"{path}: material library {lib!r} not found (looked for {lib_path})")

@@ -101,6 +101,13 @@ def register(subparsers) -> None:
         p.set_defaults(func=func)
 
 
+def _check_lease(args, command: str) -> None:
+    """--lease a positive, finite number of seconds (JobSpecError, exit 2, otherwise)."""
+    from rayfarm.scene.jobspec import option_number
+
+    option_number("--lease", args.lease, f"{command} options", lo=0.0, lo_open=True)
+
+
 def _connect(args):
     """A checked client for ``--redis``; QueueError if missing or unreachable."""
     from rayfarm.redisconn import connect
@@ -160,8 +167,13 @@ def cmd_gc(args) -> int:
     """Collect what the retention policy lets go (rayfarm.queue.retention); running jobs never."""
     from rayfarm.queue import retention
 
+    from rayfarm.scene.jobspec import option_number
+
+    days = args.older_than_days
+    if days is not None:  # nan would keep everything, -inf collect every settled job
+        days = option_number("--older-than-days", days, "gc options", lo=0.0)
     farm = q.FarmQueue(_connect(args))
-    keep_s = retention.JOB_RETENTION_S if args.older_than_days is None else args.older_than_days * 86400.0
+    keep_s = retention.JOB_RETENTION_S if days is None else days * 86400.0
     report = retention.collect(farm, job_retention_s=keep_s, dry_run=args.dry_run)
     print(("would collect " if args.dry_run else "collected ") + report.summary())
     for job_id in report.jobs:
@@ -180,6 +192,7 @@ def cmd_scheduler(args) -> int:
 
     from rayfarm.scheduler.service import Scheduler, check_out_root
 
+    _check_lease(args, "scheduler")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     check_out_root(args.out_root)  # an unusable --out-root refuses to start (exit 7), not fails every job
     stop = threading.Event()
@@ -267,6 +280,7 @@ def cmd_render(args) -> int:
 
     if args.workers < 1:
         raise RayfarmError("--workers must be at least 1")
+    _check_lease(args, "render")
     job = load_job(args.job, out_root=args.out_root)
     scene = load_scene(job)  # scene errors before Redis or workers start
     if args.redis:

@@ -46,6 +46,10 @@ def run(args) -> int:
     from rayfarm.worker.renderer import OpenCLRenderer
     from rayfarm.worker.selfcheck import self_check
 
+    from rayfarm.scene.jobspec import option_number
+
+    # a NaN or infinite lease would stop the heartbeat (wait(nan / 3)) or never expire
+    option_number("--lease", args.lease, "worker options", lo=0.0, lo_open=True)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if not args.redis:
         raise QueueError("no Redis given: pass --redis URL or set RAYFARM_REDIS")
