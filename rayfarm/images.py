@@ -26,6 +26,12 @@ Safe writes (:func:`write_images`), for each file:
 4. only when every file of the call passed, rename each onto its final name
    (``os.replace``, atomic) and ``fsync`` the directory.
 
+Memory: a frame is never copied whole. The sRGB encode and the read-back run in strips
+of rows (:data:`STRIP_VALUES` values each), so writing an (h, w, 4) float32 frame takes
+the frame itself, its 8-bit codes (a quarter of it) and a few strips: the scheduler
+writing a 16384 x 16384 frame (4 GiB) peaks at 5.1 GiB (bench/extremes/size.py). Done
+whole, the float64 encode temporaries and the full read-back took ~9x the frame.
+
 Any failure — an OpenImageIO error, an ``OSError`` (ENOSPC, EROFS, EACCES, ...), a short
 or differing read-back — raises :class:`~rayfarm.errors.OutputError` naming the file
 and the cause (the ``OSError``, when there is one, is its ``__cause__``), removes every
@@ -42,6 +48,7 @@ import os
 import re
 import uuid
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +59,9 @@ from rayfarm.errors import OutputError
 log = logging.getLogger("rayfarm.images")
 
 EXR_COMPRESSION = "zip"
+# Values (pixels x channels) per strip of the sRGB encode and of the read-back: 16 MiB of
+# float64 temporaries, or 8 MiB of float32, whatever the frame size.
+STRIP_VALUES = 1 << 21
 METADATA_PREFIX = "rayfarm:"
 _METADATA_KEY = re.compile(r"^[A-Za-z0-9_.:-]+$")
 
@@ -106,14 +116,88 @@ def check_rgba(rgba) -> np.ndarray:
     return np.ascontiguousarray(array, dtype=np.float32)
 
 
+def strip_rows(shape) -> int:
+    """Rows of an array of ``shape`` (rows first) per strip of :data:`STRIP_VALUES` values."""
+    per_row = int(np.prod(shape[1:], dtype=np.int64)) if len(shape) > 1 else 1
+    return max(1, STRIP_VALUES // max(per_row, 1))
+
+
 def encode_srgb8(rgba) -> np.ndarray:
-    """Linear float RGBA to 8-bit: exact sRGB curve on RGB, alpha linear; see module doc."""
-    x = np.nan_to_num(np.asarray(rgba, dtype=np.float64), nan=0.0)
-    x = np.clip(x, 0.0, 1.0)
-    out = x.copy()
+    """Linear float RGBA to 8-bit: exact sRGB curve on RGB, alpha linear; see module doc.
+
+    Encoded in strips of rows, so the temporaries stay a few strips whatever the frame
+    size. float32 RGB goes through a table (:func:`_srgb_table`, the same codes as the
+    float64 curve for every float32 value, checked exhaustively); other input through
+    the float64 curve itself.
+    """
+    x = np.asarray(rgba)
+    if x.ndim < 2:
+        return _encode_srgb8_block(x)
+    out = np.empty(x.shape, dtype=np.uint8)
+    rows = strip_rows(x.shape)
+    for y0 in range(0, x.shape[0], rows):
+        out[y0 : y0 + rows] = _encode_srgb8_block(x[y0 : y0 + rows])
+    return out
+
+
+def _encode_srgb8_block(rgba) -> np.ndarray:
+    """:func:`encode_srgb8` of one block."""
+    x = np.asarray(rgba)
+    out = np.empty(x.shape, dtype=np.uint8)
     rgb = x[..., :3]
-    out[..., :3] = np.where(rgb <= 0.0031308, 12.92 * rgb, 1.055 * np.power(rgb, 1.0 / 2.4) - 0.055)
-    return np.floor(out * 255.0 + 0.5).astype(np.uint8)
+    out[..., :3] = _srgb_codes_float32(rgb) if x.dtype == np.float32 else _srgb_code(_clip01(rgb))
+    out[..., 3:] = np.floor(_clip01(x[..., 3:]) * 255.0 + 0.5)
+    return out
+
+
+def _clip01(x) -> np.ndarray:
+    """float64 copy of ``x``, NaN as 0, clamped to [0, 1]."""
+    v = np.nan_to_num(np.asarray(x, dtype=np.float64), nan=0.0)
+    return np.clip(v, 0.0, 1.0, out=v)
+
+
+def _srgb_code(v) -> np.ndarray:
+    """float64 sRGB codes of float64 values in [0, 1]: the exact curve, floor(255 e + 0.5)."""
+    e = np.where(v <= 0.0031308, 12.92 * v, 1.055 * np.power(v, 1.0 / 2.4) - 0.055)
+    return np.floor(e * 255.0 + 0.5)
+
+
+# float32 values that agree in all but their low SRGB_BUCKET_BITS bits share a table entry.
+SRGB_BUCKET_BITS = 12
+_FLOAT32_ONE_BITS = 0x3F800000
+
+
+@lru_cache(maxsize=1)
+def _srgb_table() -> tuple:
+    """(code, whole) per bucket of 4096 consecutive float32 values in [0, 1] (by bit
+    pattern): the sRGB code of the bucket's first value, and whether its last value has
+    the same code, so that every value between has it too (the curve is monotone).
+
+    255 of the 260,097 buckets hold a code boundary (whole is False); their values are
+    computed one by one. Checked against the float64 curve for every float32 in [0, 1]
+    (1.07e9 values, 0 differ) when it was written; tests/scheduler/test_large_frames.py
+    checks the values around every boundary and bucket edge.
+    """
+    top = np.arange((_FLOAT32_ONE_BITS >> SRGB_BUCKET_BITS) + 1, dtype=np.uint32)
+    first = (top << SRGB_BUCKET_BITS).view(np.float32).astype(np.float64)
+    last = ((top << SRGB_BUCKET_BITS) | ((1 << SRGB_BUCKET_BITS) - 1)).view(np.float32).astype(np.float64)
+    code_first, code_last = _srgb_code(first), _srgb_code(np.minimum(last, 1.0))
+    return code_first.astype(np.uint8), code_first == code_last
+
+
+def _srgb_codes_float32(x) -> np.ndarray:
+    """uint8 sRGB codes of float32 ``x`` (NaN as 0, clamped): the table, and the float64
+    curve for values in a bucket that holds a code boundary."""
+    v = np.nan_to_num(np.asarray(x, dtype=np.float32), nan=0.0)
+    np.clip(v, 0.0, 1.0, out=v)
+    v += np.float32(0.0)  # -0.0 becomes +0.0: the bit pattern indexes the table
+    bucket = v.view(np.uint32) >> SRGB_BUCKET_BITS
+    codes, whole = _srgb_table()
+    out = codes[bucket]
+    split = ~whole[bucket]
+    if split.any():
+        out[split] = _srgb_code(v[split].astype(np.float64))
+    return out
 
 
 def decode_srgb8(codes) -> np.ndarray:
@@ -185,16 +269,25 @@ def verify_image(path, image: Image) -> None:
         if found != (w, h, c) or spec.format != pixel_type:
             raise _verify_error(image.path, path, f"its header says {found[0]}x{found[1]}x{found[2]} "
                                 f"{spec.format}, expected {w}x{h}x{c} {pixel_type}")
-        pixels = inp.read_image(pixel_type)
-        error = inp.geterror()
+        rows = strip_rows(image.pixels.shape)
+        for y0 in range(0, h, rows):
+            _verify_strip(inp, path, image, y0, min(h, y0 + rows), pixel_type, dtype)
     finally:
         inp.close()
+
+
+def _verify_strip(inp, path, image: Image, y0: int, y1: int, pixel_type, dtype) -> None:
+    """Rows ``y0 .. y1`` of the open file must equal ``image.pixels[y0:y1]``; OutputError if not."""
+    _, w, c = image.pixels.shape
+    pixels = inp.read_scanlines(y0, y1, 0, 0, c, pixel_type)
+    error = inp.geterror()
     if pixels is None or error:
         raise _verify_error(image.path, path, f"OpenImageIO could not read it back ({_one_line(error) or 'no pixels'})")
     pixels = np.asarray(pixels, dtype=dtype)
-    if pixels.size != h * w * c:
-        raise _verify_error(image.path, path, f"read back {pixels.size} values, expected {h * w * c}")
-    if not _same_pixels(pixels.reshape(h, w, c), image.pixels):
+    expected = (y1 - y0) * w * c
+    if pixels.size != expected:
+        raise _verify_error(image.path, path, f"read back {pixels.size} values of rows {y0}-{y1}, expected {expected}")
+    if not _same_pixels(pixels.reshape(y1 - y0, w, c), image.pixels[y0:y1]):
         raise _verify_error(image.path, path, "its pixels differ from what was written")
 
 

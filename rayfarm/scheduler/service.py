@@ -61,6 +61,9 @@ REDIS_RETRY_MAX_S = 30.0
 # (EEXIST: mkdir found a file where a directory of the path must be).
 PERMANENT_OUTPUT_ERRNOS = frozenset({errno.ENOTDIR, errno.EISDIR, errno.EEXIST, errno.ENAMETOOLONG, errno.ELOOP})
 WRITTEN_KEEP = 10_000  # how many recent writes a scheduler remembers (for tests and logs)
+# Tile results fetched per MGET while a frame is assembled: the scheduler holds one batch
+# of blobs beside the frame, not the whole frame's again (at most 16 x the tile cap).
+TILE_FETCH_BATCH = 16
 
 
 def tile_payload(frame: int, index: int, tile) -> dict:
@@ -74,8 +77,18 @@ def tile_payloads(frames, settings: RenderSettings) -> list:
     return [tile_payload(f, i, t) for f in frames for i, t in enumerate(tiles)]
 
 
-def assemble_frame(settings: RenderSettings, tiles: list, blobs: list):
-    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled).
+def tile_results_in_batches(farm, job_id: str, tile_ids: list, batch: int = None):
+    """The result blobs of ``tile_ids`` in order (None where missing), fetched ``batch``
+    (default :data:`TILE_FETCH_BATCH`) at a time: assembling a 16384 x 16384 frame holds
+    the frame and one batch of blobs, not every blob of the frame."""
+    batch = batch or TILE_FETCH_BATCH
+    for start in range(0, len(tile_ids), batch):
+        yield from farm.tile_results(job_id, tile_ids[start : start + batch])
+
+
+def assemble_frame(settings: RenderSettings, tiles: list, blobs):
+    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled),
+    ``blobs`` a list or an iterable in tile order (:func:`tile_results_in_batches`).
 
     Returns (frame, totals, damaged): the summed tile stats (render seconds, rays; with
     an error target also the frame's achieved error estimate, ``error_rms``,
@@ -438,7 +451,7 @@ class Scheduler:
         settings = RenderSettings.from_dict(meta["settings"])
         tiles = split_tiles(settings.width, settings.height, settings.tile)
         tile_ids = [q.tile_id(ready.frame, i) for i in range(len(tiles))]
-        blobs = self.farm.tile_results(ready.job_id, tile_ids)
+        blobs = tile_results_in_batches(self.farm, ready.job_id, tile_ids)
         rgba, totals, damaged = assemble_frame(settings, tiles, blobs)
         if damaged:  # never write a frame with a bad tile: render those again
             payloads = [tile_payload(ready.frame, i, tiles[i]) for i in damaged]
