@@ -41,6 +41,12 @@ MAX_RAW_BYTES = 2048 * 2048 * ERROR_CHANNELS * 4
 ZLIB_LEVEL = 1  # float noise barely compresses; level 1 is ~5x faster than 6 for ~the same size
 
 
+def channels_for(target_error) -> int:
+    """Channels of a tile rendered with ``target_error``: RGBA, plus the per-pixel error
+    estimate when rendering to a target (one rule for the renderer, worker and assembler)."""
+    return ERROR_CHANNELS if float(target_error or 0) > 0 else CHANNELS
+
+
 class NonFiniteTileError(ValueError):
     """A rendered tile holds NaN or Inf pixels: the tile failed, it is not stored."""
 

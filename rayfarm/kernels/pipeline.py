@@ -24,6 +24,7 @@ import numpy as np
 from rayfarm.bvh_cache.tlas import frame_instances
 from rayfarm.errors import SceneError
 from rayfarm.kernels import render
+from rayfarm.tileformat import channels_for
 from rayfarm.tiling import split_tiles
 
 FRAMES_KEPT = 4  # top levels kept per prepared scene (tiles of a frame arrive together)
@@ -97,8 +98,8 @@ def render_tiles(prepared: PreparedScene, layout, camera, settings, frame: int =
     """Every tile of a frame assembled: (supersampled (H·k, W·k, C) image, TileStats list);
     C = 4, or 5 with an error target (the last channel is each pixel's error estimate)."""
     k = settings.supersampling
-    channels = 5 if settings.target_error > 0 else 4
-    image = np.empty((settings.height * k, settings.width * k, channels), dtype=np.float32)
+    image = np.empty((settings.height * k, settings.width * k, channels_for(settings.target_error)),
+                     dtype=np.float32)
     stats = []
     for tile in split_tiles(settings.width, settings.height, settings.tile):
         rgba, st = prepared.render(layout, camera, settings, tile, frame)

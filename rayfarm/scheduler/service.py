@@ -44,7 +44,7 @@ from rayfarm.failure import TRANSIENT, backoff_s, classify
 from rayfarm.kernels.adaptive import error_summary
 from rayfarm.kernels.settings import RenderSettings
 from rayfarm.queue.frames import FRAME_WRITE_ATTEMPTS, ReadyFrame
-from rayfarm.tileformat import decode_tile
+from rayfarm.tileformat import channels_for, decode_tile
 from rayfarm.tiling import split_tiles
 
 log = logging.getLogger("rayfarm.scheduler")
@@ -106,7 +106,7 @@ def assemble_frame(settings: RenderSettings, tiles: list, blobs):
             log.warning("tile %d at (%d,%d): %s; rendering it again", index, tile.x0, tile.y0, exc)
             damaged.append(index)
             continue
-        expected = (tile.h, tile.w, 4 if errors is None else 5)
+        expected = (tile.h, tile.w, channels_for(settings.target_error))
         if pixels.shape != expected:
             log.warning("tile %d is %s, expected %s; rendering it again", index, pixels.shape, expected)
             damaged.append(index)

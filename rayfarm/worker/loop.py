@@ -39,7 +39,7 @@ import redis
 from rayfarm import failure
 from rayfarm import queue as q
 from rayfarm.kernels.settings import Tile
-from rayfarm.tileformat import encode_tile
+from rayfarm.tileformat import channels_for, encode_tile
 
 log = logging.getLogger("rayfarm.worker")
 
@@ -359,8 +359,7 @@ class Worker:
         seconds = time.perf_counter() - t0
         self._record_tlas(meta, getattr(prepared.handle, "tlas_builds", 0) - built)
         k = int(meta["settings"]["supersampling"])
-        channels = 5 if float(meta["settings"].get("target_error") or 0) > 0 else 4  # + the error channel
-        expected = (t["h"] * k, t["w"] * k, channels)
+        expected = (t["h"] * k, t["w"] * k, channels_for(meta["settings"].get("target_error")))
         if tuple(rgba.shape) != expected:
             raise ValueError(f"renderer returned {tuple(rgba.shape)} for a tile needing {expected}")
         stats = stats_dict(stats)
