@@ -73,11 +73,24 @@ inline uint rf_subpixel_key(uint seed, uint frame, uint X, uint Y, uint k)
  * in intersect.cl). The trade against leaking is measured in bench/extremes/contact.py
  * ("the offset x m"): self-hits on open planes appear at m = 1/4 (451 of 1.5e7 AO rays)
  * and none from m = 1/2; light leaks under a plate leaning at 5 degrees within a distance
- * of the contact that grows as m (3.2e-5 of a 2-long plate at m = 1). */
-inline float3 rf_offset_ray(float3 p, float3 p_abs, float3 n)
+ * of the contact that grows as m (3.2e-5 of a 2-long plate at m = 1).
+ * 3. step back along the primary ray (unit d) by gamma(64) of p's largest coordinate.
+ *    A hit exactly on a concave crease lies on both faces' planes; step 1 lifts it off
+ *    its own face only, and along a 90-degree crease n is parallel to the other plane,
+ *    so the origin stayed on it and AO rays towards that face left at t = 0 (a cube seen
+ *    from inside leaked 3,364 of 9,216 AO rays from hits on its edges, 1,216 of 2,048 from
+ *    its corners; bench/extremes/edges.py). The primary ray came from the viewer's side
+ *    of every plane through p, through space it found empty, so stepping back along it
+ *    moves the origin off both planes towards free space. The step scales with p itself,
+ *    not with p_abs: p_abs carries gamma(8) of the triangle's extent, and on the analytic
+ *    ceiling (a 2000-wide floor under a plane at h = R/2) that step biased AO by 0.0045
+ *    (10 standard errors). */
+inline float3 rf_offset_ray(float3 p, float3 p_abs, float3 n, float3 d)
 {
     float dist = dot(fabs(n), RF_GAMMA(64) * p_abs);
-    p = p + dist * n;
+    float3 p_mag = fabs(p);
+    float back = RF_GAMMA(64) * fmax(fmax(p_mag.x, p_mag.y), p_mag.z);
+    p = p + dist * n - back * d;
     const float int_scale = 256.0f;
     float near = 0x1.0p-20f * fmax(fmax(p_abs.x, p_abs.y), p_abs.z);
     int3 of_i = convert_int3(int_scale * n);
@@ -178,7 +191,7 @@ inline int rf_primary_hit(RF_SCENE_PARAMS, __global const float4* albedo, float4
     }
     float3 p, p_abs, n;
     rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
-    *origin = (float4)(rf_offset_ray(p, p_abs, n), 1.0f);
+    *origin = (float4)(rf_offset_ray(p, p_abs, n, ray.d), 1.0f);
     *normal = (float4)(n, 0.0f);
     *colour = (float4)(rf_albedo(albedo, leaf, grey), 1.0f);
     return 1;
@@ -336,7 +349,7 @@ __kernel void export_rays(RF_SCENE_PARAMS, __global const float* cells, const ui
     }
     float3 p, p_abs, n, b1, b2;
     rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
-    float3 o = rf_offset_ray(p, p_abs, n);
+    float3 o = rf_offset_ray(p, p_abs, n, ray.d);
     rf_tangent_frame(n, &b1, &b2);
     for (uint s = 0u; s < n_samples; ++s) {
         float4 smp = rf_sample(s, n_samples, key, cells);

@@ -32,7 +32,9 @@ def _measure(scene, sampler, samples, k, width, height):
 
 @pytest.mark.parametrize("sampler", ["ring", "ring-jittered", "uniform"])
 def test_weighted_sums_at_4096_samples_stay_within_1e6_of_float64(scene, sampler):
-    r = _measure(scene, sampler, 4096, 1, 4, 4)
+    # 8x8 pixels: on 4x4 the largest plain-sum drift of uniform weights was 9.3e-7, just
+    # under the threshold, after a change of AO origins; 8x8 gives 2.1e-6
+    r = _measure(scene, sampler, 4096, 1, 8, 8)
     assert r["counts_agree"]
     assert r["max_subpixel"] <= THRESHOLD and r["max_pixel"] <= THRESHOLD, r
     # the same terms added as a plain float32 running sum (the loop before the fix) drift past it

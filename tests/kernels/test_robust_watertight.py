@@ -168,8 +168,6 @@ def test_a_hole_at_an_edge_is_a_miss(targets):
     assert result["closest B miss"] > 0 and result["closest A miss"] > 0 and result["any A miss"] > 0
 
 
-@pytest.mark.xfail(strict=True, reason="rf_offset_ray (render.cl) moves a hit on a crease along its own face's "
-                   "normal only: the AO origin stays on the plane across the crease and AO rays leave at t = 0")
 def test_ao_from_exact_inside_edges_and_corners_does_not_leak():
     """Primary hits exactly on the inside edges and corners of a closed cube: every AO ray
     (sky) must hit the cube, as everywhere else inside it."""
