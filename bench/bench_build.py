@@ -1,29 +1,34 @@
-"""BVH build benchmark: seconds and SAH cost per builder, with Embree's build beside it.
+"""BVH build benchmark: seconds and SAH cost per builder, beside Embree's own build.
 
-For each shared scene and two generated 1M-triangle meshes, in one run:
+For each shared scene and two generated 1M-triangle meshes, in one run, best of
+``--repeats`` rounds, each round running every measurement below once (interleaved):
 
-* each builder (sweep, binned, median): the median of ``--repeats`` builds'
-  ``build_seconds`` (host preparation + kernel waves; the one-time OpenCL compile
-  and PoCL's first-launch JIT are done by a warm-up build before timing), the SAH
-  cost and the depth;
-* Embree (embreex, Embree 2.x, its default build): the median of ``--repeats`` of
-  ``EmbreeScene() + TriangleMesh(...) + one 1-ray query`` (the build happens at the
-  first query), minus the median cost of the same 1-ray query on the built scene;
-* the ratios builder / Embree, and median / sweep SAH cost;
+* each builder (sweep, binned, median): ``build_seconds`` (host preparation + kernel
+  waves; the one-time OpenCL compile and PoCL's first-launch JIT are done by a warm-up
+  build before timing), the SAH cost and the depth;
+* Embree (embreex 4.4, Embree 4, its default build), in two columns that are never
+  added: the *commit*, Embree's BVH build and the anchor of every ratio, timed as the
+  first 1-ray query on a fresh scene (embreex commits there) minus the same query on
+  the built scene; and the embreex *copy*, ``EmbreeScene() + TriangleMesh(...)``, which
+  fills Embree's buffers from Python before any tree exists;
+* the ratios builder / Embree commit, and median / sweep SAH cost;
+* the goals of issue 12 (binned <= 1.5x and sweep <= 3x Embree's commit on Sibenik,
+  Conference and the 1M soup), met or MISSED;
 * on Sibenik and Conference, from the cameras.toml camera: the mean box tests and
   triangle tests per primary ray of the seed's flat walk (reference traversal),
   sweep vs median: the traversal work behind the seed's "~1.5x speedup on Sibenik".
 
 Writes the "BVH build" section of docs/BENCHMARKS.md, docs/bvh_build_ratios.png (bar
-chart of build time / Embree) and docs/bvh_walk_sibenik.png (box tests per pixel,
-sweep vs median). ``--quick`` skips the 1M meshes and the walk, for a smoke run.
+chart of build time / Embree commit) and docs/bvh_walk_sibenik.png (box tests per
+pixel, sweep vs median). ``--quick`` skips the 1M meshes, the walk and the docs, for a
+smoke run. ``time_embree`` is the Embree anchor bench_cache.py shares.
 """
 
 import argparse
 import datetime
 import json
+import os
 import pathlib
-import statistics
 import sys
 import time
 import tomllib
@@ -39,7 +44,7 @@ from rayfarm.bvh_cache.reference import traverse_flat_batch  # noqa: E402
 from rayfarm.scene.camera import Camera  # noqa: E402
 from rayfarm.scene.mesh import load_mesh  # noqa: E402
 
-SHARED = REPO.parent / "shared"
+SHARED = pathlib.Path(os.environ.get("RAYFARM_SHARED", REPO.parent / "shared"))
 DOCS = REPO / "docs"
 BUILDERS = ("sweep", "binned", "median")
 SCENES = [
@@ -51,8 +56,11 @@ SCENES = [
     ("cornell-box", "scenes/cornell-box/CornellBox-Original.obj"),
 ]
 WALK_SCENES = ("sibenik", "conference")
-TARGETS = {"binned": 10.0, "sweep": 40.0}  # x Embree, on Sibenik and Conference
-TARGETS_1M = {"binned": 3.0, "sweep": 15.0}  # seconds, generated 1M mesh
+SOUP = "soup-1M (generated)"
+# Issue 12's goals, as build time / Embree's commit, on these scenes.
+GOALS = {"binned": 1.5, "sweep": 3.0}
+GOAL_SCENES = ("sibenik", "conference", SOUP)
+TARGETS_1M = {"binned": 3.0, "sweep": 15.0}  # seconds, both generated 1M meshes (an earlier target)
 
 
 # ------------------------------------------------------------------ meshes
@@ -80,35 +88,57 @@ def soup_mesh(n=1_000_000, seed=1):
 # ----------------------------------------------------------------- timings
 
 
-def time_embree(tris, repeats):
-    """Median Embree build seconds (construction + 1-ray query - 1-ray query alone)."""
+def embree_sample(tris):
+    """One Embree build, in two parts: (embreex copy seconds, Embree commit seconds).
+
+    The copy is ``EmbreeScene()`` + ``TriangleMesh(...)``: embreex allocates Embree's
+    vertex and index buffers and fills them from the array on the Python side; no tree
+    exists yet. embreex commits the scene (``rtcCommitScene``, Embree's BVH build) at the
+    first query, so the commit is that first 1-ray query minus the same query on the
+    built scene (a few microseconds).
+    """
     from embreex import rtcore_scene as rtcs
     from embreex.mesh_construction import TriangleMesh
 
     o = np.zeros((1, 3), np.float32)
     d = np.array([[0.0, 0.0, 1.0]], np.float32)
+    start = time.perf_counter()
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, tris)
+    copied = time.perf_counter()
+    scene.run(o, d)  # commits: the build
+    built = time.perf_counter()
+    scene.run(o, d)  # the query alone
+    queried = time.perf_counter()
+    return copied - start, (built - copied) - (queried - built)
+
+
+def time_embree(tris, repeats):
+    """Best-of-``repeats`` seconds of Embree's commit (its BVH build), the embreex copy excluded."""
     tris = np.ascontiguousarray(tris, np.float32)
-    builds, queries = [], []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        scene = rtcs.EmbreeScene()
-        TriangleMesh(scene, tris)
-        scene.run(o, d)
-        builds.append(time.perf_counter() - start)
-        start = time.perf_counter()
-        scene.run(o, d)
-        queries.append(time.perf_counter() - start)
-        del scene
-    return statistics.median(builds) - statistics.median(queries)
+    return min(embree_sample(tris)[1] for _ in range(repeats))
 
 
-def time_builder(tris, builder, repeats):
-    """(median build seconds, the last tree) over ``repeats`` builds."""
-    seconds, bvh = [], None
+def measure(tris, repeats):
+    """Best-of-``repeats`` seconds for Embree (copy, commit) and each builder, interleaved.
+
+    Each round runs Embree once and then every builder once, so a slow stretch of the
+    shared machine hits all of them alike; the best of the rounds is the least disturbed.
+    Also returns each builder's SAH cost and depth (from its last tree).
+    """
+    tris = np.ascontiguousarray(tris, np.float32)
+    copies, commits, seconds, trees = [], [], {b: [] for b in BUILDERS}, {}
     for _ in range(repeats):
-        bvh = build_bvh(tris, builder)
-        seconds.append(bvh.build_seconds)
-    return statistics.median(seconds), bvh
+        copy, commit = embree_sample(tris)
+        copies.append(copy)
+        commits.append(commit)
+        for b in BUILDERS:
+            trees[b] = build_bvh(tris, b)
+            seconds[b].append(trees[b].build_seconds)
+    row = {"triangles": len(tris), "embree_commit_seconds": min(commits), "embree_copy_seconds": min(copies)}
+    for b in BUILDERS:
+        row.update({f"{b}_seconds": min(seconds[b]), f"{b}_sah": trees[b].sah_cost(), f"{b}_depth": trees[b].depth()})
+    return row
 
 
 def walk_cost(tris, bvh, camera, width=160, height=120):
@@ -144,9 +174,9 @@ def _write_png(rgb, path, labels=()):
 
 
 def ratio_chart(rows, path):
-    """Horizontal bars of build seconds / Embree per scene and builder (log scale)."""
+    """Horizontal bars of build seconds / Embree's commit per scene and builder (log scale)."""
     colours = {"sweep": (0.20, 0.40, 0.80), "binned": (0.90, 0.55, 0.10), "median": (0.35, 0.65, 0.35)}
-    rows = [r for r in rows if r["embree_seconds"] > 0]
+    rows = [r for r in rows if r["embree_commit_seconds"] > 0]
     bar, gap, left, width = 14, 12, 150, 520
     height = 60 + len(rows) * (3 * bar + gap) + 40
     img = np.ones((height, left + width + 120, 3), np.float32)
@@ -155,7 +185,7 @@ def ratio_chart(rows, path):
     def xpos(v):
         return left + int(width * (np.log10(np.clip(v, 0.1, 100.0)) - lo) / (hi - lo))
 
-    labels = [(10, 22, "BVH build time / Embree build time (log scale; 1 = as fast as Embree)", 15)]
+    labels = [(10, 22, "BVH build time / Embree commit time (log scale; 1 = as fast as Embree's build)", 15)]
     for v in (0.1, 1, 10, 100):
         img[40 : height - 30, xpos(v)] = 0.6
         labels.append((xpos(v) - 8, height - 12, f"{v:g}x", 12))
@@ -163,7 +193,7 @@ def ratio_chart(rows, path):
     for row in rows:
         labels.append((10, y + 2 * bar, row["scene"], 14))
         for b in BUILDERS:
-            r = row[f"{b}_seconds"] / row["embree_seconds"]
+            r = ratio(row, b)
             img[y : y + bar - 2, left : xpos(r)] = colours[b]
             labels.append((xpos(r) + 4, y + bar - 3, f"{b} {r:.2f}x", 11))
             y += bar
@@ -196,22 +226,27 @@ def walk_heatmap(boxes_sweep, boxes_median, path):
 # ------------------------------------------------------------------ report
 
 
+def ratio(row, builder) -> float:
+    """Build seconds of ``builder`` / Embree's commit seconds (inf if the commit measured 0)."""
+    commit = row["embree_commit_seconds"]
+    return row[f"{builder}_seconds"] / commit if commit > 0 else float("inf")
 
 
 def table(rows) -> str:
-    """The markdown table of build times, ratios and SAH costs."""
+    """The markdown table of build times (ms), ratios to Embree's commit and SAH costs."""
     head = (
-        "| scene | triangles | Embree s | sweep s | binned s | median s "
-        "| sweep/Embree | binned/Embree | median/Embree | SAH sweep | SAH binned | SAH median "
+        "| scene | triangles | Embree commit ms | embreex copy ms | sweep ms | binned ms | median ms "
+        "| sweep/commit | binned/commit | median/commit | SAH sweep | SAH binned | SAH median "
         "| SAH median/sweep | depth s/b/m |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
-        e = r["embree_seconds"]
+        ms = {k: f"{1e3 * r[k]:.2f}" for k in r if k.endswith("_seconds")}
         lines.append(
-            f"| {r['scene']} | {r['triangles']:,} | {e:.4f} | {r['sweep_seconds']:.4f} | {r['binned_seconds']:.4f} "
-            f"| {r['median_seconds']:.4f} | {r['sweep_seconds'] / e:.2f} | {r['binned_seconds'] / e:.2f} "
-            f"| {r['median_seconds'] / e:.2f} | {r['sweep_sah']:.3f} | {r['binned_sah']:.3f} | {r['median_sah']:.3f} "
+            f"| {r['scene']} | {r['triangles']:,} | {ms['embree_commit_seconds']} | {ms['embree_copy_seconds']} "
+            f"| {ms['sweep_seconds']} | {ms['binned_seconds']} | {ms['median_seconds']} "
+            f"| {ratio(r, 'sweep'):.2f} | {ratio(r, 'binned'):.2f} | {ratio(r, 'median'):.2f} "
+            f"| {r['sweep_sah']:.3f} | {r['binned_sah']:.3f} | {r['median_sah']:.3f} "
             f"| {r['median_sah'] / r['sweep_sah']:.3f} | {r['sweep_depth']}/{r['binned_depth']}/{r['median_depth']} |"
         )
     return "\n".join(lines)
@@ -232,25 +267,31 @@ def walk_table(walks) -> str:
     return "\n".join(lines)
 
 
-def targets_text(rows) -> str:
-    """Each target, met or missed, with the number."""
+def goals_text(rows) -> str:
+    """One line per goal scene: each builder's ratio to Embree's commit, met or MISSED."""
     out = []
     by = {r["scene"]: r for r in rows}
-    for scene in ("sibenik", "conference"):
+    for scene in GOAL_SCENES:
         if scene not in by:
             continue
-        r = by[scene]
-        for b, limit in TARGETS.items():
-            ratio = r[f"{b}_seconds"] / r["embree_seconds"]
-            out.append(f"- {b} on {scene}: {ratio:.2f}x Embree (target <= {limit:g}x): {'met' if ratio <= limit else 'MISSED'}")
-    for r in rows:
-        if r["triangles"] >= 1_000_000:
-            for b, limit in TARGETS_1M.items():
-                s = r[f"{b}_seconds"]
-                out.append(f"- {b} on {r['scene']}: {s:.3f} s (target <= {limit:g} s): {'met' if s <= limit else 'MISSED'}")
+        parts = []
+        for b, limit in GOALS.items():
+            x = ratio(by[scene], b)
+            parts.append(f"{b} {x:.2f}x (goal <= {limit:g}x) {'met' if x <= limit else 'MISSED'}")
+        out.append(f"- {scene}, build / Embree commit: " + "; ".join(parts))
     return "\n".join(out)
 
 
+def targets_1m_text(rows) -> str:
+    """The earlier absolute target on the generated 1M meshes, met or missed."""
+    out = []
+    for r in rows:
+        if r["triangles"] >= 1_000_000:
+            for b, limit in TARGETS_1M.items():
+                x = r[f"{b}_seconds"]
+                verdict = "met" if x <= limit else "MISSED"
+                out.append(f"- {b} on {r['scene']}: {x:.3f} s (target <= {limit:g} s): {verdict}")
+    return "\n".join(out)
 
 
 def main(argv=None) -> int:
@@ -261,18 +302,22 @@ def main(argv=None) -> int:
     parser.add_argument("--no-docs", action="store_true", help="print only")
     args = parser.parse_args(argv)
 
-    build_bvh(soup_mesh(5000), "sweep")  # warm-up: compile + first-launch JIT, all kernels
-    build_bvh(soup_mesh(5000), "binned")
-    meshes = [(name, load_mesh(SHARED / rel).triangles) for name, rel in SCENES if (SHARED / rel).exists()]
+    warm = soup_mesh(5000)
+    for b in BUILDERS:  # warm-up: compile + first-launch JIT, all kernels
+        build_bvh(warm, b)
+    embree_sample(warm)  # warm-up: Embree's device and thread pool
+    meshes = []
+    for name, rel in SCENES:
+        if (SHARED / rel).exists():
+            meshes.append((name, load_mesh(SHARED / rel).triangles))
+        else:
+            print(f"{name}: skipped, {SHARED / rel} is absent (set RAYFARM_SHARED to the folder holding scenes/)",
+                  file=sys.stderr)
     if not args.quick:
-        meshes += [("terrain-1M (generated)", terrain_mesh()), ("soup-1M (generated)", soup_mesh())]
+        meshes += [("terrain-1M (generated)", terrain_mesh()), (SOUP, soup_mesh())]
     rows = []
     for name, tris in meshes:
-        reps = args.repeats if len(tris) < 500_000 else max(1, min(args.repeats, 3))
-        row = {"scene": name, "triangles": len(tris), "embree_seconds": time_embree(tris, reps)}
-        for b in BUILDERS:
-            seconds, bvh = time_builder(tris, b, reps)
-            row.update({f"{b}_seconds": seconds, f"{b}_sah": bvh.sah_cost(), f"{b}_depth": bvh.depth()})
+        row = {"scene": name, **measure(tris, args.repeats)}
         rows.append(row)
         print(json.dumps(row), flush=True)
 
@@ -294,6 +339,8 @@ def main(argv=None) -> int:
 
     report = table(rows)
     print(report)
+    print(goals_text(rows))
+    print(targets_1m_text(rows))
     if walks:
         print(walk_table(walks))
     if args.quick or args.no_docs:
@@ -304,56 +351,53 @@ def main(argv=None) -> int:
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     write_section("BVH build", SECTION.format(
         date=date, machine=machine(), repeats=args.repeats, table=report,
-        targets=targets_text(rows), walk=walk_table(walks) if walks else "(not run)",
-    ))
+        goals=goals_text(rows), targets_1m=targets_1m_text(rows), walk=walk_table(walks) if walks else "(not run)",
+    ), keep_from=NOTES)
     return 0
 
+
+NOTES = "### BVH build notes"  # hand-written, below the generated body; kept by write_section
 
 SECTION = """
 Command: `.venv/bin/python bench/bench_build.py` (part of `make bench`), {date}, {machine}.
 
-Median of {repeats} builds per cell (3 for scenes of 500k+ triangles). Builder seconds are
+Milliseconds, best of {repeats} rounds. Each round runs Embree once and then each builder
+once, so all columns share the shared machine's slow and quiet moments. Builder ms are
 `FlatBVH.build_seconds`: host preparation (triangle boxes, centroids, and for sweep/median
 three stable argsorts) plus every OpenCL kernel wave on PoCL's CPU device, after a warm-up
-build that pays the one-time program compile and PoCL's first-launch JIT. Embree seconds:
-`EmbreeScene()` + `TriangleMesh(...)` + one 1-ray `run` (the build happens at the first
-query), minus the median time of the same 1-ray query on the built scene (microseconds).
-Both sides start from the same float32 (n, 3, 3) array, use every core, and build a tree
-of their own kind: Embree's (Embree 2.x via embreex, default quality, several triangles
-per leaf) is not the same tree as ours (one triangle per leaf, 2n - 1 nodes of 32 bytes).
+build that pays the one-time program compile and PoCL's first-launch JIT.
+
+Embree (embreex 4.4, which bundles Embree 4; default build quality) has two columns, and
+they are never added together:
+- **Embree commit** is Embree's BVH build and the anchor of every ratio. embreex commits the
+  scene (`rtcCommitScene`) at the first query, so the column is the first 1-ray `run` on a
+  freshly created scene and mesh, minus the same query on the built scene (microseconds).
+- **embreex copy** is `EmbreeScene()` + `TriangleMesh(...)`: the binding fills Embree's
+  vertex and index buffers from the numpy array on the Python side, before any tree
+  exists. This is the binding's cost, not the build.
+
+Both sides start from the same float32 (n, 3, 3) array and use every core. Each builds its
+own kind of tree: Embree's has several triangles per leaf, ours has one triangle per leaf
+(2n - 1 nodes of 32 bytes).
 
 {table}
 
-Targets:
-{targets}
+Goals (issue 12: binned <= 1.5x and sweep <= 3x Embree's commit, on Sibenik, Conference and
+the 1M soup):
+{goals}
 
-SAH cost uses C_trav = C_isect = 1, normalised by the root's surface area; the median/sweep
-column is the seed's "~1.5x speedup on Sibenik" seen as tree quality. Traversal work of the
-seed's flat walk (no near-child ordering, skip by `node_count`, t-culling), float64 reference
-traversal, primary rays of the cameras.toml camera at 160x120:
+Earlier target (absolute seconds on the generated 1M meshes):
+{targets_1m}
+
+SAH cost uses C_trav = C_isect = 1, normalised by the root's surface area. The median/sweep
+column is the seed's "~1.5x speedup on Sibenik" seen as tree quality. The table below is the
+traversal work of the seed's flat walk (no near-child ordering, skip by `node_count`,
+t-culling): float64 reference traversal of the primary rays of the cameras.toml camera at
+160x120.
 
 {walk}
 
-Notes:
-- The machine is shared by several concurrent sessions, so single cells move between runs
-  (across five runs on 2026-12-14 the 1M soup's binned build measured 1.05 to 2.6 s,
-  Embree's Sibenik build 0.09 to 0.165 s); the Embree column is measured in the same run
-  for that reason. Every target was met in every run.
-- Where the time goes (1M soup, binned, a quiet moment): about 0.85 s in the kernel
-  waves (9 waves: the first splits the root on one core, later waves run up to 256
-  independent subtrees on both cores) and 0.3 s on the host (triangle boxes, buffer
-  copies, reading back 64 MB of nodes). sweep/median add three stable argsorts (~0.1 s
-  each at 1M). The kernels follow index arrays into the box array, so deep in the tree
-  the cost is memory access, not arithmetic.
-- Tiny scenes (Cornell box, 36 triangles) take 0.15 to 0.6 ms across runs: a fixed
-  kernel-launch and copy overhead, hence 1.3 to 4x Embree's 0.1 ms there.
-- Box tests per ray fall 2.2x (Sibenik) and 3.1x (Conference) from median to sweep,
-  while the leaf triangle tests stay equal (t-culling stops both at the same surfaces);
-  that is more than the seed's "~1.5x" render speedup on Sibenik, which also includes
-  shading and whatever split the seed had before. The render-time comparison itself is
-  the renderer's benchmark (section Rendering).
-
-![build time / Embree](bvh_build_ratios.png)
+![build time / Embree commit](bvh_build_ratios.png)
 
 ![box tests per primary ray on Sibenik, sweep vs median](bvh_walk_sibenik.png)
 """
