@@ -153,14 +153,16 @@ class View:
 def prepare_single(triangles64) -> tuple:
     """(PreparedScene, SceneLayout) of float64 world corners as the static single-level scene."""
     mesh = Mesh.from_world(triangles64)
-    prepared = prepare_scene(None, [mesh], lambda m: build_bvh(m.local))
+    # the seed layout: these cases compare traversals A and B (the wide layout's frames are
+    # bit-identical to the seed's, tests/kernels/test_wide.py)
+    prepared = prepare_scene(None, [mesh], lambda m: build_bvh(m.local), bvh_layout="seed")
     return prepared, SceneLayout.single(mesh.content_hash())
 
 
 def prepare_instanced(object_triangles64, affine) -> tuple:
     """(PreparedScene, SceneLayout) of one mesh under a float64 (3, 4) affine, two-level."""
     mesh = Mesh.from_world(object_triangles64)
-    prepared = prepare_scene(None, [mesh], lambda m: build_bvh(m.local))
+    prepared = prepare_scene(None, [mesh], lambda m: build_bvh(m.local), bvh_layout="seed")
     return prepared, layout_for([mesh.content_hash()], {0: [(0, affine)]}, force_two_level=True)
 
 

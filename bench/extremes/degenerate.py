@@ -232,7 +232,8 @@ def prepare_mesh(mesh: Mesh, keep: dict = None):
             keep["bvh"] = bvh
         return bvh
 
-    return prepare_scene(None, [mesh], bvh_for), SceneLayout.single(mesh.content_hash())
+    # the seed layout: A against B is what these cases measure
+    return prepare_scene(None, [mesh], bvh_for, bvh_layout="seed"), SceneLayout.single(mesh.content_hash())
 
 
 FLOOR_CAMERA = Camera((0.5, 3.0, 6.0), (0.0, -0.5, 0.0), (0.0, 1.0, 0.0), 60.0)
@@ -331,7 +332,7 @@ def instanced_overlaps(rng, count: int = 6):
         shift = np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)])
         items.append((k % 3, np.hstack([q @ turn, (q @ shift)[:, None]])))
     layout = layout_for([m.content_hash() for m in meshes], {0: items}, force_two_level=True)
-    return prepare_scene(None, meshes, lambda m: build_bvh(m.local)), layout, q
+    return prepare_scene(None, meshes, lambda m: build_bvh(m.local), bvh_layout="seed"), layout, q
 
 
 def shared_rays(mesh: Mesh, n: int, rng) -> tuple:

@@ -14,6 +14,7 @@ import os
 import tomllib
 from pathlib import Path
 
+from rayfarm.bvh_cache.layouts import DEFAULT_LAYOUT, LAYOUT_NAMES
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels.settings import RenderSettings, Tile
 
@@ -53,6 +54,9 @@ def register(subparsers) -> None:
     p.add_argument("--traversal", default=DEFAULTS.traversal, help="closest-hit traversal: ordered | skip")
     p.add_argument("--device", help="OpenCL device index or name substring (default: PoCL CPU)")
     p.add_argument("--builder", default="sweep", help="BVH builder: sweep | binned | median")
+    p.add_argument("--layout", default=DEFAULT_LAYOUT,
+                   help=f"device BVH layout: {' | '.join(LAYOUT_NAMES)} (default {DEFAULT_LAYOUT}; seed: the "
+                        "presentation's flat binary tree, walked by --traversal)")
     p.add_argument("-o", "--output", required=True, help="OUT.exr or OUT.png")
     p.set_defaults(func=cmd_render_still)
 
@@ -242,7 +246,10 @@ def cmd_render_still(args) -> int:
         raise SceneError("no scene given: pass a mesh file, or --camera NAME whose entry names a mesh")
     mesh = load_mesh(meshes if len(meshes) > 1 else meshes[0])
     device = devmod.get_device(args.device or os.environ.get("RAYFARM_DEVICE"))
-    scene = prepare_scene(device, [mesh], lambda m: build_bvh(m.local, args.builder), args.builder)
+    if args.layout not in LAYOUT_NAMES:
+        raise JobSpecError(f"unknown BVH layout {args.layout!r}; choose one of {', '.join(LAYOUT_NAMES)}")
+    scene = prepare_scene(device, [mesh], lambda m: build_bvh(m.local, args.builder), args.builder,
+                          bvh_layout=args.layout)
     layout = SceneLayout.single(mesh.content_hash(), [args.frame], len(mesh))
     image, stats = render_tiles(scene, layout, camera, settings, args.frame)
     pixels = box_downsample(image, settings.supersampling)

@@ -13,17 +13,21 @@ settings and its scene:
 * ``grey``: one grey albedo or per-triangle material colours;
 * ``pixel_jitter``: primary rays at a random point of each subpixel or at its centre;
 * ``sampler``: the AO sampler (its own defines, :mod:`rayfarm.kernels.samplers`);
-* ``traversal`` / ``any_traversal``: closest-hit and any-hit traversal, B
-  (``ordered``) or A (``skip``);
+* ``layout``: the bottom levels' BVH layout, ``seed`` (the flat binary array) or
+  ``wide`` (bvh_cache/wide.py); a top level is always in the seed layout;
+* ``traversal`` / ``any_traversal``: closest-hit and any-hit traversal of the seed
+  layout, B (``ordered``) or A (``skip``);
 * ``stack_size`` / ``tlas_stack_size``: traversal B's stacks, bucketed to powers of
   two (:func:`stack_bucket`), so a new tree depth does not cost a compile.
 """
 
 from dataclasses import dataclass, replace
 
+from rayfarm.bvh_cache.layouts import LAYOUT_NAMES
 from rayfarm.errors import JobSpecError
 
 TRAVERSALS = {"ordered": 1, "skip": 0}  # B (near child first) or A (the seed's skip)
+LAYOUTS = {name: int(name == "wide") for name in LAYOUT_NAMES}  # RF_WIDE
 MIN_STACK = 16
 
 
@@ -38,6 +42,7 @@ class KernelFeatures:
     """One specialisation of the kernels (see the module doc)."""
 
     sampler: str = "cosine"
+    layout: str = "seed"
     traversal: str = "ordered"
     any_traversal: str = "skip"
     two_level: bool = False
@@ -52,6 +57,8 @@ class KernelFeatures:
         for name in (self.traversal, self.any_traversal):
             if name not in TRAVERSALS:
                 raise JobSpecError(f"unknown traversal {name!r}; choose one of {', '.join(TRAVERSALS)}")
+        if self.layout not in LAYOUTS:
+            raise JobSpecError(f"unknown BVH layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
         if self.affine and not self.two_level:
             raise ValueError("affine instance transforms need the two-level kernels")
 
@@ -62,6 +69,7 @@ class KernelFeatures:
     def switches(self) -> list:
         """The ``#define`` lines of these features (the sampler's come from samplers.py)."""
         return [
+            f"#define RF_WIDE {LAYOUTS[self.layout]}",
             f"#define RF_CLOSEST_ORDERED {TRAVERSALS[self.traversal]}",
             f"#define RF_ANY_ORDERED {TRAVERSALS[self.any_traversal]}",
             f"#define RF_STACK_SIZE {int(self.stack_size)}",
@@ -75,5 +83,5 @@ class KernelFeatures:
 
     def cache_key(self) -> tuple:
         """The fields as a tuple: equal keys mean the same program."""
-        return (self.sampler, self.traversal, self.any_traversal, self.two_level, self.affine,
+        return (self.sampler, self.layout, self.traversal, self.any_traversal, self.two_level, self.affine,
                 self.radius_finite, self.grey, self.pixel_jitter, int(self.stack_size), int(self.tlas_stack_size))

@@ -10,7 +10,7 @@
  * node_count in array order; B: near child first with a stack), transform the ray
  * into the instance's object space with its inverse affine (the direction is not
  * renormalised, so t is the same in both spaces), and walk the bottom level with
- * the single-level code of intersect.cl on offset pointers. Closest hits break
+ * the single-level code of intersect.cl (or wide.cl) on offset pointers. Closest hits break
  * ties in t by (instance slot, leaf), so A and B return the same hit.
  *
  * The scene functions at the end (rf_scene_*) are what render.cl calls; with
@@ -68,7 +68,11 @@ inline void rf_closest_in_instance(RF_SCENE_PARAMS, uint j, const rf_ray* w, flo
     uint4 mesh = rf_instance_mesh(inst, j);
     rf_ray r = rf_object_ray(inst, j, w);
     float t = *best_t;
+#if RF_WIDE
+    uint leaf = rf_closest_wide(nodes + 2u * mesh.x, mesh.y, &r, &t);
+#else
     uint leaf = rf_closest(nodes + 2u * mesh.x, tris + 3u * mesh.z, mesh.y, &r, &t);
+#endif
     if (leaf != RF_NO_HIT)
         rf_take_instance_hit(t, j, mesh.z + leaf, best_t, best_slot, best_leaf);
 }
@@ -78,7 +82,11 @@ inline int rf_any_in_instance(RF_SCENE_PARAMS, uint j, const rf_ray* w, float tm
 {
     uint4 mesh = rf_instance_mesh(inst, j);
     rf_ray r = rf_object_ray(inst, j, w);
+#if RF_WIDE
+    return rf_any_hit_wide(nodes + 2u * mesh.x, mesh.y, &r, tmax);
+#else
     return rf_any_hit(nodes + 2u * mesh.x, tris + 3u * mesh.z, mesh.y, &r, tmax);
+#endif
 }
 
 /* Traversal A over the top level, closest hit: the bottom-level walk's skip steps
@@ -174,7 +182,11 @@ inline uint rf_scene_closest(RF_SCENE_PARAMS, const rf_ray* r, float* best_t, ui
     return best_leaf;
 #else
     *slot = 0u;
+#if RF_WIDE
+    return rf_closest_wide(nodes, n_nodes, r, best_t);
+#else
     return rf_closest(nodes, tris, n_nodes, r, best_t);
+#endif
 #endif
 }
 
@@ -187,6 +199,8 @@ inline int rf_scene_any(RF_SCENE_PARAMS, const rf_ray* r, float tmax)
 #else
     return rf_tlas_any_skip(RF_SCENE_ARGS, r, tmax);
 #endif
+#elif RF_WIDE
+    return rf_any_hit_wide(nodes, n_nodes, r, tmax);
 #else
     return rf_any_hit(nodes, tris, n_nodes, r, tmax);
 #endif

@@ -21,6 +21,7 @@ from collections import OrderedDict
 
 import numpy as np
 
+from rayfarm.bvh_cache.layouts import DEFAULT_LAYOUT
 from rayfarm.bvh_cache.tlas import frame_instances
 from rayfarm.errors import SceneError
 from rayfarm.kernels import render
@@ -86,11 +87,13 @@ class PreparedScene:
         return self.buffers.device_bytes + sum(f.device_bytes for f in self._frames.values())
 
 
-def prepare_scene(device_or_queue, meshes, bvh_for, builder="sweep", bins=32, mesh_ids=None) -> PreparedScene:
-    """Upload ``meshes`` with ``bvh_for(mesh)`` bottom levels. ``mesh_ids`` are their indices
-    in the layout (default: all of the layout's meshes, in order)."""
+def prepare_scene(device_or_queue, meshes, bvh_for, builder="sweep", bins=32, mesh_ids=None,
+                  bvh_layout=DEFAULT_LAYOUT) -> PreparedScene:
+    """Upload ``meshes`` with ``bvh_for(mesh)`` bottom levels in ``bvh_layout`` (``seed`` or
+    ``wide``). ``mesh_ids`` are their indices in the layout (default: all of the layout's
+    meshes, in order)."""
     bvhs = [bvh_for(mesh) for mesh in meshes]
-    buffers = render.upload_meshes(device_or_queue, meshes, bvhs)
+    buffers = render.upload_meshes(device_or_queue, meshes, bvhs, bvh_layout)
     return PreparedScene(buffers, builder, bins, mesh_ids)
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rayfarm.bvh_cache import layout
+from rayfarm.bvh_cache import layout, layouts
 from rayfarm.bvh_cache.tlas import MeshSlot
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
@@ -34,7 +34,7 @@ from rayfarm.kernels import adaptive, samplers
 from rayfarm.kernels.features import TRAVERSALS, KernelFeatures, stack_bucket
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
-KERNEL_FILES = ("intersect.cl", "samplers.cl", "instances.cl", "render.cl")
+KERNEL_FILES = ("intersect.cl", "wide.cl", "samplers.cl", "instances.cl", "render.cl")
 BUILD_OPTIONS = ("-cl-std=CL1.2",)
 NO_HIT = 0xFFFFFFFF
 
@@ -94,6 +94,7 @@ class SceneBuffers:
     bounds: tuple  # (bmin, bmax) of mesh 0's root, local coordinates
     slots: list = None  # MeshSlot per mesh
     device_bytes: int = 0
+    layout: str = "seed"  # what `nodes` holds (bvh_cache/layouts.py): seed nodes or wide rows
 
     @property
     def centre(self) -> np.ndarray:
@@ -151,29 +152,31 @@ def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
     return out
 
 
-def upload_scene(device_or_queue, mesh, bvh) -> SceneBuffers:
+def upload_scene(device_or_queue, mesh, bvh, bvh_layout: str = "seed") -> SceneBuffers:
     """Upload one mesh in world coordinates (``mesh.triangles``) and a BVH built on them.
 
     The tests' and benchmarks' form: rays are given in world space. The farm uses
     :func:`upload_meshes`, whose meshes sit in their own local frames.
     """
-    return _upload(device_or_queue, [mesh], [bvh], world=True)
+    return _upload(device_or_queue, [mesh], [bvh], world=True, bvh_layout=bvh_layout)
 
 
-def upload_meshes(device_or_queue, meshes, bvhs) -> SceneBuffers:
+def upload_meshes(device_or_queue, meshes, bvhs, bvh_layout: str = "seed") -> SceneBuffers:
     """Upload each distinct mesh's local triangles with its bottom-level BVH (built on
-    ``mesh.local``), once; instances of one mesh share its device copy."""
-    return _upload(device_or_queue, meshes, bvhs, world=False)
+    ``mesh.local``), once, in ``bvh_layout``; instances of one mesh share its device copy."""
+    return _upload(device_or_queue, meshes, bvhs, world=False, bvh_layout=bvh_layout)
 
 
-def _upload(device_or_queue, meshes, bvhs, world: bool) -> SceneBuffers:
+def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed") -> SceneBuffers:
     """Check, concatenate and upload bottom levels; the offsets go into MeshSlots."""
     cl = _cl()
     dev, ctx, queue = _resolve_queue(device_or_queue)
     if not meshes:
         raise SceneError("the scene has no meshes to render")
+    if bvh_layout not in layouts.LAYOUT_NAMES:
+        raise SceneError(f"unknown BVH layout {bvh_layout!r}; choose one of {', '.join(layouts.LAYOUT_NAMES)}")
     nodes_all, tris_all, albedo_all, order_all, slots = [], [], [], [], []
-    node_off = tri_off = depth = 0
+    node_off = tri_off = stack_need = 0  # node_off counts pairs of float4 rows (one seed node)
     for mesh, bvh in zip(meshes, bvhs):
         coords = mesh.triangles if world else mesh.local
         triangles = np.asarray(coords, dtype=np.float32).reshape(-1, 3, 3)
@@ -183,16 +186,18 @@ def _upload(device_or_queue, meshes, bvhs, world: bool) -> SceneBuffers:
             raise SceneError("the scene has no triangles to render")
         bvh_depth = _check_bvh(nodes, tri_order, len(triangles))
         centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
-        slots.append(MeshSlot(node_off, len(nodes), tri_off, len(triangles), nodes["bmin"][0].copy(),
+        tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, triangles[tri_order])
+        slots.append(MeshSlot(node_off, tree.n_nodes, tri_off, len(triangles), nodes["bmin"][0].copy(),
                               nodes["bmax"][0].copy(), centre))
-        nodes_all.append(nodes)
+        nodes_all.append(tree.rows)
         tris_all.append(layout.pack_triangles(triangles[tri_order]))
         albedo_all.append(_leaf_albedo(mesh, tri_order))
         order_all.append(tri_order)
-        node_off += len(nodes)
+        node_off += len(tree.rows)
         tri_off += len(triangles)
-        depth = max(depth, bvh_depth)
+        stack_need = max(stack_need, tree.stack_need)
     host = [np.concatenate(nodes_all), np.concatenate(tris_all), np.concatenate(albedo_all)]
+    n_nodes, stack = slots[0].n_nodes, stack_bucket(stack_need)
     flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
     bufs = [cl.Buffer(ctx, flags, hostbuf=a) for a in host]
     first = slots[0]
@@ -203,13 +208,14 @@ def _upload(device_or_queue, meshes, bvhs, world: bool) -> SceneBuffers:
         nodes=bufs[0],
         triangles=bufs[1],
         albedo=bufs[2],
-        n_nodes=first.n_nodes,
+        n_nodes=n_nodes,
         n_triangles=tri_off,
-        stack_size=stack_bucket(depth),
+        stack_size=stack,
         tri_order=np.concatenate(order_all),
         bounds=(tuple(map(float, first.local_lo)), tuple(map(float, first.local_hi))),
         slots=slots,
         device_bytes=sum(a.nbytes for a in host),
+        layout=bvh_layout,
     )
 
 
@@ -246,7 +252,7 @@ def _grey_albedo(settings):
 def kernel_source(features: KernelFeatures = None) -> str:
     """The full OpenCL source for one specialisation: layout and feature defines + the .cl files."""
     features = features or KernelFeatures()
-    parts = [layout.opencl_defines(), samplers.opencl_defines(features.sampler), "\n".join(features.switches()) + "\n"]
+    parts = [layouts.opencl_defines(), samplers.opencl_defines(features.sampler), "\n".join(features.switches()) + "\n"]
     parts += [(KERNEL_DIR / name).read_text() for name in KERNEL_FILES]
     return "\n".join(parts)
 
@@ -262,7 +268,7 @@ def kernel_for(device, name: str, features: KernelFeatures):
 
 def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
     """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
-    shape = dict(stack_size=scene.stack_size)
+    shape = dict(stack_size=scene.stack_size, layout=scene.layout)
     if frame is not None:
         shape.update(two_level=True, affine=frame.affine, tlas_stack_size=frame.tlas_stack_size)
     return KernelFeatures(**{**chosen, **shape})

@@ -56,6 +56,7 @@ DEFAULT_OUTPUT = "out/{name}/frame_{frame:04d}"
 DEFAULT_PRIORITY = 50
 DEFAULT_BUILDER = "sweep"
 DEFAULT_BINS = 32
+DEFAULT_LAYOUT = "wide"  # rayfarm.bvh_cache.layouts.DEFAULT_LAYOUT (checked by a test)
 DEFAULT_INTERPOLATION = "catmull-rom"
 DEFAULT_OBJECT_INTERPOLATION = "linear"
 
@@ -63,6 +64,7 @@ DEFAULT_OBJECT_INTERPOLATION = "linear"
 # not importable yet; the registries are the source of truth once they exist.
 FALLBACK_SAMPLERS = ("ring", "ring-jittered", "cosine", "uniform", "fibonacci", "sobol")
 FALLBACK_BUILDERS = ("sweep", "binned", "median")
+FALLBACK_LAYOUTS = ("wide", "seed")
 TRAVERSALS = ("ordered", "skip")
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -89,7 +91,7 @@ SECTION_KEYS = {
     "job": ("name", "frames", "output", "priority"),
     "scene": ("mesh", "transform"),
     "render": tuple(f.name for f in dataclasses.fields(RenderSettings)) + ("quality",),
-    "bvh": ("builder", "bins"),
+    "bvh": ("builder", "bins", "layout"),
     "camera": ("fov", "up", "interpolation", "keys"),
 }
 CAMERA_KEY_KEYS = ("frame", "position", "look_at")
@@ -114,7 +116,8 @@ class Job:
     priority: int = DEFAULT_PRIORITY
     mesh_paths: list = field(default_factory=list)
     render: RenderSettings = field(default_factory=RenderSettings)
-    bvh: dict = field(default_factory=lambda: {"builder": DEFAULT_BUILDER, "bins": DEFAULT_BINS})
+    bvh: dict = field(default_factory=lambda: {"builder": DEFAULT_BUILDER, "bins": DEFAULT_BINS,
+                                               "layout": DEFAULT_LAYOUT})
     camera: CameraTrack = None
     source: str = "job spec"
     objects: tuple = ()  # SceneObject, in spec order
@@ -464,6 +467,11 @@ def sampler_names() -> tuple:
 def builder_names() -> tuple:
     """Valid ``[bvh].builder`` values."""
     return _registry_names("rayfarm.bvh_cache.builders", "BUILDERS", FALLBACK_BUILDERS)
+
+
+def layout_names() -> tuple:
+    """Valid ``[bvh].layout`` values."""
+    return _registry_names("rayfarm.bvh_cache.layouts", "LAYOUT_NAMES", FALLBACK_LAYOUTS)
 
 
 # --------------------------------------------------------------------------- [job]
@@ -1011,12 +1019,13 @@ def _ceil_div(a: int, b: int) -> int:
 
 
 def _bvh_settings(problems, t):
-    """``[bvh]``: builder name from the registry and the bin count."""
+    """``[bvh]``: builder name from the registry, the bin count and the device layout."""
     builder = _check_choice(problems, "[bvh].builder", t.get("builder", DEFAULT_BUILDER), builder_names())
     bins = _check_int(problems, "[bvh].bins", t.get("bins", DEFAULT_BINS), MIN_BINS, MAX_BINS, "MAX_BINS")
-    if _BAD in (builder, bins):
+    layout = _check_choice(problems, "[bvh].layout", t.get("layout", DEFAULT_LAYOUT), layout_names())
+    if _BAD in (builder, bins, layout):
         return _BAD
-    return {"builder": builder, "bins": bins}
+    return {"builder": builder, "bins": bins, "layout": layout}
 
 
 # --------------------------------------------------------------------------- [camera]

@@ -41,7 +41,7 @@ def job_meta(job, layout, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> dict:
         "frames": [int(f) for f in job.frames],
         "settings": s.to_dict(),
         "cameras": {str(f): camera_record(job.camera_at(f)) for f in job.frames},
-        "bvh": {"builder": builder, "bins": bins},
+        "bvh": {"builder": builder, "bins": bins, "layout": job.bvh.get("layout", "seed")},
         "bvh_field": q.scene_bvh_field(scene, builder, bins),
         "scene": layout.meshes[0],
         "scene_layout": layout.to_dict(),

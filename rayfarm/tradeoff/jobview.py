@@ -62,7 +62,7 @@ def job_view(job, frame: int, scale: float, device=None):
     bins = int(job.bvh["bins"])
 
     def prepare_for(builder):
-        return prepare(dev, meshes, builder, bins)
+        return prepare(dev, meshes, builder, bins, bvh_layout=job.bvh.get("layout"))
 
     prepared, _ = prepare_for(job.bvh["builder"])
     width, height = scaled_size(job.render.width, job.render.height, scale)

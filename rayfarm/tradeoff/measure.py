@@ -82,9 +82,11 @@ def tile_edge(width: int, height: int, k: int) -> int:
     return max(1, int(MAX_TILE_SUBPIXELS**0.5) // k)
 
 
-def prepare(device, meshes, builder="sweep", bins=32, mesh_ids=None):
-    """(PreparedScene, BVH build seconds) for ``meshes``, each bottom level built with ``builder``."""
+def prepare(device, meshes, builder="sweep", bins=32, mesh_ids=None, bvh_layout=None):
+    """(PreparedScene, BVH build seconds) for ``meshes``, each bottom level built with ``builder``
+    and uploaded in ``bvh_layout``."""
     from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.bvh_cache.layouts import DEFAULT_LAYOUT
     from rayfarm.kernels.pipeline import prepare_scene
 
     built = []
@@ -94,7 +96,7 @@ def prepare(device, meshes, builder="sweep", bins=32, mesh_ids=None):
         built.append(bvh.build_seconds)
         return bvh
 
-    prepared = prepare_scene(device, meshes, bvh_for, builder, bins, mesh_ids)
+    prepared = prepare_scene(device, meshes, bvh_for, builder, bins, mesh_ids, bvh_layout or DEFAULT_LAYOUT)
     return prepared, sum(built)
 
 

@@ -54,6 +54,11 @@ REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 STOPPED_TTL_S = 300.0  # a stopped worker's last record stays in `status` this long
 
 
+def job_bvh_layout(meta: dict) -> str:
+    """The job's device BVH layout; jobs submitted before layouts existed used the seed's."""
+    return (meta.get("bvh") or {}).get("layout", "seed")
+
+
 @dataclass
 class Prepared:
     """A scene ready to trace, with what the BVH cache did to get it there."""
@@ -114,7 +119,7 @@ class Worker:
         self.current = None  # the Claim being rendered
         self.held = {}  # entry id -> Claim: every tile leased to us (rendering or being stored)
         self.prefetched = []  # (claim, perf_counter at claim) the finisher took for the render loop (<= 1)
-        self.prepared = OrderedDict()  # bvh_field -> Prepared
+        self.prepared = OrderedDict()  # "bvh_field|layout" -> Prepared
         self.metas = {}
         self._jobs = []
         self._jobs_at = -1e18
@@ -443,10 +448,11 @@ class Worker:
         field_ = meta["bvh_field"]
         if len(mesh_ids) != len(q.scene_hashes(meta)):
             field_ += ":" + ",".join(map(str, mesh_ids))
+        held = field_ + "|" + job_bvh_layout(meta)  # one upload per device layout
         with self._lock:
-            prepared = self.prepared.get(field_)
+            prepared = self.prepared.get(held)
             if prepared is not None:
-                self.prepared.move_to_end(field_)
+                self.prepared.move_to_end(held)
         if prepared is not None:
             if prepared.bvh_counters and meta["id"] not in prepared.jobs:
                 # Another job's scene, already in this worker's memory: that is a memory
@@ -459,7 +465,7 @@ class Worker:
         blobs = [self.farm.get_scene(h) for h in q.scene_hashes(meta, mesh_ids)]
         prepared = self.renderer.prepare(meta, blobs, mesh_ids)
         with self._lock:
-            self.prepared[field_] = prepared
+            self.prepared[held] = prepared
             while len(self.prepared) > PREPARED_KEEP:
                 self.prepared.popitem(last=False)
         counters = dict(prepared.bvh_counters)

@@ -14,7 +14,7 @@ import logging
 
 from rayfarm.kernels.settings import RenderSettings
 from rayfarm.scene.camera import Camera
-from rayfarm.worker.loop import Prepared
+from rayfarm.worker.loop import Prepared, job_bvh_layout
 
 log = logging.getLogger("rayfarm.worker")
 
@@ -49,7 +49,7 @@ class OpenCLRenderer:
             keys.append((len(mesh), event.key))
             return bvh
 
-        prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins, mesh_ids)
+        prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins, mesh_ids, job_bvh_layout(meta))
         key = max(keys)[1] if keys else None
         return Prepared(prepared, key, counters, counters.get("build_seconds") or None)
 

@@ -66,15 +66,26 @@ def _bvh(mesh):
     return build_bvh(mesh.local)
 
 
-def _render(meshes, layout, camera, settings, frame=0):
+# The walks: the seed layout by traversal B (ordered) or A (skip), and the wide layout.
+WALKS = ["ordered", "skip", "wide"]
+
+
+def _walk(walk) -> tuple:
+    """(traversal, BVH layout) of a walk name."""
+    return ("ordered", "wide") if walk == "wide" else (walk, "seed")
+
+
+def _render(meshes, layout, camera, settings, frame=0, bvh_layout="seed"):
     """A whole frame through the pipeline: prepare_scene + render_tiles (supersampled)."""
-    image, _ = render_tiles(prepare_scene(None, meshes, _bvh), layout, camera, settings, frame)
+    prepared = prepare_scene(None, meshes, _bvh, bvh_layout=bvh_layout)
+    image, _ = render_tiles(prepared, layout, camera, settings, frame)
     return image
 
 
-def _render_static(mesh, camera, settings, frame=0):
+def _render_static(mesh, camera, settings, frame=0, bvh_layout="seed"):
     """``mesh`` as the static single-level scene."""
-    return _render([mesh], SceneLayout.single(mesh.content_hash(), frames=(frame,)), camera, settings, frame)
+    return _render([mesh], SceneLayout.single(mesh.content_hash(), frames=(frame,)), camera, settings, frame,
+                   bvh_layout)
 
 
 def _hit_mask(image, background=BG) -> np.ndarray:
@@ -142,9 +153,9 @@ TRANSFORMS = {
 }
 
 
-@pytest.mark.parametrize("traversal", ["ordered", "skip"])
+@pytest.mark.parametrize("walk", WALKS)
 @pytest.mark.parametrize("name", list(TRANSFORMS))
-def test_instance_transform_matches_baked_float64_world(teapot, ground, name, traversal):
+def test_instance_transform_matches_baked_float64_world(teapot, ground, name, walk):
     """A teapot instance (translated, rotated, scaled or mirrored) over a floor instance, on
     the two-level path, vs both baked into one float64 world mesh on the single-level path."""
     A = _affine(*TRANSFORMS[name])
@@ -154,19 +165,21 @@ def test_instance_transform_matches_baked_float64_world(teapot, ground, name, tr
     world_teapot = _bake(teapot, A)
     baked = Mesh.from_world(np.concatenate([world_teapot, _bake(ground, IDENTITY)]))
     camera = _camera_at(world_teapot, (0.3, 0.5, 1.0))
+    traversal, bvh_layout = _walk(walk)
     for radius in (50.0, float("inf")):
         settings = RenderSettings(width=48, height=32, supersampling=1, samples=8, sampler="fibonacci",
                                   ao_radius=radius, albedo=1.0, background=BG, seed=7, traversal=traversal)
-        got = _render([teapot, ground], layout, camera, settings)
-        reference = _render_static(baked, camera, settings)
+        got = _render([teapot, ground], layout, camera, settings, bvh_layout=bvh_layout)
+        reference = _render_static(baked, camera, settings, bvh_layout=bvh_layout)
         _check_same_image(reference, got, 2e-3)
 
 
-@pytest.mark.parametrize("traversal", ["ordered", "skip"])
-def test_object_job_with_materials_matches_baked_float64_world(tmp_path, traversal):
+@pytest.mark.parametrize("walk", WALKS)
+def test_object_job_with_materials_matches_baked_float64_world(tmp_path, walk):
     """A real [[object]] job (parse_job + load_scene): the Cornell box rotated, scaled and
     mirrored in y, with its materials, vs the box baked into world space by hand."""
     translate, rotate, scale = (1.5, -0.5, 2.0), (10.0, 35.0, -20.0), (1.2, -0.8, 1.0)
+    traversal, bvh_layout = _walk(walk)
     A = _affine(translate, rotate, scale)
     # the box's own camera, carried along by the same transform
     position, look_at = (A[:, :3] @ p + A[:, 3] for p in (np.array([0.0, 1.0, 3.4]), np.array([0.0, 1.0, 0.0])))
@@ -186,11 +199,11 @@ def test_object_job_with_materials_matches_baked_float64_world(tmp_path, travers
     meshes, layout = load_scene(job)
     assert len(meshes) == 1 and layout.two_level and layout.affine
     camera, settings = job.camera_at(1), job.render
-    got = _render(meshes, layout, camera, settings, frame=1)
+    got = _render(meshes, layout, camera, settings, frame=1, bvh_layout=bvh_layout)
     box = load_mesh(CORNELL)
     assert len({m.kd for m in box.materials}) >= 3, "the box should have several Kd colours"
     baked = Mesh.from_world(_bake(box, A), box.material_index, box.materials)
-    reference = _render_static(baked, camera, settings, frame=1)
+    reference = _render_static(baked, camera, settings, frame=1, bvh_layout=bvh_layout)
     _check_same_image(reference, got, 2e-3)
     # materials really are in play: the red and green walls show
     hit = reference[_hit_mask(reference)][:, :3]
@@ -240,15 +253,17 @@ def far_instances():
     placed.append(placed[0])  # a coincident copy of instance 0: every hit on it is a tie in t
     camera = Camera(tuple(FAR + [0.512345, 0.48321, 8.0123457]), tuple(FAR))
     layout = layout_for([m.content_hash() for m in meshes], {0: placed})
-    prepared = prepare_scene(None, meshes, _bvh)
+    prepared = prepare_scene(None, meshes, _bvh, bvh_layout="seed")
     frame, translate = prepared.frame_setup(layout, 0, camera)
     assert frame is not None and translate is None and frame.affine
+    wide = prepare_scene(None, meshes, _bvh, bvh_layout="wide")
+    wide_frame, _ = wide.frame_setup(layout, 0, camera)
     cam = np.asarray(camera.position, dtype=np.float64)
     world = [_bake(meshes[m], A) - cam for m, A in placed]
     tris = np.concatenate(world)
     instance = np.concatenate([np.full(len(w), i) for i, w in enumerate(world)])
     triangle = np.concatenate([np.arange(len(w)) for w in world])
-    return prepared, frame, tris, instance, triangle
+    return prepared, frame, tris, instance, triangle, (wide, wide_frame)
 
 
 def _far_rays(tris, n, rng):
@@ -298,7 +313,7 @@ def _check_closest(traversal, got, reference, tris, instance, triangle, o, d):
 
 
 def test_ray_queries_on_far_instances_match_float64_brute_force(far_instances):
-    prepared, frame, tris, instance, triangle = far_instances
+    prepared, frame, tris, instance, triangle, (wide, wide_frame) = far_instances
     rng = np.random.default_rng(11)
     o, d = _far_rays(tris, 3000, rng)
     ref_index, t_ref = brute_closest_hit(tris, o, d)
@@ -322,16 +337,22 @@ def test_ray_queries_on_far_instances_match_float64_brute_force(far_instances):
         got = render.closest_hit(prepared.buffers, o, d, traversal, instances=frame, with_instance=True)
         _check_closest(traversal, got, reference, tris, instance, triangle, o, d)
         results[traversal] = (got[0], got[1], got[3])
-    # A and B: the same hit, bit for bit (t, global leaf, instance)
-    for a, b in zip(results["ordered"], results["skip"]):
-        assert a.tobytes() == b.tobytes()
+    got = render.closest_hit(wide.buffers, o, d, instances=wide_frame, with_instance=True)
+    _check_closest("wide", got, reference, tris, instance, triangle, o, d)
+    results["wide"] = (got[0], got[1], got[3])
+    # A, B and the wide walk: the same hit, bit for bit (t, global leaf, instance)
+    for a, b, c in zip(results["ordered"], results["skip"], results["wide"]):
+        assert a.tobytes() == b.tobytes() == c.tobytes()
     # any hit with a finite tmax: below the closest hit (no hit), beyond it (hit), on misses
     factor = np.where(rng.random(len(o)) < 0.5, rng.uniform(0.3, 0.9, len(o)), rng.uniform(1.1, 3.0, len(o)))
     tmax = np.where(hit, t_ref * factor, rng.uniform(0.1, 20.0, len(o))).astype(np.float32).astype(np.float64)
     expect = brute_any_hit(tris, o, d, tmax)
     assert 0.2 * len(o) < expect.sum() < 0.6 * len(o)
-    for traversal in ("skip", "ordered"):
-        got = render.any_hit(prepared.buffers, o, d, tmax, traversal=traversal, instances=frame)
+    for traversal in ("skip", "ordered", "wide"):
+        if traversal == "wide":
+            got = render.any_hit(wide.buffers, o, d, tmax, instances=wide_frame)
+        else:
+            got = render.any_hit(prepared.buffers, o, d, tmax, traversal=traversal, instances=frame)
         wrong = (got != expect) & ~grazes
         assert not wrong.any(), f"any hit ({traversal}) wrong on rays {np.nonzero(wrong)[0][:5].tolist()}"
 
@@ -391,12 +412,12 @@ def test_thousand_instances_share_one_bottom_level(tmp_path):
         built.append(mesh)
         return _bvh(mesh)
 
-    prepared = prepare_scene(None, meshes, counting_bvh)
+    prepared = prepare_scene(None, meshes, counting_bvh, bvh_layout="seed")
     assert len(built) == 1, "1,000 instances of one mesh are one bottom-level build"
     (tmp_path / "one").mkdir()
     one_job, _ = _rock_job(tmp_path / "one", 1, np.random.default_rng(5))
     one_meshes, _ = load_scene(one_job)
-    assert prepared.buffers.device_bytes == prepare_scene(None, one_meshes, _bvh).buffers.device_bytes
+    assert prepared.buffers.device_bytes == prepare_scene(None, one_meshes, _bvh, bvh_layout="seed").buffers.device_bytes
     tris = len(meshes[0])
     assert prepared.buffers.device_bytes == (2 * tris - 1) * 32 + tris * 48 + tris * 16  # nodes, triangles, Kd
     # one frame, tiled 16x16 (6 tiles): one top level, kept on the device beside the bottom level

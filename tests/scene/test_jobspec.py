@@ -115,7 +115,7 @@ def test_minimal_spec_takes_the_documented_defaults(scene_dir):
         width=640, height=360, supersampling=2, tile=64, samples=32, sampler="fibonacci",
         ao_radius=math.inf, albedo="materials", background=(0.0, 0.0, 0.0), seed=1, traversal="ordered",
     )
-    assert job.bvh == {"builder": "sweep", "bins": 32}
+    assert job.bvh == {"builder": "sweep", "bins": 32, "layout": "wide"}
     assert job.camera.fov == 50.0
     assert job.camera.up == (0.0, 1.0, 0.0)
     assert job.camera.interpolation == "catmull-rom"
@@ -142,12 +142,12 @@ def test_every_non_default_value_is_used(scene_dir):
     spec["render"] = {"width": 320, "height": 200, "supersampling": 3, "tile": 16, "samples": 7,
                       "sampler": "fibonacci", "ao_radius": 2.5, "albedo": 0.5,
                       "background": [0.25, 0.5, 1.0], "seed": 42, "traversal": "skip"}
-    spec["bvh"] = {"builder": "binned", "bins": 8}
+    spec["bvh"] = {"builder": "binned", "bins": 8, "layout": "seed"}
     spec["camera"].update(fov=30, up=[0.0, 0.0, 1.0], interpolation="linear")
     job = parse_job(spec, base_dir=scene_dir, out_root=scene_dir)
     assert job.frames == [1, 3] and job.priority == 90
     assert job.render == RenderSettings(320, 200, 3, 16, 7, "fibonacci", 2.5, 0.5, (0.25, 0.5, 1.0), 42, "skip")
-    assert job.bvh == {"builder": "binned", "bins": 8}
+    assert job.bvh == {"builder": "binned", "bins": 8, "layout": "seed"}
     assert job.camera.fov == 30.0 and job.camera.up == (0.0, 0.0, 1.0)
     assert job.camera_at(2).position == (110.0, 110.0, 110.0)  # linear midpoint of the keys
     assert job.output_base(3) == scene_dir.resolve() / "renders" / "orbit-3"
@@ -671,3 +671,16 @@ def test_demo_orbit_meets_the_make_demo_brief(tmp_path):
 def test_example_paths_exist():
     assert {p.name for p in EXAMPLE_FILES} >= {"orbit.toml", "quick.toml", "cornell-still.toml"}
     assert isinstance(EXAMPLES, pathlib.Path)
+
+
+def test_bvh_layout_is_chosen_by_name(scene_dir):
+    from rayfarm.bvh_cache.layouts import DEFAULT_LAYOUT, LAYOUT_NAMES
+    from rayfarm.scene.jobspec import DEFAULT_LAYOUT as SPEC_DEFAULT, FALLBACK_LAYOUTS
+
+    assert SPEC_DEFAULT == DEFAULT_LAYOUT and set(FALLBACK_LAYOUTS) == set(LAYOUT_NAMES)
+    spec = minimal()
+    spec["bvh"] = {"layout": "seed"}
+    assert parse_job(spec, base_dir=scene_dir, out_root=scene_dir).bvh["layout"] == "seed"
+    spec["bvh"] = {"layout": "octree"}
+    with pytest.raises(JobSpecError, match=r"\[bvh\]\.layout"):
+        parse_job(spec, base_dir=scene_dir, out_root=scene_dir)

@@ -1,0 +1,175 @@
+"""The wide BVH layout: 4 children per node, up to 4 triangles per leaf, for SIMD tests.
+
+Built by collapsing the same SAH binary tree the seed layout stores (the builders are
+unchanged), so both layouts see the same triangles in the same leaf order:
+
+* **Collapse.** Each wide node starts from a binary node's two children and opens,
+  twice, the child with the largest surface area that is not a leaf (the SAH's
+  probability of being entered is proportional to the area, so opening the largest
+  box removes the most expected box tests). A binary subtree of at most
+  ``LEAF_TRIANGLES`` triangles is a wide leaf: its triangles are consecutive in the
+  leaf order (a subtree's leaves are), so a leaf is (first leaf index, count).
+* **Nodes** are ``NODE_FLOAT4S`` float4 rows, structure of arrays over the 4 child
+  slots: rows ``ROW_LO_X .. ROW_HI_Z`` hold the children's box planes (lo x, hi x,
+  lo y, hi y, lo z, hi z), so the ray's sign on an axis picks a whole row as the near
+  plane and one float4 slab test covers all four children. Row ``ROW_CHILD`` holds
+  each slot's child word: a node index, or ``LEAF_BIT | block`` for a leaf, or
+  ``EMPTY`` for an unused slot, whose box (+inf, -inf) no ray enters.
+* **Leaf blocks** follow the nodes in the same buffer, ``BLOCK_FLOAT4S`` rows each:
+  a header (first leaf index, triangle count, 0, 0) and the 9 vertex coordinates as
+  rows of 4 lanes (v0.x, v0.y, v0.z, v1.x, ...), one lane per triangle, so one float4
+  watertight test covers the leaf. A block's row offset is
+  ``n_nodes * NODE_FLOAT4S + block * BLOCK_FLOAT4S``.
+
+The kernels (kernels/wide.cl) test each triangle's own box, computed from its float32
+vertices exactly as the builders compute leaf boxes (sah.triangle_boxes), so a hit's key
+max(t, box entry) and the tie rule are the seed layout's: on the builders' trees both
+layouts return the same closest hit and the same any-hit answer for every ray
+(tests/kernels/test_wide.py). (A tree whose leaf boxes are looser than their triangles,
+which check_bvh allows, still traverses correctly: the wide walk's keys then come from
+the tight boxes, so ties may resolve differently from the seed walk on that tree.)
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from rayfarm.bvh_cache import layout as seed_layout
+from rayfarm.errors import CacheIntegrityError
+
+import os
+
+WIDTH = int(os.environ.get("RF_WIDE_WIDTH", "4"))  # children per node (measuring 4 and 8)
+LEAF_TRIANGLES = 4
+NODE_ROWS = 8  # rows of WIDTH lanes: 6 box planes, the child words, padding
+NODE_FLOAT4S = NODE_ROWS * WIDTH // 4
+ROW_LO_X, ROW_HI_X, ROW_LO_Y, ROW_HI_Y, ROW_LO_Z, ROW_HI_Z, ROW_CHILD = range(7)
+BLOCK_FLOAT4S = 10  # header + 9 coordinate rows
+LEAF_BIT = 0x80000000
+EMPTY = 0xFFFFFFFF
+WIDE_VERSION = 1  # bump when the byte layout above changes (part of the cache key)
+
+
+@dataclass
+class WideBVH:
+    """A collapsed tree: ``rows`` float32 (n_nodes * 8 + n_blocks * 10, 4), node 0 the root."""
+
+    rows: np.ndarray
+    n_nodes: int
+    n_blocks: int
+    depth: int  # wide levels on the longest root-to-leaf path (the root is level 1)
+
+    @property
+    def stack_entries(self) -> int:
+        """Entries the traversal's stack can need: 3 per level below the root, plus slack."""
+        return (WIDTH - 1) * self.depth + 2
+
+
+def _binary_facts(nodes: np.ndarray):
+    """Per binary node: left, right child (-1 at leaves), triangles, first leaf index, area,
+    and the (n, 8) float32 view of the nodes (bmin in 0:3, bmax in 4:7)."""
+    words = nodes.view(np.float32).reshape(-1, 8)
+    count = words[:, 3].view(np.uint32).astype(np.int64)
+    n = len(count)
+    is_leaf = count == 1
+    left = np.arange(1, n + 1, dtype=np.int64)
+    left[is_leaf] = -1
+    right = np.full(n, -1, dtype=np.int64)
+    inner = np.flatnonzero(~is_leaf)
+    right[inner] = inner + 1 + count[inner + 1]
+    triangles = (count + 1) // 2
+    first_leaf = np.cumsum(is_leaf) - is_leaf
+    ext = words[:, 4:7] - words[:, 0:3]
+    area = ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0]
+    return left, right, triangles, first_leaf, area, words
+
+
+def _wide_children(candidates: np.ndarray, left, right, openable, area) -> np.ndarray:
+    """(m, 4) binary node ids (-1 for none): each row's two children opened, largest area
+    first, while a row has an openable child and a free slot."""
+    m = len(candidates)
+    slots = np.full((m, WIDTH), -1, dtype=np.int64)
+    slots[:, 0], slots[:, 1] = left[candidates], right[candidates]
+    for filled in range(2, WIDTH):
+        ok = slots >= 0
+        can = np.zeros_like(ok)
+        can[ok] = openable[slots[ok]]
+        key = np.where(can, area[np.maximum(slots, 0)], -1.0)
+        pick = np.argmax(key, axis=1)
+        rows = np.flatnonzero(can[np.arange(m), pick])
+        node = slots[rows, pick[rows]]
+        slots[rows, pick[rows]] = left[node]
+        slots[rows, filled] = right[node]
+    return slots
+
+
+def collapse(nodes: np.ndarray, triangles_leaf_order: np.ndarray) -> WideBVH:
+    """The wide tree of a seed-layout binary tree and its leaf-ordered (n, 3, 3) triangles."""
+    left, right, tri_count, first_leaf, area, words = _binary_facts(nodes)
+    tris = np.asarray(triangles_leaf_order, dtype=np.float32).reshape(-1, 9)
+    if len(tris) != int(tri_count[0]):
+        raise CacheIntegrityError(f"wide collapse: {len(tris)} triangles for a tree of {int(tri_count[0])} leaves")
+    leafish = tri_count <= LEAF_TRIANGLES  # a wide leaf when reached
+    openable = ~leafish
+    # breadth first from the root: wide node k is binary node wide_of[k]
+    if leafish[0]:  # a tiny mesh: one node holding one leaf
+        levels, slot_rows = [np.array([0])], [np.array([[0] + [-1] * (WIDTH - 1)])]
+    else:
+        levels, slot_rows = [np.array([0])], []
+        while True:
+            slots = _wide_children(levels[-1], left, right, openable, area)
+            slot_rows.append(slots)
+            nxt = slots[(slots >= 0) & openable[np.maximum(slots, 0)]]
+            if nxt.size == 0:
+                break
+            levels.append(nxt)
+    wide_of = np.concatenate(levels)
+    slots = np.concatenate(slot_rows)
+    n_nodes = len(wide_of)
+    node_index = np.full(len(nodes), -1, dtype=np.int64)
+    node_index[wide_of] = np.arange(n_nodes)
+    used = slots >= 0
+    leaf_slot = used & leafish[np.maximum(slots, 0)]
+    leaf_nodes = slots[leaf_slot]
+    n_blocks = len(leaf_nodes)
+    block_of = np.full(slots.shape, -1, dtype=np.int64)
+    block_of[leaf_slot] = np.arange(n_blocks)
+
+    rows = np.zeros((n_nodes * NODE_FLOAT4S + n_blocks * BLOCK_FLOAT4S, 4), dtype=np.float32)
+    node_rows = rows[: n_nodes * NODE_FLOAT4S].reshape(n_nodes, NODE_ROWS, WIDTH)
+    boxes = words[np.maximum(slots, 0)]  # (n_nodes, WIDTH, 8): bmin 0:3, bmax 4:7
+    for axis in range(3):
+        node_rows[:, 2 * axis] = np.where(used, boxes[:, :, axis], np.inf)
+        node_rows[:, 2 * axis + 1] = np.where(used, boxes[:, :, 4 + axis], -np.inf)
+    child = np.full(slots.shape, EMPTY, dtype=np.uint32)
+    inner_slot = used & ~leaf_slot
+    child[inner_slot] = node_index[slots[inner_slot]]
+    child[leaf_slot] = LEAF_BIT | block_of[leaf_slot]
+    node_rows.view(np.uint32)[:, ROW_CHILD] = child
+
+    blocks = rows[n_nodes * NODE_FLOAT4S:].reshape(n_blocks, BLOCK_FLOAT4S, 4)
+    first, count = first_leaf[leaf_nodes], tri_count[leaf_nodes]
+    header = blocks.view(np.uint32)[:, 0]
+    header[:, 0], header[:, 1] = first, count
+    lanes = first[:, None] + np.arange(LEAF_TRIANGLES)
+    has = np.arange(LEAF_TRIANGLES) < count[:, None]
+    coords = tris[np.where(has, lanes, 0)]  # (n_blocks, lanes, 9): v0.xyz v1.xyz v2.xyz
+    coords[~has] = 0.0
+    blocks[:, 1:] = coords.transpose(0, 2, 1)
+    depth = len(levels)
+    return WideBVH(rows=rows, n_nodes=n_nodes, n_blocks=n_blocks, depth=depth)
+
+
+def opencl_defines() -> str:
+    """The ``#define`` block wide.cl reads."""
+    return "\n".join([
+        f"#define RF_WIDE_WIDTH {WIDTH}",
+        f"#define RF_WIDE_NODE_FLOAT4S {NODE_FLOAT4S}u",
+        f"#define RF_WIDE_BLOCK_FLOAT4S {BLOCK_FLOAT4S}u",
+        f"#define RF_WIDE_ROW_CHILD {ROW_CHILD}u",
+        f"#define RF_WIDE_LEAF_BIT 0x{LEAF_BIT:08x}u",
+        f"#define RF_WIDE_EMPTY 0x{EMPTY:08x}u",
+    ]) + "\n"
+
+
+assert seed_layout.TRIANGLE_FLOATS == 12

@@ -1,0 +1,213 @@
+/* wide.cl: traversal of the wide BVH layout (bvh_cache/wide.py): 4 child boxes per
+ * node tested in one float4 slab test, leaves of up to 4 triangles tested in one
+ * float4 watertight test.
+ *
+ * Every lane does the seed's scalar arithmetic (rf_slab_t, rf_triangle) in the same
+ * order, and each triangle is also tested against its own box (computed from its
+ * vertices, as the builders' leaf boxes are), so a hit's key max(t, box entry) and the
+ * tie rule (smaller leaf index) are the seed layout's: the wide walk returns the seed's
+ * closest hit and any-hit answer for every ray. Children are visited nearest entry
+ * first; the key makes the answer independent of that order (RF_CULL_SCALE).
+ */
+
+/* Whether any lane of a mask is set (PoCL makes the any() builtin a call). */
+#define RF_ANY4(m) (((m).s0 | (m).s1 | (m).s2 | (m).s3) != 0)
+
+typedef char rf_check_wide_node[(RF_WIDE_NODE_FLOAT4S == 2u * RF_WIDE_WIDTH) ? 1 : -1];
+
+#if RF_WIDE_WIDTH == 8
+typedef float8 rf_floatw;
+typedef int8 rf_intw;
+typedef uint8 rf_uintw;
+#define as_uintw as_uint8
+#define RF_WIDE_ROW(nd, k) vload8(0, (__global const float*)((nd) + 2u * (k)))
+#define RF_ANYW(m) ((((m).s0 | (m).s1 | (m).s2 | (m).s3) | ((m).s4 | (m).s5 | (m).s6 | (m).s7)) != 0)
+#else
+typedef float4 rf_floatw;
+typedef int4 rf_intw;
+typedef uint4 rf_uintw;
+#define as_uintw as_uint4
+#define RF_WIDE_ROW(nd, k) ((nd)[k])
+#define RF_ANYW(m) RF_ANY4(m)
+#endif
+typedef char rf_check_wide_child_row[(RF_WIDE_ROW_CHILD == 6u) ? 1 : -1];
+typedef char rf_check_wide_block[(RF_WIDE_BLOCK_FLOAT4S == 10u) ? 1 : -1];
+
+
+/* Lane-wise rf_max_nan / rf_min_nan (keep a where b is NaN), with bit blends; for the
+ * node width (W) and for leaves (4). */
+#define RF_DEFINE_NAN_OPS(T, I, SUFFIX) \
+    RF_INLINE T rf_vmax_nan##SUFFIX(T a, T b) { I m = b > a; return as_##T((as_##I(a) & ~m) | (as_##I(b) & m)); } \
+    RF_INLINE T rf_vmin_nan##SUFFIX(T a, T b) { I m = b < a; return as_##T((as_##I(a) & ~m) | (as_##I(b) & m)); }
+RF_DEFINE_NAN_OPS(float4, int4, 4)
+#if RF_WIDE_WIDTH == 8
+RF_DEFINE_NAN_OPS(float8, int8, 8)
+#endif
+
+/* The slab test of several boxes given as plane rows (lo x, hi x, lo y, hi y, lo z, hi z)
+ * against [0, tmax]: rf_slab_t per lane. The ray's sign picks the near row per axis. */
+#define RF_DEFINE_SLAB(T, I, SUFFIX) \
+RF_INLINE I rf_slab##SUFFIX(T lox, T hix, T loy, T hiy, T loz, T hiz, const rf_ray* r, float tmax, T* t_enter) \
+{ \
+    T nx = r->neg.x ? hix : lox, fx = r->neg.x ? lox : hix; \
+    T ny = r->neg.y ? hiy : loy, fy = r->neg.y ? loy : hiy; \
+    T nz = r->neg.z ? hiz : loz, fz = r->neg.z ? loz : hiz; \
+    T tn = (T)(0.0f); \
+    tn = rf_vmax_nan##SUFFIX(tn, (nx - r->o.x) * r->inv_d.x); \
+    tn = rf_vmax_nan##SUFFIX(tn, (ny - r->o.y) * r->inv_d.y); \
+    tn = rf_vmax_nan##SUFFIX(tn, (nz - r->o.z) * r->inv_d.z); \
+    T tf = (T)(INFINITY); \
+    tf = rf_vmin_nan##SUFFIX(tf, (fx - r->o.x) * r->inv_d.x); \
+    tf = rf_vmin_nan##SUFFIX(tf, (fy - r->o.y) * r->inv_d.y); \
+    tf = rf_vmin_nan##SUFFIX(tf, (fz - r->o.z) * r->inv_d.z); \
+    tf = rf_vmin_nan##SUFFIX((T)(tmax * RF_CULL_SCALE), tf * RF_SLAB_FAR_SCALE); \
+    *t_enter = tn; \
+    return tn <= tf; \
+}
+RF_DEFINE_SLAB(float4, int4, 4)
+#if RF_WIDE_WIDTH == 8
+RF_DEFINE_SLAB(float8, int8, 8)
+#define rf_slabw rf_slab8
+#else
+#define rf_slabw rf_slab4
+#endif
+
+RF_INLINE float4 rf_vmin(float4 a, float4 b) { return as_float4((as_int4(a) & (a < b)) | (as_int4(b) & ~(a < b))); }
+RF_INLINE float4 rf_vmax(float4 a, float4 b) { return as_float4((as_int4(a) & (a > b)) | (as_int4(b) & ~(a > b))); }
+
+/* The triangles of the leaf block at `blk` against the ray: a lane mask of those hit at
+ * 0 < t <= tmax whose own box the ray enters within tmax, with t and the box entry. */
+RF_INLINE int4 rf_leaf4(__global const float4* blk, const rf_ray* r, float tmax, float4* t_out, float4* t_box)
+{
+    uint count = as_uint4(blk[0]).y;
+    float4 v0x = blk[1], v0y = blk[2], v0z = blk[3];
+    float4 v1x = blk[4], v1y = blk[5], v1z = blk[6];
+    float4 v2x = blk[7], v2y = blk[8], v2z = blk[9];
+    int4 box = rf_slab4(rf_vmin(rf_vmin(v0x, v1x), v2x), rf_vmax(rf_vmax(v0x, v1x), v2x),
+                        rf_vmin(rf_vmin(v0y, v1y), v2y), rf_vmax(rf_vmax(v0y, v1y), v2y),
+                        rf_vmin(rf_vmin(v0z, v1z), v2z), rf_vmax(rf_vmax(v0z, v1z), v2z), r, tmax, t_box);
+    box &= (int4)(0, 1, 2, 3) < (int4)((int)count);
+    if (!RF_ANY4(box))
+        return box;
+    /* rf_triangle per lane: A = v0 - o permuted to (kx, ky, kz), sheared */
+    float okx = rf_pick(r->o, r->kx), oky = rf_pick(r->o, r->ky), okz = rf_pick(r->o, r->kz);
+    uint kx = (uint)r->kx, ky = (uint)r->ky, kz = (uint)r->kz;
+    float4 Az = blk[1u + kz] - okz, Bz = blk[4u + kz] - okz, Cz = blk[7u + kz] - okz;
+    float4 Xa = (blk[1u + kx] - okx) - r->sx * Az, Ya = (blk[1u + ky] - oky) - r->sy * Az;
+    float4 Xb = (blk[4u + kx] - okx) - r->sx * Bz, Yb = (blk[4u + ky] - oky) - r->sy * Bz;
+    float4 Xc = (blk[7u + kx] - okx) - r->sx * Cz, Yc = (blk[7u + ky] - oky) - r->sy * Cz;
+    float4 U = Xc * Yb - Yc * Xb;
+    float4 V = Xa * Yc - Ya * Xc;
+    float4 W = Xb * Ya - Yb * Xa;
+    int4 outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f)) & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
+    float4 det = U + V + W;
+    float4 T = U * (r->sz * Az) + V * (r->sz * Bz) + W * (r->sz * Cz);
+    float4 t = T / det;
+    *t_out = t;
+    return box & ~outside & (det != 0.0f) & (t > 0.0f) & (t <= tmax);
+}
+
+/* Push (child, t) keeping this node's pushes sorted with the nearest on top. */
+RF_INLINE void rf_wide_push(uint* stack, float* stack_t, uint* sp, uint base, uint child, float t)
+{
+    uint j = *sp;
+    while (j > base && stack_t[j - 1u] < t) {
+        stack[j] = stack[j - 1u];
+        stack_t[j] = stack_t[j - 1u];
+        --j;
+    }
+    stack[j] = child;
+    stack_t[j] = t;
+    *sp += 1u;
+}
+
+/* Push a node's hit children (lane order, sorted by entry so the nearest pops first). */
+RF_INLINE void rf_wide_push_hits(rf_intw hit, rf_floatw tn, rf_uintw child, uint* stack, float* stack_t, uint* sp)
+{
+    uint base = *sp;
+    if (hit.s0) rf_wide_push(stack, stack_t, sp, base, child.s0, tn.s0);
+    if (hit.s1) rf_wide_push(stack, stack_t, sp, base, child.s1, tn.s1);
+    if (hit.s2) rf_wide_push(stack, stack_t, sp, base, child.s2, tn.s2);
+    if (hit.s3) rf_wide_push(stack, stack_t, sp, base, child.s3, tn.s3);
+#if RF_WIDE_WIDTH == 8
+    if (hit.s4) rf_wide_push(stack, stack_t, sp, base, child.s4, tn.s4);
+    if (hit.s5) rf_wide_push(stack, stack_t, sp, base, child.s5, tn.s5);
+    if (hit.s6) rf_wide_push(stack, stack_t, sp, base, child.s6, tn.s6);
+    if (hit.s7) rf_wide_push(stack, stack_t, sp, base, child.s7, tn.s7);
+#endif
+}
+
+/* Keep the nearer of the leaf's hit lanes (rf_take_if_nearer on each, in lane order). */
+RF_INLINE void rf_wide_take(int4 ok, float4 t, float4 t_box, uint first, float* best_t, uint* best_leaf)
+{
+    if (ok.s0) rf_take_if_nearer(rf_hit_key(t.s0, t_box.s0), first, best_t, best_leaf);
+    if (ok.s1) rf_take_if_nearer(rf_hit_key(t.s1, t_box.s1), first + 1u, best_t, best_leaf);
+    if (ok.s2) rf_take_if_nearer(rf_hit_key(t.s2, t_box.s2), first + 2u, best_t, best_leaf);
+    if (ok.s3) rf_take_if_nearer(rf_hit_key(t.s3, t_box.s3), first + 3u, best_t, best_leaf);
+}
+
+/* Closest hit: the leaf index (or RF_NO_HIT), its key in *best_t. */
+inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float* best_t)
+{
+    __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
+    uint stack[RF_STACK_SIZE];
+    float stack_t[RF_STACK_SIZE];
+    uint sp = 0u, cur = 0u, best_leaf = RF_NO_HIT;
+    for (;;) {
+        if (cur & RF_WIDE_LEAF_BIT) {
+            __global const float4* blk = blocks + (cur & ~RF_WIDE_LEAF_BIT) * RF_WIDE_BLOCK_FLOAT4S;
+            float4 t, t_box;
+            int4 ok = rf_leaf4(blk, r, *best_t, &t, &t_box);
+            if (RF_ANY4(ok))
+                rf_wide_take(ok, t, t_box, as_uint4(blk[0]).x, best_t, &best_leaf);
+        } else {
+            __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
+            rf_floatw tn;
+            rf_intw hit = rf_slabw(RF_WIDE_ROW(nd, 0), RF_WIDE_ROW(nd, 1), RF_WIDE_ROW(nd, 2), RF_WIDE_ROW(nd, 3),
+                                   RF_WIDE_ROW(nd, 4), RF_WIDE_ROW(nd, 5), r, *best_t, &tn);
+            rf_wide_push_hits(hit, tn, as_uintw(RF_WIDE_ROW(nd, RF_WIDE_ROW_CHILD)), stack, stack_t, &sp);
+        }
+        for (;;) {
+            if (sp == 0u)
+                return best_leaf;
+            --sp;
+            if (stack_t[sp] <= *best_t * RF_CULL_SCALE)
+                break;
+        }
+        cur = stack[sp];
+    }
+}
+
+/* Any hit in (0, tmax]. */
+inline int rf_any_hit_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float tmax)
+{
+    __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
+    uint stack[RF_STACK_SIZE];
+    uint sp = 0u, cur = 0u;
+    for (;;) {
+        if (cur & RF_WIDE_LEAF_BIT) {
+            float4 t, t_box;
+            if (RF_ANY4(rf_leaf4(blocks + (cur & ~RF_WIDE_LEAF_BIT) * RF_WIDE_BLOCK_FLOAT4S, r, tmax, &t, &t_box)))
+                return 1;
+        } else {
+            __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
+            rf_floatw tn;
+            rf_intw hit = rf_slabw(RF_WIDE_ROW(nd, 0), RF_WIDE_ROW(nd, 1), RF_WIDE_ROW(nd, 2), RF_WIDE_ROW(nd, 3),
+                                   RF_WIDE_ROW(nd, 4), RF_WIDE_ROW(nd, 5), r, tmax, &tn);
+            rf_uintw child = as_uintw(RF_WIDE_ROW(nd, RF_WIDE_ROW_CHILD));
+            if (hit.s0) stack[sp++] = child.s0;
+            if (hit.s1) stack[sp++] = child.s1;
+            if (hit.s2) stack[sp++] = child.s2;
+            if (hit.s3) stack[sp++] = child.s3;
+#if RF_WIDE_WIDTH == 8
+            if (hit.s4) stack[sp++] = child.s4;
+            if (hit.s5) stack[sp++] = child.s5;
+            if (hit.s6) stack[sp++] = child.s6;
+            if (hit.s7) stack[sp++] = child.s7;
+#endif
+        }
+        if (sp == 0u)
+            return 0;
+        cur = stack[--sp];
+    }
+}
