@@ -17,11 +17,18 @@ render_tile on the whole frame (camera + AO rays together). Writes
 docs/render_<scene>.png (the measured view) and the "Rendering" section of
 docs/BENCHMARKS.md.
 
+Both BVH layouts are measured on the same rays: the seed's flat binary tree (traversals
+A and B) and the wide layout (the default); ``--json`` prints, as the last line of
+stdout, {"scenes": [{scene, primary_mrays, ao_mrays, embree_primary_mrays,
+embree_ao_mrays, primary_vs_embree, ao_vs_embree, ...}]} for the wide layout.
+
 Usage: .venv/bin/python bench/bench_render.py [--width 640 --height 360 --samples 8]
+       [--scenes NAME ...] [--no-docs] [--json]
 """
 
 import argparse
 import datetime
+import json
 import os
 import pathlib
 import sys
@@ -223,22 +230,27 @@ def bench_scene(name, entry, args, threads):
 
     prim = DeviceRays(scene, prim_o, prim_d)
     ao = DeviceRays(scene, np.c_[ao_o, ao_t], ao_d)
+    wide = render.upload_scene(None, mesh, bvh, "wide")
+    prim_w = DeviceRays(wide, prim_o, prim_d)
+    ao_w = DeviceRays(wide, np.c_[ao_o, ao_t], ao_d)
     emb = embree_scene(mesh.triangles)
     runs = {
         "prim_B": (len(prim_d), prim.closest("ordered")),
         "prim_A": (len(prim_d), prim.closest("skip")),
+        "prim_W": (len(prim_d), prim_w.closest("ordered")),
         "ao_A": (len(ao_d), ao.any("skip")),
         "ao_B": (len(ao_d), ao.any("ordered")),
+        "ao_W": (len(ao_d), ao_w.any("skip")),
         "prim_embree_threads": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, threads, "INTERSECT")),
         "ao_embree_threads": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t)),
         "prim_embree_1t": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT")),
         "ao_embree_1t": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, 1, "OCCLUDED", ao_t)),
     }
     # the farm's path: render_tile on the whole frame (camera + AO rays in one kernel)
-    for tr, key in (("ordered", "B"), ("skip", "A")):
+    for tr, key, sc in (("ordered", "B", scene), ("skip", "A", scene), ("ordered", "W", wide)):
         s = RenderSettings(**{**settings.__dict__, "traversal": tr})
-        rays_traced = render.render_tile(scene, camera, s, frame)[1].rays
-        runs[f"tile_{key}"] = (rays_traced, lambda s=s: render.render_tile(scene, camera, s, frame))
+        rays_traced = render.render_tile(sc, camera, s, frame)[1].rays
+        runs[f"tile_{key}"] = (rays_traced, lambda s=s, sc=sc: render.render_tile(sc, camera, s, frame))
     # interleaved rounds: a burst of load from other processes hits every variant alike
     best = interleaved(runs)
     for key, (count, _) in runs.items():
@@ -256,6 +268,9 @@ def bench_scene(name, entry, args, threads):
     out["prim_agree"] = float(np.mean(tri == embree_run(emb, prim_o, prim_d, threads, "INTERSECT")))
     occluded = render.any_hit(scene, np.c_[ao_o, ao_t], ao_d)
     out["ao_agree"] = float(np.mean(occluded == (embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t) >= 0)))
+    # the wide walk answers exactly as the seed's (tests/kernels/test_wide.py); checked here too
+    out["wide_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d)[1], render.closest_hit(scene, prim_o, prim_d)[1])
+                            and np.array_equal(render.any_hit(wide, np.c_[ao_o, ao_t], ao_d), occluded))
 
     image, _ = render_tiles(PreparedScene(scene), SceneLayout.single(name), camera,
                             RenderSettings(**{**settings.__dict__, "samples": 32, "albedo": "materials", "tile": 64}))
@@ -324,6 +339,8 @@ def table(rows, args, threads) -> str:
         "triangle per leaf. `render_tile` = the farm's kernel on the whole frame (primary + AO, traversal as "
         "named, AO always A). Agree = fraction of rays where our hit (triangle / occluded) equals Embree's.",
         "",
+        "Seed layout (the presentation's flat binary tree, traversals B and A):",
+        "",
         "| scene | tris | depth | rays prim / AO | B prim | A prim | Embree prim (1t) | B/Embree prim | "
         "A/Embree prim | B/A prim | A AO | B AO | Embree AO (1t) | A/Embree AO | B/Embree AO | A/B AO | "
         "render_tile B / A | agree prim / AO | Embree on |",
@@ -340,6 +357,24 @@ def table(rows, args, threads) -> str:
             f"| {r['ao_A'] / r['ao_embree']:.2f} | {r['ao_B'] / r['ao_embree']:.2f} | {r['ao_A'] / r['ao_B']:.2f} "
             f"| {r['tile_B'] / m:.2f} / {r['tile_A'] / m:.2f} | {r['prim_agree']:.4f} / {r['ao_agree']:.4f} "
             f"| {' / '.join(r['embree_how'])} |"
+        )
+    lines += [
+        "",
+        "Wide layout (the default: 4 children per node, up to 4 triangles per leaf, float4 lanes; "
+        "bvh_cache/wide.py), the same rays and the same Embree runs. \"Same\" = every closest hit and "
+        "any-hit answer equal to the seed layout's (bit for bit). Goals: primary and AO ≥ 1.0× Embree; "
+        "render_tile ≥ 1.7× today's kernels (the seed layout, B).",
+        "",
+        "| scene | wide prim | wide/Embree prim | wide/seed B prim | wide AO | wide/Embree AO | wide/seed A AO "
+        "| render_tile wide | render_tile wide / seed B | same as seed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['scene']} | {r['prim_W'] / m:.2f} | {r['prim_W'] / r['prim_embree']:.2f} "
+            f"| {r['prim_W'] / r['prim_B']:.2f} | {r['ao_W'] / m:.2f} | {r['ao_W'] / r['ao_embree']:.2f} "
+            f"| {r['ao_W'] / r['ao_A']:.2f} | {r['tile_W'] / m:.2f} | {r['tile_W'] / r['tile_B']:.2f} "
+            f"| {'yes' if r['wide_same'] else '**no**'} |"
         )
     lines += ["", "Views measured: " + ", ".join(f"`docs/render_{r['scene']}.png`" for r in rows) + "."]
     lines += ["", "Ring sampler bias on the analytic AO cases (tests/kernels/_analytic.py; 16×16 pixels at one "
@@ -362,7 +397,10 @@ def main() -> int:
     parser.add_argument("--samples", type=int, default=8)
     parser.add_argument("--scenes", nargs="*", default=list(SCENE_NAMES))
     parser.add_argument("--no-docs", action="store_true", help="print only")
+    parser.add_argument("--json", action="store_true",
+                        help="print one JSON object as the last line of stdout (the rest goes to stderr)")
     args = parser.parse_args()
+    log = sys.stderr if args.json else sys.stdout
     cameras = tomllib.loads((SHARED / "scenes" / "cameras.toml").read_text())
     for view, (base, changes) in EXTRA_VIEWS.items():
         cameras[view] = {**cameras[base], **changes}
@@ -371,12 +409,31 @@ def main() -> int:
     for name in args.scenes:
         rows.append(bench_scene(name, cameras[name], args, threads))
         print({k: (round(v / 1e6, 3) if isinstance(v, float) and v > 1e3 else v) for k, v in rows[-1].items()},
-              flush=True)
+              flush=True, file=log)
     section = table(rows, args, threads)
-    print(section)
+    print(section, file=log)
     if not args.no_docs:
         write_section("Rendering", section, keep_from="### Rendering notes")
+    if args.json:
+        print(json.dumps({"scenes": [json_row(r) for r in rows]}))
     return 0
+
+
+def json_row(r: dict) -> dict:
+    """One scene for ``--json``: the default (wide) layout's Mrays/s beside Embree's."""
+    m = 1e6
+    return {
+        "scene": r["scene"],
+        "primary_mrays": round(r["prim_W"] / m, 4),
+        "ao_mrays": round(r["ao_W"] / m, 4),
+        "embree_primary_mrays": round(r["prim_embree"] / m, 4),
+        "embree_ao_mrays": round(r["ao_embree"] / m, 4),
+        "primary_vs_embree": round(r["prim_W"] / r["prim_embree"], 4),
+        "ao_vs_embree": round(r["ao_W"] / r["ao_embree"], 4),
+        "seed_primary_mrays": round(r["prim_B"] / m, 4),
+        "seed_ao_mrays": round(r["ao_A"] / m, 4),
+        "render_tile_vs_seed": round(r["tile_W"] / r["tile_B"], 4),
+    }
 
 
 if __name__ == "__main__":

@@ -37,9 +37,10 @@ import numpy as np
 from rayfarm.bvh_cache import layout as seed_layout
 from rayfarm.errors import CacheIntegrityError
 
-import os
-
-WIDTH = int(os.environ.get("RF_WIDE_WIDTH", "4"))  # children per node (measuring 4 and 8)
+# Children per node. 8 (float8 lanes, which the kernels support) measured slower on PoCL's
+# AVX-512 CPU device, Sibenik standard view, 2 threads: primary 6.2 vs 8.4 Mrays/s, AO 8.0
+# vs 11.3; sorting up to 8 children per node costs more than the shallower tree saves.
+WIDTH = 4
 LEAF_TRIANGLES = 4
 NODE_ROWS = 8  # rows of WIDTH lanes: 6 box planes, the child words, padding
 NODE_FLOAT4S = NODE_ROWS * WIDTH // 4
@@ -173,3 +174,60 @@ def opencl_defines() -> str:
 
 
 assert seed_layout.TRIANGLE_FLOATS == 12
+
+
+def check_wide(tree: WideBVH, triangles_leaf_order: np.ndarray) -> None:
+    """Raise CacheIntegrityError unless ``tree`` is a sound wide tree over the (n, 3, 3)
+    leaf-ordered triangles: every node but the root the child of exactly one slot, every
+    leaf block used once, the blocks covering the leaf order once in order with 1 to
+    LEAF_TRIANGLES triangles each and holding their coordinates, every used slot's box
+    containing what the slot leads to, unused slots never entered.
+
+    The device tree is derived at upload from a checked binary tree (bvh_cache/validate.py),
+    so this is the check of :func:`collapse` itself (tests/bvh_cache/test_wide.py)."""
+    tris = np.asarray(triangles_leaf_order, dtype=np.float32).reshape(-1, 9)
+    n_nodes, n_blocks = tree.n_nodes, tree.n_blocks
+    if tree.rows.shape != (n_nodes * NODE_FLOAT4S + n_blocks * BLOCK_FLOAT4S, 4):
+        raise CacheIntegrityError(f"wide tree: {tree.rows.shape} rows for {n_nodes} nodes and {n_blocks} blocks")
+    nodes = tree.rows[: n_nodes * NODE_FLOAT4S].reshape(n_nodes, NODE_ROWS, WIDTH)
+    child = nodes.view(np.uint32)[:, ROW_CHILD]
+    empty, leaf = child == EMPTY, (child & LEAF_BIT) != 0
+    inner = ~empty & ~leaf
+    if not np.array_equal(np.sort(child[inner]), np.arange(1, n_nodes)):
+        raise CacheIntegrityError("wide tree: the nodes below the root are not each one slot's child")
+    if not np.array_equal(np.sort(child[leaf & ~empty] & ~np.uint32(LEAF_BIT)), np.arange(n_blocks)):
+        raise CacheIntegrityError("wide tree: the leaf blocks are not each one slot's child")
+    lo = np.stack([nodes[:, 2 * a] for a in range(3)], axis=-1)  # (n_nodes, WIDTH, 3)
+    hi = np.stack([nodes[:, 2 * a + 1] for a in range(3)], axis=-1)
+    if not (np.all(lo[empty] == np.inf) and np.all(hi[empty] == -np.inf)):
+        raise CacheIntegrityError("wide tree: an unused slot has a box a ray could enter")
+    blocks = tree.rows[n_nodes * NODE_FLOAT4S:].reshape(n_blocks, BLOCK_FLOAT4S, 4)
+    first, count = blocks.view(np.uint32)[:, 0, 0].astype(np.int64), blocks.view(np.uint32)[:, 0, 1].astype(np.int64)
+    order = np.argsort(first)
+    ends = np.concatenate([[0], (first + count)[order]])
+    if np.any(count < 1) or np.any(count > LEAF_TRIANGLES) or not np.array_equal(first[order], ends[:-1]) \
+            or ends[-1] != len(tris):
+        raise CacheIntegrityError("wide tree: the leaf blocks do not cover the leaf order once, in order")
+    lanes = first[:, None] + np.arange(LEAF_TRIANGLES)
+    has = np.arange(LEAF_TRIANGLES) < count[:, None]
+    coords = blocks[:, 1:].transpose(0, 2, 1)  # (n_blocks, lanes, 9)
+    if not np.array_equal(coords[has], tris[lanes[has]]):
+        raise CacheIntegrityError("wide tree: a leaf block's coordinates are not its triangles'")
+    # what each slot leads to must lie inside its box
+    verts = tris.reshape(-1, 3, 3)
+    tri_lo, tri_hi = verts.min(axis=1), verts.max(axis=1)
+    blo = np.full((n_blocks, 3), np.inf, dtype=np.float32)
+    bhi = np.full((n_blocks, 3), -np.inf, dtype=np.float32)
+    block_of_tri = np.repeat(np.arange(n_blocks)[order], count[order])
+    np.minimum.at(blo, block_of_tri, tri_lo)
+    np.maximum.at(bhi, block_of_tri, tri_hi)
+    node_lo = np.where(empty[..., None], np.inf, lo).min(axis=1)
+    node_hi = np.where(empty[..., None], -np.inf, hi).max(axis=1)
+    target_lo = np.zeros_like(lo)
+    target_hi = np.zeros_like(hi)
+    target_lo[inner], target_hi[inner] = node_lo[child[inner]], node_hi[child[inner]]
+    slot_block = (child & ~np.uint32(LEAF_BIT))[leaf & ~empty]
+    target_lo[leaf & ~empty], target_hi[leaf & ~empty] = blo[slot_block], bhi[slot_block]
+    used = ~empty
+    if not (np.all(lo[used] <= target_lo[used]) and np.all(target_hi[used] <= hi[used])):
+        raise CacheIntegrityError("wide tree: a slot's box does not contain what it leads to")

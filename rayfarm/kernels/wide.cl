@@ -75,18 +75,25 @@ RF_DEFINE_SLAB(float8, int8, 8)
 RF_INLINE float4 rf_vmin(float4 a, float4 b) { return as_float4((as_int4(a) & (a < b)) | (as_int4(b) & ~(a < b))); }
 RF_INLINE float4 rf_vmax(float4 a, float4 b) { return as_float4((as_int4(a) & (a > b)) | (as_int4(b) & ~(a > b))); }
 
+/* The slab test of the leaf's triangles' own boxes, from their vertices as
+ * sah.triangle_boxes computes the builders' leaf boxes (min and max of the three). */
+RF_INLINE int4 rf_leaf_boxes(__global const float4* blk, const rf_ray* r, float tmax, float4* t_box)
+{
+    float4 v0x = blk[1], v0y = blk[2], v0z = blk[3];
+    float4 v1x = blk[4], v1y = blk[5], v1z = blk[6];
+    float4 v2x = blk[7], v2y = blk[8], v2z = blk[9];
+    return rf_slab4(rf_vmin(rf_vmin(v0x, v1x), v2x), rf_vmax(rf_vmax(v0x, v1x), v2x),
+                    rf_vmin(rf_vmin(v0y, v1y), v2y), rf_vmax(rf_vmax(v0y, v1y), v2y),
+                    rf_vmin(rf_vmin(v0z, v1z), v2z), rf_vmax(rf_vmax(v0z, v1z), v2z), r, tmax, t_box);
+}
+
 /* The triangles of the leaf block at `blk` against the ray: a lane mask of those hit at
  * 0 < t <= tmax whose own box the ray enters within tmax, with t and the box entry. */
 RF_INLINE int4 rf_leaf4(__global const float4* blk, const rf_ray* r, float tmax, float4* t_out, float4* t_box)
 {
-    uint count = as_uint4(blk[0]).y;
-    float4 v0x = blk[1], v0y = blk[2], v0z = blk[3];
-    float4 v1x = blk[4], v1y = blk[5], v1z = blk[6];
-    float4 v2x = blk[7], v2y = blk[8], v2z = blk[9];
-    int4 box = rf_slab4(rf_vmin(rf_vmin(v0x, v1x), v2x), rf_vmax(rf_vmax(v0x, v1x), v2x),
-                        rf_vmin(rf_vmin(v0y, v1y), v2y), rf_vmax(rf_vmax(v0y, v1y), v2y),
-                        rf_vmin(rf_vmin(v0z, v1z), v2z), rf_vmax(rf_vmax(v0z, v1z), v2z), r, tmax, t_box);
-    box &= (int4)(0, 1, 2, 3) < (int4)((int)count);
+    /* boxes first: measured against triangles first (boxes only for lanes that hit), the
+     * same within noise (Sibenik primary 8.5 vs 8.0 Mrays/s, AO 11.3 vs 11.7) */
+    int4 box = ((int4)(0, 1, 2, 3) < (int4)((int)as_uint4(blk[0]).y)) & rf_leaf_boxes(blk, r, tmax, t_box);
     if (!RF_ANY4(box))
         return box;
     /* rf_triangle per lane: A = v0 - o permuted to (kx, ky, kz), sheared */
@@ -178,7 +185,9 @@ inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf
     }
 }
 
-/* Any hit in (0, tmax]. */
+/* Any hit in (0, tmax]. Children in lane order: nearest first was 6-7 % slower on AO
+ * rays (Sibenik 9.4 vs 10.2 Mrays/s, Conference 14.9 vs 15.8), the sort costing more
+ * than the earlier exits save. */
 inline int rf_any_hit_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float tmax)
 {
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
