@@ -10,10 +10,19 @@ how that tree is laid out for the kernels:
   (:mod:`rayfarm.bvh_cache.wide`), walked with float4 lanes; the default, measured
   faster on every scene (docs/BENCHMARKS.md, "Wide BVH").
 
-A layout module provides ``opencl_defines()`` and a device tree from the binary tree
-(:func:`device_tree`); :class:`~rayfarm.kernels.features.KernelFeatures` picks the walk
-by name (``RF_WIDE``), so a third layout is one module here, its walk in kernels/, and
-one entry in each table below.
+What each layout has, and where:
+
+| | seed | wide |
+|---|---|---|
+| byte layout, ``#define``s | layout.py (NODE_DTYPE) | wide.py (rows of 4 lanes) |
+| from the binary tree | itself | wide.collapse |
+| integrity check | validate.check_bvh | wide.check_wide |
+| float64 reference walk | reference.traverse_flat_batch | wide.reference_walk |
+| OpenCL walk | kernels/intersect.cl | kernels/wide.cl |
+
+:func:`device_tree` gives the kernels a bottom level in either layout;
+:class:`~rayfarm.kernels.features.KernelFeatures` picks the walk by name (``RF_WIDE``),
+so a third layout is one module here, its walk in kernels/, and one entry in each table.
 """
 
 from dataclasses import dataclass

@@ -231,3 +231,43 @@ def check_wide(tree: WideBVH, triangles_leaf_order: np.ndarray) -> None:
     used = ~empty
     if not (np.all(lo[used] <= target_lo[used]) and np.all(target_hi[used] <= hi[used])):
         raise CacheIntegrityError("wide tree: a slot's box does not contain what it leads to")
+
+
+def reference_walk(tree: WideBVH, triangles_leaf_order, origins, dirs):
+    """The float64 closest hit along the wide tree: (leaf index or -1, t) per ray.
+
+    Per ray a plain stack walk: a node's slots by the float64 slab test with a little
+    slack (bvh_cache/reference.py), a leaf's triangles by float64 Möller–Trumbore, the
+    nearest kept (ties to the smaller leaf index). It checks that the tree leads every
+    ray to its triangles, independently of the kernels' float32 arithmetic; slow, for
+    tests."""
+    from rayfarm.bvh_cache.reference import _as_rays, _edges, _moller_trumbore, _slab_batch
+
+    o, d = _as_rays(origins, dirs)
+    v0, e1, e2 = _edges(triangles_leaf_order)
+    nodes = tree.rows[: tree.n_nodes * NODE_FLOAT4S].reshape(tree.n_nodes, NODE_ROWS, WIDTH).astype(np.float64)
+    child = tree.rows[: tree.n_nodes * NODE_FLOAT4S].reshape(tree.n_nodes, NODE_ROWS, WIDTH).view(np.uint32)[:, ROW_CHILD]
+    lo = np.stack([nodes[:, 2 * a] for a in range(3)], axis=-1)
+    hi = np.stack([nodes[:, 2 * a + 1] for a in range(3)], axis=-1)
+    blocks = tree.rows[tree.n_nodes * NODE_FLOAT4S:].reshape(tree.n_blocks, BLOCK_FLOAT4S, 4).view(np.uint32)
+    first, count = blocks[:, 0, 0].astype(np.int64), blocks[:, 0, 1].astype(np.int64)
+    best = np.full(len(o), -1, dtype=np.int64)
+    best_t = np.full(len(o), np.inf)
+    for r in range(len(o)):
+        stack = [0]
+        while stack:
+            k = stack.pop()
+            if k & LEAF_BIT:
+                b = k & ~LEAF_BIT
+                leaves = np.arange(first[b], first[b] + count[b])
+                t = _moller_trumbore(o[r], d[r], v0[leaves], e1[leaves], e2[leaves])
+                for leaf, tt in zip(leaves, t):
+                    if tt < best_t[r] or (tt == best_t[r] and tt < np.inf and leaf < best[r]):
+                        best_t[r], best[r] = tt, leaf
+                continue
+            used = child[k] != EMPTY
+            m = int(used.sum())
+            hit = _slab_batch(lo[k][used], hi[k][used], np.broadcast_to(o[r], (m, 3)), np.broadcast_to(d[r], (m, 3)),
+                              np.full(m, best_t[r]))
+            stack.extend(int(c) for c in child[k][used][hit])
+    return best, best_t

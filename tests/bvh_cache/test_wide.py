@@ -69,3 +69,22 @@ def test_damaged_trees_are_refused(damage):
         blocks.view(np.uint32)[0, 0, 1] = 5
     with pytest.raises(CacheIntegrityError, match="wide tree"):
         wide.check_wide(wide.WideBVH(rows, tree.n_nodes, tree.n_blocks, tree.depth), leaf_order)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_float64_walk_of_the_wide_tree_finds_the_brute_force_hits(seed):
+    """The tree leads every ray to its nearest triangle: the float64 wide walk returns the
+    brute-force t on every ray (and its triangle, but for exact ties in t)."""
+    from rayfarm.bvh_cache.reference import brute_closest_hit
+    from tests.kernels.test_intersect import random_rays
+
+    rng = np.random.default_rng(seed)
+    tree, leaf_order, bvh = _tree(300, seed=seed)
+    tris64 = leaf_order.astype(np.float64)
+    o, d = random_rays(tris64, 400, rng)
+    leaf, t = wide.reference_walk(tree, tris64, o, d)
+    ref_leaf, ref_t = brute_closest_hit(tris64, o, d)
+    assert np.count_nonzero(ref_leaf >= 0) > 150
+    assert np.array_equal(t, ref_t)
+    differ = leaf != ref_leaf
+    assert np.all(t[differ] == ref_t[differ])  # only ties
