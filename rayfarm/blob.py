@@ -3,7 +3,7 @@
 Meshes going through Redis and BVH cache entries on disk and in Redis use this
 format, so one reader checks them all. A blob is::
 
-    MAGIC (8 bytes) | digest of the rest (32 bytes) | header length (u64 LE) | header | arrays
+    MAGIC (8 bytes) | digest of the rest (16 bytes) | header length (u64 LE) | header | arrays
 
 The header is UTF-8 JSON: ``{"kind": ..., "meta": {...}, "arrays": [{"name", "dtype",
 "shape", "offset", "nbytes"}]}``. Arrays are raw little-endian bytes at 8-byte aligned
@@ -11,51 +11,45 @@ offsets after the header, so loading is one ``np.frombuffer`` per array, with no
 per-element parsing. The digest covers the header and the arrays, so a flipped byte
 or a truncated blob anywhere is caught before anything is trusted. No pickle.
 
-The digest is a one-level sha256 tree: ``sha256(sha256(seg0) + sha256(seg1) + ...)``
-over 2 MiB segments. Segments hash on several threads at once (hashlib releases
-the GIL), which is most of what a BVH cache hit costs: one sha256 pass over a
-20 MiB entry is ~20 ms on one core here, ~12 ms on two.
+The magic names the format, and the format fixes the digest: ``RFBLOB2`` is
+XXH3-128 (the ``xxhash`` library) over everything after the digest. The digest is a
+check for accidental damage (a torn or truncated write, bit rot, a short transfer),
+not for tampering: whoever can write a cache tier or Redis can write a matching
+digest under any algorithm, so a cryptographic hash here bought nothing. What a
+blob is *for* is named by sha256 elsewhere (a BVH entry's cache key hashes the
+triangles, builder and parameters; a scene blob is stored under the sha256 of its
+bytes), and what it holds is checked field by field by its reader
+(:func:`rayfarm.bvh_cache.validate.check_bvh`, ``Mesh.from_blob``). XXH3 runs at
+memory speed on one core: 13-34 GB/s on the real BVH entries here, against 1.4-2.3
+GB/s for sha256 (one thread or the old tree on two) and 3-5 GB/s for BLAKE3
+(docs/BENCHMARKS.md, "BVH cache"); sha256 was most of a cache hit.
+
+Blobs of a retired format (:data:`RETIRED_MAGICS`: ``RFBLOB1``, a sha256 tree over 2
+MiB segments) are refused with a :class:`CacheIntegrityError` that says so, never
+read under the wrong digest: the cache discards them and builds anew.
 """
 
-import hashlib
 import json
-import os
 import struct
-import threading
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
+import xxhash
 
 from rayfarm.errors import CacheIntegrityError
 
-MAGIC = b"RFBLOB1\n"
-_DIGEST_BYTES = 32
-_PREFIX = len(MAGIC) + _DIGEST_BYTES + 8
+MAGIC = b"RFBLOB2\n"
+# Formats this version no longer reads, and what their digest was (for the message).
+RETIRED_MAGICS = {b"RFBLOB1\n": "a sha256 tree digest"}
+DIGEST_NAME = "xxh3-128"
+DIGEST_BYTES = 16
+PREFIX_BYTES = len(MAGIC) + DIGEST_BYTES + 8  # magic, digest, header length: then the header
 _ALIGN = 8
-SEGMENT_BYTES = 2 * 2**20
-_pool = None
-_pool_lock = threading.Lock()
-
-
-def _hash_pool() -> ThreadPoolExecutor:
-    """Threads for hashing segments in parallel (started once per process)."""
-    global _pool
-    with _pool_lock:
-        if _pool is None:
-            _pool = ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1), thread_name_prefix="blob-hash")
-        return _pool
 
 
 def digest(body) -> bytes:
-    """The blob digest of ``body`` (bytes or memoryview): sha256 over its segments' sha256s."""
-    view = memoryview(body)
-    starts = range(0, max(len(view), 1), SEGMENT_BYTES)
-
-    def seg(i):
-        return hashlib.sha256(view[i : i + SEGMENT_BYTES]).digest()
-
-    parts = list(_hash_pool().map(seg, starts)) if len(starts) > 1 else [seg(0)]
-    return hashlib.sha256(b"".join(parts)).digest()
+    """The blob digest of ``body`` (bytes or memoryview, everything after the digest):
+    XXH3-128, canonical (big-endian) bytes."""
+    return xxhash.xxh3_128_digest(body)
 
 
 def _dtype_to_json(dtype: np.dtype):
@@ -138,12 +132,11 @@ def unpack(blob, kind: str, what: str = "blob"):
     whatever JSON the header holds: the caller checks its fields.
     """
     view = memoryview(blob)
-    if len(view) < _PREFIX or bytes(view[: len(MAGIC)]) != MAGIC:
-        raise CacheIntegrityError(f"{what}: not a rayfarm blob (bad magic or shorter than {_PREFIX} bytes)")
-    expected = bytes(view[len(MAGIC) : len(MAGIC) + _DIGEST_BYTES])
-    body = view[len(MAGIC) + _DIGEST_BYTES :]
+    _check_magic(view, what)
+    expected = bytes(view[len(MAGIC) : len(MAGIC) + DIGEST_BYTES])
+    body = view[len(MAGIC) + DIGEST_BYTES :]
     if digest(body) != expected:
-        raise CacheIntegrityError(f"{what}: sha256 mismatch ({len(view)} bytes): corrupt or truncated")
+        raise CacheIntegrityError(f"{what}: {DIGEST_NAME} digest mismatch ({len(view)} bytes): corrupt or truncated")
     try:
         (header_len,) = struct.unpack_from("<Q", body, 0)
         header = json.loads(bytes(body[8 : 8 + header_len]))
@@ -163,3 +156,19 @@ def unpack(blob, kind: str, what: str = "blob"):
     except (ValueError, KeyError, TypeError, AttributeError, OverflowError, RecursionError, struct.error) as exc:
         # OverflowError: an offset of 1e400 or Infinity; RecursionError: JSON nested too deep
         raise CacheIntegrityError(f"{what}: malformed header ({type(exc).__name__}: {str(exc)[:200]})") from None
+
+
+def _check_magic(view: memoryview, what: str) -> None:
+    """Refuse anything but a current-format blob long enough to hold its prefix.
+
+    A retired format gets its own message: it is no damage, only older than this
+    reader, and the fix (rebuild or resubmit) differs from a stranger's bytes.
+    """
+    magic = bytes(view[: len(MAGIC)])
+    if magic in RETIRED_MAGICS:
+        raise CacheIntegrityError(
+            f"{what}: blob format {magic.strip().decode()} ({RETIRED_MAGICS[magic]}) was written by an older "
+            f"rayfarm and is no longer read; rebuild it (a cache entry is rebuilt by itself, a scene is resubmitted)"
+        )
+    if len(view) < PREFIX_BYTES or magic != MAGIC:
+        raise CacheIntegrityError(f"{what}: not a rayfarm blob (bad magic or shorter than {PREFIX_BYTES} bytes)")

@@ -27,7 +27,7 @@ deletions, repeats up to thousands of copies, truncation, splices of two seeds, 
 tokens replaced by ``nan``/``inf``/``1e308``/``-0``/huge integers, deep bracket nesting,
 unicode); structure-aware mutations (the parsed TOML or JSON tree with a value
 replaced, written back; blobs re-hashed after the mutation, i.e. forged entries that
-get past the sha256 to the header and tree checks; BVH node words and leaf orders);
+get past the digest to the header and tree checks; BVH node words and leaf orders);
 and inputs made from scratch from each format's vocabulary. The random source is a
 ``random.Random``: seeded in the bench, hypothesis' ``st.randoms()`` in
 ``tests/fuzz`` (the same functions, fewer inputs).
@@ -704,16 +704,19 @@ def reforge(data: bytes) -> bytes:
     from rayfarm import blob
 
     magic = len(blob.MAGIC)
-    if len(data) < magic + 40:
+    if len(data) < blob.PREFIX_BYTES:
         return data
-    body = data[magic + 32:]
+    body = data[magic + blob.DIGEST_BYTES:]
     return data[:magic] + blob.digest(body) + body
 
 
 def _blob_parts(data: bytes):
     """(header dict, array bytes) of a well-formed blob."""
-    (n,) = struct.unpack_from("<Q", data, 40)
-    return json.loads(data[48:48 + n]), data[48 + n:]
+    from rayfarm import blob
+
+    start = blob.PREFIX_BYTES
+    (n,) = struct.unpack_from("<Q", data, start - 8)
+    return json.loads(data[start:start + n]), data[start + n:]
 
 
 def _blob_from(header_text: bytes, arrays: bytes, length=None) -> bytes:

@@ -16,7 +16,7 @@ longer than building (:func:`should_build_locally`): once it has waited
 ``WAIT_FACTOR`` times its own estimated build time plus ``WAIT_GRACE_S`` (the
 holder is slow, stuck, or dead and its lock not yet expired). Results found in a slower tier are copied into the faster ones.
 
-Every entry read from disk or Redis is checked before use: its sha256 (corruption,
+Every entry read from disk or Redis is checked before use: its digest (corruption,
 truncation) and then every node of its tree and each leaf against its triangle
 (:mod:`.validate`: the hash does not stop a forged entry with a matching hash). A
 corrupt, truncated or unsound entry is logged as a warning with its key, discarded

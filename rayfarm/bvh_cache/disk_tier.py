@@ -8,7 +8,7 @@ per file. The default directory is ``$XDG_CACHE_HOME/rayfarm``, else
 * **Atomic writes**: a temp file in the same directory, then ``os.replace``; a
   crashed process leaves either no entry or the whole entry, never a torn one. There
   is no fsync: after a power loss a renamed file could still hold garbage, but every
-  load checks the entry's sha256, so such a file is discarded and rebuilt, and not
+  load checks the entry's digest, so such a file is discarded and rebuilt, and not
   paying for an fsync keeps a Redis hit (which writes the local copy) fast.
 * **LRU by a time we maintain**: each hit sets the file's mtime to now (atime is
   unreliable: most mounts are ``noatime``/``relatime``); eviction removes the

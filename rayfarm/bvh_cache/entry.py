@@ -2,13 +2,15 @@
 
 An entry is a :mod:`rayfarm.blob` of kind ``rayfarm-bvh``: the ``nodes`` (NODE_DTYPE)
 and ``tri_order`` (int32) arrays raw, plus a JSON header with its cache key,
-builder, parameters, layout version and build seconds. The blob's sha256 is checked
-on every load. It detects corruption, not tampering: whoever can write a tier can
-write a matching hash. So the header is checked field by field and the whole tree
-by :func:`rayfarm.bvh_cache.validate.check_bvh` (every node, and each leaf against
-its triangle when the triangles are given): an entry for the wrong mesh, from a
-buggy writer or forged is refused with a :class:`CacheIntegrityError`, never
-traced. Loading is one ``np.frombuffer`` per array.
+builder, parameters, layout version and build seconds. The blob's digest
+(XXH3-128, see :mod:`rayfarm.blob`) is checked on every load. It detects
+corruption, not tampering: whoever can write a tier can write a matching digest.
+So the header is checked field by field and the whole tree by
+:func:`rayfarm.bvh_cache.validate.check_bvh` (every node, and each leaf against its
+triangle when the triangles are given): an entry for the wrong mesh, from a buggy
+writer or forged is refused with a :class:`CacheIntegrityError`, never traced. An
+entry in a retired blob format (written by an older rayfarm) is refused the same
+way and rebuilt. Loading is one ``np.frombuffer`` per array.
 """
 
 import math

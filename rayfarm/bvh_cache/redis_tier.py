@@ -5,10 +5,9 @@ field ``meta`` is JSON ``{"nbytes", "chunks"}`` and fields ``c0 .. cN`` hold the
 entry blob in chunks of ``chunk_bytes``, so no single Redis value or command
 argument grows with the mesh. All fields are written in one MULTI/EXEC, so a reader
 sees the whole entry or none of it. A missing chunk or a wrong total length is
-caught here; a changed byte is caught by the entry's own sha256 (one hash pass over
-the entry, not two: hashing is most of a hit's cost). Entries larger than
-``max_entry_bytes`` are not shared (the cap keeps one huge scene from filling the
-farm's Redis); the local tiers still keep them.
+caught here; a changed byte is caught by the entry's own digest (one hash pass over
+the entry, not two). Entries larger than ``max_entry_bytes`` are not shared (the cap
+keeps one huge scene from filling the farm's Redis); the local tiers still keep them.
 
 The build lock (:func:`rayfarm.queue.bvh_lock_key`) is ``SET NX PX ttl`` with a
 random owner token and a JSON note (who, when, estimated seconds). The builder

@@ -1,6 +1,6 @@
 """Is this flat BVH structurally sound? The one check before a tree is trusted.
 
-A cache entry's sha256 says its bytes are the bytes that were written; it says
+A cache entry's digest says its bytes are the bytes that were written; it says
 nothing about whether the writer wrote a sound tree (a bug, or anyone with write
 access to Redis or the cache directory). The traversals index memory with the
 tree's own numbers (``node_count`` skips, child indices, the leaf index in
@@ -107,11 +107,13 @@ def check_bvh(nodes, tri_order, n_triangles: int, triangles=None, what: str = "B
     the mesh's triangle count; ``triangles`` (optional, ``(n, 3, 3)``, the input order)
     adds the ``leaf_triangle`` rule. ``what`` starts the message (e.g. the cache key).
 
-    Speed on the 2-core dev container (PoCL, best of 11), against the entry's own
-    sha256 check: Conference (331k triangles, a 22.5 MB entry) 8 ms for the nodes,
-    10.5 ms with the triangles, sha256 11 ms; a million random triangles (68 MB) 20
-    and 36 ms, sha256 31 ms (random triangles make the leaf check a random gather).
-    The numpy reference is 10-20 times slower.
+    Speed on the 2-core dev container (PoCL, best of 11), against the sha256 digest
+    entries carried before blob format RFBLOB2: Conference (331k triangles, a 22.5 MB
+    entry) 8 ms for the nodes, 10.5 ms with the triangles, sha256 11 ms; a million
+    random triangles (68 MB) 20 and 36 ms, sha256 31 ms (random triangles make the
+    leaf check a random gather). The XXH3-128 digest that replaced sha256 takes 1-2 ms
+    on Conference's entry, so this check is now most of a disk hit. The numpy
+    reference is 10-20 times slower.
     """
     _check_sizes(nodes, tri_order, n_triangles, what)
     if len(nodes) >= DEVICE_MIN_NODES and not _no_device:

@@ -125,7 +125,7 @@ class Mesh:
         return h.hexdigest()
 
     def to_blob(self) -> bytes:
-        """A self-describing, sha256-verified blob (see :mod:`rayfarm.blob`); no pickle."""
+        """A self-describing, digest-verified blob (see :mod:`rayfarm.blob`); no pickle."""
         meta = {
             "materials": [m.to_json() for m in self.materials],
             "stats": self.stats.to_json(),
@@ -140,8 +140,8 @@ class Mesh:
         """Decode :meth:`to_blob` output; :class:`CacheIntegrityError` if corrupt, truncated
         or not a sound mesh. Any bytes at all give one of the two, never another exception.
 
-        The blob's sha256 says the bytes are the ones written, not that the writer wrote
-        a mesh (whoever can write the Redis key can write a matching hash), so the fields
+        The blob's digest says the bytes are the ones written, not that the writer wrote
+        a mesh (whoever can write the Redis key can write a matching digest), so the fields
         are checked as a BVH cache entry's are (:func:`_blob_mesh_problem`).
         """
         meta, arrays = blob.unpack(data, BLOB_KIND, what="mesh blob")

@@ -5,6 +5,7 @@ own counters, which are checked against it). "Identical" means the nodes and lea
 order equal a fresh build's byte for byte.
 """
 
+import hashlib
 import logging
 import os
 import time
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 import redis
 
-from rayfarm import queue
+from rayfarm import blob, queue
 from rayfarm.bvh_cache import cache as cache_mod
 from rayfarm.bvh_cache.builders import build_bvh
 from rayfarm.bvh_cache.cache import BVHCache, bvh_key, key_params, should_build_locally
@@ -145,7 +146,8 @@ def _entry_path(cache, key):
     return cache.disk.path(key)
 
 
-@pytest.mark.parametrize("damage", ["flip-header", "flip-middle", "flip-last", "truncate", "empty"])
+@pytest.mark.parametrize("damage", ["flip-digest", "flip-length", "flip-header", "flip-middle", "flip-last",
+                                    "truncate", "empty"])
 def test_corrupt_disk_entry_is_discarded_and_rebuilt(tmp_path, mesh, caplog, damage):
     cache, _ = make_cache(tmp_path)
     good, event = cache.get(mesh, "sweep")
@@ -157,7 +159,8 @@ def test_corrupt_disk_entry_is_discarded_and_rebuilt(tmp_path, mesh, caplog, dam
     elif damage == "empty":
         data = b""
     else:
-        pos = {"flip-header": 60, "flip-middle": len(data) // 2, "flip-last": len(data) - 1}[damage]
+        pos = {"flip-digest": len(blob.MAGIC) + 3, "flip-length": blob.PREFIX_BYTES - 8, "flip-header": 60,
+               "flip-middle": len(data) // 2, "flip-last": len(data) - 1}[damage]
         data[pos] ^= 0x01
     path.write_bytes(bytes(data))
     restarted, build = make_cache(tmp_path)
@@ -171,6 +174,35 @@ def test_corrupt_disk_entry_is_discarded_and_rebuilt(tmp_path, mesh, caplog, dam
     # the rebuilt entry replaced the bad file and now loads cleanly
     third, e3 = make_cache(tmp_path)[0].get(mesh, "sweep")
     assert e3.tier == "disk"
+
+
+def _retired_format(data: bytes) -> bytes:
+    """An entry as the previous rayfarm wrote it: RFBLOB1 and a sha256 tree digest over
+    2 MiB segments (made here, independently of rayfarm.blob)."""
+    body = data[len(blob.MAGIC) + blob.DIGEST_BYTES:]
+    segments = [body[i:i + 2 * 2**20] for i in range(0, max(len(body), 1), 2 * 2**20)]
+    return b"RFBLOB1\n" + hashlib.sha256(b"".join(hashlib.sha256(s).digest() for s in segments)).digest() + body
+
+
+def test_entry_of_the_retired_blob_format_is_rebuilt_not_misread(tmp_path, client, mesh, caplog):
+    """A cache dir and a Redis filled by the previous version: same keys, old format."""
+    first, _ = make_cache(tmp_path, "a", client=client)
+    good, event = first.get(mesh, "sweep")
+    first.flush()
+    path = _entry_path(first, event.key)
+    old = _retired_format(path.read_bytes())
+    path.write_bytes(old)
+    first.redis.store(event.key, old)
+    restarted, build = make_cache(tmp_path, "a", client=client)
+    with caplog.at_level(logging.WARNING, logger="rayfarm.bvh_cache.cache"):
+        again, e2 = restarted.get(mesh, "sweep")
+    restarted.flush()
+    assert e2.tier == "built" and build.calls == ["sweep"] and e2.discarded == ("disk", "redis")
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 2 and all("blob format RFBLOB1" in w and "older rayfarm" in w for w in warnings)
+    assert_same_tree(again, good)
+    assert path.read_bytes().startswith(blob.MAGIC)  # rewritten in the current format
+    assert make_cache(tmp_path, "b", client=client)[0].get(mesh, "sweep")[1].tier == "redis"  # republished
 
 
 @pytest.mark.parametrize("damage", ["flip", "truncate", "drop-chunk"])

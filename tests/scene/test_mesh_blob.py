@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from rayfarm import blob
 from rayfarm.errors import CacheIntegrityError
 from rayfarm.scene.materials import Material
 from rayfarm.scene.mesh import Mesh, load_mesh
@@ -28,7 +29,7 @@ def test_round_trip_is_exact(box):
 
 def test_blob_is_not_pickle(box):
     data = box.to_blob()
-    assert data.startswith(b"RFBLOB1\n")
+    assert data.startswith(blob.MAGIC)
     assert b"\x80\x04" not in data[:64] and b"rayfarm-mesh" in data
 
 
@@ -40,7 +41,7 @@ def test_flipped_byte_is_detected(box, position):
         Mesh.from_blob(bytes(data))
 
 
-@pytest.mark.parametrize("keep", [0, 10, 47, 200, -1])
+@pytest.mark.parametrize("keep", [0, 10, blob.PREFIX_BYTES - 1, blob.PREFIX_BYTES, 200, -1])
 def test_truncation_is_detected(box, keep):
     data = box.to_blob()
     with pytest.raises(CacheIntegrityError):
