@@ -572,9 +572,9 @@ def test_static_scene_matches_todays_world_space_frames(name, width, height):
 # ------------------------------------------------ 7. tile invariance, two-level
 
 
-def test_two_level_tiles_are_bit_identical(teapot):
-    """One whole-frame tile vs 16x16 tiles (partial at the right and bottom), each on a fresh
-    prepared scene: every subpixel the same bit for bit."""
+def mixed_instances(teapot) -> tuple:
+    """(meshes, layout, camera): rotated, scaled and mirrored instances of a teapot and a
+    ball at frame 2, seen from above."""
     v, f = _scenes.icosphere_vf(2)
     ball = Mesh.from_world(30.0 * v[f])
     meshes = [teapot, ball]
@@ -585,7 +585,13 @@ def test_two_level_tiles_are_bit_identical(teapot):
         (1, _affine((60.0, 90.0, 0.0), (45.0, 0.0, 0.0), 1.0)),
     ]
     layout = layout_for([m.content_hash() for m in meshes], {2: placed})
-    camera = Camera((20.0, 100.0, 160.0), (20.0, 40.0, 0.0), fov=70.0)
+    return meshes, layout, Camera((20.0, 100.0, 160.0), (20.0, 40.0, 0.0), fov=70.0)
+
+
+def test_two_level_tiles_are_bit_identical(teapot):
+    """One whole-frame tile vs 16x16 tiles (partial at the right and bottom), each on a fresh
+    prepared scene: every subpixel the same bit for bit."""
+    meshes, layout, camera = mixed_instances(teapot)
     for traversal in ("ordered", "skip"):
         base = dict(width=40, height=28, supersampling=2, samples=6, sampler="cosine", ao_radius=40.0,
                     background=BG, seed=9, traversal=traversal)

@@ -153,24 +153,12 @@ def test_two_level_frames_are_identical_to_the_seed_layout():
     """Instances (rotated, scaled, mirrored) of two meshes over wide bottom levels: the frame
     renders bit for bit as over seed bottom levels (the top level is seed-laid in both)."""
     from rayfarm.kernels.pipeline import prepare_scene, render_tiles
-    from rayfarm.scene.mesh import Mesh
-    from tests.kernels.test_two_level import TEAPOT, _affine, layout_for, load_mesh
+    from tests.kernels.test_two_level import TEAPOT, load_mesh, mixed_instances
 
-    teapot = load_mesh(TEAPOT)
-    v, f = _scenes.icosphere_vf(2)
-    ball = Mesh.from_world(30.0 * v[f])
-    meshes = [teapot, ball]
-    placed = [
-        (0, _affine((0.0, 0.0, 0.0), (0.0, 20.0, 0.0), 1.0)),
-        (0, _affine((150.0, 0.0, -60.0), (0.0, -70.0, 10.0), (0.7, 1.2, -0.9))),
-        (1, _affine((-110.0, 30.0, 20.0), (0.0, 0.0, 0.0), (1.0, 0.5, 1.0))),
-        (1, _affine((60.0, 90.0, 0.0), (45.0, 0.0, 0.0), 1.0)),
-    ]
-    layout = layout_for([m.content_hash() for m in meshes], {2: placed})
-    camera = Camera((20.0, 100.0, 160.0), (20.0, 40.0, 0.0), fov=70.0)
+    meshes, layout, camera = mixed_instances(load_mesh(TEAPOT))
     settings = RenderSettings(width=40, height=28, supersampling=2, samples=6, sampler="cosine", ao_radius=40.0,
                               seed=9, tile=16)
     images = [render_tiles(prepare_scene(None, meshes, lambda m: build_bvh(m.local), bvh_layout=name), layout,
                            camera, settings, 2)[0] for name in ("seed", "wide")]
-    assert np.count_nonzero(images[0][..., 3] > 0) > 0
+    assert np.count_nonzero(images[0][..., :3].sum(axis=-1) > 0) > 0.2 * images[0][..., 0].size  # mostly hits
     assert images[0].tobytes() == images[1].tobytes()
