@@ -120,7 +120,7 @@ def render_summary(farm, job_id: str, seconds: float, workers: list) -> dict:
         "tlas_builds": int(bvh.get("tlas_builds", 0)),
         "bvh": {k: (round(v, 3) if k.endswith("_seconds") else int(v)) for k, v in sorted(bvh.items())},
         "workers": [
-            {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)),
+            {"id": w["id"], "tiles_done": int(w.get("tiles_done", 0)), "registered": w.get("registered", True),
              # builds, hits per tier (memory/disk/redis/waited), build and wait seconds
              **{k: w[k] for k in sorted(w) if k.startswith(("bvh_", "tlas_")) and k != "bvh_keys"}}
             for w in workers

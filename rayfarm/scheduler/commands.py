@@ -315,7 +315,7 @@ def _render_with(args, job, scene, url: str) -> int:
             stop_workers(procs)
             _echo_warnings(Path(log_dir))
         seconds = time.monotonic() - t0
-        workers = [w for w in farm.workers() if w["id"].startswith(prefix + "-")]
+        workers = spawned_workers(farm.workers(), prefix, args.workers)
     bar.close(p)
     summary = render_summary(farm, job_id, seconds, workers)
     _report(farm, job_id, summary, embedded=not args.redis)
@@ -328,6 +328,15 @@ def _render_with(args, job, scene, url: str) -> int:
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     return 0 if summary["state"] == q.DONE else 1
+
+
+def spawned_workers(records: list, prefix: str, n: int) -> list:
+    """The heartbeat records of the ``n`` workers ``render`` started (ids ``prefix-i``), in
+    order. A worker still starting (imports, the device self-check) when a short job ends
+    never registered: it is listed with nothing done rather than left out."""
+    by_id = {w["id"]: w for w in records}
+    return [by_id.get(f"{prefix}-{i}", {"id": f"{prefix}-{i}", "tiles_done": 0, "bvh_builds": 0, "registered": False})
+            for i in range(n)]
 
 
 def _drive(farm, sched, job_id, bar, procs, log_dir: Path) -> dict:

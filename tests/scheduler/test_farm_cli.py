@@ -116,3 +116,13 @@ def test_unreachable_redis_is_one_clear_line(tmp_path):
     proc = rayfarm("status", "--redis", "redis://127.0.0.1:1/0")
     assert proc.returncode == 6 and "cannot reach Redis" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_render_lists_every_worker_it_started_even_one_that_never_registered():
+    from rayfarm.scheduler.commands import spawned_workers
+
+    records = [{"id": "r-1", "tiles_done": 3, "bvh_builds": 1}, {"id": "other-0", "tiles_done": 9}]
+    listed = spawned_workers(records, "r", 2)
+    assert [w["id"] for w in listed] == ["r-0", "r-1"]
+    assert listed[0] == {"id": "r-0", "tiles_done": 0, "bvh_builds": 0, "registered": False}
+    assert listed[1] is records[0]
