@@ -203,6 +203,35 @@ def embree_forked(triangles, origins, dirs, procs, query, dists=None, repeats=RE
     return min(times[1:])
 
 
+def missing_rays(triangles, n: int):
+    """``n`` float32 rays that start outside the mesh's box and point away from it: an
+    embreex call on them costs its per-ray wrapper work and one root-box miss."""
+    flat = np.asarray(triangles, dtype=np.float64).reshape(-1, 3)
+    lo, hi = flat.min(0), flat.max(0)
+    d = np.random.default_rng(1).normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = (lo + hi) / 2 + 10.0 * max(float((hi - lo).max()), 1.0) * d
+    return o.astype(np.float32), d.astype(np.float32)
+
+
+def embree_floor_ns(emb, triangles, n: int, threads: int, query: str, how: str) -> float:
+    """ns per ray of an embreex call on ``n`` missing rays, the same way (threads or forked
+    processes) as the measured call: the overhead the Embree column leaves out. It holds a
+    root-box test of Embree's own, so Embree's own work is, if anything, overstated."""
+    o, d = missing_rays(triangles, n)
+    dists = np.full(n, np.inf, dtype=np.float32) if query == "OCCLUDED" else None
+    if how == "processes":
+        seconds = embree_forked(triangles, o, d, threads, query, dists)
+    else:
+        seconds = best_of(lambda: embree_run(emb, o, d, threads, query, dists))
+    return seconds / n * 1e9
+
+
+def own_rate(call_rate: float, floor_ns: float) -> float:
+    """Rays per second of Embree's own work: per-ray seconds of the call minus the floor."""
+    return 1.0 / max(1.0 / call_rate - floor_ns * 1e-9, 1e-12)
+
+
 def bench_scene(name, entry, args, threads):
     """Measure one scene; return a dict of numbers."""
     from rayfarm.bvh_cache.builders import build_bvh
@@ -258,18 +287,25 @@ def bench_scene(name, entry, args, threads):
     # Embree on all cores: the better of threads and forked processes
     prim_procs = embree_forked(mesh.triangles, prim_o, prim_d, threads, "INTERSECT")
     ao_procs = embree_forked(mesh.triangles, ao_o, ao_d, threads, "OCCLUDED", ao_t)
-    out["prim_embree"] = max(out["prim_embree_threads"], len(prim_d) / prim_procs)
-    out["ao_embree"] = max(out["ao_embree_threads"], len(ao_d) / ao_procs)
-    out["embree_how"] = ("threads" if out["prim_embree"] == out["prim_embree_threads"] else "processes",
-                         "threads" if out["ao_embree"] == out["ao_embree_threads"] else "processes")
+    out["prim_embree_call"] = max(out["prim_embree_threads"], len(prim_d) / prim_procs)
+    out["ao_embree_call"] = max(out["ao_embree_threads"], len(ao_d) / ao_procs)
+    out["embree_how"] = ("threads" if out["prim_embree_call"] == out["prim_embree_threads"] else "processes",
+                         "threads" if out["ao_embree_call"] == out["ao_embree_threads"] else "processes")
+    # Embree's own work: the call minus embreex's per-ray wrapper cost, measured apart
+    out["prim_embree_floor_ns"] = embree_floor_ns(emb, mesh.triangles, len(prim_d), threads, "INTERSECT",
+                                                  out["embree_how"][0])
+    out["ao_embree_floor_ns"] = embree_floor_ns(emb, mesh.triangles, len(ao_d), threads, "OCCLUDED",
+                                                out["embree_how"][1])
+    out["prim_embree"] = own_rate(out["prim_embree_call"], out["prim_embree_floor_ns"])
+    out["ao_embree"] = own_rate(out["ao_embree_call"], out["ao_embree_floor_ns"])
 
     # the same answers on the same rays (sanity, not a test)
-    _, _, tri = render.closest_hit(scene, prim_o, prim_d)
+    _, seed_leaf, tri = render.closest_hit(scene, prim_o, prim_d)
     out["prim_agree"] = float(np.mean(tri == embree_run(emb, prim_o, prim_d, threads, "INTERSECT")))
     occluded = render.any_hit(scene, np.c_[ao_o, ao_t], ao_d)
     out["ao_agree"] = float(np.mean(occluded == (embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t) >= 0)))
     # the wide walk answers exactly as the seed's (tests/kernels/test_wide.py); checked here too
-    out["wide_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d)[1], render.closest_hit(scene, prim_o, prim_d)[1])
+    out["wide_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d)[1], seed_leaf)
                             and np.array_equal(render.any_hit(wide, np.c_[ao_o, ao_t], ao_d), occluded))
 
     image, _ = render_tiles(PreparedScene(scene), SceneLayout.single(name), camera,
@@ -335,7 +371,11 @@ def table(rows, args, threads) -> str:
         f"camera's `ao_radius` (any hit). Rays exported from the device (`render.export_rays`) and traced by both "
         f"sides unchanged. Threads: PoCL pthread device, {threads} threads; Embree (embreex single-ray `run`) on "
         f"{threads} Python threads or {threads} forked processes, whichever was faster (named in the last column), "
-        f"and on 1 thread in parentheses. BVH: `sweep`, one "
+        f"and on 1 thread in parentheses (the raw call). Embree columns and ratios are Embree's own work: the "
+        f"call's seconds minus embreex's per-ray wrapper cost (converting and looping over the rays in Python-side "
+        f"code), measured apart as the same call on as many rays that start outside the scene's box and point away "
+        f"from it; the wide table gives the raw call rate and that cost in ns per ray. The cost includes one "
+        f"root-box miss of Embree's own, so Embree's own work is, if anything, overstated. BVH: `sweep`, one "
         "triangle per leaf. `render_tile` = the farm's kernel on the whole frame (primary + AO, traversal as "
         "named, AO always A). Agree = fraction of rays where our hit (triangle / occluded) equals Embree's.",
         "",
@@ -365,14 +405,19 @@ def table(rows, args, threads) -> str:
         "any-hit answer equal to the seed layout's (bit for bit). Goals: primary and AO ≥ 1.0× Embree; "
         "render_tile ≥ 1.7× today's kernels (the seed layout, B).",
         "",
-        "| scene | wide prim | wide/Embree prim | wide/seed B prim | wide AO | wide/Embree AO | wide/seed A AO "
+        "| scene | wide prim | Embree prim (call; embreex ns/ray) | wide/Embree prim | wide/seed B prim | wide AO "
+        "| Embree AO (call; embreex ns/ray) | wide/Embree AO | wide/seed A AO "
         "| render_tile wide | render_tile wide / seed B | same as seed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['scene']} | {r['prim_W'] / m:.2f} | {r['prim_W'] / r['prim_embree']:.2f} "
-            f"| {r['prim_W'] / r['prim_B']:.2f} | {r['ao_W'] / m:.2f} | {r['ao_W'] / r['ao_embree']:.2f} "
+            f"| {r['scene']} | {r['prim_W'] / m:.2f} "
+            f"| {r['prim_embree'] / m:.2f} ({r['prim_embree_call'] / m:.2f}; {r['prim_embree_floor_ns']:.0f}) "
+            f"| {r['prim_W'] / r['prim_embree']:.2f} "
+            f"| {r['prim_W'] / r['prim_B']:.2f} | {r['ao_W'] / m:.2f} "
+            f"| {r['ao_embree'] / m:.2f} ({r['ao_embree_call'] / m:.2f}; {r['ao_embree_floor_ns']:.0f}) "
+            f"| {r['ao_W'] / r['ao_embree']:.2f} "
             f"| {r['ao_W'] / r['ao_A']:.2f} | {r['tile_W'] / m:.2f} | {r['tile_W'] / r['tile_B']:.2f} "
             f"| {'yes' if r['wide_same'] else '**no**'} |"
         )
@@ -428,6 +473,8 @@ def json_row(r: dict) -> dict:
         "ao_mrays": round(r["ao_W"] / m, 4),
         "embree_primary_mrays": round(r["prim_embree"] / m, 4),
         "embree_ao_mrays": round(r["ao_embree"] / m, 4),
+        "embreex_overhead_ns_per_ray": {"primary": round(r["prim_embree_floor_ns"], 1),
+                                        "ao": round(r["ao_embree_floor_ns"], 1)},
         "primary_vs_embree": round(r["prim_W"] / r["prim_embree"], 4),
         "ao_vs_embree": round(r["ao_W"] / r["ao_embree"], 4),
         "seed_primary_mrays": round(r["prim_B"] / m, 4),
