@@ -26,12 +26,13 @@ Usage: .venv/bin/python bench/bench_adaptive_bound.py [--no-write]
 
 import argparse
 import datetime
+import pathlib
 import sys
 from dataclasses import replace
 
 import numpy as np
 
-sys.path.insert(0, __import__("os").path.dirname(__file__))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 import bench_adaptive as adaptive_bench  # noqa: E402
 from common import machine, write_section  # noqa: E402
 

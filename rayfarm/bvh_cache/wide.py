@@ -37,7 +37,7 @@ import numpy as np
 from rayfarm.bvh_cache import layout as seed_layout
 from rayfarm.errors import CacheIntegrityError
 
-# Children per node. 8 (float8 lanes, which the kernels support) measured slower on PoCL's
+# Children per node (the kernels read 4). An 8-wide variant (float8 lanes) measured slower on PoCL's
 # AVX-512 CPU device, Sibenik standard view, 2 threads: primary 6.2 vs 8.4 Mrays/s, AO 8.0
 # vs 11.3; sorting up to 8 children per node costs more than the shallower tree saves.
 WIDTH = 4

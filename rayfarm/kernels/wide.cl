@@ -13,64 +13,43 @@
 /* Whether any lane of a mask is set (PoCL makes the any() builtin a call). */
 #define RF_ANY4(m) (((m).s0 | (m).s1 | (m).s2 | (m).s3) != 0)
 
-typedef char rf_check_wide_node[(RF_WIDE_NODE_FLOAT4S == 2u * RF_WIDE_WIDTH) ? 1 : -1];
-
-#if RF_WIDE_WIDTH == 8
-typedef float8 rf_floatw;
-typedef int8 rf_intw;
-typedef uint8 rf_uintw;
-#define as_uintw as_uint8
-#define RF_WIDE_ROW(nd, k) vload8(0, (__global const float*)((nd) + 2u * (k)))
-#define RF_ANYW(m) ((((m).s0 | (m).s1 | (m).s2 | (m).s3) | ((m).s4 | (m).s5 | (m).s6 | (m).s7)) != 0)
-#else
-typedef float4 rf_floatw;
-typedef int4 rf_intw;
-typedef uint4 rf_uintw;
-#define as_uintw as_uint4
-#define RF_WIDE_ROW(nd, k) ((nd)[k])
-#define RF_ANYW(m) RF_ANY4(m)
-#endif
+typedef char rf_check_wide_node[(RF_WIDE_WIDTH == 4 && RF_WIDE_NODE_FLOAT4S == 8u) ? 1 : -1];
 typedef char rf_check_wide_child_row[(RF_WIDE_ROW_CHILD == 6u) ? 1 : -1];
 typedef char rf_check_wide_block[(RF_WIDE_BLOCK_FLOAT4S == 10u) ? 1 : -1];
 
-
-/* Lane-wise rf_max_nan / rf_min_nan (keep a where b is NaN), with bit blends; for the
- * node width (W) and for leaves (4). */
-#define RF_DEFINE_NAN_OPS(T, I, SUFFIX) \
-    RF_INLINE T rf_vmax_nan##SUFFIX(T a, T b) { I m = b > a; return as_##T((as_##I(a) & ~m) | (as_##I(b) & m)); } \
-    RF_INLINE T rf_vmin_nan##SUFFIX(T a, T b) { I m = b < a; return as_##T((as_##I(a) & ~m) | (as_##I(b) & m)); }
-RF_DEFINE_NAN_OPS(float4, int4, 4)
-#if RF_WIDE_WIDTH == 8
-RF_DEFINE_NAN_OPS(float8, int8, 8)
-#endif
-
-/* The slab test of several boxes given as plane rows (lo x, hi x, lo y, hi y, lo z, hi z)
- * against [0, tmax]: rf_slab_t per lane. The ray's sign picks the near row per axis. */
-#define RF_DEFINE_SLAB(T, I, SUFFIX) \
-RF_INLINE I rf_slab##SUFFIX(T lox, T hix, T loy, T hiy, T loz, T hiz, const rf_ray* r, float tmax, T* t_enter) \
-{ \
-    T nx = r->neg.x ? hix : lox, fx = r->neg.x ? lox : hix; \
-    T ny = r->neg.y ? hiy : loy, fy = r->neg.y ? loy : hiy; \
-    T nz = r->neg.z ? hiz : loz, fz = r->neg.z ? loz : hiz; \
-    T tn = (T)(0.0f); \
-    tn = rf_vmax_nan##SUFFIX(tn, (nx - r->o.x) * r->inv_d.x); \
-    tn = rf_vmax_nan##SUFFIX(tn, (ny - r->o.y) * r->inv_d.y); \
-    tn = rf_vmax_nan##SUFFIX(tn, (nz - r->o.z) * r->inv_d.z); \
-    T tf = (T)(INFINITY); \
-    tf = rf_vmin_nan##SUFFIX(tf, (fx - r->o.x) * r->inv_d.x); \
-    tf = rf_vmin_nan##SUFFIX(tf, (fy - r->o.y) * r->inv_d.y); \
-    tf = rf_vmin_nan##SUFFIX(tf, (fz - r->o.z) * r->inv_d.z); \
-    tf = rf_vmin_nan##SUFFIX((T)(tmax * RF_CULL_SCALE), tf * RF_SLAB_FAR_SCALE); \
-    *t_enter = tn; \
-    return tn <= tf; \
+/* Lane-wise rf_max_nan / rf_min_nan (keep a where b is NaN), with bit blends. */
+RF_INLINE float4 rf_vmax_nan(float4 a, float4 b)
+{
+    int4 m = b > a;
+    return as_float4((as_int4(a) & ~m) | (as_int4(b) & m));
 }
-RF_DEFINE_SLAB(float4, int4, 4)
-#if RF_WIDE_WIDTH == 8
-RF_DEFINE_SLAB(float8, int8, 8)
-#define rf_slabw rf_slab8
-#else
-#define rf_slabw rf_slab4
-#endif
+
+RF_INLINE float4 rf_vmin_nan(float4 a, float4 b)
+{
+    int4 m = b < a;
+    return as_float4((as_int4(a) & ~m) | (as_int4(b) & m));
+}
+
+/* The slab test of four boxes given as plane rows (lo x, hi x, lo y, hi y, lo z, hi z)
+ * against [0, tmax]: rf_slab_t per lane. The ray's sign picks the near row per axis. */
+RF_INLINE int4 rf_slab4(float4 lox, float4 hix, float4 loy, float4 hiy, float4 loz, float4 hiz, const rf_ray* r,
+                        float tmax, float4* t_enter)
+{
+    float4 nx = r->neg.x ? hix : lox, fx = r->neg.x ? lox : hix;
+    float4 ny = r->neg.y ? hiy : loy, fy = r->neg.y ? loy : hiy;
+    float4 nz = r->neg.z ? hiz : loz, fz = r->neg.z ? loz : hiz;
+    float4 tn = (float4)(0.0f);
+    tn = rf_vmax_nan(tn, (nx - r->o.x) * r->inv_d.x);
+    tn = rf_vmax_nan(tn, (ny - r->o.y) * r->inv_d.y);
+    tn = rf_vmax_nan(tn, (nz - r->o.z) * r->inv_d.z);
+    float4 tf = (float4)(INFINITY);
+    tf = rf_vmin_nan(tf, (fx - r->o.x) * r->inv_d.x);
+    tf = rf_vmin_nan(tf, (fy - r->o.y) * r->inv_d.y);
+    tf = rf_vmin_nan(tf, (fz - r->o.z) * r->inv_d.z);
+    tf = rf_vmin_nan((float4)(tmax * RF_CULL_SCALE), tf * RF_SLAB_FAR_SCALE);
+    *t_enter = tn;
+    return tn <= tf;
+}
 
 RF_INLINE float4 rf_vmin(float4 a, float4 b) { return as_float4((as_int4(a) & (a < b)) | (as_int4(b) & ~(a < b))); }
 RF_INLINE float4 rf_vmax(float4 a, float4 b) { return as_float4((as_int4(a) & (a > b)) | (as_int4(b) & ~(a > b))); }
@@ -129,19 +108,13 @@ RF_INLINE void rf_wide_push(uint* stack, float* stack_t, uint* sp, uint base, ui
 }
 
 /* Push a node's hit children (lane order, sorted by entry so the nearest pops first). */
-RF_INLINE void rf_wide_push_hits(rf_intw hit, rf_floatw tn, rf_uintw child, uint* stack, float* stack_t, uint* sp)
+RF_INLINE void rf_wide_push_hits(int4 hit, float4 tn, uint4 child, uint* stack, float* stack_t, uint* sp)
 {
     uint base = *sp;
     if (hit.s0) rf_wide_push(stack, stack_t, sp, base, child.s0, tn.s0);
     if (hit.s1) rf_wide_push(stack, stack_t, sp, base, child.s1, tn.s1);
     if (hit.s2) rf_wide_push(stack, stack_t, sp, base, child.s2, tn.s2);
     if (hit.s3) rf_wide_push(stack, stack_t, sp, base, child.s3, tn.s3);
-#if RF_WIDE_WIDTH == 8
-    if (hit.s4) rf_wide_push(stack, stack_t, sp, base, child.s4, tn.s4);
-    if (hit.s5) rf_wide_push(stack, stack_t, sp, base, child.s5, tn.s5);
-    if (hit.s6) rf_wide_push(stack, stack_t, sp, base, child.s6, tn.s6);
-    if (hit.s7) rf_wide_push(stack, stack_t, sp, base, child.s7, tn.s7);
-#endif
 }
 
 /* Keep the nearer of the leaf's hit lanes (rf_take_if_nearer on each, in lane order). */
@@ -169,10 +142,9 @@ inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf
                 rf_wide_take(ok, t, t_box, as_uint4(blk[0]).x, best_t, &best_leaf);
         } else {
             __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
-            rf_floatw tn;
-            rf_intw hit = rf_slabw(RF_WIDE_ROW(nd, 0), RF_WIDE_ROW(nd, 1), RF_WIDE_ROW(nd, 2), RF_WIDE_ROW(nd, 3),
-                                   RF_WIDE_ROW(nd, 4), RF_WIDE_ROW(nd, 5), r, *best_t, &tn);
-            rf_wide_push_hits(hit, tn, as_uintw(RF_WIDE_ROW(nd, RF_WIDE_ROW_CHILD)), stack, stack_t, &sp);
+            float4 tn;
+            int4 hit = rf_slab4(nd[0], nd[1], nd[2], nd[3], nd[4], nd[5], r, *best_t, &tn);
+            rf_wide_push_hits(hit, tn, as_uint4(nd[RF_WIDE_ROW_CHILD]), stack, stack_t, &sp);
         }
         for (;;) {
             if (sp == 0u)
@@ -200,20 +172,13 @@ inline int rf_any_hit_wide(__global const float4* nodes, uint n_nodes, const rf_
                 return 1;
         } else {
             __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
-            rf_floatw tn;
-            rf_intw hit = rf_slabw(RF_WIDE_ROW(nd, 0), RF_WIDE_ROW(nd, 1), RF_WIDE_ROW(nd, 2), RF_WIDE_ROW(nd, 3),
-                                   RF_WIDE_ROW(nd, 4), RF_WIDE_ROW(nd, 5), r, tmax, &tn);
-            rf_uintw child = as_uintw(RF_WIDE_ROW(nd, RF_WIDE_ROW_CHILD));
+            float4 tn;
+            int4 hit = rf_slab4(nd[0], nd[1], nd[2], nd[3], nd[4], nd[5], r, tmax, &tn);
+            uint4 child = as_uint4(nd[RF_WIDE_ROW_CHILD]);
             if (hit.s0) stack[sp++] = child.s0;
             if (hit.s1) stack[sp++] = child.s1;
             if (hit.s2) stack[sp++] = child.s2;
             if (hit.s3) stack[sp++] = child.s3;
-#if RF_WIDE_WIDTH == 8
-            if (hit.s4) stack[sp++] = child.s4;
-            if (hit.s5) stack[sp++] = child.s5;
-            if (hit.s6) stack[sp++] = child.s6;
-            if (hit.s7) stack[sp++] = child.s7;
-#endif
         }
         if (sp == 0u)
             return 0;
