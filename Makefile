@@ -3,6 +3,7 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+DEVICE  := $(VENV)/.device-checked
 
 .PHONY: demo test bench clean
 
@@ -14,13 +15,18 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q -e '.[test,bench]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+# The default OpenCL device must build a kernel (deploy/ensure-opencl.sh says why it may not).
+$(DEVICE): $(STAMP) deploy/ensure-opencl.sh
+	bash deploy/ensure-opencl.sh $(BIN)
+	touch $(DEVICE)
+
+demo: $(DEVICE)
 	$(BIN)/rayfarm render examples/orbit.toml --workers 2 --out-root .
 
-test: $(STAMP)
+test: $(DEVICE)
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)
+bench: $(DEVICE)
 	$(BIN)/python bench/run_all.py
 
 clean:

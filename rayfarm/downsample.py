@@ -20,5 +20,8 @@ def box_downsample(rgba, k: int) -> np.ndarray:
     hk, wk = a.shape[:2]
     if hk % k or wk % k:
         raise ValueError(f"image {wk}x{hk} is not a whole number of {k}x{k} blocks")
-    blocks = a.reshape(hk // k, k, wk // k, k, *a.shape[2:]).astype(np.float64)
-    return blocks.mean(axis=(1, 3)).astype(np.float32)
+    if k == 1:
+        return np.array(a, dtype=np.float32)  # each block is one subpixel: its own mean
+    blocks = a.reshape(hk // k, k, wk // k, k, *a.shape[2:])
+    # sum's float64 accumulator converts as it goes: no float64 copy of the whole image
+    return (blocks.sum(axis=(1, 3), dtype=np.float64) / (k * k)).astype(np.float32)

@@ -132,15 +132,10 @@ def _check_bins(bins) -> int:
 
 
 def _build_device():
-    """PoCL's CPU device (the build is CPU code), else whatever get_device picks."""
-    from rayfarm.kernels.device import get_device, list_devices
+    """PoCL's CPU device (the build is CPU code), whatever RAYFARM_DEVICE names for rendering."""
+    from rayfarm.kernels.device import default_device, list_devices
 
-    import pyopencl as cl
-
-    for dev in list_devices():
-        if "portable computing language" in dev.platform.name.lower() and dev.type & cl.device_type.CPU:
-            return dev
-    return get_device()
+    return default_device(list_devices())
 
 
 def _program(bins: int):

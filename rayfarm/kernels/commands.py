@@ -24,6 +24,8 @@ DEFAULTS = RenderSettings()
 def register(subparsers) -> None:
     """Add ``devices`` and ``render-still`` to the CLI."""
     dev = subparsers.add_parser("devices", help="list OpenCL devices (index | platform | name | CUs)")
+    dev.add_argument("--check", action="store_true",
+                     help="also build and run a tiny kernel on the default device; exit 5 if it cannot")
     dev.set_defaults(func=cmd_devices)
 
     p = subparsers.add_parser("render-still", help="render one still image in-process")
@@ -76,6 +78,9 @@ def cmd_devices(args) -> int:
         print(f"{mark} {i}: {devmod.describe(dev)}")
     if problem is not None:
         raise problem
+    if args.check:
+        devmod.check_device(default)
+        print(f"check passed on {devmod.describe(default)}")
     return 0
 
 

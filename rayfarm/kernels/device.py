@@ -1,7 +1,10 @@
 """OpenCL device selection, contexts and queues, and programs built once.
 
 The default device is PoCL's CPU device, so a machine with no OpenCL driver still
-renders. ``--device`` / ``RAYFARM_DEVICE`` pick another by index (into
+renders. Where several PoCL builds are installed (pip's pocl-binary-distribution
+and a system package), the newest PoCL is the default: pip's PoCL 3.0 carries
+LLVM 14, which does not know CPUs newer than it (AMD Zen 5, family 26, is
+"generic" to it and its compiler refuses to build for that). ``--device`` / ``RAYFARM_DEVICE`` pick another by index (into
 :func:`list_devices`) or by a case-insensitive substring of its name or platform.
 
 Programs are built once per (device, source, options) and kept for the process.
@@ -10,6 +13,7 @@ Fast-math options are never used: the slab test relies on IEEE inf and NaN.
 
 import hashlib
 import os
+import re
 import threading
 import warnings
 
@@ -48,8 +52,27 @@ def list_devices():
 
 
 def describe(device) -> str:
-    """One line naming a device: platform, name, compute units."""
-    return f"{device.platform.name.strip()} | {device.name.strip()} | {device.max_compute_units} CU"
+    """One line naming a device: platform (with PoCL's version), name, compute units."""
+    version = ".".join(map(str, pocl_version(device)))
+    platform = f"{device.platform.name.strip()} {version}".strip()
+    return f"{platform} | {device.name.strip()} | {device.max_compute_units} CU"
+
+
+def pocl_version(device) -> tuple:
+    """(major, minor) of the PoCL build behind ``device``; () for other platforms."""
+    match = re.search(r"PoCL (\d+)\.(\d+)", device.platform.version or "")
+    return (int(match.group(1)), int(match.group(2))) if match else ()
+
+
+def default_device(devices):
+    """PoCL's CPU device, the newest PoCL first; then any PoCL device; then the first device.
+
+    A PoCL GPU back-end (pocl-cuda) may come first in the list, so CPU-ness is checked.
+    """
+    pocl = [dev for dev in devices if "portable computing language" in dev.platform.name.lower()]
+    cpu = [dev for dev in pocl if dev.type & _cl().device_type.CPU]
+    newest_first = sorted(cpu, key=pocl_version, reverse=True)  # stable: list order breaks ties
+    return (newest_first or pocl or devices)[0]
 
 
 def get_device(spec=None):
@@ -59,10 +82,7 @@ def get_device(spec=None):
     if not devices:
         raise DeviceError("no OpenCL device found; install pocl-binary-distribution")
     if spec in (None, ""):
-        pocl = [dev for dev in devices if "portable computing language" in dev.platform.name.lower()]
-        # PoCL's CPU device, not a PoCL GPU back-end (pocl-cuda) that may come first
-        cpu = [dev for dev in pocl if dev.type & _cl().device_type.CPU]
-        return (cpu or pocl or devices)[0]
+        return default_device(devices)
     spec = str(spec)
     if spec.isdigit():
         idx = int(spec)
@@ -118,7 +138,39 @@ def build_program(device, source: str, options=()):
             warnings.simplefilter("ignore")  # pyopencl warns on non-empty build logs
             program = cl.Program(ctx, source).build(options=list(options))
     except cl.RuntimeError as exc:
-        raise DeviceError(f"OpenCL build failed on {describe(device)}:\n{exc}") from exc
+        raise DeviceError(f"OpenCL build failed on {describe(device)}:\n{exc}{build_failure_hint(str(exc))}") from exc
     with _lock:
         _programs[key] = program
     return program
+
+
+UNKNOWN_CPU_HINT = (
+    "\nThis PoCL's compiler does not know this CPU (pip's pocl-binary-distribution 3.0 carries "
+    "LLVM 14, older than AMD Zen 5 and other recent CPUs). Install a newer PoCL, for example "
+    "Debian's `apt-get install pocl-opencl-icd` (3.1, which maps such CPUs to a known target); "
+    "rayfarm then picks the newest PoCL by itself. Or name another device with --device / RAYFARM_DEVICE."
+)
+
+
+def build_failure_hint(log: str) -> str:
+    """What to do about a build log's known cause, or ""."""
+    return UNKNOWN_CPU_HINT if "unknown target CPU" in log else ""
+
+
+CHECK_SOURCE = "__kernel void rf_check(__global float *a) { a[get_global_id(0)] = 2.0f * get_global_id(0); }"
+
+
+def check_device(device) -> None:
+    """Build and run a tiny kernel on ``device``; :class:`DeviceError` (with a hint) if it cannot."""
+    import numpy as np
+
+    cl = _cl()
+    program = build_program(device, CHECK_SOURCE)
+    queue = get_queue(device)
+    out = np.zeros(64, dtype=np.float32)
+    buf = cl.Buffer(get_context(device), cl.mem_flags.WRITE_ONLY, out.nbytes)
+    program.rf_check(queue, (out.size,), None, buf)
+    cl.enqueue_copy(queue, out, buf)
+    queue.finish()
+    if not np.array_equal(out, 2.0 * np.arange(out.size, dtype=np.float32)):
+        raise DeviceError(f"{describe(device)} ran the check kernel wrongly")

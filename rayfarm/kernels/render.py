@@ -18,6 +18,7 @@
   tests (against float64 references) and the benchmark (against Embree).
 """
 
+import functools
 import math
 import pathlib
 import threading
@@ -253,17 +254,29 @@ def kernel_source(features: KernelFeatures = None) -> str:
     """The full OpenCL source for one specialisation: layout and feature defines + the .cl files."""
     features = features or KernelFeatures()
     parts = [layouts.opencl_defines(), samplers.opencl_defines(features.sampler), "\n".join(features.switches()) + "\n"]
-    parts += [(KERNEL_DIR / name).read_text() for name in KERNEL_FILES]
+    parts += [_kernel_file(name) for name in KERNEL_FILES]
     return "\n".join(parts)
 
 
+@functools.lru_cache(maxsize=None)
+def _kernel_file(name: str) -> str:
+    """One .cl file's text, read once per process."""
+    return (KERNEL_DIR / name).read_text()
+
+
 def kernel_for(device, name: str, features: KernelFeatures):
-    """The kernel ``name`` for a device and specialisation, built once and kept."""
-    program = devmod.build_program(device, kernel_source(features), BUILD_OPTIONS)
-    key = (id(program), name)
-    if key not in _kernels:
-        _kernels[key] = (program, getattr(program, name))  # keep program alive with its kernel
-    return _kernels[key][1]
+    """The kernel ``name`` for a device and specialisation, built once and kept.
+
+    Keyed by the features rather than the source text: assembling and hashing
+    ~60 KB of source on every tile cost about 1 ms, a twentieth of a small frame.
+    The .cl files are read once per process, so a kernel edit needs a new process.
+    """
+    key = (device.int_ptr, name, features)
+    found = _kernels.get(key)
+    if found is None:
+        program = devmod.build_program(device, kernel_source(features), BUILD_OPTIONS)
+        found = _kernels[key] = (program, getattr(program, name))  # keep program alive with its kernel
+    return found[1]
 
 
 def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
