@@ -1,6 +1,10 @@
 # One image for the scheduler and the workers. PoCL's CPU device comes with the
-# pocl-binary-distribution wheel, so no OpenCL driver is needed on the host.
+# pocl-binary-distribution wheel, so no OpenCL driver is needed on the host. That
+# PoCL (3.0, LLVM 14) cannot compile for CPUs newer than LLVM 14 (AMD Zen 5), so the
+# image also carries Debian's PoCL 3.1, which rayfarm prefers as the newer one.
 FROM python:3.11-slim
+RUN apt-get update && apt-get install -y --no-install-recommends pocl-opencl-icd \
+    && rm -rf /var/lib/apt/lists/*
 RUN useradd --create-home rayfarm
 WORKDIR /opt/rayfarm
 COPY pyproject.toml README.md ./
