@@ -20,8 +20,9 @@ $(DEVICE): $(STAMP) deploy/ensure-opencl.sh
 	bash deploy/ensure-opencl.sh $(BIN)
 	touch $(DEVICE)
 
+# --overwrite: running the demo again replaces its own frames (rayfarm refuses otherwise)
 demo: $(DEVICE)
-	$(BIN)/rayfarm render examples/orbit.toml --workers 2 --out-root .
+	$(BIN)/rayfarm render examples/orbit.toml --workers 2 --out-root . --overwrite
 
 test: $(DEVICE)
 	$(BIN)/python -m pytest -q

@@ -183,7 +183,7 @@ def throughput(url: str, workers: int, n_tiles: int, tmp: Path) -> dict:
     farm = q.FarmQueue(client)
     job = noop_job(tmp, n_tiles)
     job_id = submit_job(farm, job)
-    sched = Scheduler(client, out_root=tmp, write_frame=lambda rgba, base, meta: [])
+    sched = Scheduler(client, out_root=tmp, write_frame=lambda rgba, base, meta, output=None: [])
     sched.step()  # expand before the clock starts
     # Worker processes via the command line (no multiprocessing: nothing is pickled).
     procs = [subprocess.Popen([sys.executable, __file__, "--noop-worker", url, f"noop{i}"]) for i in range(workers)]

@@ -5,7 +5,7 @@
 FROM python:3.11-slim
 RUN apt-get update && apt-get install -y --no-install-recommends pocl-opencl-icd \
     && rm -rf /var/lib/apt/lists/*
-RUN useradd --create-home rayfarm
+RUN useradd --create-home --uid 1000 rayfarm  # the uid deploy/k8s runs as
 WORKDIR /opt/rayfarm
 COPY pyproject.toml README.md ./
 COPY rayfarm ./rayfarm

@@ -3,7 +3,8 @@
 Each part registers its own subcommands (``register(subparsers)`` in its
 ``commands`` module) so this file stays a table of contents. Every subcommand is
 ``func(args) -> int``. A :class:`~rayfarm.errors.RayfarmError` becomes one line on
-stderr and its ``exit_code``; ``--debug`` shows the traceback instead.
+stderr and its ``exit_code``; ``--debug`` shows the traceback instead. ``--log-format``
+(:mod:`rayfarm.logformat`) sets how every log line of the process looks.
 """
 
 import argparse
@@ -11,6 +12,7 @@ import importlib
 import os
 import sys
 
+from rayfarm import logformat
 from rayfarm.errors import RayfarmError
 
 # Modules that define ``register(subparsers)``; imported lazily so that ``rayfarm
@@ -18,6 +20,7 @@ from rayfarm.errors import RayfarmError
 COMMAND_MODULES = (
     "rayfarm.bvh_cache.commands",  # bvh stats
     "rayfarm.bvh_cache.cache_commands",  # cache ls|stats|clear
+    "rayfarm.dashboard.commands",  # dashboard
     "rayfarm.kernels.commands",  # devices, render-still
     "rayfarm.scheduler.commands",  # render, submit, scheduler, status, cancel, retry
     "rayfarm.tradeoff.commands",  # tradeoff
@@ -29,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     """The full argument parser, with every part's subcommands registered."""
     parser = argparse.ArgumentParser(prog="rayfarm", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    parser.add_argument("--log-format", choices=logformat.FORMATS, default=None,
+                        help=f"log lines as text or one JSON object each (default ${logformat.ENV} or text)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         try:
@@ -45,6 +50,10 @@ def main(argv=None) -> int:
     """Entry point: parse, run one subcommand, map errors to exit codes."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        logformat.configure(logformat.resolve_format(args.log_format))
+    except ValueError as exc:
+        parser.error(str(exc))
     if not getattr(args, "func", None):
         parser.print_help()
         return 2

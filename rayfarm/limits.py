@@ -33,6 +33,9 @@ MAX_OBJECT_KEYS = 10_000  # keys per object
 MAX_CAMERA_KEYS = 10_000
 MAX_SCENE_BYTES = 400 * 2**20  # one mesh blob; Redis strings cap at 512 MiB
 MAX_MESH_FILE_BYTES = 8 * 2**30  # a mesh file, checked before it is read
+# Texels in one texture, checked before it is decoded: 8192 x 8192 is 1 GiB of float32
+# RGBA (a mesh blob over MAX_SCENE_BYTES is refused at submit anyway).
+MAX_TEXTURE_TEXELS = 2**26
 
 # Names and paths.
 MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first

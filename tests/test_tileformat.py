@@ -74,3 +74,70 @@ def test_a_stored_non_finite_tile_is_never_assembled():
     frame, _, damaged = assemble_frame(settings, tiles, [encode_tile(tile(), {}), raw_blob(bad)])
     assert damaged == [1]
     assert np.isfinite(frame).all() and not frame[:, 5:].any()
+
+
+# --------------------------------------------------------------------------- AOV channels
+
+PASS_NAMES = ("R", "G", "B", "A", "error", "Z", "N.X", "N.Y", "N.Z", "instance")
+
+
+def pass_tile(h=3, w=4, seed=3):
+    """A tile with an error channel and depth, normal and instance passes; Z is +inf
+    (a miss) at (0, 0)."""
+    pixels = np.random.default_rng(seed).random((h, w, len(PASS_NAMES)), dtype=np.float32)
+    pixels[0, 0, 5] = np.inf
+    return pixels
+
+
+def test_a_tile_with_passes_round_trips_with_its_channel_names():
+    pixels = pass_tile()
+    back, header = decode_tile(encode_tile(pixels, {"rays": 1}, PASS_NAMES))
+    assert header["names"] == list(PASS_NAMES) and header["channels"] == 10
+    assert np.array_equal(back, pixels)  # +inf depth included
+
+
+def test_an_older_header_without_names_is_rgba_or_rgba_and_the_error():
+    assert decode_tile(raw_blob(tile()))[1]["names"] == ["R", "G", "B", "A"]
+
+
+@pytest.mark.parametrize("channel, value", [(5, np.nan), (5, -np.inf), (9, np.inf), (3, np.inf)])
+def test_only_depth_may_be_plus_infinity(channel, value):
+    pixels = pass_tile()
+    pixels[2, 1, channel] = value
+    with pytest.raises(NonFiniteTileError, match=r"1 of 12 pixels are NaN or Inf, the first at \(row 2, col 1\)"):
+        encode_tile(pixels, {}, PASS_NAMES)
+
+
+def _named_blob(pixels, names) -> bytes:
+    """A blob with a forged ``names`` header (hash matching the pixels)."""
+    raw = np.ascontiguousarray(pixels, dtype=DTYPE).tobytes()
+    header = {"v": 1, "h": pixels.shape[0], "w": pixels.shape[1], "channels": pixels.shape[2], "names": names,
+              "dtype": DTYPE, "sha256": hashlib.sha256(raw).hexdigest(), "stats": {}}
+    head = json.dumps(header).encode()
+    return MAGIC + struct.pack("<I", len(head)) + head + zlib.compress(raw, 1)
+
+
+@pytest.mark.parametrize("names", [["R", "G", "B"], ["R", "G", "B", "B"], ["R", "G", "B", 4], "RGBA",
+                                   ["R", "G", "B", "x" * 33]])
+def test_header_names_must_be_one_distinct_short_name_per_channel(names):
+    with pytest.raises(CacheIntegrityError, match="names"):
+        decode_tile(_named_blob(tile(), names))
+
+
+def test_the_assembler_places_the_passes_and_refuses_a_tile_with_other_channels():
+    from rayfarm.scheduler.service import assemble_frame
+
+    settings = RenderSettings(width=8, height=3, supersampling=1, tile=4, target_error=0.05,
+                              passes=("instance", "normal", "depth"))
+    tiles = [Tile(0, 0, 4, 3), Tile(4, 0, 4, 3)]
+    left, right = pass_tile(seed=1), pass_tile(seed=2)
+    frame, totals, damaged = assemble_frame(settings, tiles, [encode_tile(left, {}, PASS_NAMES),
+                                                              encode_tile(right, {}, PASS_NAMES)])
+    assert damaged == [] and frame.shape == (3, 8, 9)  # RGBA and the passes; the error is not a frame channel
+    keep = [0, 1, 2, 3, 5, 6, 7, 8, 9]
+    assert np.array_equal(frame[:, :4], left[..., keep]) and np.array_equal(frame[:, 4:], right[..., keep])
+    assert "error_rms" in totals
+    other = ("R", "G", "B", "A", "error", "Z", "P.X", "P.Y", "P.Z", "instance")  # position, not normal
+    _, _, damaged = assemble_frame(settings, tiles, [encode_tile(left, {}, PASS_NAMES),
+                                                     encode_tile(right, {}, other)])
+    assert damaged == [1]

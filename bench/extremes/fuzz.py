@@ -612,7 +612,11 @@ def _tile_seeds():
 
     rng = random.Random(1)
     stats = [{}, {"rays": 123, "seconds": 0.5}, {"samples": [1, 2], "note": "x"}]
-    return [encode_tile(_tile_pixels(rng, c), s) for c, s in ((4, stats[0]), (5, stats[1]), (4, stats[2]), (5, {}))]
+    seeds = [encode_tile(_tile_pixels(rng, c), s) for c, s in ((4, stats[0]), (5, stats[1]), (4, stats[2]), (5, {}))]
+    names = ("R", "G", "B", "A", "Z", "N.X", "N.Y", "N.Z", "instance")  # AOV channels, +inf depth in one pixel
+    pixels = _tile_pixels(rng, len(names))
+    pixels[0, 0, 4] = np.inf
+    return seeds + [encode_tile(pixels, {}, names)]
 
 
 def _tile_parts(data: bytes):
@@ -676,13 +680,18 @@ def _tile_scratch(rng) -> bytes:
 
 
 def _tile_sane(result):
+    from rayfarm.passes import MAX_CHANNELS, bad_values
+
     pixels, header = result
-    if not (pixels.dtype == np.float32 and pixels.ndim == 3 and pixels.shape[2] in (4, 5)):
+    if not (pixels.dtype == np.float32 and pixels.ndim == 3 and 4 <= pixels.shape[2] <= MAX_CHANNELS):
         return f"pixels are {pixels.dtype} {pixels.shape}"
-    if not np.isfinite(pixels).all():
-        return "pixels hold NaN or Inf"
     if not isinstance(header, dict):
         return f"header is {type(header).__name__}"
+    names = header.get("names")
+    if not (isinstance(names, list) and len(names) == pixels.shape[2]):
+        return f"channel names {str(names)[:60]} do not match {pixels.shape[2]} channels"
+    if bad_values(pixels, names).any():
+        return "pixels hold NaN or Inf (other than +inf depth)"
     return None
 
 
@@ -1163,14 +1172,16 @@ def _cameras_family(folder: pathlib.Path) -> FamilyResult:
 
 
 RENDER_STILL_FLAGS = (("--position", 3, 0), ("--look-at", 3, 2), ("--up", 3, 1), ("--fov", 1, 0), ("--radius", 1, 0),
-                      ("--target-error", 1, 0), ("--background", 3, 1), ("--albedo", 1, 0))
+                      ("--target-error", 1, 0), ("--background", 3, 1), ("--albedo", 1, 0),
+                      ("--background-alpha", 1, 0))
 
 
 def _render_still_family(folder: pathlib.Path) -> FamilyResult:
     """render-still's number options, each nan / inf / -inf (``--flag=-inf``: argparse
     reads a bare ``-inf`` as an option)."""
     r = FamilyResult("NaN/inf: render-still --position --look-at --up --fov --radius --target-error --background "
-                     "--albedo", "each value nan, inf, -inf (argparse float() takes them); --radius inf is sky light")
+                     "--albedo --background-alpha",
+                     "each value nan, inf, -inf (argparse float() takes them); --radius inf is sky light")
     for flag, arity, index in RENDER_STILL_FLAGS:
         for v in NON_FINITE:
             if flag == "--radius" and v == "inf":

@@ -171,11 +171,11 @@ def scheduler_role(url: str, out_root: str, job_id: str) -> dict:
         finally:
             marks["assemble_s"] = time.perf_counter() - t0
 
-    def measured_write(rgba, base, metadata):
+    def measured_write(rgba, base, metadata, output=None):
         marks["assemble_peak"], marks["frame_rss"] = vm("VmHWM"), vm("VmRSS")
         reset_peak()
         t0 = time.perf_counter()
-        paths = service.default_write_frame(rgba, base, metadata)
+        paths = service.default_write_frame(rgba, base, metadata, output)
         marks["write_s"], marks["write_peak"] = time.perf_counter() - t0, vm("VmHWM")
         marks["bytes"] = {p.suffix: p.stat().st_size for p in map(Path, paths)}
         return paths

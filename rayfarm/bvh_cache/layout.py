@@ -60,14 +60,18 @@ INSTANCE_ROW_MESH = 6
 
 
 def pack_instances(inverse: np.ndarray, forward: np.ndarray, mesh_rows: np.ndarray) -> np.ndarray:
-    """(m, 3, 4) float inverse and forward affines and (m, 3) uint (node offset, node
-    count, triangle offset) into the (m, 7, 4) float32 device layout."""
+    """(m, 3, 4) float inverse and forward affines and (m, 3) or (m, 4) uint (node offset,
+    node count, triangle offset[, instance index]) into the (m, 7, 4) float32 device layout.
+
+    The instance index (the instance's place in its frame, what the ``instance`` pass
+    writes) is 0 when not given."""
     m = len(mesh_rows)
+    rows = np.asarray(mesh_rows, dtype=np.uint32).reshape(m, -1)
     out = np.zeros((m, INSTANCE_FLOAT4S, 4), dtype=np.float32)
     out[:, INSTANCE_ROW_INVERSE:INSTANCE_ROW_INVERSE + 3] = inverse
     out[:, INSTANCE_ROW_FORWARD:INSTANCE_ROW_FORWARD + 3] = forward
     words = out.view(np.uint32)
-    words[:, INSTANCE_ROW_MESH, :3] = np.asarray(mesh_rows, dtype=np.uint32).reshape(m, 3)
+    words[:, INSTANCE_ROW_MESH, : rows.shape[1]] = rows
     return out
 
 

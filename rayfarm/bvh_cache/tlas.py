@@ -129,7 +129,9 @@ def frame_instances(slots, mesh_of_instance, linear_world, translate_world, came
         raise SceneError("an instance's box overflows float32 relative to the camera")
     bvh = build_bvh_boxes(lo, hi, builder, bins)
     order = np.asarray(bvh.tri_order, dtype=np.int64)
-    mesh_rows = np.array([[s.node_offset, s.n_nodes, s.tri_offset] for s in chosen], dtype=np.uint32)
+    # the fourth word is the instance's index in the frame: the `instance` pass's id
+    mesh_rows = np.array([[s.node_offset, s.n_nodes, s.tri_offset, i] for i, s in enumerate(chosen)],
+                         dtype=np.uint32)
     packed = layout.pack_instances(inverse[order], A[order], mesh_rows[order])
     return FrameInstances(
         nodes=bvh.nodes,

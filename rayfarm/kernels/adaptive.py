@@ -86,6 +86,8 @@ class PixelPasses:
         self.pixel_samples = int(samples) * self.k * self.k  # per pixel per pass
         pixels = self.h * self.w
         self.rgb_sum = np.zeros((pixels * self.k * self.k, 3))  # per subpixel, float64
+        self.ao_sum = np.zeros(pixels * self.k * self.k)  # per subpixel: the ao pass
+        self.alpha_sum = np.zeros(pixels * self.k * self.k)  # per subpixel: coverage
         self.cum = np.zeros((pixels, self.limit + 1))  # prefix sums of each pixel's pass values
         self.n = np.zeros(pixels, dtype=np.int64)  # passes taken
         self.err = np.full(pixels, np.inf)  # the latest error estimate
@@ -100,16 +102,20 @@ class PixelPasses:
         """uint32 subpixel indices of the active pixels, pixel-major (the kernels' items)."""
         return np.ascontiguousarray(self.subpixels_of[self.active].ravel())
 
-    def add(self, pass_index: int, out: np.ndarray) -> None:
+    def add(self, pass_index: int, out: np.ndarray, alpha=None) -> None:
         """Take pass ``pass_index``'s output for the active pixels: ``(len(items()), 4)``
-        float32 (RGB, AO in w) in items() order; every BLOCKS passes, retire the pixels
-        that are done."""
+        float32 (RGB, AO in w) in items() order, and each item's alpha in this pass (1
+        on a hit, the background alpha on a miss; None: every item hit); every BLOCKS
+        passes, retire the pixels that are done."""
         a = self.active
         values = np.asarray(out[:, 3], dtype=np.float64).reshape(len(a), self.k * self.k).mean(axis=1)
         n = pass_index + 1
         self.cum[a, n] = self.cum[a, n - 1] + values
         self.n[a] = n
-        self.rgb_sum[self.subpixels_of[a].ravel()] += out[:, :3]
+        subpixels = self.subpixels_of[a].ravel()
+        self.rgb_sum[subpixels] += out[:, :3]
+        self.ao_sum[subpixels] += out[:, 3]
+        self.alpha_sum[subpixels] += 1.0 if alpha is None else np.asarray(alpha, dtype=np.float64)
         if n % BLOCKS == 0:
             err = self.block_stderr(a, n)
             self.err[a] = err
@@ -131,16 +137,28 @@ class PixelPasses:
         return self.err.reshape(self.h, self.w)
 
     def image(self) -> np.ndarray:
-        """float32 ``(h·k, w·k, 5)``: each subpixel's mean RGB over its pixel's passes,
-        alpha 1, and the pixel's standard error in channel ERROR_CHANNEL (the same in
-        all its subpixels, so the box filter keeps it)."""
-        kk = self.k * self.k
+        """float32 ``(h·k, w·k, 5)``: each subpixel's mean RGB and alpha over its pixel's
+        passes, and the pixel's standard error in channel ERROR_CHANNEL (the same in all
+        its subpixels, so the box filter keeps it)."""
         out = np.empty((self.h * self.k * self.w * self.k, 5), dtype=np.float32)
         order = self.subpixels_of.ravel()
-        out[order, :3] = self.rgb_sum[order] / np.repeat(self.n, kk)[:, None]
-        out[:, 3] = 1.0
-        out[order, ERROR_CHANNEL] = np.repeat(self.err, kk)
+        passes = self._passes_per_subpixel()
+        out[order, :3] = self.rgb_sum[order] / passes[:, None]
+        out[order, 3] = self.alpha_sum[order] / passes
+        out[order, ERROR_CHANNEL] = np.repeat(self.err, self.k * self.k)
         return out.reshape(self.h * self.k, self.w * self.k, 5)
+
+    def ao_means(self) -> np.ndarray:
+        """float32 (h·k·w·k,): each subpixel's mean AO over its passes (0 on a miss), in
+        the kernels' subpixel order: the ``ao`` pass of an error-target render."""
+        out = np.empty(self.h * self.k * self.w * self.k, dtype=np.float32)
+        order = self.subpixels_of.ravel()
+        out[order] = self.ao_sum[order] / self._passes_per_subpixel()
+        return out
+
+    def _passes_per_subpixel(self) -> np.ndarray:
+        """Passes taken, per subpixel in ``subpixels_of.ravel()`` order."""
+        return np.repeat(self.n, self.k * self.k).astype(np.float64)
 
 
 def error_summary(stderr: np.ndarray) -> dict:

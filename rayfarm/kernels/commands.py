@@ -1,8 +1,9 @@
 """The ``rayfarm devices`` and ``rayfarm render-still`` subcommands.
 
 ``render-still`` renders one frame in-process, tile by tile through the same
-:func:`~rayfarm.kernels.render.render_tile` the farm uses, then box-downsamples
-and writes one EXR or PNG. The camera comes from ``--position/--look-at`` or from
+:func:`~rayfarm.kernels.render.render_tile` the farm uses, then downsamples (each
+channel by its rule, :func:`rayfarm.passes.downsample`, as workers do) and writes one
+EXR (with the ``--passes`` as extra channels) or PNG. The camera comes from ``--position/--look-at`` or from
 a named entry of a cameras TOML (``--camera NAME --cameras FILE``, the format of
 ``shared/scenes/cameras.toml``, whose mesh paths are relative to the folder that
 holds ``scenes/``). A camera entry's ``mesh`` and ``ao_radius`` are used unless
@@ -17,6 +18,8 @@ from pathlib import Path
 from rayfarm.bvh_cache.layouts import DEFAULT_LAYOUT, LAYOUT_NAMES
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels.settings import RenderSettings, Tile
+from rayfarm.passes import PASS_NAMES
+from rayfarm.scene.materials import STRICT_HELP
 
 DEFAULTS = RenderSettings()
 
@@ -50,6 +53,10 @@ def register(subparsers) -> None:
     p.add_argument("--radius", type=float, help="AO radius in scene units (inf = sky light)")
     p.add_argument("--albedo", help="one grey value for everything (default: material Kd)")
     p.add_argument("--background", type=float, nargs=3, metavar=("R", "G", "B"), default=DEFAULTS.background)
+    p.add_argument("--background-alpha", type=float,
+                   help=f"alpha of pixels that miss, in [0, 1] (default {DEFAULTS.background_alpha:g}: "
+                        "alpha is coverage; 1: opaque)")
+    p.add_argument("--passes", help=f"AOV passes as extra EXR channels, comma-separated: {','.join(PASS_NAMES)}")
     p.add_argument("--seed", type=int, default=DEFAULTS.seed)
     p.add_argument("--frame", type=int, default=0, help="frame number (feeds the random hash)")
     p.add_argument("--tile", type=int, default=DEFAULTS.tile, help="tile edge in output pixels")
@@ -60,6 +67,10 @@ def register(subparsers) -> None:
                    help=f"device BVH layout: {' | '.join(LAYOUT_NAMES)} (default {DEFAULT_LAYOUT}; seed: the "
                         "presentation's flat binary tree, walked by --traversal)")
     p.add_argument("-o", "--output", required=True, help="OUT.exr or OUT.png")
+    p.add_argument("--strict", action="store_true", help=STRICT_HELP)
+    p.add_argument("--exr", choices=("float", "half"), default="float",
+                   help="EXR precision (default float; half clamps values beyond +-65504)")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists; default: refuse (exit 7)")
     p.set_defaults(func=cmd_render_still)
 
 
@@ -221,11 +232,31 @@ def _settings(args, entry) -> RenderSettings:
     )
     # only the sampling options given, so a preset or a target can fill in the rest
     optional = dict(samples=args.samples, sampler=args.sampler, quality=args.quality,
-                    target_error=args.target_error, max_samples=args.max_samples)
+                    target_error=args.target_error, max_samples=args.max_samples,
+                    background_alpha=args.background_alpha, passes=_pass_list(args.passes))
     table.update({key: value for key, value in optional.items() if value is not None})
     labels = {key: "--" + key.replace("_", "-") for key in table}
     labels["ao_radius"] = "--radius"
     return render_settings(table, labels, source="render-still options")
+
+
+def _still_metadata(args, output: Path, settings, camera, mesh, tiles: int, totals: dict) -> dict:
+    """The still's ``rayfarm:*`` header: the keys a farm frame carries (:mod:`rayfarm.metadata`),
+    with job ``render-still`` and the output file's stem as the name."""
+    import hashlib
+
+    from rayfarm.bvh_cache.builders import DEFAULT_BINS
+    from rayfarm.metadata import STILL_JOB, camera_record, frame_metadata
+
+    bvh = {"builder": args.builder, "bins": DEFAULT_BINS, "layout": args.layout}
+    scene = hashlib.sha256(mesh.to_blob()).hexdigest()  # the hash the farm stores this mesh under
+    return frame_metadata(STILL_JOB, output.stem, args.frame, settings.to_dict(), camera_record(camera), bvh, scene,
+                          tiles, totals)
+
+
+def _pass_list(text):
+    """``--passes a,b`` as ["a", "b"] (None when not given)."""
+    return None if text is None else [name.strip() for name in text.split(",") if name.strip()]
 
 
 def cmd_render_still(args) -> int:
@@ -234,22 +265,26 @@ def cmd_render_still(args) -> int:
     from rayfarm.kernels import device as devmod
     from rayfarm.kernels.pipeline import prepare_scene, render_tiles
     from rayfarm.kernels.render import check_settings
-    from rayfarm.kernels.stillio import check_output_path, write_still
+    from rayfarm.kernels.stillio import check_output_free, check_output_path, write_still
     from rayfarm.scene.instancing import SceneLayout
     from rayfarm.scene.mesh import load_mesh
-    from rayfarm.downsample import box_downsample
+    from rayfarm import passes
     from rayfarm.kernels.adaptive import ERROR_CHANNEL, error_summary
 
     output = check_output_path(args.output)
+    check_output_free(output, args.overwrite)  # before any rendering
     camera, entry = _camera_and_entry(args)
     settings = _settings(args, entry)
     check_settings(settings)
+    if settings.passes and output.suffix.lower() != ".exr":
+        raise JobSpecError(f"--passes are EXR channels: write an .exr, not {output.name} (a PNG holds RGBA only)",
+                           source="render-still options")
     if args.builder not in BUILDERS:
         raise JobSpecError(f"unknown BVH builder {args.builder!r}; choose one of {', '.join(BUILDERS)}")
     meshes = args.scene or ([entry["mesh"]] if "mesh" in entry else [])
     if not meshes:
         raise SceneError("no scene given: pass a mesh file, or --camera NAME whose entry names a mesh")
-    mesh = load_mesh(meshes if len(meshes) > 1 else meshes[0])
+    mesh = load_mesh(meshes if len(meshes) > 1 else meshes[0], strict=args.strict)
     device = devmod.get_device(args.device or os.environ.get("RAYFARM_DEVICE"))
     if args.layout not in LAYOUT_NAMES:
         raise JobSpecError(f"unknown BVH layout {args.layout!r}; choose one of {', '.join(LAYOUT_NAMES)}")
@@ -257,11 +292,15 @@ def cmd_render_still(args) -> int:
                           bvh_layout=args.layout)
     layout = SceneLayout.single(mesh.content_hash(), [args.frame], len(mesh))
     image, stats = render_tiles(scene, layout, camera, settings, args.frame)
-    pixels = box_downsample(image, settings.supersampling)
-    quality = error_summary(pixels[..., ERROR_CHANNEL]) if pixels.shape[-1] > 4 else {}
-    write_still(pixels[..., :4], output, {k: round(v, 6) for k, v in quality.items()})
+    names = passes.channel_names(settings.passes, settings.target_error)
+    pixels = passes.downsample(image, settings.supersampling, names)
+    quality = error_summary(pixels[..., ERROR_CHANNEL]) if settings.target_error > 0 else {}
     seconds = sum(s.seconds for s in stats)
     rays = sum(s.rays for s in stats)
+    metadata = _still_metadata(args, output, settings, camera, mesh, len(stats),
+                               {"seconds": seconds, "rays": rays, **quality})
+    write_still(passes.file_pixels(pixels, names), output, metadata, exr=args.exr, overwrite=args.overwrite,
+                channels=passes.file_channels(settings.passes))
     sampling = (f"error estimate rms {quality['error_rms']:.4f} mean {quality['error_mean']:.4f} "
                 f"p95 {quality['error_p95']:.4f} (target {settings.target_error})" if quality
                 else f"{stats[0].samples_per_hit} AO samples/hit")

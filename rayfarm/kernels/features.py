@@ -11,6 +11,9 @@ settings and its scene:
   (two-level only: a translation keeps the ray's direction and its precomputation);
 * ``radius_finite``: AO rays end at ``ao_radius`` or at infinity;
 * ``grey``: one grey albedo or per-triangle material colours;
+* ``textures`` / ``vertex_colours``: whether the albedo also samples textures at the
+  hit's UV and multiplies by interpolated vertex colours (:mod:`rayfarm.kernels.surface`);
+  only scenes that have them, and never with a grey albedo;
 * ``pixel_jitter``: primary rays at a random point of each subpixel or at its centre;
 * ``sampler``: the AO sampler (its own defines, :mod:`rayfarm.kernels.samplers`);
 * ``layout``: the bottom levels' BVH layout, ``seed`` (the flat binary array) or
@@ -18,11 +21,16 @@ settings and its scene:
 * ``traversal`` / ``any_traversal``: closest-hit and any-hit traversal of the seed
   layout, B (``ordered``) or A (``skip``);
 * ``stack_size`` / ``tlas_stack_size``: traversal B's stacks, bucketed to powers of
-  two (:func:`stack_bucket`), so a new tree depth does not cost a compile.
+  two (:func:`stack_bucket`), so a new tree depth does not cost a compile;
+* ``passes``: the AOV passes (:mod:`rayfarm.passes`) the render kernels also write,
+  canonical order: ``RF_AOV_FLOATS`` floats per subpixel, each pass at its
+  ``RF_AOV_<NAME>`` offset (-1 when not requested, so its code is compiled out) with
+  ``RF_AOV_<NAME>_MISS`` its value on a miss.
 """
 
 from dataclasses import dataclass, replace
 
+from rayfarm import passes as aov
 from rayfarm.bvh_cache.layouts import LAYOUT_NAMES
 from rayfarm.errors import JobSpecError
 
@@ -49,9 +57,12 @@ class KernelFeatures:
     affine: bool = False
     radius_finite: bool = False
     grey: bool = False
+    textures: bool = False
+    vertex_colours: bool = False
     pixel_jitter: bool = False
     stack_size: int = 64
     tlas_stack_size: int = MIN_STACK
+    passes: tuple = ()
 
     def __post_init__(self):
         for name in (self.traversal, self.any_traversal):
@@ -61,6 +72,10 @@ class KernelFeatures:
             raise JobSpecError(f"unknown BVH layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
         if self.affine and not self.two_level:
             raise ValueError("affine instance transforms need the two-level kernels")
+        try:  # canonical, so two orders of one set of passes are one program
+            object.__setattr__(self, "passes", aov.canonical(self.passes))
+        except ValueError as exc:
+            raise JobSpecError(str(exc)) from None
 
     def with_(self, **changes) -> "KernelFeatures":
         """A copy with some features changed."""
@@ -76,12 +91,28 @@ class KernelFeatures:
             f"#define RF_TLAS_STACK_SIZE {int(self.tlas_stack_size)}",
             f"#define RF_RADIUS_FINITE {int(bool(self.radius_finite))}",
             f"#define RF_GREY_ALBEDO {int(bool(self.grey))}",
+            f"#define RF_TEXTURES {int(bool(self.textures))}",
+            f"#define RF_VERTEX_COLOURS {int(bool(self.vertex_colours))}",
             f"#define RF_PIXEL_JITTER {int(bool(self.pixel_jitter))}",
             f"#define RF_TWO_LEVEL {int(bool(self.two_level))}",
             f"#define RF_AFFINE {int(bool(self.affine))}",
+            *aov_switches(self.passes),
         ]
 
     def cache_key(self) -> tuple:
         """The fields as a tuple: equal keys mean the same program."""
         return (self.sampler, self.layout, self.traversal, self.any_traversal, self.two_level, self.affine,
-                self.radius_finite, self.grey, self.pixel_jitter, int(self.stack_size), int(self.tlas_stack_size))
+                self.radius_finite, self.grey, self.textures, self.vertex_colours, self.pixel_jitter,
+                int(self.stack_size), int(self.tlas_stack_size), self.passes)
+
+
+def aov_switches(passes) -> list:
+    """The ``#define`` lines of the AOV passes: the block size, and each pass's offset
+    (-1: not requested) and value on a miss."""
+    offsets = aov.aov_offsets(passes)
+    lines = [f"#define RF_AOV_FLOATS {aov.aov_floats(passes)}"]
+    for name, p in aov.PASSES.items():
+        miss = "INFINITY" if p.miss == float("inf") else f"{float(p.miss)!r}f"
+        lines += [f"#define RF_AOV_{name.upper()} {offsets.get(name, -1)}",
+                  f"#define RF_AOV_{name.upper()}_MISS ({miss})"]
+    return lines

@@ -24,7 +24,8 @@ typedef char rf_check_instance_float4s[(RF_INSTANCE_FLOAT4S == 7) ? 1 : -1];
                         __global const float4* tlas, __global const float4* inst, uint n_tlas
 #define RF_SCENE_ARGS nodes, tris, n_nodes, tlas, inst, n_tlas
 
-/* The bottom level an instance names: (node offset, node count, triangle offset). */
+/* The bottom level an instance names: (node offset, node count, triangle offset), and
+ * in w the instance's index in its frame (the `instance` pass). */
 inline uint4 rf_instance_mesh(__global const float4* inst, uint j)
 {
     return as_uint4(inst[RF_INSTANCE_FLOAT4S * j + RF_INSTANCE_ROW_MESH]);

@@ -77,7 +77,8 @@ class PreparedScene:
             raise SceneError(f"mesh {exc.args[0]} of this frame is not in the prepared scene") from None
 
     def render(self, layout, camera, settings, tile, frame: int):
-        """One supersampled tile of ``frame``: (float32 RGBA (h·k, w·k, 4), TileStats)."""
+        """One supersampled tile of ``frame``: (float32 (h·k, w·k, C), TileStats), the
+        channels of :func:`rayfarm.passes.channel_names` for ``settings``."""
         instances, translate = self.frame_setup(layout, frame, camera)
         return render.render_tile(self.buffers, camera, settings, tile, frame, instances=instances,
                                   translate=translate)
@@ -99,9 +100,11 @@ def prepare_scene(device_or_queue, meshes, bvh_for, builder="sweep", bins=32, me
 
 def render_tiles(prepared: PreparedScene, layout, camera, settings, frame: int = 0):
     """Every tile of a frame assembled: (supersampled (H·k, W·k, C) image, TileStats list);
-    C = 4, or 5 with an error target (the last channel is each pixel's error estimate)."""
+    the channels are :func:`rayfarm.passes.channel_names` of the settings (RGBA; the
+    error estimate with an error target; the AOV passes). :func:`rayfarm.passes.downsample`
+    takes it to output pixels."""
     k = settings.supersampling
-    image = np.empty((settings.height * k, settings.width * k, channels_for(settings.target_error)),
+    image = np.empty((settings.height * k, settings.width * k, channels_for(settings.target_error, settings.passes)),
                      dtype=np.float32)
     stats = []
     for tile in split_tiles(settings.width, settings.height, settings.tile):

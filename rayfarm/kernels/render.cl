@@ -6,7 +6,8 @@
  * the bottom-level buffers, and the top level and instances when RF_TWO_LEVEL.
  *
  * Kernels:
- *   render_tile      one work-item per subpixel of a tile: the farm's path.
+ *   render_tile      one work-item per subpixel of a tile: the farm's path (beauty,
+ *                    and the AOV passes of RF_AOV_* into `aov`).
  *   primary_pass,    the passes of an error-target render (adaptive.py).
  *   ao_pass
  *   closest_hit_rays ray queries for tests and benchmarks (same traversal code).
@@ -162,21 +163,79 @@ inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key,
 #endif
 }
 
-inline float3 rf_albedo(__global const float4* albedo, uint leaf, float grey)
-{
-#if RF_GREY_ALBEDO
-    return (float3)(grey);
+/* AOV passes (rayfarm/passes.py, defines from features.py): with RF_AOV_FLOATS > 0 the
+ * render kernels take `aov`, RF_AOV_FLOATS floats per subpixel (index j * ws + i), and
+ * `aov_origin`, the world position of the kernel frame's origin (float64 on the host,
+ * rounded once), which turns kernel-frame hit points into world positions. Each pass
+ * sits at its RF_AOV_<NAME> offset; a pass at -1 was not requested and has no code. */
+#if RF_AOV_FLOATS > 0
+#define RF_AOV_KERNEL_PARAMS , __global float* aov, const float4 aov_origin
+#define RF_AOV_PARAMS , __global float* aov, float4 aov_origin, uint aov_idx, int aov_write
+#define RF_AOV_TO(idx, write) , aov, aov_origin, (idx), (write)
 #else
-    return albedo[leaf].xyz;
+#define RF_AOV_KERNEL_PARAMS
+#define RF_AOV_PARAMS
+#define RF_AOV_TO(idx, write)
+#endif
+
+/* Every requested pass's value for a subpixel whose primary ray missed. */
+inline void rf_store_miss_aovs(__global float* o)
+{
+#if RF_AOV_AO >= 0
+    o[RF_AOV_AO] = RF_AOV_AO_MISS;
+#endif
+#if RF_AOV_ALBEDO >= 0
+    vstore3((float3)(RF_AOV_ALBEDO_MISS), 0, o + RF_AOV_ALBEDO);
+#endif
+#if RF_AOV_DEPTH >= 0
+    o[RF_AOV_DEPTH] = RF_AOV_DEPTH_MISS;
+#endif
+#if RF_AOV_NORMAL >= 0
+    vstore3((float3)(RF_AOV_NORMAL_MISS), 0, o + RF_AOV_NORMAL);
+#endif
+#if RF_AOV_POSITION >= 0
+    vstore3((float3)(RF_AOV_POSITION_MISS), 0, o + RF_AOV_POSITION);
+#endif
+#if RF_AOV_INSTANCE >= 0
+    o[RF_AOV_INSTANCE] = RF_AOV_INSTANCE_MISS;
+#endif
+}
+
+/* The requested surface passes of a primary hit at kernel-frame point p (from the
+ * barycentrics, not o + t d: the traversal's t is a culling key, docs/camera.md) with
+ * unit normal n facing the camera. Depth is camera-space z, the distance along the
+ * forward axis f. AO is stored by the caller once it is known. */
+inline void rf_store_hit_aovs(RF_SCENE_PARAMS, __global float* o, float4 cam_o, float4 cam_f, float4 aov_origin,
+                              float3 p, float3 n, float3 albedo, uint slot)
+{
+#if RF_AOV_ALBEDO >= 0
+    vstore3(albedo, 0, o + RF_AOV_ALBEDO);
+#endif
+#if RF_AOV_DEPTH >= 0
+    o[RF_AOV_DEPTH] = dot(p - cam_o.xyz, cam_f.xyz);
+#endif
+#if RF_AOV_NORMAL >= 0
+    vstore3(n, 0, o + RF_AOV_NORMAL);
+#endif
+#if RF_AOV_POSITION >= 0
+    vstore3(p + aov_origin.xyz, 0, o + RF_AOV_POSITION);
+#endif
+#if RF_AOV_INSTANCE >= 0
+#if RF_TWO_LEVEL
+    o[RF_AOV_INSTANCE] = (float)rf_instance_mesh(inst, slot).w;
+#else
+    o[RF_AOV_INSTANCE] = 0.0f;  /* the one mesh */
+#endif
 #endif
 }
 
 /* The primary hit of subpixel (X, Y) through the point `point_key` picks in it: the
  * AO ray origin (w = 1) and the unit normal facing the ray, and the albedo; on a miss
- * origin.w = 0 and the colour is the background. Returns whether it hit. */
-inline int rf_primary_hit(RF_SCENE_PARAMS, __global const float4* albedo, float4 cam_o, float4 cam_f, float4 cam_r,
+ * origin.w = 0 and the colour is the background. Returns whether it hit. With AOV
+ * passes and aov_write, the subpixel's surface passes go to aov[aov_idx]. */
+inline int rf_primary_hit(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, float4 cam_o, float4 cam_f, float4 cam_r,
                           float4 cam_u, uint X, uint Y, uint WS, uint HS, uint point_key, float grey,
-                          float4 background, float4* origin, float4* normal, float4* colour)
+                          float4 background, float4* origin, float4* normal, float4* colour RF_AOV_PARAMS)
 {
     float3 dir = rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS, rf_subpixel_offset(point_key));
     rf_ray ray = rf_make_ray(cam_o.xyz, dir);
@@ -187,13 +246,22 @@ inline int rf_primary_hit(RF_SCENE_PARAMS, __global const float4* albedo, float4
         *origin = (float4)(0.0f);
         *normal = (float4)(0.0f, 0.0f, 1.0f, 0.0f);
         *colour = (float4)(background.xyz, 0.0f);
+#if RF_AOV_FLOATS > 0
+        if (aov_write)
+            rf_store_miss_aovs(aov + aov_idx * RF_AOV_FLOATS);
+#endif
         return 0;
     }
     float3 p, p_abs, n;
     rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
     *origin = (float4)(rf_offset_ray(p, p_abs, n, ray.d), 1.0f);
     *normal = (float4)(n, 0.0f);
-    *colour = (float4)(rf_albedo(albedo, leaf, grey), 1.0f);
+    *colour = (float4)(rf_surface_albedo(RF_SCENE_ARGS, RF_SURFACE_ARGS, slot, leaf, &ray, grey), 1.0f);
+#if RF_AOV_FLOATS > 0
+    if (aov_write)
+        rf_store_hit_aovs(RF_SCENE_ARGS, aov + aov_idx * RF_AOV_FLOATS, cam_o, cam_f, aov_origin, p, n, colour->xyz,
+                          slot);
+#endif
     return 1;
 }
 
@@ -208,14 +276,15 @@ inline uint rf_point_key(uint key, uint first)
 
 /* One subpixel per work-item. (x0s, y0s) is the tile origin and (ws, hs) its
  * size, both in subpixels; (WS, HS) is the whole frame in subpixels; k is the
- * supersampling factor. out is (hs, ws) float4 with alpha 1, hit is (hs, ws) bytes. */
-__kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
+ * supersampling factor. out is (hs, ws) float4: alpha 1 on a hit, background.w (the
+ * background alpha) on a miss; hit is (hs, ws) bytes. */
+__kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
                           __global const float* cells, const uint n_samples,
                           const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
                           const uint x0s, const uint y0s, const uint ws, const uint hs,
                           const uint WS, const uint HS, const uint k,
                           const uint seed, const uint frame, const float radius, const float grey,
-                          const float4 background, __global float4* out, __global uchar* hit)
+                          const float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
 {
     uint i = get_global_id(0), j = get_global_id(1);
     if (i >= ws || j >= hs)
@@ -224,15 +293,18 @@ __kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
     uint idx = j * ws + i;
     uint key = rf_subpixel_key(seed, frame, X, Y, k);
     float4 origin, normal, colour;
-    if (!rf_primary_hit(RF_SCENE_ARGS, albedo, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, key, grey, background,
-                        &origin, &normal, &colour)) {
-        out[idx] = (float4)(colour.xyz, 1.0f);
+    if (!rf_primary_hit(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, key, grey, background,
+                        &origin, &normal, &colour RF_AOV_TO(idx, 1))) {
+        out[idx] = (float4)(colour.xyz, background.w);
         hit[idx] = 0;
         return;
     }
     float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normal.xyz, key, 0u, n_samples, cells, radius);
     out[idx] = (float4)(colour.xyz * ao, 1.0f);
     hit[idx] = 1;
+#if RF_AOV_AO >= 0
+    aov[idx * RF_AOV_FLOATS + RF_AOV_AO] = ao;
+#endif
 }
 
 /* Error-target passes (rayfarm/kernels/adaptive.py), one work-item per entry of
@@ -241,14 +313,17 @@ __kernel void render_tile(RF_SCENE_PARAMS, __global const float4* albedo,
  * subpixel's primary hit (rf_primary_hit) in origins / normals / colours (indexed by
  * subpixel): once per tile, or every pass with RF_PIXEL_JITTER. ao_pass adds AO
  * samples first .. first + n_samples of each listed subpixel's sequence:
- * out[g] = (colour x AO, AO), or (background, 0) on a miss. */
-__kernel void primary_pass(RF_SCENE_PARAMS, __global const float4* albedo,
+ * out[g] = (colour x AO, AO), or (background, 0) on a miss. With AOV passes,
+ * primary_pass stores the surface passes of pass 0's primary hit (the point a
+ * fixed-count render sees); the host adds the ao pass from the passes' AO. */
+__kernel void primary_pass(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
                            const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
                            const uint x0s, const uint y0s, const uint ws,
                            const uint WS, const uint HS, const uint k, const uint seed, const uint frame,
                            const float grey, const float4 background, const uint first,
                            __global const uint* items, const uint n_items,
-                           __global float4* origins, __global float4* normals, __global float4* colours)
+                           __global float4* origins, __global float4* normals,
+                           __global float4* colours RF_AOV_KERNEL_PARAMS)
 {
     uint g = get_global_id(0);
     if (g >= n_items)
@@ -257,8 +332,8 @@ __kernel void primary_pass(RF_SCENE_PARAMS, __global const float4* albedo,
     uint X = x0s + idx % ws, Y = y0s + idx / ws;
     float4 origin, normal, colour;
     uint key = rf_subpixel_key(seed, frame, X, Y, k);
-    rf_primary_hit(RF_SCENE_ARGS, albedo, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, rf_point_key(key, first), grey,
-                   background, &origin, &normal, &colour);
+    rf_primary_hit(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, rf_point_key(key, first), grey,
+                   background, &origin, &normal, &colour RF_AOV_TO(idx, first == 0u));
     origins[idx] = origin;
     normals[idx] = normal;
     colours[idx] = colour;

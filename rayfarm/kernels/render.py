@@ -8,7 +8,8 @@
 * :func:`upload_frame` puts one frame's top level and instances
   (:mod:`rayfarm.bvh_cache.tlas`) beside them, for two-level scenes.
 * :func:`render_tile` renders a tile's (h·k)×(w·k) subpixels (the seed's
-  "render too large, then shrink" layout) and returns float32 RGBA and
+  "render too large, then shrink" layout) and returns float32 RGBA (then the
+  error estimate and the AOV passes' channels, :mod:`rayfarm.passes`) and
   :class:`TileStats`. Without a frame's instances it walks mesh 0 alone, with the
   camera placed in that mesh's local frame in float64 (the single-level kernel).
 * Kernels are specialised by one :class:`~rayfarm.kernels.features.KernelFeatures`
@@ -27,15 +28,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rayfarm import passes as aov
 from rayfarm.bvh_cache import layout, layouts
 from rayfarm.bvh_cache.tlas import MeshSlot
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
-from rayfarm.kernels import adaptive, samplers
+from rayfarm.kernels import adaptive, samplers, surface
 from rayfarm.kernels.features import TRAVERSALS, KernelFeatures, stack_bucket
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
-KERNEL_FILES = ("intersect.cl", "wide.cl", "samplers.cl", "instances.cl", "render.cl")
+KERNEL_FILES = ("intersect.cl", "wide.cl", "samplers.cl", "instances.cl", "surface.cl", "render.cl")
 BUILD_OPTIONS = ("-cl-std=CL1.2",)
 NO_HIT = 0xFFFFFFFF
 
@@ -96,6 +98,9 @@ class SceneBuffers:
     slots: list = None  # MeshSlot per mesh
     device_bytes: int = 0
     layout: str = "seed"  # what `nodes` holds (bvh_cache/layouts.py): seed nodes or wide rows
+    surface: list = None  # cl.Buffers after albedo: UVs + texels + texture table, colours (surface.py)
+    textured: bool = False  # the scene has UVs and textures: RF_TEXTURES
+    coloured: bool = False  # the scene has vertex colours: RF_VERTEX_COLOURS
 
     @property
     def centre(self) -> np.ndarray:
@@ -197,7 +202,8 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
         node_off += len(tree.rows)
         tri_off += len(triangles)
         stack_need = max(stack_need, tree.stack_need)
-    host = [np.concatenate(nodes_all), np.concatenate(tris_all), np.concatenate(albedo_all)]
+    paint = surface.pack_surfaces(meshes, order_all)
+    host = [np.concatenate(nodes_all), np.concatenate(tris_all), np.concatenate(albedo_all), *paint.arrays()]
     n_nodes, stack = slots[0].n_nodes, stack_bucket(stack_need)
     flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
     bufs = [cl.Buffer(ctx, flags, hostbuf=a) for a in host]
@@ -209,6 +215,9 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
         nodes=bufs[0],
         triangles=bufs[1],
         albedo=bufs[2],
+        surface=bufs[3:],
+        textured=paint.textured,
+        coloured=paint.coloured,
         n_nodes=n_nodes,
         n_triangles=tri_off,
         stack_size=stack,
@@ -253,7 +262,7 @@ def _grey_albedo(settings):
 def kernel_source(features: KernelFeatures = None) -> str:
     """The full OpenCL source for one specialisation: layout and feature defines + the .cl files."""
     features = features or KernelFeatures()
-    parts = [layouts.opencl_defines(), samplers.opencl_defines(features.sampler), "\n".join(features.switches()) + "\n"]
+    parts = [layouts.opencl_defines(), surface.opencl_defines(), samplers.opencl_defines(features.sampler), "\n".join(features.switches()) + "\n"]
     parts += [_kernel_file(name) for name in KERNEL_FILES]
     return "\n".join(parts)
 
@@ -270,8 +279,11 @@ def kernel_for(device, name: str, features: KernelFeatures):
     Keyed by the features rather than the source text: assembling and hashing
     ~60 KB of source on every tile cost about 1 ms, a twentieth of a small frame.
     The .cl files are read once per process, so a kernel edit needs a new process.
+    The key also holds the source function itself: measurement variants
+    (bench/extremes/contact.py) swap ``kernel_source`` for an edited one and must not
+    get the real kernel's build.
     """
-    key = (device.int_ptr, name, features)
+    key = (device.int_ptr, name, features, kernel_source)
     found = _kernels.get(key)
     if found is None:
         program = devmod.build_program(device, kernel_source(features), BUILD_OPTIONS)
@@ -282,6 +294,8 @@ def kernel_for(device, name: str, features: KernelFeatures):
 def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
     """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
     shape = dict(stack_size=scene.stack_size, layout=scene.layout)
+    if not chosen.get("grey"):  # a grey albedo overrides every surface colour
+        shape.update(textures=scene.textured, vertex_colours=scene.coloured)
     if frame is not None:
         shape.update(two_level=True, affine=frame.affine, tlas_stack_size=frame.tlas_stack_size)
     return KernelFeatures(**{**chosen, **shape})
@@ -295,6 +309,7 @@ def settings_features(settings) -> dict:
         radius_finite=math.isfinite(settings.ao_radius),
         grey=_grey_albedo(settings) is not None,
         pixel_jitter=bool(settings.pixel_jitter),
+        passes=tuple(settings.passes),
     )
 
 
@@ -315,6 +330,12 @@ def scene_args(scene: SceneBuffers, frame=None) -> list:
         return [scene.nodes, scene.triangles, np.uint32(scene.n_nodes), dummy, dummy, np.uint32(0)]
     return [scene.nodes, scene.triangles, np.uint32(scene.n_nodes), frame.tlas, frame.instances,
             np.uint32(frame.n_tlas)]
+
+
+def surface_args(scene: SceneBuffers, grey: bool) -> list:
+    """The RF_SURFACE_PARAMS arguments: albedo, then the surface buffers the features
+    (:func:`scene_features`) compile in; none of them with a grey albedo."""
+    return [scene.albedo] + ([] if grey else list(scene.surface or []))
 
 
 def _cells_buffer(context, sampler: str, samples: int):
@@ -355,6 +376,29 @@ def kernel_origin(scene: SceneBuffers, camera, frame=None, translate=None):
     return np.asarray(camera.position, dtype=np.float64) - offset
 
 
+def aov_origin(scene: SceneBuffers, camera, frame=None, translate=None) -> np.ndarray:
+    """float32 float4: the world position of the kernel frame's origin (camera minus its
+    kernel-frame position, in float64), which the ``position`` pass adds to hit points."""
+    world = np.asarray(camera.position, dtype=np.float64) - kernel_origin(scene, camera, frame, translate)
+    return np.array([*world, 0.0], dtype=np.float32)
+
+
+def background_colour(settings) -> np.ndarray:
+    """float32 float4: the background RGB and, in w, the alpha of a miss."""
+    return np.array([*map(float, settings.background), float(settings.background_alpha)], dtype=np.float32)
+
+
+def _aov_buffers(scene: SceneBuffers, camera, settings, subpixels: int, frame=None, translate=None):
+    """(host array (subpixels, F), its device buffer, kernel arguments) for the settings'
+    AOV passes; (None, None, []) without passes (the kernels then take no AOV arguments)."""
+    floats = aov.aov_floats(settings.passes)
+    if not floats:
+        return None, None, []
+    host = np.empty((subpixels, floats), dtype=np.float32)
+    buf = _cl().Buffer(scene.context, _cl().mem_flags.WRITE_ONLY, host.nbytes)
+    return host, buf, [buf, aov_origin(scene, camera, frame, translate)]
+
+
 def check_settings(settings):
     """Raise :class:`JobSpecError` listing every bad render setting."""
     problems = []
@@ -371,6 +415,10 @@ def check_settings(settings):
         problems.append(f"ao_radius must be > 0 (or inf), got {radius!r}")
     if len(tuple(settings.background)) != 3:
         problems.append(f"background must be 3 numbers, got {settings.background!r}")
+    if not 0.0 <= settings.background_alpha <= 1.0:
+        problems.append(f"background_alpha must be in [0, 1], got {settings.background_alpha!r}")
+    problems += [f"unknown pass {name!r}; the passes are {', '.join(aov.PASS_NAMES)}"
+                 for name in aov.unknown(settings.passes)]
     if problems:
         raise JobSpecError(problems, source="render settings")
     _grey_albedo(settings)
@@ -402,11 +450,13 @@ def _frame_args(scene, camera, settings, tile, frame, origin):
 
 def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, instances: FrameBuffers = None,
                 translate=None):
-    """Render one tile: float32 RGBA (h·k, w·k, 4) of subpixels and :class:`TileStats`.
+    """Render one tile: float32 (h·k, w·k, C) subpixels and :class:`TileStats`; the
+    channels are :func:`rayfarm.passes.channel_names` of the settings.
 
-    With ``settings.target_error`` the tile is rendered in passes to that error
+    Alpha is 1 where the primary ray hits and ``settings.background_alpha`` where it
+    misses. With ``settings.target_error`` the tile is rendered in passes to that error
     (:mod:`rayfarm.kernels.adaptive`) and carries a fifth channel, each pixel's
-    standard error estimate.
+    standard error estimate. The AOV passes of ``settings.passes`` follow.
 
     ``instances``: the frame's top level (two-level); without it mesh 0 is rendered
     alone, translated by ``translate`` (world units, default none).
@@ -427,15 +477,19 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
     out_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, rgba.nbytes)
     hit_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, hits.nbytes)
     grey = _grey_albedo(settings)
-    background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
-    args = scene_args(scene, instances) + [scene.albedo]
+    aovs, aov_buf, aov_args = _aov_buffers(scene, camera, settings, ws * hs, instances, translate)
+    args = scene_args(scene, instances) + surface_args(scene, grey is not None)
     args += _frame_args(scene, camera, settings, tile, frame, kernel_origin(scene, camera, instances, translate))
-    args += [np.float32(1.0 if grey is None else grey), background, out_buf, hit_buf]
+    args += [np.float32(1.0 if grey is None else grey), background_colour(settings), out_buf, hit_buf, *aov_args]
     with _launch_lock:
         kernel(scene.queue, (ws, hs), None, *args)
     cl.enqueue_copy(scene.queue, rgba, out_buf)
     cl.enqueue_copy(scene.queue, hits, hit_buf)
+    if aovs is not None:
+        cl.enqueue_copy(scene.queue, aovs, aov_buf)
     scene.queue.finish()
+    if aovs is not None:
+        rgba = np.concatenate([rgba, aovs.reshape(hs, ws, -1)], axis=2)
     used = samplers.samples_used(settings.sampler, settings.samples)
     stats = TileStats(
         primary_rays=ws * hs,
@@ -449,7 +503,9 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
 def _render_to_error(scene, camera, settings, tile, frame, instances, translate):
     """render_tile with a target: ``ao_pass`` after ``ao_pass`` until every pixel of the
     tile is done (adaptive.PixelPasses); the primary hits come from ``primary_pass``,
-    once, or every pass with pixel jitter. float32 (h·k, w·k, 5) and TileStats."""
+    once, or every pass with pixel jitter. float32 (h·k, w·k, 5 + AOV channels) and
+    TileStats. The surface passes are pass 0's primary hit; ``ao`` is each subpixel's
+    mean AO over its passes."""
     cl = _cl()
     k = settings.supersampling
     ws, hs = tile.w * k, tile.h * k
@@ -467,15 +523,15 @@ def _render_to_error(scene, camera, settings, tile, frame, instances, translate)
     items_buf = cl.Buffer(scene.context, mf.READ_ONLY, subpixels * 4)
     hit_w = np.empty((subpixels, 4), dtype=np.float32)
     grey = _grey_albedo(settings)
-    background = np.array([*map(float, settings.background), 1.0], dtype=np.float32)
+    aovs, aov_buf, aov_args = _aov_buffers(scene, camera, settings, subpixels, instances, translate)
     cam = camera_vectors(camera, settings.width, settings.height, kernel_origin(scene, camera, instances, translate))
     n = np.uint32
     where = [n(tile.x0 * k), n(tile.y0 * k), n(ws)]
     keys = [n(settings.seed % 2**32), n(frame % 2**32)]
     radius = np.float32(settings.ao_radius if math.isfinite(settings.ao_radius) else 0.0)
     head = scene_args(scene, instances)
-    primary_args = head + [scene.albedo, *cam, *where, n(settings.width * k), n(settings.height * k), n(k), *keys,
-                           np.float32(1.0 if grey is None else grey), background]
+    primary_args = head + [*surface_args(scene, grey is not None), *cam, *where, n(settings.width * k), n(settings.height * k), n(k), *keys,
+                           np.float32(1.0 if grey is None else grey), background_colour(settings)]
     ao_args = head + [_cells_buffer(scene.context, settings.sampler, settings.samples), n(used), *where, n(k), *keys,
                       radius]
     # One launch per round of BLOCKS passes (the active set changes only between rounds);
@@ -493,20 +549,28 @@ def _render_to_error(scene, camera, settings, tile, frame, instances, translate)
         with _launch_lock:
             if retrace:
                 primary_kernel(scene.queue, (count,), None, *primary_args, first, items_buf, n(count), origins,
-                               normals, colours)
+                               normals, colours, *aov_args)
             ao_kernel(scene.queue, (count,), None, *ao_args, first, n(batch), items_buf, n(count), origins,
                       normals, colours, out_buf)
         if retrace:
             cl.enqueue_copy(scene.queue, hit_w, origins)
             primary += count
+        if start_pass == 0 and aovs is not None:
+            cl.enqueue_copy(scene.queue, aovs, aov_buf)  # every subpixel is active in pass 0
         cl.enqueue_copy(scene.queue, out, out_buf)
         scene.queue.finish()
-        ao += int(np.count_nonzero(hit_w[items, 3] > 0)) * used * batch
+        hit = hit_w[items, 3] > 0
+        ao += int(np.count_nonzero(hit)) * used * batch
+        alpha = np.where(hit, 1.0, float(settings.background_alpha))
         for p in range(batch):
-            passes.add(start_pass + p, out[:, p])
+            passes.add(start_pass + p, out[:, p], alpha)
     stats = TileStats(primary_rays=primary, ao_rays=ao, seconds=time.perf_counter() - start,
                       samples_per_hit=used, passes_mean=float(passes.n.mean()))
-    return passes.image(), stats
+    if aovs is None:
+        return passes.image(), stats
+    if "ao" in settings.passes:
+        aovs[:, aov.aov_offsets(settings.passes)["ao"]] = passes.ao_means()
+    return np.concatenate([passes.image(), aovs.reshape(hs, ws, -1)], axis=2), stats
 
 
 # --------------------------------------------------------------- ray queries
@@ -603,6 +667,7 @@ def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
     bufs = [cl.Buffer(scene.context, mf.WRITE_ONLY, a.nbytes) for a in (prim, ao_o, ao_d)]
     chosen = settings_features(settings)
     chosen.pop("grey")
+    chosen.pop("passes")  # export_rays writes no passes
     kernel = kernel_for(scene.device, "export_rays", scene_features(scene, instances, **chosen))
     origin = kernel_origin(scene, camera, instances, translate)
     args = scene_args(scene, instances) + _frame_args(scene, camera, settings, tile, frame, origin) + bufs

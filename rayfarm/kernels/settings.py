@@ -33,23 +33,35 @@ class RenderSettings:
     # error is <= E (AO units) or its subpixels have `max_samples` samples.
     target_error: float = 0.0
     max_samples: int = 1024
+    # Alpha in [0, 1] of a subpixel whose primary ray misses: 0, so a pixel's alpha is
+    # its covered fraction of subpixels; 1 is the opaque look from before alpha.
+    background_alpha: float = 0.0
+    # AOV passes (rayfarm/passes.py) in canonical order, written as extra EXR channels.
+    # The job spec fills it from [output].passes, render-still from --passes.
+    passes: tuple = ()
 
     def to_dict(self) -> dict:
         """JSON-safe dict (inf as the string "inf")."""
         d = dict(self.__dict__)
         d["background"] = list(self.background)
+        d["passes"] = list(self.passes)
         if d["ao_radius"] == float("inf"):
             d["ao_radius"] = "inf"
         return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "RenderSettings":
-        """Inverse of :meth:`to_dict`."""
+        """Inverse of :meth:`to_dict`. A dict from before alpha (no ``background_alpha``:
+        a job queued by an older scheduler) keeps its opaque look, so a frame it is
+        rendering does not mix alphas across an upgrade."""
         d = dict(d)
+        d.setdefault("background_alpha", 1.0)
         if d.get("ao_radius") == "inf":
             d["ao_radius"] = float("inf")
         if "background" in d:
             d["background"] = tuple(d["background"])
+        if "passes" in d:
+            d["passes"] = tuple(d["passes"])
         return cls(**d)
 
 

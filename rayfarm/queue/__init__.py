@@ -25,15 +25,18 @@ streams a claim found with every entry leased: claims skip them until tiles are 
 again), ``rayfarm:submitted`` (stream, group
 ``schedulers``: jobs to expand into tiles), ``rayfarm:scene:H`` (scene blobs by the
 sha256 of their bytes, stored once), ``rayfarm:worker:W`` (heartbeat hash with a TTL)
-and ``rayfarm:workers`` (zset of worker ids by last heartbeat).
+and ``rayfarm:workers`` (zset of worker ids by last heartbeat), ``rayfarm:queued-tiles``
+(list, one element per queued tile of every job: the queue depth KEDA scales workers on).
+Per job also ``rayfarm:job:J:events`` (capped stream): what workers and schedulers did
+to its tiles and frames, for ``rayfarm logs``.
 
 The package, by concern: :mod:`.keys` (every key, stream and group; lease defaults),
 :mod:`.codec` (JSON payloads, no pickle), :mod:`.scripts` (the Lua steps),
 :mod:`.jobs` (state machine, submit, expand, control, progress), :mod:`.tiles`
 (claims, leases, store once), :mod:`.frames` (assembly hand-off), :mod:`.workers`
-(heartbeats, BVH bookkeeping) and :mod:`.farm` (``FarmQueue``, all of them on one
-client). Everything is re-exported here, so callers write ``q.FarmQueue``,
-``q.tiles_stream(job)``.
+(heartbeats, BVH bookkeeping), :mod:`.events` (the per-job event log) and :mod:`.farm`
+(``FarmQueue``, all of them on one client). Everything is re-exported here, so callers
+write ``q.FarmQueue``, ``q.tiles_stream(job)``.
 """
 
 from rayfarm.failure import DEFAULT_MAX_ATTEMPTS  # noqa: F401
@@ -45,7 +48,10 @@ from rayfarm.queue.jobs import (  # noqa: F401
 )
 from rayfarm.queue.keys import *  # noqa: F401,F403
 from rayfarm.queue.keys import ensure_group  # noqa: F401
-from rayfarm.queue.scripts import CLAIM_TILE, MARK_WRITTEN, PUT_SCENE, STORE_TILE, TRANSITION  # noqa: F401
+from rayfarm.queue.events import decode_event, event_fields  # noqa: F401
+from rayfarm.queue.scripts import (  # noqa: F401
+    CLAIM_TILE, DROP_TILES, MARK_WRITTEN, PUT_SCENE, RECOUNT_QUEUED, STORE_TILE, TRANSITION
+)
 from rayfarm.queue.tiles import Claim, tile_entry  # noqa: F401
 
 _ensure_group = ensure_group  # the name tests and older callers use

@@ -3,14 +3,17 @@
 
 import time
 
+from rayfarm.queue.events import EventsMixin
 from rayfarm.queue.frames import FramesMixin
 from rayfarm.queue.jobs import JobsMixin
-from rayfarm.queue.scripts import CLAIM_OUTPUTS, CLAIM_TILE, MARK_WRITTEN, PUT_SCENE, STORE_TILE, TRANSITION
+from rayfarm.queue.scripts import (
+    CLAIM_OUTPUTS, CLAIM_TILE, DROP_TILES, MARK_WRITTEN, PUT_SCENE, RECOUNT_QUEUED, STORE_TILE, TRANSITION
+)
 from rayfarm.queue.tiles import TilesMixin
 from rayfarm.queue.workers import WorkersMixin
 
 
-class FarmQueue(JobsMixin, TilesMixin, FramesMixin, WorkersMixin):
+class FarmQueue(JobsMixin, TilesMixin, FramesMixin, WorkersMixin, EventsMixin):
     """The farm's operations on one Redis database; every method is one named hop."""
 
     def __init__(self, client, clock=time.time):
@@ -23,3 +26,5 @@ class FarmQueue(JobsMixin, TilesMixin, FramesMixin, WorkersMixin):
         self._transition = client.register_script(TRANSITION)
         self._put_scene = client.register_script(PUT_SCENE)
         self._claim_outputs = client.register_script(CLAIM_OUTPUTS)
+        self._drop_tiles = client.register_script(DROP_TILES)
+        self._recount_queued = client.register_script(RECOUNT_QUEUED)

@@ -20,7 +20,7 @@ from rayfarm.queue.keys import (
     frame_claim_key, frame_errors_key, frame_quality_key, frame_tiles_key, frames_stream, job_key, outputs_key, stores_key,
     tile_id, tile_result_key, tiles_stream, written_key
 )
-from rayfarm.queue.tiles import tile_entry
+from rayfarm.queue.tiles import count_queued, tile_entry
 
 
 
@@ -114,6 +114,7 @@ class FramesMixin:
             pipe.hdel(attempts_key(job_id), tid)
             pipe.hincrby(job_key(job_id), "tiles_done", -1)
             pipe.xadd(stream, tile_entry(payload))
+        count_queued(pipe, len(payloads))
         pipe.srem(drained_streams_key(), stream)  # claims take them at once (CLAIM_TILE)
         pipe.delete(frame_claim_key(job_id, frame))
         pipe.hdel(frame_errors_key(job_id), frame)  # announced again when rendered: a fresh start
@@ -183,6 +184,28 @@ class FramesMixin:
         for entry in pending:
             pipe.xrange(stream, entry["message_id"], entry["message_id"])
         return sorted({decode(reply[0][1][b"tile"])["frame"] for reply in pipe.execute() if reply})
+
+    def stored_tiles(self, job_id: str, frames: list) -> dict:
+        """frame -> the ids of its tiles stored so far, for each of ``frames`` (empty once
+        the frame is written: the set goes with its tiles)."""
+        pipe = self.r.pipeline(transaction=False)
+        for frame in frames:
+            pipe.smembers(frame_tiles_key(job_id, frame))
+        return {int(f): {text(t) for t in tids} for f, tids in zip(frames, pipe.execute())}
+
+    def leased_tiles(self, job_id: str) -> dict:
+        """tile id -> the consumer (worker) holding its lease now (XPENDING, then those
+        entries' tile ids)."""
+        stream = tiles_stream(job_id)
+        try:
+            pending = self.r.xpending_range(stream, WORKERS_GROUP, "-", "+", 10_000)
+        except redis.ResponseError:  # no group: not expanded yet, or cancelled
+            return {}
+        pipe = self.r.pipeline(transaction=False)
+        for entry in pending:
+            pipe.xrange(stream, entry["message_id"], entry["message_id"])
+        return {text(reply[0][1][b"id"]): text(entry["consumer"])
+                for entry, reply in zip(pending, pipe.execute()) if reply}
 
     def frame_quality(self, job_id: str) -> dict:
         """{frame: {error_rms, error_mean, error_p95, rays}} of the frames written with an

@@ -17,10 +17,10 @@ from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
     DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
     drained_streams_key, ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key,
-    jobs_key, outputs_index_key, renders_key, scene_key, scenes_seen_key, stores_key, submitted_stream,
-    tiles_stream, written_key
+    jobs_key, outputs_index_key, queued_tiles_key, renders_key, scene_key, scenes_seen_key, stores_key,
+    submitted_stream, tiles_stream, written_key
 )
-from rayfarm.queue.tiles import tile_entry
+from rayfarm.queue.tiles import count_queued, tile_entry
 
 # Job states and the transitions allowed between them (the one state machine).
 SUBMITTED, QUEUED, DONE, INCOMPLETE, CANCELLED = "submitted", "queued", "done", "incomplete", "cancelled"
@@ -37,7 +37,8 @@ SETTLED_STATES = {DONE, INCOMPLETE, CANCELLED, FAILED}
 
 # Job hash fields that FarmQueue.progress reports.
 PROGRESS_FIELDS = ("state", "name", "frames_total", "frames_done", "tiles_total", "tiles_done", "rays",
-                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at", "failure", "warnings")
+                   "render_seconds", "assemble_seconds", "write_seconds", "submitted_at", "failure", "warnings",
+                   "priority", "started_at", "settled_at", "contact_sheet")
 
 
 def new_job_id(name: str, seq: int) -> str:
@@ -247,6 +248,7 @@ class JobsMixin:
                 pipe.multi()
                 for payload in tiles[start:end]:
                     pipe.xadd(stream, tile_entry(payload))
+                count_queued(pipe, end - start)
                 pipe.hset(job_key(job_id), "expanded", end)
                 pipe.execute()
                 return end
@@ -283,13 +285,29 @@ class JobsMixin:
         pipe = self.r.pipeline(transaction=True)
         pipe.hset(job_key(job_id), "settled_at", self.clock())
         pipe.zrem(active_key(), job_id)
-        pipe.delete(tiles_stream(job_id))
+        self.drop_tiles(job_id, pipe)
         pipe.execute()
         for key in self.r.scan_iter(match=f"{PREFIX}:job:{job_id}:tile:*", count=500):
             self.r.delete(key)
         for key in self.r.scan_iter(match=f"{PREFIX}:job:{job_id}:frame:*", count=500):
             self.r.delete(key)
+        self.record_event(job_id, "cancelled")
         return True
+
+    def drop_tiles(self, job_id: str, pipe) -> None:
+        """In ``pipe``: delete the job's tiles stream, its queued tiles leaving the farm's
+        queue depth with it (:data:`~rayfarm.queue.scripts.DROP_TILES`)."""
+        self._drop_tiles(keys=[tiles_stream(job_id), queued_tiles_key()], args=[WORKERS_GROUP], client=pipe)
+
+    def queued_tiles(self) -> int:
+        """The farm's queue depth: tiles of every job queued and not yet delivered (the
+        length of :func:`queued_tiles_key`, which KEDA reads)."""
+        return int(self.r.llen(queued_tiles_key()))
+
+    def recount_queued(self) -> tuple:
+        """Repair the queue depth from the streams themselves; (before, after)."""
+        before, after = self._recount_queued(keys=[jobs_key(), queued_tiles_key()], args=[WORKERS_GROUP])
+        return int(before), int(after)
 
     def dead_tiles(self, job_id: str) -> dict:
         """tile id -> {tile, error, attempts} for the dead-lettered tiles."""
@@ -310,10 +328,12 @@ class JobsMixin:
         pipe.hset(job_key(job_id), "tiles_done", per_frame * len(self.written_frames(job_id)))
         for payload in payloads:
             pipe.xadd(stream, tile_entry(payload))
+        count_queued(pipe, len(payloads))
         pipe.srem(drained_streams_key(), stream)  # claims take them at once (CLAIM_TILE)
         pipe.zadd(active_key(), {job_id: int(seq)})
         pipe.execute()
         self.transition(job_id, QUEUED)
+        self.record_event(job_id, "resumed", tiles=len(payloads))
         return len(payloads)
 
     def written_frames(self, job_id: str) -> set:
@@ -336,12 +356,29 @@ class JobsMixin:
             pipe.xadd(stream, tile_entry(record["tile"]))
             pipe.hdel(dead_key(job_id), tid)
             pipe.hdel(attempts_key(job_id), tid)
+        count_queued(pipe, len(dead))
         pipe.srem(drained_streams_key(), stream)  # claims take them at once (CLAIM_TILE)
         pipe.zadd(active_key(), {job_id: int(seq)})
         pipe.execute()
         if state == INCOMPLETE:
             self.transition(job_id, QUEUED)
+        self.record_event(job_id, "retried", tiles=len(dead))
         return len(dead)
+
+    def set_priority(self, job_id: str, priority: int) -> None:
+        """Change a job's priority (higher is taken first); QueueError if it is unknown."""
+        if not self.r.exists(job_key(job_id)):
+            raise QueueError(f"no job {job_id!r} in this Redis; see `rayfarm status`")
+        self.r.hset(job_key(job_id), "priority", int(priority))
+        self.record_event(job_id, "priority", priority=int(priority))
+
+    def priorities(self, job_ids: list) -> dict:
+        """job id -> its priority now, in one round trip (workers re-read it while the job
+        runs); unknown jobs are left out."""
+        pipe = self.r.pipeline(transaction=False)
+        for job_id in job_ids:
+            pipe.hget(job_key(job_id), "priority")
+        return {j: int(decode(v)) for j, v in zip(job_ids, pipe.execute()) if v is not None}
 
     def fail_job(self, job_id: str, reason: str) -> bool:
         """Fail a job for a permanent reason (it burns no tile attempts): it leaves the
@@ -351,8 +388,9 @@ class JobsMixin:
             pipe = self.r.pipeline(transaction=False)
             pipe.hset(job_key(job_id), mapping={"failure": encode(str(reason)), "settled_at": self.clock()})
             pipe.zrem(active_key(), job_id)
-            pipe.delete(tiles_stream(job_id))
+            self.drop_tiles(job_id, pipe)
             pipe.execute()
+            self.record_event(job_id, "job-failed", reason=str(reason))
         return ok
 
     def claim_out_root(self, job_id: str, root: str) -> str:
@@ -367,13 +405,20 @@ class JobsMixin:
         if warning not in warnings and len(warnings) < 20:
             self.r.hset(key, "warnings", encode(warnings + [warning]))
 
+    def record_contact_sheet(self, job_id: str, path: str) -> None:
+        """Keep where a done job's contact sheet was written (``status``, ``render``)."""
+        self.r.hset(job_key(job_id), "contact_sheet", encode(str(path)))
+        self.record_event(job_id, "contact-sheet", path=str(path))
+
     def failure(self, job_id: str):
         """Why a job failed, or None."""
         return decode(self.r.hget(job_key(job_id), "failure"))
 
     def settle(self, job_id: str, new_state: str) -> bool:
         """Finish a job (done or incomplete): it leaves the active set. A done job's
-        per-tile bookkeeping expires after :data:`DONE_RETENTION_S`."""
+        per-tile bookkeeping expires after :data:`DONE_RETENTION_S`, and its tiles stream
+        goes: what is left there are copies of stored tiles (a lease that expired on a tile
+        still rendering queued it again), which nobody takes from a done job."""
         ok = self.transition(job_id, new_state)
         if ok:
             pipe = self.r.pipeline(transaction=False)
@@ -382,7 +427,9 @@ class JobsMixin:
             if new_state == DONE:
                 for key in (attempts_key(job_id), errors_key(job_id), stores_key(job_id), renders_key(job_id)):
                     pipe.expire(key, int(DONE_RETENTION_S))
+                self.drop_tiles(job_id, pipe)
             pipe.execute()
+            self.record_event(job_id, "settled", state=new_state)
         return ok
 
     # progress ---------------------------------------------------------------------
@@ -420,6 +467,11 @@ class JobsMixin:
             "assemble_seconds": number("assemble_seconds", float),
             "write_seconds": number("write_seconds", float),
             "submitted_at": number("submitted_at", float),
+            "priority": number("priority"),
+            # the first claim (CLAIM_TILE) and the last settling; None before
+            "started_at": number("started_at", float) if f["started_at"] is not None else None,
+            "settled_at": number("settled_at", float) if f["settled_at"] is not None else None,
+            "contact_sheet": decode(f["contact_sheet"]),
             "bvh": {text(k): float(v) for k, v in bvh.items()},
             "failure": decode(f["failure"]),
             "warnings": decode(f["warnings"]) or [],

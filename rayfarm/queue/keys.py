@@ -260,3 +260,35 @@ def drained_streams_key() -> str:
     :data:`DRAINED_S` after it is created, so a path that forgot would delay its tiles by
     that much at most, never lose them."""
     return f"{PREFIX}:drained-streams"
+
+
+# --- the per-job event log and the farm-wide queue depth ---------------------------
+
+JOB_RETENTION_S = 30 * 24 * 3600  # a settled job is kept this long (rayfarm.queue.retention)
+EVENTS_MAXLEN = 10_000  # events kept per job (XADD MAXLEN ~): about 1 MiB of Redis memory
+# An event log outlives its job by at most this after its last event: gc deletes it with
+# the job (it matches job_keys_pattern), and the TTL, refreshed by every event, drops the
+# log of a job already collected that a late worker wrote to.
+EVENTS_TTL_S = JOB_RETENTION_S
+RECOUNT_EVERY_S = 60.0  # how often a scheduler repairs queued_tiles_key from the streams
+EXPAND_BATCH_QUEUED = 10_000  # elements added to queued_tiles_key per RPUSH
+
+
+def events_stream(job_id: str) -> str:
+    """Stream of what happened to one job's tiles and frames (``rayfarm logs``), capped at
+    :data:`EVENTS_MAXLEN`; fields in :mod:`rayfarm.queue.events`."""
+    return f"{PREFIX}:job:{job_id}:events"
+
+
+def queued_tiles_key() -> str:
+    """List with one element per queued tile (not yet delivered to a worker) of every job:
+    LLEN is the farm's queue depth, the signal KEDA's ``redis`` scaler reads (tiles live in
+    one stream per job, which no scaler can sum). Kept in step with the streams by the
+    same script or transaction that queues, claims or drops tiles."""
+    return f"{PREFIX}:queued-tiles"
+
+
+def split_tile_id(tid: str) -> tuple:
+    """(frame, index) of a :func:`tile_id`."""
+    frame, index = str(tid).split(":")
+    return int(frame), int(index)

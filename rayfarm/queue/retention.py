@@ -9,6 +9,9 @@ The policy (every number here; ``rayfarm gc`` takes overrides):
   still work; then every key of the job goes (its hash, streams, per-tile hashes,
   stored tile results, frame sets, counters) and it leaves the job list and the
   output-path index. A done job's per-tile audit hashes already expire after a week.
+  Its event log (``rayfarm logs``) goes with the rest; the log's own TTL
+  (:data:`~rayfarm.queue.keys.EVENTS_TTL_S`, renewed by every event) drops one a late
+  worker wrote after the job was collected.
 * **Scene blobs** go when no remaining job names them and they were last stored more
   than :data:`SCENE_GRACE_S` (1 hour) ago (a submit in progress stores its blobs
   before its job record).
@@ -24,11 +27,11 @@ import redis
 
 from rayfarm.queue.codec import decode, text
 from rayfarm.queue.jobs import SETTLED_STATES
-from rayfarm.queue.keys import (
-    bvh_entry_pattern, job_key, job_keys_pattern, jobs_key, outputs_index_key, scene_key, scenes_seen_key,
+from rayfarm.queue.keys import (  # noqa: F401 - JOB_RETENTION_S is this policy's, defined with the keys
+    JOB_RETENTION_S, bvh_entry_pattern, job_key, job_keys_pattern, jobs_key, outputs_index_key, scene_key,
+    scenes_seen_key,
 )
 
-JOB_RETENTION_S = 30 * 24 * 3600
 SCENE_GRACE_S = 3600.0
 BVH_IDLE_S = 7 * 24 * 3600
 

@@ -11,8 +11,9 @@ import redis
 from rayfarm.failure import is_last_attempt
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
-    REAPER_CONSUMER, WORKERS_GROUP, attempts_key, dead_key, drained_streams_key, errors_key, frame_tiles_key,
-    frames_stream, job_key, renders_key, stores_key, tile_id, tile_result_key, tiles_stream, written_key
+    EXPAND_BATCH_QUEUED, REAPER_CONSUMER, WORKERS_GROUP, attempts_key, dead_key, drained_streams_key, errors_key,
+    events_stream, frame_tiles_key, frames_stream, job_key, queued_tiles_key, renders_key, stores_key, tile_id,
+    tile_result_key, tiles_stream, written_key
 )
 from rayfarm.queue.scripts import CLAIM_TILE, STORE_TILE
 
@@ -37,6 +38,13 @@ def tile_entry(payload: dict) -> dict:
     return {"id": tile_id(payload["frame"], payload["index"]), "tile": encode(payload)}
 
 
+def count_queued(pipe, n: int) -> None:
+    """Add ``n`` tiles to the farm's queue depth (:func:`queued_tiles_key`), in the
+    pipeline or transaction that queues them, in commands of a bounded size."""
+    for start in range(0, int(n), EXPAND_BATCH_QUEUED):
+        pipe.rpush(queued_tiles_key(), *([1] * min(EXPAND_BATCH_QUEUED, int(n) - start)))
+
+
 class TilesMixin:
     """FarmQueue's tile operations."""
 
@@ -55,13 +63,15 @@ class TilesMixin:
         """
         if not job_ids:
             return None
-        return self._claim_reply(job_ids, self._claim(keys=self._claim_keys(job_ids), args=[WORKERS_GROUP, consumer]))
+        args = [WORKERS_GROUP, consumer, self.clock()]
+        return self._claim_reply(job_ids, self._claim(keys=self._claim_keys(job_ids), args=args))
 
     @staticmethod
     def _claim_keys(job_ids: list) -> list:
-        """KEYS of :data:`CLAIM_TILE` for these jobs: the drained set, then each job's
-        tiles stream, in order (the script derives the job's other keys from it)."""
-        return [drained_streams_key(), *(tiles_stream(j) for j in job_ids)]
+        """KEYS of :data:`CLAIM_TILE` for these jobs: the drained set, the queued-tiles
+        list, then each job's tiles stream, in order (the script derives the job's other
+        keys from it)."""
+        return [drained_streams_key(), queued_tiles_key(), *(tiles_stream(j) for j in job_ids)]
 
     @staticmethod
     def _claim_reply(job_ids: list, reply):
@@ -98,16 +108,19 @@ class TilesMixin:
             frames_stream(),
             stores_key(job_id),
             renders_key(job_id),
+            events_stream(job_id),
         ]
-        args = [blob, tid, frame, tiles_per_frame, claim.entry_id, WORKERS_GROUP, int(rays), float(seconds), job_id]
+        args = [blob, tid, frame, tiles_per_frame, claim.entry_id, WORKERS_GROUP, int(rays), float(seconds), job_id,
+                consumer or "", claim.attempts]
         if not then_claim:
             return int(self._store(keys=keys, args=args))
         claim_keys = self._claim_keys(then_claim)
+        claim_args = [WORKERS_GROUP, consumer, self.clock()]
         try:
-            code, reply = self._two_scripts(keys, args, claim_keys, [WORKERS_GROUP, consumer])
+            code, reply = self._two_scripts(keys, args, claim_keys, claim_args)
         except redis.exceptions.NoScriptError:  # the server lost its script cache (restart)
             self._scripts_loaded = False
-            code, reply = self._two_scripts(keys, args, claim_keys, [WORKERS_GROUP, consumer])
+            code, reply = self._two_scripts(keys, args, claim_keys, claim_args)
         return int(code), self._claim_reply(then_claim, reply)
 
     def _two_scripts(self, store_keys, store_args, claim_keys, claim_args):
@@ -129,6 +142,7 @@ class TilesMixin:
         if self.r.exists(stream):  # a cancelled job's stream is gone: do not recreate it
             pipe.xadd(stream, tile_entry(claim.tile))
             pipe.srem(drained_streams_key(), stream)  # claims take it at once (CLAIM_TILE)
+            count_queued(pipe, 1)
         pipe.xack(stream, WORKERS_GROUP, claim.entry_id)
         pipe.xdel(stream, claim.entry_id)
         if error is not None:
@@ -155,6 +169,10 @@ class TilesMixin:
         pipe.xack(stream, WORKERS_GROUP, claim.entry_id)
         pipe.xdel(stream, claim.entry_id)
         pipe.execute()
+
+    def failed_tiles(self, job_id: str) -> int:
+        """How many of the job's tiles failed at least once (their last error is kept)."""
+        return int(self.r.hlen(errors_key(job_id)))
 
     def last_error(self, claim: Claim):
         """The last error text recorded for the tile, or None."""
@@ -189,8 +207,11 @@ class TilesMixin:
                 if is_last_attempt(attempts, max_attempts):
                     self.dead_letter(claim, self.last_error(claim) or lost, attempts)
                     dead += 1
+                    outcome = "dead-lettered"
                 else:
                     self.requeue(claim, error=lost)
                     requeued += 1
+                    outcome = "requeued"
+                self.record_event(job_id, "lease-expired", tile=claim.tile_id, attempt=attempts, outcome=outcome)
             if start == "0-0":
                 return requeued, dead

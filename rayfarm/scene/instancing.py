@@ -154,9 +154,10 @@ def layout_for(mesh_hashes: list, frame_instances: dict, mesh_triangles=(), forc
     return SceneLayout(list(mesh_hashes), placements, frame_placement, two_level, affine, list(mesh_triangles))
 
 
-def load_scene(job, force_two_level=False):
+def load_scene(job, force_two_level=False, strict=False):
     """``(meshes, layout)`` for a validated job: each distinct file set loaded once, meshes
-    deduplicated by content hash; SceneError (naming the file) on any bad mesh."""
+    deduplicated by content hash; SceneError (naming the file) on any bad mesh, and with
+    ``strict`` on a missing material library or texture too (else a warning)."""
     from rayfarm.scene.mesh import load_mesh
 
     by_ref, by_hash, meshes, frames = {}, {}, [], {}
@@ -164,7 +165,7 @@ def load_scene(job, force_two_level=False):
         items = []
         for ref, affine in job.mesh_refs_at(frame):
             if ref not in by_ref:
-                mesh = load_mesh(list(ref))
+                mesh = load_mesh(list(ref), strict=strict)
                 digest = mesh.content_hash()
                 if digest not in by_hash:
                     by_hash[digest] = len(meshes)

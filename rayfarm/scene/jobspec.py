@@ -1,9 +1,10 @@
 """The TOML job spec, validated completely into a :class:`Job` (user docs: docs/jobs.md).
 
-A job spec has five tables: ``[job]`` (name, frames, output, priority), ``[scene]``
+A job spec has six tables: ``[job]`` (name, frames, output, priority), ``[scene]``
 (mesh, transform), ``[render]`` (the fields of
 :class:`~rayfarm.kernels.settings.RenderSettings`, whose defaults are the defaults here),
-``[bvh]`` (builder, bins) and ``[camera]`` (fov, up, interpolation, keys); and an array of
+``[bvh]`` (builder, bins), ``[camera]`` (fov, up, interpolation, keys) and ``[output]``
+(exr precision, overwrite, the AOV passes: docs/jobs.md); and an array of
 tables ``[[object]]`` (name, mesh, interpolation, keys), each an animated object
 (:class:`~rayfarm.scene.objects.SceneObject`) whose mesh is one file or a per-frame
 sequence. ``[scene].mesh`` is the static part of the scene. Required: ``[job].name``,
@@ -66,6 +67,9 @@ FALLBACK_SAMPLERS = ("ring", "ring-jittered", "cosine", "uniform", "fibonacci", 
 FALLBACK_BUILDERS = ("sweep", "binned", "median")
 FALLBACK_LAYOUTS = ("wide", "seed")
 TRAVERSALS = ("ordered", "skip")
+EXR_PRECISIONS = ("float", "half")  # rayfarm.images.EXR_PRECISIONS (checked by a test)
+# [output]: the EXR precision, and whether existing frames may be replaced.
+OUTPUT_DEFAULTS = {"exr": "float", "overwrite": False}
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 OUTPUT_FIELDS = {"name": "x", "frame": 1}  # the fields [job].output may use, with sample values
@@ -87,12 +91,16 @@ def _render_defaults() -> dict:
     return {f.name: f.default for f in dataclasses.fields(RenderSettings)}
 
 
+# RenderSettings fields that another table sets: [output].passes (the kernels render them).
+RENDER_FROM_OUTPUT = ("passes",)
 SECTION_KEYS = {
     "job": ("name", "frames", "output", "priority"),
     "scene": ("mesh", "transform"),
-    "render": tuple(f.name for f in dataclasses.fields(RenderSettings)) + ("quality",),
+    "render": tuple(f.name for f in dataclasses.fields(RenderSettings) if f.name not in RENDER_FROM_OUTPUT)
+    + ("quality",),
     "bvh": ("builder", "bins", "layout"),
     "camera": ("fov", "up", "interpolation", "keys"),
+    "output": ("exr", "overwrite", "passes"),
 }
 CAMERA_KEY_KEYS = ("frame", "position", "look_at")
 OBJECT_TABLE = "object"  # the array of tables [[object]], beside the SECTION_KEYS tables
@@ -122,6 +130,7 @@ class Job:
     source: str = "job spec"
     objects: tuple = ()  # SceneObject, in spec order
     scene_transform: dict = None  # {translate, rotate, scale} as 3-lists; None is the identity
+    output_options: dict = field(default_factory=lambda: dict(OUTPUT_DEFAULTS))  # [output]
 
     def output_base(self, frame: int) -> Path:
         """Where ``frame`` is written, resolved under ``out_root``, without extension.
@@ -199,6 +208,7 @@ class Job:
             "source": self.source,
             "objects": [o.to_dict() for o in self.objects],
             "scene_transform": _copy_transform(self.scene_transform),
+            "output_options": dict(self.output_options),
         }
 
     @classmethod
@@ -218,6 +228,7 @@ class Job:
             source=d.get("source", "job spec"),
             objects=tuple(SceneObject.from_dict(o) for o in d.get("objects", ())),
             scene_transform=_copy_transform(d.get("scene_transform")),
+            output_options={**OUTPUT_DEFAULTS, **d.get("output_options", {})},
         )
 
 
@@ -269,7 +280,7 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
     """Validate a parsed job spec; raise one ``JobSpecError`` naming every problem."""
     problems = []
     tables = _top_level(problems, data)
-    job_t, scene_t, render_t, bvh_t, camera_t = (tables[s] for s in SECTION_KEYS)
+    job_t, scene_t, render_t, bvh_t, camera_t, output_t = (tables[s] for s in SECTION_KEYS)
     object_ts = _object_tables(problems, data)
 
     name = _job_name(problems, job_t)
@@ -283,6 +294,10 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
     render = _render_settings(problems, render_t)
     bvh = _bvh_settings(problems, bvh_t)
     track = _camera_track(problems, camera_t)
+    output_options = _output_options(problems, output_t)
+    passes = _check_passes(problems, "[output].passes", output_t.get("passes", []))
+    if render is not _BAD and passes is not _BAD:
+        render = dataclasses.replace(render, passes=passes)
     root = Path(out_root).resolve()
 
     if render is not _BAD:
@@ -315,6 +330,7 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
         source=source,
         objects=tuple(objects),
         scene_transform=transform,
+        output_options=output_options,
     )
 
 
@@ -322,7 +338,7 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
 
 
 def _top_level(problems, data) -> dict:
-    """The five tables (empty where absent); unknown tables and non-tables are problems."""
+    """The tables of SECTION_KEYS (empty where absent); unknown tables and non-tables are problems."""
     if not isinstance(data, dict):
         problems.append(f"the job spec must be a TOML table, not {_type_name(data)}")
         data = {}
@@ -894,6 +910,8 @@ RENDER_CHECKS = {
     "seed": lambda p, w, v: _check_int(p, w, v, 0, MAX_SEED, "MAX_SEED"),
     "traversal": lambda p, w, v: _check_choice(p, w, v, TRAVERSALS),
     "pixel_jitter": _check_bool,
+    "background_alpha": lambda p, w, v: _check_number(p, w, v, lo=0.0, hi=1.0),
+    "passes": lambda p, w, v: _check_passes(p, w, v),
     "target_error": lambda p, w, v: _check_number(p, w, v, lo=0.0, hi=1.0),
     "max_samples": lambda p, w, v: _check_int(p, w, v, 1, MAX_SAMPLES, "MAX_SAMPLES"),
 }
@@ -1026,6 +1044,39 @@ def _bvh_settings(problems, t):
     if _BAD in (builder, bins, layout):
         return _BAD
     return {"builder": builder, "bins": bins, "layout": layout}
+
+
+# --------------------------------------------------------------------------- [output]
+
+
+def _check_passes(problems, where, value):
+    """A list of AOV pass names (:mod:`rayfarm.passes`), each once: their canonical tuple,
+    or ``_BAD`` naming the valid ones."""
+    from rayfarm.passes import PASS_NAMES, canonical, unknown
+
+    if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+        problems.append(f"{where} must be a list of pass names ({', '.join(PASS_NAMES)}), not {_short(value)}")
+        return _BAD
+    bad = unknown(value)
+    for name in bad:
+        close = difflib.get_close_matches(name, PASS_NAMES, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        problems.append(f"{where}: unknown pass {name!r}; the passes are {', '.join(PASS_NAMES)}{hint}")
+    twice = sorted({v for v in value if value.count(v) > 1})
+    if twice:
+        problems.append(f"{where} names {', '.join(map(repr, twice))} more than once")
+    return _BAD if bad or twice else canonical(value)
+
+
+def _output_options(problems, t) -> dict:
+    """``[output]``: ``exr`` ("float" or "half") and ``overwrite`` (true or false)."""
+    options = dict(OUTPUT_DEFAULTS)
+    checks = {"exr": lambda v: _check_choice(problems, "[output].exr", v, EXR_PRECISIONS),
+              "overwrite": lambda v: _check_bool(problems, "[output].overwrite", v)}
+    for key, check in checks.items():
+        if key in t and check(t[key]) is not _BAD:
+            options[key] = t[key]
+    return options
 
 
 # --------------------------------------------------------------------------- [camera]

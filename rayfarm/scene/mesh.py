@@ -29,13 +29,24 @@ Then, on every format alike:
   quirk). Sibenik has 153, CornellBox-Original 4.
 
 Any problem with the input (missing, garbled or truncated file, NaN/Inf, bad index,
-no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file.
+no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file. A missing
+material library or texture is a warning, with a fallback, unless ``strict``
+(:func:`rayfarm.scene.materials.missing_asset`).
+
+Surface attributes, per triangle corner like ``local`` (see :class:`Mesh`): texture
+coordinates (OBJ ``vt``, PLY ``s``/``t`` and kin, glTF ``TEXCOORD_0``; v up), linear
+vertex colours (PLY, glTF ``COLOR_0``) and a table of decoded textures (OBJ/MTL
+``map_Kd``, PLY ``TextureFile``, glTF ``baseColorTexture``) that materials index. The
+format-specific reading is in :mod:`rayfarm.scene.obj`, :mod:`rayfarm.scene.ply` and
+:mod:`rayfarm.scene.gltf`; decoding and sampling in :mod:`rayfarm.scene.textures`.
+A mesh without them stores nothing for them, blobs and content hash included.
 """
 
 import hashlib
 import logging
 import math
 import pathlib
+import struct
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,8 +54,10 @@ import numpy as np
 from rayfarm import blob
 from rayfarm.errors import CacheIntegrityError, SceneError
 from rayfarm.limits import MAX_MESH_FILE_BYTES
+from rayfarm.scene import gltf, parts, ply
 from rayfarm.scene.materials import WHITE, Material, default_material
 from rayfarm.scene.obj import read_obj
+from rayfarm.scene.textures import Texture, texture_hash
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +92,17 @@ class Mesh:
     24 bits for the mesh's own size, however far from the origin the mesh sits (a
     1e-4 sphere at 1e5 is a sphere, not a point). ``triangles`` is the float32
     world-space view, for tools that need world coordinates.
+
+    Per triangle, like Kd through ``material_index`` into ``materials``:
+
+    * ``uv``: float32 ``(n, 3, 2)`` texture coordinates of each corner (v up, the OBJ
+      convention: :mod:`rayfarm.scene.textures`), or None when no source had any
+      (corners without are ``(0, 0)`` when others have them);
+    * ``vertex_colour``: float32 ``(n, 3, 3)`` linear RGB of each corner, or None
+      (white where a source had none and another had them);
+    * ``textures``: tuple of :class:`~rayfarm.scene.textures.Texture`, linear float32
+      ``(h, w, 4)``, each distinct image once; a material's ``texture_index`` points in,
+      and :attr:`texture_index` gives it per triangle (-1: none).
     """
 
     local: np.ndarray
@@ -87,6 +111,9 @@ class Mesh:
     stats: MeshStats
     sources: tuple = field(default=())
     centre: tuple = (0.0, 0.0, 0.0)
+    uv: np.ndarray | None = None
+    vertex_colour: np.ndarray | None = None
+    textures: tuple = ()
 
     def __len__(self) -> int:
         return len(self.local)
@@ -112,20 +139,53 @@ class Mesh:
         c = np.asarray(self.centre, dtype=np.float64)
         return lo.astype(np.float64) + c, hi.astype(np.float64) + c
 
+    @property
+    def texture_index(self) -> np.ndarray:
+        """int32 ``(n,)``: each triangle's index into ``textures`` (its material's), -1 for none."""
+        per_material = np.asarray([m.texture_index for m in self.materials], dtype=np.int32)
+        return per_material[self.material_index]
+
     def _kd_array(self) -> np.ndarray:
         return np.asarray([m.kd for m in self.materials], dtype="<f4").reshape(-1, 3)
 
     def content_hash(self) -> str:
-        """sha256 hex of the local triangle bytes, the centre, material indices and Kd values."""
+        """sha256 hex of the local triangle bytes, the centre, material indices and Kd values,
+        then, only for what the mesh has, its UVs, vertex colours, the materials' texture
+        indices and each texture's hash (so a mesh without them hashes as it always did,
+        and the caches that key on this keep hitting)."""
         h = hashlib.sha256()
         h.update(np.ascontiguousarray(self.local, dtype="<f4").tobytes())
         h.update(np.asarray(self.centre, dtype="<f8").tobytes())
         h.update(np.ascontiguousarray(self.material_index, dtype="<i4").tobytes())
         h.update(self._kd_array().tobytes())
+        for name, array in (("uv", self.uv), ("vertex_colour", self.vertex_colour)):
+            if array is not None:
+                h.update(f"\0{name}\0".encode())
+                h.update(np.ascontiguousarray(array, dtype="<f4").tobytes())
+        if self.textures:
+            h.update(b"\0textures\0")
+            h.update(np.asarray([m.texture_index for m in self.materials], dtype="<i4").tobytes())
+            for texture in self.textures:
+                h.update(bytes.fromhex(texture.hash))
         return h.hexdigest()
 
+    def _arrays(self) -> dict:
+        """The blob's arrays: always corners and material indices, the rest when present."""
+        arrays = {"local": self.local, "material_index": self.material_index}
+        for name in ("uv", "vertex_colour"):
+            if getattr(self, name) is not None:
+                arrays[name] = getattr(self, name)
+        for i, texture in enumerate(self.textures):
+            arrays[f"texture{i}"] = texture.pixels
+        return arrays
+
     def to_blob(self) -> bytes:
-        """A self-describing, digest-verified blob (see :mod:`rayfarm.blob`); no pickle."""
+        """A self-describing, digest-verified blob (see :mod:`rayfarm.blob`); no pickle.
+
+        Textures travel inside it as arrays ``texture0``, ``texture1``, ... with their
+        names and hashes in ``meta["textures"]``; UVs and colours as ``uv`` and
+        ``vertex_colour``. None of these keys appears for a mesh without them.
+        """
         meta = {
             "materials": [m.to_json() for m in self.materials],
             "stats": self.stats.to_json(),
@@ -133,7 +193,9 @@ class Mesh:
             "content_hash": self.content_hash(),
             "centre": [float(c) for c in self.centre],
         }
-        return blob.pack(BLOB_KIND, meta, {"local": self.local, "material_index": self.material_index})
+        if self.textures:
+            meta["textures"] = [{"name": t.name, "hash": t.hash} for t in self.textures]
+        return blob.pack(BLOB_KIND, meta, self._arrays())
 
     @classmethod
     def from_blob(cls, data) -> "Mesh":
@@ -153,6 +215,10 @@ class Mesh:
                 stats=MeshStats(**meta["stats"]),
                 sources=tuple(meta["sources"]),
                 centre=tuple(float(c) for c in meta["centre"]),
+                uv=arrays.get("uv"),
+                vertex_colour=arrays.get("vertex_colour"),
+                textures=tuple(Texture(str(t["name"]), arrays[f"texture{i}"], str(t["hash"]))
+                               for i, t in enumerate(meta.get("textures", []))),
             )
         except (KeyError, TypeError, ValueError, OverflowError, AttributeError, RecursionError) as exc:
             raise CacheIntegrityError(f"mesh blob: malformed header ({type(exc).__name__}: {str(exc)[:120]})") from None
@@ -204,6 +270,30 @@ def _blob_mesh_problem(mesh: Mesh, meta: dict):
         return f"stats {str(stats)[:80]} are not counts"
     if len(mesh.centre) != 3 or not all(map(math.isfinite, mesh.centre)):
         return f"centre {mesh.centre!r} is not 3 finite numbers"
+    return _attribute_problem(mesh)
+
+
+def _attribute_problem(mesh: Mesh):
+    """Why a decoded blob's UVs, vertex colours or textures are unsound, or None: float32
+    finite ``(n, 3, 2)`` / ``(n, 3, 3)``, textures float32 finite ``(h >= 1, w >= 1, 4)``
+    whose bytes hash to the hash they travel with, materials' texture indices in range."""
+    n = len(mesh.local)
+    for name, width in (("uv", 2), ("vertex_colour", 3)):
+        array = getattr(mesh, name)
+        if array is not None and (array.dtype != np.float32 or array.shape != (n, 3, width)):
+            return f"{name} is {array.dtype} {array.shape}, not float32 ({n}, 3, {width})"
+        if array is not None and not np.isfinite(array).all():
+            return f"{name} holds NaN or Inf"
+    for i, t in enumerate(mesh.textures):
+        p = t.pixels
+        if p.dtype != np.float32 or p.ndim != 3 or p.shape[2] != 4 or 0 in p.shape:
+            return f"texture {i} is {p.dtype} {p.shape}, not float32 (h, w, 4)"
+        if not np.isfinite(p).all():
+            return f"texture {i} holds NaN or Inf"
+        if texture_hash(p) != t.hash:
+            return f"texture {i} ({t.name[:40]!r}): its pixels do not hash to {t.hash[:12]}"
+    if any(not -1 <= m.texture_index < len(mesh.textures) for m in mesh.materials):
+        return f"a material's texture_index is outside -1..{len(mesh.textures) - 1}"
     return None
 
 
@@ -268,7 +358,10 @@ def count_duplicates(triangles: np.ndarray) -> int:
 
 
 def _trimesh_material(geometry, index: int) -> Material:
-    """The diffuse colour and texture name trimesh found for one geometry, else white."""
+    """The diffuse colour trimesh found for one geometry, else white. Its images are never
+    touched: without Pillow trimesh's image attributes raise (a PLY with UVs ended in
+    ``No module named 'PIL'``); :mod:`rayfarm.scene.gltf` and :mod:`rayfarm.scene.ply`
+    read textures."""
     visual = getattr(geometry, "visual", None)
     material = getattr(visual, "material", None)
     if material is None:
@@ -283,51 +376,108 @@ def _trimesh_material(geometry, index: int) -> Material:
         # trimesh keeps colours as uint8 0..255 (and sometimes floats 0..1)
         scale = 255.0 if color.dtype.kind in "ui" else 1.0
         kd = tuple(float(c) / scale for c in color.reshape(-1)[:3])
-    image = getattr(material, "image", None) or getattr(material, "baseColorTexture", None)
-    texture = getattr(image, "filename", None) if image is not None else None
-    return Material(name, kd, texture)
+    return Material(name, kd)
 
 
-def _read_with_trimesh(path: pathlib.Path):
-    """PLY/glTF/GLB/STL/OFF through trimesh, scene graphs flattened with their transforms."""
+def _gltf_prepass(path: pathlib.Path) -> tuple:
+    """``(header, binary chunk)`` of a glTF file that has UVs, colours or base colour
+    textures, else ``(None, None)``: trimesh then reads it alone, as before (and reports
+    a malformed file its own way)."""
+    try:
+        header = gltf.read_header(path)
+        if isinstance(header, dict) and gltf.needs_attributes(header):
+            return header, gltf.read_binary(path)
+    except (OSError, ValueError, TypeError, AttributeError, RecursionError, struct.error):
+        pass
+    return None, None
+
+
+def _trimesh_load(path: pathlib.Path, header, binary):
+    """trimesh's reading of ``path`` (for glTF with attributes, of its marked copy)."""
     import trimesh
 
+    source, kwargs = str(path), {"process": False}
+    if path.suffix.lower() == ".ply":
+        kwargs["fix_texture"] = False  # faces index the file's vertices (rayfarm.scene.ply)
+    if header is not None:
+        source, kwargs["file_type"] = gltf.marked_copy(header, binary)
+        kwargs["resolver"] = trimesh.resolvers.FilePathResolver(str(path))
     try:
-        loaded = trimesh.load(str(path), process=False)
+        return trimesh.load(source, **kwargs)
     except Exception as exc:  # third-party parsers raise anything on bad bytes
         raise SceneError(f"{path}: cannot read {path.suffix[1:].upper()} mesh: {type(exc).__name__}: {exc}") from None
+
+
+def _pieces(path, loaded) -> list:
+    """``[(float64 world vertices, geometry)]`` of a trimesh load, scene graphs flattened."""
+    import trimesh
+
     if isinstance(loaded, trimesh.Scene):
-        parts = []
+        pieces = []
         for node in loaded.graph.nodes_geometry:
             transform, name = loaded.graph[node]
             geometry = loaded.geometry[name]
             if isinstance(geometry, trimesh.Trimesh):
-                parts.append((trimesh.transform_points(geometry.vertices, transform), geometry))
-    elif isinstance(loaded, trimesh.Trimesh):
-        parts = [(loaded.vertices, loaded)]
-    else:
-        raise SceneError(f"{path}: holds no triangle mesh (trimesh read a {type(loaded).__name__})")
-    tris, mats, materials = [], [], []
-    for i, (vertices, geometry) in enumerate(parts):
-        vertices = np.asarray(vertices, dtype=np.float64)
-        faces = np.asarray(geometry.faces, dtype=np.int64)
+                pieces.append((trimesh.transform_points(geometry.vertices, transform), geometry))
+        return pieces
+    if isinstance(loaded, trimesh.Trimesh):
+        return [(loaded.vertices, loaded)]
+    raise SceneError(f"{path}: holds no triangle mesh (trimesh read a {type(loaded).__name__})")
+
+
+def _checked_faces(path, geometry, n_vertices: int) -> np.ndarray:
+    """int64 ``(t, 3)`` faces of a trimesh geometry; an index past its vertices is a SceneError."""
+    faces = np.asarray(geometry.faces, dtype=np.int64)
+    if len(faces) and (faces.min() < 0 or faces.max() >= n_vertices):
+        raise SceneError(
+            f"{path}: face index out of range ({int(faces.min())}..{int(faces.max())} for {n_vertices} vertices)"
+        )
+    return faces
+
+
+def _gltf_material(header, geometry, index: int, texture_of: dict, textures: list) -> Material:
+    """A glTF geometry's material: the file's name and base colour factor, the decoded texture."""
+    k = gltf.material_index_of(geometry)
+    if k < 0:
+        return default_material()
+    kd = gltf.base_colour_factor(header, k, _trimesh_material(geometry, index).kd)
+    t = texture_of.get(k, -1)
+    return Material(gltf.material_name(header, k, f"material{index}"), kd, textures[t].name if t >= 0 else None, t)
+
+
+def _read_with_trimesh(path: pathlib.Path, strict: bool = False) -> parts.MeshPart:
+    """PLY/glTF/GLB/STL/OFF through trimesh, scene graphs flattened with their transforms;
+    UVs, colours and textures of PLY and glTF by :mod:`~rayfarm.scene.ply` and
+    :mod:`~rayfarm.scene.gltf`."""
+    is_ply = path.suffix.lower() == ".ply"
+    header, binary = _gltf_prepass(path) if path.suffix.lower() in (".gltf", ".glb") else (None, None)
+    pieces = _pieces(path, _trimesh_load(path, header, binary))
+    texture_of, textures = gltf.base_colour_textures(header, path, binary, strict) if header else ({}, [])
+    if is_ply:
+        ply_mat, textures = ply.ply_material(path, strict)
+    out = []
+    for i, (vertices, geometry) in enumerate(pieces):
+        vertices, faces = np.asarray(vertices, dtype=np.float64), _checked_faces(path, geometry, len(vertices))
         if len(faces) == 0:
             continue
-        if faces.min() < 0 or faces.max() >= len(vertices):
-            raise SceneError(
-                f"{path}: face index out of range ({int(faces.min())}..{int(faces.max())} "
-                f"for {len(vertices)} vertices)"
-            )
-        tris.append(vertices[faces])
-        mats.append(np.full(len(faces), len(materials), dtype=np.int32))
-        materials.append(_trimesh_material(geometry, i))
-    if not tris:
+        uv = colour = None
+        if is_ply:
+            material = ply_mat
+            uv, colour = ply.ply_attributes(path, geometry, faces)
+        elif header is not None:
+            material = _gltf_material(header, geometry, i, texture_of, textures)
+            uv, colour = gltf.geometry_attributes(geometry, faces)
+        else:
+            material = _trimesh_material(geometry, i)
+        out.append(parts.MeshPart(vertices[faces], np.zeros(len(faces), np.int32), [material], uv, colour,
+                                  list(textures)))
+    if not out:
         raise SceneError(f"{path}: no triangles: empty mesh")
-    return np.concatenate(tris), np.concatenate(mats), materials
+    return parts.concatenate(out)
 
 
-def _read_one(path) -> tuple:
-    """One file as (float64 triangles, int32 material index, materials)."""
+def _read_one(path, strict: bool = False) -> parts.MeshPart:
+    """One file as a :class:`~rayfarm.scene.parts.MeshPart`."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise SceneError(f"{path}: no such mesh file" + (" (it is a directory)" if path.is_dir() else ""))
@@ -338,11 +488,11 @@ def _read_one(path) -> tuple:
     suffix = path.suffix.lower()
     if suffix == ".obj":
         try:
-            return read_obj(path)
+            return read_obj(path, strict)
         except OSError as exc:
             raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
     if suffix in TRIMESH_SUFFIXES:
-        return _read_with_trimesh(path)
+        return _read_with_trimesh(path, strict)
     raise SceneError(f"{path}: unsupported mesh format {suffix!r} (supported: {', '.join(SUPPORTED_SUFFIXES)})")
 
 
@@ -356,30 +506,34 @@ def _check_finite(path, triangles):
         raise SceneError(f"{path}: coordinate {big:g} overflows float32")
 
 
-def load_mesh(paths) -> Mesh:
-    """Load one mesh file or a list of them into one :class:`Mesh` (see the module doc)."""
+def _kept(array, keep):
+    """``array[keep]`` contiguous, or None for an absent attribute."""
+    return None if array is None else np.ascontiguousarray(array[keep])
+
+
+def load_mesh(paths, strict: bool = False) -> Mesh:
+    """Load one mesh file or a list of them into one :class:`Mesh` (see the module doc).
+    ``strict``: a missing material library or texture is a SceneError, not a warning."""
     if isinstance(paths, (str, pathlib.Path)):
         paths = [paths]
     paths = [pathlib.Path(p) for p in paths]
     if not paths:
         raise SceneError("no mesh files given")
-    tris, mats, materials = [], [], []
+    read = []
     for path in paths:
-        t, m, mtl = _read_one(path)
-        _check_finite(path, t)
-        tris.append(t)
-        mats.append(m + len(materials))
-        materials.extend(mtl)
-    triangles64 = np.concatenate(tris)
-    material_index = np.concatenate(mats).astype(np.int32)
+        read.append(_read_one(path, strict))
+        _check_finite(path, read[-1].triangles)
+    part = parts.concatenate(read)
+    triangles64 = part.triangles
     centre = box_centre(triangles64)
     local = (triangles64 - np.asarray(centre)).astype(np.float32)
     keep = ~zero_area_mask(triangles64, local)
     dropped = int((~keep).sum())
-    local, material_index = np.ascontiguousarray(local[keep]), np.ascontiguousarray(material_index[keep])
+    local, material_index = np.ascontiguousarray(local[keep]), np.ascontiguousarray(part.material_index[keep])
     if len(local) == 0:
         raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
     if dropped:
         log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
     stats = MeshStats(len(triangles64), dropped, count_duplicates(local))
-    return Mesh(local, material_index, materials, stats, tuple(str(p) for p in paths), centre)
+    return Mesh(local, material_index.astype(np.int32), part.materials, stats, tuple(str(p) for p in paths), centre,
+                _kept(part.uv, keep), _kept(part.vertex_colour, keep), tuple(part.textures))

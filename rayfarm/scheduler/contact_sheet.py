@@ -5,7 +5,8 @@ Thumbnails are box-downscaled by an integer factor (the smallest that makes them
 edge is cropped). The averaging happens in linear light: PNG codes are decoded with the
 exact sRGB curve, each factor x factor block is averaged in float64, and the mean is
 encoded back, so a fine checkerboard shrinks to its true mid-grey, not a too-dark one.
-The sheet is opaque RGB: alpha is ignored. Frames fill the grid row by row, with
+The sheet is opaque RGB: alpha is ignored, so a frame's background pixels (alpha 0 by
+default) show their RGB, the job's background colour, as they did when alpha was 1. Frames fill the grid row by row, with
 ``gap`` pixels of ``background`` around every cell, and the sheet is written atomically.
 """
 

@@ -7,7 +7,10 @@ ready frame is announced once on a stream read by one consumer group, and a
 per-frame SET NX claim plus the "written" set make each frame written once.
 
 A frame is assembled as soon as its last tile lands (the store that completes it
-announces it), not at the end of the job.
+announces it), not at the end of the job. The scheduler that settles a job done writes
+its contact sheet (:meth:`Scheduler.write_contact_sheet`). What it does to a job's tiles
+and frames goes in the job's event log (``rayfarm logs``), and once a minute it repairs
+the farm's queue depth, KEDA's signal (:meth:`Scheduler.recount_queued`).
 
 Errors never stop the process. Each job's step (expanding it, reclaiming its leases,
 assembling and writing one of its frames, settling it) handles its own errors:
@@ -43,8 +46,11 @@ from rayfarm.errors import CacheIntegrityError, JobSpecError, OutputError, Queue
 from rayfarm.failure import TRANSIENT, backoff_s, classify
 from rayfarm.kernels.adaptive import error_summary
 from rayfarm.kernels.settings import RenderSettings
+from rayfarm.metadata import frame_metadata
+from rayfarm.procmetrics import FRAME_ASSEMBLY_SECONDS
 from rayfarm.queue.frames import FRAME_WRITE_ATTEMPTS, ReadyFrame
-from rayfarm.tileformat import channels_for, decode_tile
+from rayfarm import passes as aov
+from rayfarm.tileformat import decode_tile
 from rayfarm.tiling import split_tiles
 
 log = logging.getLogger("rayfarm.scheduler")
@@ -87,16 +93,19 @@ def tile_results_in_batches(farm, job_id: str, tile_ids: list, batch: int = None
 
 
 def assemble_frame(settings: RenderSettings, tiles: list, blobs):
-    """The float32 ``(H, W, 4)`` frame from its tiles' result blobs (already downsampled),
-    ``blobs`` a list or an iterable in tile order (:func:`tile_results_in_batches`).
+    """The float32 ``(H, W, C)`` frame from its tiles' result blobs (already downsampled),
+    ``blobs`` a list or an iterable in tile order (:func:`tile_results_in_batches`); its
+    channels are :func:`rayfarm.passes.file_channels` (RGBA, then the AOV passes').
 
     Returns (frame, totals, damaged): the summed tile stats (render seconds, rays; with
     an error target also the frame's achieved error estimate, ``error_rms``,
-    ``error_mean``, ``error_p95``) and the indices of tiles whose blob is missing or
-    fails its checks (never placed).
+    ``error_mean``, ``error_p95``) and the indices of tiles whose blob is missing, fails
+    its checks or holds other channels than the job's (never placed).
     """
-    frame = np.zeros((settings.height, settings.width, 4), dtype=np.float32)
+    names = list(aov.channel_names(settings.passes, settings.target_error))
+    frame = np.zeros((settings.height, settings.width, len(aov.file_channels(settings.passes))), dtype=np.float32)
     errors = np.zeros((settings.height, settings.width), dtype=np.float32) if settings.target_error > 0 else None
+    passes_from = len(names) - (frame.shape[2] - 4)  # the tile channel the passes start at
     totals = {"seconds": 0.0, "rays": 0}
     damaged = []
     for index, (tile, blob) in enumerate(zip(tiles, blobs)):
@@ -106,14 +115,17 @@ def assemble_frame(settings: RenderSettings, tiles: list, blobs):
             log.warning("tile %d at (%d,%d): %s; rendering it again", index, tile.x0, tile.y0, exc)
             damaged.append(index)
             continue
-        expected = (tile.h, tile.w, channels_for(settings.target_error))
-        if pixels.shape != expected:
-            log.warning("tile %d is %s, expected %s; rendering it again", index, pixels.shape, expected)
+        expected = (tile.h, tile.w, len(names))
+        if pixels.shape != expected or header["names"] != names:
+            log.warning("tile %d is %s with channels %s, expected %s with %s; rendering it again", index,
+                        pixels.shape, " ".join(header["names"]), expected, " ".join(names))
             damaged.append(index)
             continue
-        frame[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels[..., :4]
+        at = (slice(tile.y0, tile.y0 + tile.h), slice(tile.x0, tile.x0 + tile.w))
+        frame[at][..., :4] = pixels[..., :4]
+        frame[at][..., 4:] = pixels[..., passes_from:]
         if errors is not None:
-            errors[tile.y0 : tile.y0 + tile.h, tile.x0 : tile.x0 + tile.w] = pixels[..., 4]
+            errors[at] = pixels[..., 4]
         stats = header.get("stats") or {}
         totals["seconds"] += float(stats.get("seconds", 0.0) or 0.0)
         totals["rays"] += int(stats.get("rays", 0) or 0)
@@ -165,11 +177,15 @@ def check_out_root(out_root) -> Path:
     return root
 
 
-def default_write_frame(rgba, base_path, metadata):
-    """Write EXR + PNG with the output module (imported late: OpenImageIO is heavy)."""
+def default_write_frame(rgba, base_path, metadata, output=None):
+    """Write EXR + PNG with the output module (imported late: OpenImageIO is heavy).
+
+    ``output`` is the job's ``[output]`` options (EXR precision, overwrite); every frame
+    writer the scheduler is given takes it.
+    """
     from rayfarm.scheduler.output import write_frame
 
-    return write_frame(rgba, base_path, metadata)
+    return write_frame(rgba, base_path, metadata, output)
 
 
 def job_under(meta: dict, out_root):
@@ -206,6 +222,7 @@ class Scheduler:
         self.id = scheduler_id or f"sched-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.reclaim_every_s = reclaim_every_s if reclaim_every_s is not None else self.lease_s / 4
         self._last_reclaim = -1e18
+        self._last_recount = -1e18
         self._meta = {}
         self._jobs = {}  # job id -> its Job under this out_root
         self._transient_failures = 0  # consecutive steps cut short by Redis errors
@@ -247,6 +264,7 @@ class Scheduler:
         n += self.assemble_ready(block_s)
         n += self.retry_frames()
         n += self.settle_finished()
+        n += self.recount_queued()
         return n
 
     def tick(self, block_s: float = 0.0) -> int:
@@ -276,7 +294,7 @@ class Scheduler:
         False if it had settled meanwhile (cancelled, say) or its record is gone."""
         self.forget(job_id)
         if self.farm.fail_job(job_id, reason):
-            log.error("job %s failed: %s", job_id, reason)
+            log.error("job %s failed: %s", job_id, reason, extra={"job": job_id})
             return True
         state = self.farm.state(job_id)
         if state is None:  # its record is gone: stop looking at it
@@ -331,17 +349,25 @@ class Scheduler:
         extra = self.affinity(meta)
         extra["queued_at"] = self.clock()
         if self.farm.expand(job_id, entry_id, payloads, extra):
-            log.info("expanded %s into %d tiles", job_id, len(payloads))
+            log.info("expanded %s into %d tiles", job_id, len(payloads), extra={"job": job_id})
+            self.farm.record_event(job_id, "expanded", tiles=len(payloads), frames=len(meta["frames"]),
+                                   scheduler=self.id)
             return 1
         return 0
 
     def check_outputs(self, job_id: str) -> None:
-        """Raise now (JobSpecError, ValueError) if the job's first or last frame cannot be
-        written under this out_root, before any tile is rendered. Each frame's path is
-        checked again when it is written (a symlink may appear meanwhile)."""
+        """Raise now, before any tile is rendered, if the job's first or last frame cannot
+        be written under this out_root (JobSpecError, ValueError) or, unless the job may
+        overwrite, if any of its frames' files exist here already (OutputError, EEXIST:
+        permanent). Each frame's path is checked again when it is written (a symlink or
+        a file may appear meanwhile)."""
+        from rayfarm.scheduler.output import refuse_existing_frames
+
         job = self.job_spec(job_id)
         for frame in {job.frames[0], job.frames[-1]}:
             job.output_base(frame)
+        if self.farm.state(job_id) == q.SUBMITTED:  # none of its own frames written yet
+            refuse_existing_frames(job)
 
     def affinity(self, meta: dict) -> dict:
         """Affinity fields for a job: its BVH key and until when only holders take tiles.
@@ -379,7 +405,8 @@ class Scheduler:
         meta = self.meta(job_id)
         requeued, dead = self.farm.reclaim_expired(job_id, self.lease_s, int(meta.get("max_attempts", 3)))
         if requeued or dead:
-            log.warning("%s: %d expired lease(s) requeued, %d tile(s) dead", job_id, requeued, dead)
+            log.warning("%s: %d expired lease(s) requeued, %d tile(s) dead", job_id, requeued, dead,
+                        extra={"job": job_id})
         return requeued + dead
 
     def assemble_ready(self, block_s: float = 0.0) -> int:
@@ -456,21 +483,42 @@ class Scheduler:
         if damaged:  # never write a frame with a bad tile: render those again
             payloads = [tile_payload(ready.frame, i, tiles[i]) for i in damaged]
             self.farm.rerender(ready, payloads)
+            for i in damaged:
+                self.farm.record_event(ready.job_id, "rerender", tile=q.tile_id(ready.frame, i), scheduler=self.id)
             return 0
         base = Path(self.job_spec(ready.job_id).output_base(ready.frame))
         self.check_one_out_root(ready.job_id)
         metadata = self.frame_metadata(meta, ready.frame, totals, len(tiles))
+        output = self.output_options(ready.job_id, base)
+        output["channels"] = aov.file_channels(settings.passes)  # the EXR's: RGBA and the passes
         t1 = time.perf_counter()
-        paths = [str(p) for p in self.write_frame(rgba, base, metadata)]
+        paths = [str(p) for p in self.write_frame(rgba, base, metadata, output=output)]
         write_seconds = time.perf_counter() - t1
         seconds = time.perf_counter() - t0
         quality = {k: v for k, v in totals.items() if k.startswith("error_")}
         if quality:
             quality["rays"] = totals["rays"]
         if self.farm.mark_written(ready, tile_ids, paths, seconds, write_seconds, quality=quality):
+            FRAME_ASSEMBLY_SECONDS.observe(seconds)
             self.written.append((ready.job_id, ready.frame, paths))
+            self.farm.record_event(ready.job_id, "written", frame=ready.frame, paths=paths, scheduler=self.id,
+                                   seconds=round(seconds, 4))
             return 1
         return 0
+
+    def output_options(self, job_id: str, base: Path) -> dict:
+        """The job's ``[output]`` options for writing the frame at ``base``.
+
+        Without ``overwrite``, files there that this job wrote itself may still be
+        replaced: a write that a crash or a Redis error kept from being recorded is
+        written again, and is not someone else's frame.
+        """
+        from rayfarm.scheduler.output import frame_written_by
+
+        options = dict(self.job_spec(job_id).output_options)
+        if not options["overwrite"]:
+            options["overwrite"] = frame_written_by(base, job_id)
+        return options
 
     def check_one_out_root(self, job_id: str) -> None:
         """Warn (log and ``status``) when schedulers with different ``--out-root``s write
@@ -490,6 +538,8 @@ class Scheduler:
         reason = reason_text(exc)
         record = self.farm.record_frame_error(job_id, frame, reason, entry_id=ready.entry_id)
         self.farm.release_frame(job_id, frame)
+        self.farm.record_event(job_id, "write-failed", frame=frame, attempt=record["attempts"], error=reason,
+                               scheduler=self.id)
         if is_permanent(exc):
             self.fail(job_id, f"frame {frame} cannot be written: {reason}")
         elif record["attempts"] >= self.max_write_attempts:
@@ -510,20 +560,10 @@ class Scheduler:
             pass
 
     def frame_metadata(self, meta: dict, frame: int, totals: dict, n_tiles: int) -> dict:
-        """What goes in the EXR header: job, frame, settings, camera, this frame's timings."""
-        return {
-            "rayfarm:job": meta["id"],
-            "rayfarm:name": meta["name"],
-            "rayfarm:frame": frame,
-            "rayfarm:settings": q.encode(meta["settings"]),
-            "rayfarm:camera": q.encode(meta["cameras"][str(frame)]),
-            "rayfarm:bvh": q.encode(meta["bvh"]),
-            "rayfarm:scene": meta["scene"],
-            "rayfarm:tiles": n_tiles,
-            "rayfarm:render_seconds": round(totals["seconds"], 6),  # summed over tiles, all workers
-            "rayfarm:rays": totals["rays"],
-            **{f"rayfarm:{k}": round(v, 6) for k, v in totals.items() if k.startswith("error_")},
-        }
+        """What goes in the EXR header (:func:`rayfarm.metadata.frame_metadata`): job,
+        frame, settings, camera, this frame's timings."""
+        return frame_metadata(meta["id"], meta["name"], frame, meta["settings"], meta["cameras"][str(frame)],
+                              meta["bvh"], meta["scene"], n_tiles, totals)
 
     def settle_finished(self) -> int:
         """Mark jobs done (every frame written) or incomplete (the rest blocked by dead tiles)."""
@@ -536,9 +576,45 @@ class Scheduler:
             return 0
         if p["frames_done"] == p["frames_total"]:
             self.forget(job_id)
-            return int(self.farm.settle(job_id, q.DONE))
+            done = self.farm.settle(job_id, q.DONE)
+            if done:  # once: one scheduler's transition wins
+                self.write_contact_sheet(job_id)
+            return int(done)
         if p["dead"] and p["queued"] == 0 and p["running"] == 0:
             dead_frames = {rec["tile"]["frame"] for rec in self.farm.dead_tiles(job_id).values()}
             if p["frames_done"] + len(dead_frames) == p["frames_total"]:
                 return int(self.farm.settle(job_id, q.INCOMPLETE))
+        return 0
+
+    def write_contact_sheet(self, job_id: str):
+        """Write a done job's frames as one grid of thumbnails beside them
+        (:func:`~rayfarm.scheduler.contact_sheet.write_job_contact_sheet`, from the PNGs
+        recorded as written) and record its path with the job; return it, or None when
+        the job wrote no PNG. The job is done whatever happens here: a sheet that cannot
+        be written (a PNG on another scheduler's disk, a full disk) is logged."""
+        from rayfarm.scheduler.contact_sheet import write_job_contact_sheet
+
+        try:
+            job = job_under(self.farm.job(job_id), self.out_root)
+            outputs = [path for _, paths in sorted(self.farm.outputs(job_id).items()) for path in paths]
+            sheet = write_job_contact_sheet(job, outputs)
+            if sheet:
+                self.farm.record_contact_sheet(job_id, str(sheet))
+                log.info("%s: contact sheet %s", job_id, sheet, extra={"job": job_id})
+            return sheet
+        except Exception as exc:  # noqa: BLE001 - see the docstring
+            log.warning("%s: no contact sheet: %s", job_id, reason_text(exc), extra={"job": job_id})
+            return None
+
+    def recount_queued(self) -> int:
+        """Every :data:`~rayfarm.queue.keys.RECOUNT_EVERY_S`, repair the farm's queue depth
+        (KEDA's signal) from the tiles streams, in case a client changed a stream without
+        it (one from before it existed). Counts as no work done."""
+        now = self.clock()
+        if now - self._last_recount < q.RECOUNT_EVERY_S:
+            return 0
+        self._last_recount = now
+        before, after = self.farm.recount_queued()
+        if before != after:
+            log.warning("queued-tiles signal was %d, the streams hold %d queued tiles: repaired", before, after)
         return 0

@@ -6,25 +6,21 @@ loads (:func:`rayfarm.scene.instancing.load_scene`). Workers need no shared
 filesystem: everything they read is in the job's metadata (settings, one camera per
 frame, BVH settings, the :class:`~rayfarm.scene.instancing.SceneLayout` with every
 frame's instances in float64) and the mesh blobs.
+
+Frames are not overwritten silently: a job whose frames' files exist under the output
+root is refused (:class:`~rayfarm.errors.OutputError`, exit 7) before anything is
+stored, unless it may overwrite (``--overwrite``, or ``[output] overwrite = true``).
+That choice is stored in the job's spec (its ``output_options``), where the scheduler
+that writes the frames reads it.
 """
 
 import dataclasses
 
 from rayfarm import queue as q
+from rayfarm.metadata import camera_record  # noqa: F401 - the job's cameras, as frame headers show them
 from rayfarm.tiling import tile_count
 
 DEFAULT_MAX_ATTEMPTS = q.DEFAULT_MAX_ATTEMPTS
-
-
-def camera_record(camera) -> dict:
-    """A Camera as a JSON-safe dict (floats, lists)."""
-    d = dataclasses.asdict(camera)
-    return {
-        "position": [float(x) for x in d["position"]],
-        "look_at": [float(x) for x in d["look_at"]],
-        "up": [float(x) for x in d["up"]],
-        "fov": float(d["fov"]),
-    }
 
 
 def job_meta(job, layout, max_attempts: int = DEFAULT_MAX_ATTEMPTS) -> dict:
@@ -60,16 +56,30 @@ def output_bases(job) -> list:
     return [job.output_template.format(name=job.name, frame=int(f)) for f in job.frames]
 
 
+def with_overwrite(job, overwrite: bool):
+    """``job``, with ``--overwrite`` recorded in its ``[output]`` options when given."""
+    if not overwrite or job.output_options["overwrite"]:
+        return job
+    return dataclasses.replace(job, output_options={**job.output_options, "overwrite": True})
+
+
 def submit_job(farm: q.FarmQueue, job, scene=None, max_attempts: int = DEFAULT_MAX_ATTEMPTS,
                overwrite: bool = False) -> str:
     """Store each distinct mesh (once per content) and the job; return the job id.
 
     ``scene`` is ``(meshes, layout)`` from :func:`load_scene`, loaded here when not
-    given; any SceneError is raised before anything is written. A job whose frames
-    another job (not failed) writes is refused unless ``overwrite``.
+    given; any SceneError is raised before anything is written. Unless ``overwrite``
+    (or the job's ``[output] overwrite``), a job whose frames another job (not failed)
+    writes is refused (JobSpecError), and so is one whose frames' files exist already
+    (OutputError).
     """
+    from rayfarm.scheduler.output import refuse_existing_frames
+
     if max_attempts < 1:
         raise ValueError("max_attempts must be at least 1")
+    job = with_overwrite(job, overwrite)
+    overwrite = job.output_options["overwrite"]
+    refuse_existing_frames(job)
     if scene is None:
         from rayfarm.scene.instancing import load_scene
 

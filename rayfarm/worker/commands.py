@@ -8,6 +8,7 @@ import logging
 import os
 import signal
 
+from rayfarm import procmetrics
 from rayfarm import queue as q
 from rayfarm.errors import QueueError
 
@@ -24,6 +25,7 @@ def register(subparsers) -> None:
     p.add_argument("--id", default=None, help="worker id (default host-pid-random)")
     p.add_argument("--no-shared-cache", action="store_true",
                    help="BVH cache without its Redis tier: memory and disk only, no farm-wide build lock")
+    procmetrics.add_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -50,10 +52,13 @@ def run(args) -> int:
 
     # a NaN or infinite lease would stop the heartbeat (wait(nan / 3)) or never expire
     option_number("--lease", args.lease, "worker options", lo=0.0, lo_open=True)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from rayfarm import logformat
+
+    logformat.use_level(logging.INFO)
     if not args.redis:
         raise QueueError("no Redis given: pass --redis URL or set RAYFARM_REDIS")
     client = connect(args.redis)
+    procmetrics.serve(args)  # --metrics-port: rayfarm_tile_render_seconds
     renderer = OpenCLRenderer(device=args.device, cache_dir=args.cache_dir, redis_client=client,
                               shared_tier=not args.no_shared_cache)
     # refuse to start, rather than fail every tile claimed (rayfarm.worker.selfcheck)
@@ -61,5 +66,6 @@ def run(args) -> int:
     stop = threading.Event()
     install_stop_handlers(stop)
     worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop)
+    logformat.set_context(worker=worker.id)  # on every JSON log line
     worker.run()
     return 0

@@ -39,7 +39,9 @@ import redis
 from rayfarm import failure
 from rayfarm import queue as q
 from rayfarm.kernels.settings import Tile
-from rayfarm.tileformat import channels_for, encode_tile
+from rayfarm import passes
+from rayfarm.procmetrics import TILE_RENDER_SECONDS
+from rayfarm.tileformat import encode_tile
 
 log = logging.getLogger("rayfarm.worker")
 
@@ -57,6 +59,12 @@ STOPPED_TTL_S = 300.0  # a stopped worker's last record stays in `status` this l
 def job_bvh_layout(meta: dict) -> str:
     """The job's device BVH layout; jobs submitted before layouts existed used the seed's."""
     return (meta.get("bvh") or {}).get("layout", "seed")
+
+
+def tile_channels(meta: dict) -> tuple:
+    """The channel names of the job's tiles (:func:`rayfarm.passes.channel_names`)."""
+    settings = meta["settings"]
+    return passes.channel_names(settings.get("passes", ()), settings.get("target_error"))
 
 
 @dataclass
@@ -222,6 +230,9 @@ class Worker:
                         self.metas[job_id] = self.farm.job(job_id)
                     except q.QueueError:
                         continue
+            # the one field that changes while a job runs (`rayfarm priority`, the dashboard)
+            for job_id, priority in self.farm.priorities(list(self.metas)).items():
+                self.metas[job_id]["priority"] = priority
             self._jobs = sorted((self.metas[j] for j in ids if j in self.metas),
                                 key=lambda m: (-int(m["priority"]), int(m["seq"])))
         return self._jobs
@@ -315,18 +326,24 @@ class Worker:
         kind = failure.classify(exc)
         err = error_text(exc, self.id)
         log.warning("tile %s of %s failed (%s error, attempt %d/%d): %s", claim.tile_id, claim.job_id, kind,
-                    claim.attempts, max_attempts, err)
+                    claim.attempts, max_attempts, err, extra={"job": claim.job_id, "tile": claim.tile_id})
         self.count(tiles_failed=1)
         try:
             if kind == failure.PERMANENT:
                 self.farm.drop(claim)
                 self.farm.fail_job(claim.job_id, err)
+                outcome = "job failed"
             elif kind in (failure.WORKER, failure.TRANSIENT):
                 self.farm.requeue(claim, error=err, uncount=True)
+                outcome = "handed back"
             elif failure.is_last_attempt(claim.attempts, max_attempts):
                 self.farm.dead_letter(claim, err, claim.attempts)
+                outcome = "dead-lettered"
             else:
                 self.farm.requeue(claim, error=err)
+                outcome = "requeued"
+            self.farm.record_event(claim.job_id, "failed", tile=claim.tile_id, worker=self.id, attempt=claim.attempts,
+                                   kind=kind, error=err, outcome=outcome)
             if kind == failure.WORKER:  # every one counts: the worker is at fault whatever the tile
                 self.count_against_worker(claim.job_id, f"{claim.tile_id}@{claim.attempts}:{uuid.uuid4().hex[:8]}", err)
             elif kind == failure.TILE:  # once per tile: a poisoned tile is the tile's fault
@@ -362,9 +379,10 @@ class Worker:
         rgba, stats = self.renderer.render(prepared.handle, meta, int(t["frame"]),
                                            Tile(t["x0"], t["y0"], t["w"], t["h"]))
         seconds = time.perf_counter() - t0
+        TILE_RENDER_SECONDS.observe(seconds)
         self._record_tlas(meta, getattr(prepared.handle, "tlas_builds", 0) - built)
         k = int(meta["settings"]["supersampling"])
-        expected = (t["h"] * k, t["w"] * k, channels_for(meta["settings"].get("target_error")))
+        expected = (t["h"] * k, t["w"] * k, len(tile_channels(meta)))
         if tuple(rgba.shape) != expected:
             raise ValueError(f"renderer returned {tuple(rgba.shape)} for a tile needing {expected}")
         stats = stats_dict(stats)
@@ -378,12 +396,14 @@ class Worker:
             self.count(tlas_builds=builds)
 
     def finish(self, claim, meta: dict, rgba, stats: dict, seconds: float) -> int:
-        """Box-filter, compress and store one rendered tile (on the finisher thread)."""
+        """Downsample (each channel by its rule: the box filter, or the pixel's centre
+        subpixel), compress and store one rendered tile (on the finisher thread)."""
         t0 = time.perf_counter()
-        filtered = self.downsample(rgba, int(meta["settings"]["supersampling"]))
+        names = tile_channels(meta)
+        filtered = passes.downsample(rgba, int(meta["settings"]["supersampling"]), names, box=self.downsample)
         t1 = time.perf_counter()
         rays = int(stats.get("rays", 0) or 0)
-        blob = encode_tile(filtered, stats)
+        blob = encode_tile(filtered, stats, names)
         with self._lock:
             prefetch = not self.prefetched and not self.stop.is_set()
         then = self.candidates() if prefetch else None

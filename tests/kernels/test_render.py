@@ -2,12 +2,14 @@
 matches a float64 numpy render, AO origins never self-intersect, programs compile once."""
 
 import math
+import os
 
 import numpy as np
 import pytest
 
 from rayfarm.cli import main
 from rayfarm.errors import JobSpecError
+from rayfarm.images import read_exr
 from rayfarm.kernels import device as devmod
 from rayfarm.kernels import render
 from rayfarm.kernels.reference import reference_pixels
@@ -213,7 +215,8 @@ def test_malformed_cameras_file_is_a_jobspec_error(tmp_path, capsys):
 
 
 def test_albedo_kd_grey_and_background():
-    """An open plane (AO exactly 1): a hit is its Kd, or the one grey albedo; a miss the background."""
+    """An open plane (AO exactly 1): a hit is its Kd, or the one grey albedo, alpha 1; a miss
+    the background, alpha 0 (or 1 with background_alpha = 1, the look from before alpha)."""
     kd = (0.9, 0.25, 0.1)
     scene = _scenes.upload(_scenes.soup(_scenes.floor_square(1.0), kd=kd))
     camera = Camera((0.0, 1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 120.0)
@@ -230,7 +233,9 @@ def test_albedo_kd_grey_and_background():
         rgba, _ = render.render_tile(scene, camera, settings, Tile(0, 0, n, n))
         assert np.array_equal(rgba[inside][:, :3], np.tile(np.float32(expect), (inside.sum(), 1)))
         assert np.array_equal(rgba[outside][:, :3], np.tile(np.float32(background), (outside.sum(), 1)))
-        assert np.all(rgba[..., 3] == 1.0)
+        assert np.all(rgba[inside][:, 3] == 1.0) and np.all(rgba[outside][:, 3] == 0.0)
+    opaque, _ = render.render_tile(scene, camera, RenderSettings(**base, background_alpha=1.0), Tile(0, 0, n, n))
+    assert np.all(opaque[..., 3] == 1.0)
 
 
 @requires_shared
@@ -272,3 +277,78 @@ def test_layout_mismatch_fails_the_build_with_its_log():
     source = render.kernel_source().replace("#define RF_NODE_WORD_COUNT 3", "#define RF_NODE_WORD_COUNT 0")
     with pytest.raises(DeviceError, match="rf_check_node_words"):
         devmod.build_program(devmod.get_device(None), source, render.BUILD_OPTIONS)
+
+
+# --- render-still's output: the farm's header keys, half precision, no silent overwrite --------
+
+# The rayfarm:* keys of a farm frame's header (docs/jobs.md "Output files";
+# tests/scheduler/test_job_identity.py checks them on a scheduler's frame).
+FRAME_KEYS = {"job", "name", "frame", "settings", "camera", "bvh", "scene", "tiles", "render_seconds", "rays"}
+STILL = [str(CORNELL), "--position", "0", "1", "3.4", "--look-at", "0", "1", "0", "--fov", "45", "--width", "16",
+         "--height", "12", "--tile", "8", "--samples", "4", "--sampler", "cosine", "--radius", "0.5", "--frame", "3",
+         "--seed", "7"]
+
+
+def _header_and_pixels(path, pixel_type):
+    """(spec, pixels in ``pixel_type``), read with OpenImageIO directly."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    assert inp is not None, oiio.geterror()
+    try:
+        return inp.spec(), inp.read_image(pixel_type)
+    finally:
+        inp.close()
+
+
+def test_render_still_exr_carries_the_farm_frame_keys(tmp_path):
+    import hashlib
+    import json
+
+    import OpenImageIO as oiio
+
+    from rayfarm.scene.mesh import load_mesh
+
+    out = tmp_path / "cornell.exr"
+    assert main(["render-still", *STILL, "-o", str(out)]) == 0
+    spec, _ = _header_and_pixels(out, oiio.FLOAT)
+    header = {p.name[len("rayfarm:"):]: p.value for p in spec.extra_attribs if p.name.startswith("rayfarm:")}
+    assert set(header) >= FRAME_KEYS
+    assert header["job"] == "render-still" and header["name"] == "cornell" and header["frame"] == "3"
+    assert header["tiles"] == "4"  # 16x12 in 8-pixel tiles: 2 x 2
+    assert json.loads(header["camera"]) == {"position": [0.0, 1.0, 3.4], "look_at": [0.0, 1.0, 0.0],
+                                            "up": [0.0, 1.0, 0.0], "fov": 45.0}
+    settings = json.loads(header["settings"])
+    assert (settings["width"], settings["height"], settings["samples"], settings["seed"]) == (16, 12, 4, 7)
+    assert json.loads(header["bvh"])["builder"] == "sweep"
+    assert json.loads(header["rays"]) >= 16 * 12 * 4 and json.loads(header["render_seconds"]) > 0
+    # the hash the farm would store this mesh under
+    assert header["scene"] == hashlib.sha256(load_mesh(CORNELL).to_blob()).hexdigest()
+    assert spec.get_string_attribute("oiio:ColorSpace") == "lin_rec709_scene"
+    assert np.allclose(spec.getattribute("chromaticities"), (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290))
+
+
+def test_render_still_half_is_the_float_render_rounded(tmp_path):
+    import OpenImageIO as oiio
+
+    assert main(["render-still", *STILL, "-o", str(tmp_path / "f.exr")]) == 0
+    assert main(["render-still", *STILL, "--exr", "half", "-o", str(tmp_path / "h.exr")]) == 0
+    float_spec, full = _header_and_pixels(tmp_path / "f.exr", oiio.FLOAT)
+    half_spec, half = _header_and_pixels(tmp_path / "h.exr", oiio.HALF)
+    assert float_spec.format == oiio.FLOAT and half_spec.format == oiio.HALF
+    assert full.dtype == np.float32 and np.array_equal(half, full.astype(np.float16))  # same seed: same render
+
+
+def test_render_still_refuses_an_existing_file_before_rendering(tmp_path, capsys):
+    out = tmp_path / "still.exr"
+    out.write_bytes(b"an earlier still")
+    # The mesh does not exist: a 7, not the missing mesh's 3, shows the check comes first.
+    missing = ["render-still", str(tmp_path / "missing.obj"), *STILL[1:], "-o", str(out)]
+    assert main(missing) == 7
+    assert main(["render-still", *STILL, "-o", str(out)]) == 7
+    err = capsys.readouterr().err
+    assert f"rayfarm: error: {out} already exists; pass --overwrite to replace it" in err
+    assert out.read_bytes() == b"an earlier still"
+    assert main(["render-still", *STILL, "--overwrite", "-o", str(out)]) == 0
+    assert read_exr(out).shape == (12, 16, 4)
+    assert os.listdir(tmp_path) == ["still.exr"]  # no temp file left beside it

@@ -550,12 +550,22 @@ def test_shared_scene_far_away_renders_as_at_the_origin(tmp_path):
 @pytest.mark.parametrize("name,width,height", [("cornell-box", 64, 48), ("sibenik", 40, 30)])
 def test_static_scene_matches_todays_world_space_frames(name, width, height):
     """New pipeline (mesh in its local frame, SceneLayout.single) vs the old world-space
-    upload_scene + render_tile; and the same scene forced through one identity instance."""
+    upload_scene + render_tile; and the same scene forced through one identity instance.
+
+    Geometry and AO match pixel for pixel under one grey albedo. With materials,
+    Sibenik's textures are sampled at barycentrics computed in each frame's own
+    coordinates, which differ in the last bits: there colours agree to 1e-4."""
     view = tomllib.loads((SCENES / "cameras.toml").read_text())[name]
     mesh = load_mesh(SCENES.parent / view["mesh"])
     camera = Camera(tuple(view["position"]), tuple(view["look_at"]), tuple(view["up"]), view["fov"])
-    settings = RenderSettings(width=width, height=height, supersampling=1, samples=8, sampler="fibonacci",
-                              ao_radius=view["ao_radius"], seed=2)
+    for albedo in (1.0, "materials"):
+        settings = RenderSettings(width=width, height=height, supersampling=1, samples=8, sampler="fibonacci",
+                                  ao_radius=view["ao_radius"], seed=2, albedo=albedo)
+        _check_static_against_today(mesh, camera, settings, exact=albedo == 1.0 or not mesh.textures)
+
+
+def _check_static_against_today(mesh, camera, settings, exact: bool):
+    width, height = settings.width, settings.height
     today, _ = render.render_tile(render.upload_scene(None, mesh, build_bvh(mesh.triangles)), camera, settings,
                                   Tile(0, 0, width, height))
     single = _render_static(mesh, camera, settings)
@@ -566,7 +576,10 @@ def test_static_scene_matches_todays_world_space_frames(name, width, height):
         mean = _mean_diff(reference, image)
         differ = np.count_nonzero(np.any(reference != image, axis=-1))
         assert mean <= 1e-3, f"{label}: mean |diff| {mean:.3g}"
-        assert differ <= 0.01 * width * height, f"{label}: {differ} pixels differ"
+        if exact:
+            assert differ <= 0.01 * width * height, f"{label}: {differ} pixels differ"
+        else:
+            assert np.abs(reference - image).max() <= 1e-4, f"{label}: max |diff| {np.abs(reference - image).max()}"
 
 
 # ------------------------------------------------ 7. tile invariance, two-level

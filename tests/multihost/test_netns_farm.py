@@ -102,17 +102,18 @@ def reference(namespaces, tmp_path_factory):
 
 def check_frames(out_root: Path, reference: dict) -> None:
     """Every frame's EXR equals the reference bit for bit; its PNG is the reference's sRGB."""
-    from rayfarm.scheduler.output import encode_srgb8, read_exr, read_png
+    from rayfarm.images import png_codes
+    from rayfarm.scheduler.output import read_exr, read_png
 
     for f, ref in reference.items():
         base = frame_base(out_root, f)
         exr = read_exr(base.with_suffix(".exr"))
         assert exr.dtype == np.float32 and np.array_equal(exr, ref), f"frame {f} EXR differs from one process's"
-        assert np.array_equal(read_png(base.with_suffix(".png")), encode_srgb8(ref)), f"frame {f} PNG differs"
+        assert np.array_equal(read_png(base.with_suffix(".png")), png_codes(ref)), f"frame {f} PNG differs"
 
 
 def file_stamps(out_root: Path) -> dict:
-    """path -> (inode, mtime_ns) of every frame file: a rewrite changes them."""
+    """path -> (inode, mtime_ns) of every frame file (and the contact sheet): a rewrite changes them."""
     return {p: (p.stat().st_ino, p.stat().st_mtime_ns) for p in sorted((out_root / "frames").rglob("*.*"))}
 
 
@@ -233,7 +234,7 @@ def test_cut_off_workers_lose_their_leases_and_their_late_results_are_stored_onc
     check_frames(farm.out_root, reference)
 
     stamps = file_stamps(farm.out_root)
-    assert len(stamps) == 2 * FRAMES, stamps
+    assert len(stamps) == 2 * FRAMES + 1, stamps  # EXR and PNG of each frame, and the job's contact sheet
     before = watch.results_for(held[late].values())
     farm.lan.heal(farm.host_of(late))
     healed_at, heal_t0 = time.time(), time.monotonic()

@@ -215,7 +215,7 @@ def test_every_render_setting_has_a_check():
         (lambda s: s["scene"].update(meshes="x"), "did you mean [scene].mesh?"),
         (lambda s: s["camera"].update(interp="linear"), "unknown key [camera].interp"),
         (lambda s: s["camera"]["keys"][0].update(lookat=[0, 0, 0]), "[camera].keys[0].lookat; did you mean"),
-        (lambda s: s.update(zzz=1), "unknown table [zzz] (allowed: job, scene, render, bvh, camera)"),
+        (lambda s: s.update(zzz=1), "unknown table [zzz] (allowed: job, scene, render, bvh, camera, output)"),
     ],
 )
 def test_unknown_keys_at_every_level(scene_dir, mutate, fragment):
@@ -684,3 +684,46 @@ def test_bvh_layout_is_chosen_by_name(scene_dir):
     spec["bvh"] = {"layout": "octree"}
     with pytest.raises(JobSpecError, match=r"\[bvh\]\.layout"):
         parse_job(spec, base_dir=scene_dir, out_root=scene_dir)
+
+
+# --------------------------------------------------------------------------- [output]
+
+
+def test_output_defaults_to_float_exrs_that_never_overwrite(scene_dir):
+    job = parse_job(minimal(), base_dir=scene_dir, out_root=scene_dir)
+    assert job.output_options["exr"] == "float" and job.output_options["overwrite"] is False
+
+
+def test_output_table_sets_half_and_overwrite_and_survives_the_json_round_trip(scene_dir):
+    spec = minimal()
+    spec["output"] = {"exr": "half", "overwrite": True}
+    job = parse_job(spec, base_dir=scene_dir, out_root=scene_dir)
+    assert job.output_options["exr"] == "half" and job.output_options["overwrite"] is True
+    again = Job.from_dict(json.loads(json.dumps(job.to_dict())))  # what the scheduler reads from Redis
+    assert again.output_options["exr"] == "half" and again.output_options["overwrite"] is True
+
+
+def test_a_stored_job_from_before_the_output_table_loads_with_the_defaults(scene_dir):
+    stored = parse_job(minimal(), base_dir=scene_dir, out_root=scene_dir).to_dict()
+    del stored["output_options"]
+    job = Job.from_dict(stored)
+    assert job.output_options["exr"] == "float" and job.output_options["overwrite"] is False
+
+
+@pytest.mark.parametrize("key, value, fragment", [
+    ("exr", "double", "[output].exr = 'double' is not one of: float, half"),
+    ("exr", "halff", "did you mean 'half'?"),
+    ("exr", 16, "[output].exr must be a string"),
+    ("overwrite", "yes", "[output].overwrite must be true or false"),
+    ("overwrite", 1, "[output].overwrite must be true or false"),
+    ("compression", "zip", "[output].compression"),
+])
+def test_bad_output_values(scene_dir, key, value, fragment):
+    one_problem(with_(minimal(), "output", key, value), scene_dir, fragment)
+
+
+def test_the_spec_and_the_image_writer_agree_on_exr_precisions():
+    from rayfarm import images
+
+    assert jobspec.EXR_PRECISIONS == images.EXR_PRECISIONS
+    assert jobspec.OUTPUT_DEFAULTS["exr"] == images.DEFAULT_EXR

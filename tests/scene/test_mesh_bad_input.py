@@ -12,10 +12,10 @@ CUBE_OBJ = "".join(f"v {x} {y} {z}\n" for x in (0, 1) for y in (0, 1) for z in (
 )
 
 
-def expect_scene_error(path, *words):
+def expect_scene_error(path, *words, strict=False):
     """load_mesh(path) raises SceneError whose message names the file and each word."""
     with pytest.raises(SceneError) as info:
-        load_mesh(path)
+        load_mesh(path, strict=strict)
     message = str(info.value)
     assert str(path) in message
     for word in words:
@@ -127,8 +127,10 @@ def test_empty_ply(tmp_path):
     expect_scene_error(write(tmp_path, "e.ply", ply))
 
 
-def test_missing_material_library(tmp_path):
-    expect_scene_error(write(tmp_path, "m.obj", "mtllib gone.mtl\n" + CUBE_OBJ), "gone.mtl", "not found")
+def test_missing_material_library_is_an_error_when_strict(tmp_path):
+    """Without strict it is a warning (tests/scene/test_materials.py)."""
+    path = write(tmp_path, "m.obj", "mtllib gone.mtl\n" + CUBE_OBJ)
+    expect_scene_error(path, "gone.mtl", "not found", strict=True)
 
 
 def test_bad_kd_names_the_mtl(tmp_path):

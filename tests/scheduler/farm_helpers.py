@@ -132,8 +132,9 @@ def standin_reference(meta: dict, frame: int) -> np.ndarray:
     return reference_downsample(full, s.supersampling)
 
 
-def npy_writer(rgba, base, metadata):
-    """Frame writer for stand-in tests: .npy, written to a temp name then renamed."""
+def npy_writer(rgba, base, metadata, output=None):
+    """Frame writer for stand-in tests: .npy, written to a temp name then renamed
+    (``output``, the job's [output] options, is not used)."""
     base = Path(base)
     base.parent.mkdir(parents=True, exist_ok=True)
     tmp = base.with_name(base.name + ".tmp.npy")

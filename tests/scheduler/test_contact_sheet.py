@@ -130,9 +130,52 @@ def test_job_sheet_orders_frames_by_frame_number(tmp_path):
     outputs = []
     for f, grey in ((10, 1.0), (2, 0.0), (9, 0.5)):  # written out of order; "10" sorts before "2" as text
         rgba = np.full((4, 4, 4), grey, np.float32)
+        rgba[..., 3] = 1.0  # opaque, so the PNG holds the colour as it is
         outputs += [str(p) for p in write_frame(rgba, job.output_base(f), {})]
     sheet = write_job_contact_sheet(job, outputs)
     assert sheet == contact_sheet_path(job)
     _, px = _read_rgb(sheet)
     # frames 2, 9, 10 left to right: linear 0, 0.5, 1 -> codes 0, 188, 255
     assert [int(px[4, 4 + i * 8, 0]) for i in range(3)] == [0, 188, 255]
+
+
+def test_the_scheduler_writes_the_sheet_when_a_submitted_job_is_done(redis_url, tmp_path):
+    """A job submitted with `rayfarm submit` and rendered by a farm: when it is done, the
+    scheduler writes the sheet beside its frames (each cell the frame's own PNG at
+    factor 1) and records its path for `status`; a sheet that cannot be written (a
+    frame's PNG gone) leaves the job done."""
+    import subprocess
+    import sys
+
+    from rayfarm import queue as q
+    from rayfarm.redisconn import connect
+    from rayfarm.scheduler.output import read_png
+    from rayfarm.scheduler.service import Scheduler, default_write_frame
+    from tests.conftest import REPO
+    from tests.scheduler.farm_helpers import StandInRenderer, run_farm
+    from tests.scheduler.test_farm_cli import _job_file
+
+    job_file = _job_file(tmp_path, name="sheet", frames="1-3")  # 24 x 16 frames
+    sub = subprocess.run([sys.executable, "-m", "rayfarm.cli", "submit", str(job_file), "--redis", redis_url,
+                          "--out-root", str(tmp_path)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert sub.returncode == 0, sub.stderr
+    job_id = sub.stdout.strip()
+    run_farm(redis_url, [job_id], [StandInRenderer()], tmp_path, write_frame=default_write_frame)
+    farm = q.FarmQueue(connect(redis_url))
+    assert farm.state(job_id) == q.DONE
+
+    folder = tmp_path / "out" / "sheet"
+    sheet = folder / "sheet_contact_sheet.png"
+    assert farm.progress(job_id)["contact_sheet"] == str(sheet)
+    px = read_png(sheet)
+    assert px.shape[:2] == (4 + 16 + 4, 4 + 3 * (24 + 4))  # one row of three 24 x 16 cells, 4 px gaps
+    for i in range(3):
+        frame = read_png(folder / f"f_{i + 1:04d}.png")[..., :3]
+        x = 4 + i * (24 + 4)
+        assert np.array_equal(px[4:20, x:x + 24, :3], frame), f"cell {i}"
+    assert tuple(px[0, 0, :3]) == (24, 24, 24)  # the gaps' background
+
+    (folder / "f_0002.png").unlink()
+    sheet.unlink()
+    assert Scheduler(connect(redis_url), out_root=tmp_path).write_contact_sheet(job_id) is None
+    assert not sheet.exists() and farm.state(job_id) == q.DONE

@@ -77,13 +77,14 @@ def _reference(tmp: Path, samples: int) -> dict:
 
 def _check_files(out_root: Path, reference: dict):
     """Every frame's EXR equals the reference bit for bit; its PNG is the reference's sRGB."""
-    from rayfarm.scheduler.output import encode_srgb8, read_exr, read_png
+    from rayfarm.images import png_codes
+    from rayfarm.scheduler.output import read_exr, read_png
 
     for f, ref in reference.items():
         base = out_root / "out" / "real" / f"frame_{f:04d}"
         exr = read_exr(base.with_suffix(".exr"))
         assert exr.dtype == np.float32 and np.array_equal(exr, ref), f"frame {f} EXR differs"
-        assert np.array_equal(read_png(base.with_suffix(".png")), encode_srgb8(ref)), f"frame {f} PNG differs"
+        assert np.array_equal(read_png(base.with_suffix(".png")), png_codes(ref)), f"frame {f} PNG differs"
 
 
 def test_three_frame_job_files_equal_single_process_render(redis_url, tmp_path, reference):
@@ -199,12 +200,38 @@ def test_render_reports_a_corrupt_disk_entry_rebuilds_it_and_the_frames_are_unch
     data = bytearray(entry.read_bytes())
     data[len(data) // 2] ^= 0x01
     entry.write_bytes(bytes(data))
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=150)
+    proc = subprocess.run(cmd + ["--overwrite"], cwd=REPO, capture_output=True, text=True, timeout=150)  # same frames
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["bvh"]["corrupt_discarded"] >= 1 and summary["bvh_builds"] == 1
     assert "WARNING" in proc.stderr and entry.stem in proc.stderr  # the warning names the key
     _check_files(tmp_path, reference)
+
+
+def test_render_never_overwrites_frames_without_overwrite(tmp_path, reference):
+    def render(job, *flags):
+        cmd = [sys.executable, "-m", "rayfarm.cli", "render", str(job), "--out-root", str(tmp_path),
+               "--cache-dir", str(tmp_path / "cache"), *flags]
+        return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=150)
+
+    assert render(_write_job(tmp_path, 64)).returncode == 0
+    frames = sorted((tmp_path / "out" / "real").glob("frame_*"))
+    assert len(frames) == 6  # 3 frames, .exr and .png
+    before = {p: p.read_bytes() for p in frames}
+    other = _write_job(tmp_path, 64, samples=8)  # the same job name and frames, other pixels
+    refused = render(other)
+    assert refused.returncode == 7, refused.stderr
+    [line] = [line for line in refused.stderr.splitlines() if "error" in line]
+    assert "frame_0001.exr" in line and "already exist" in line and "--overwrite" in line
+    assert "rayfarm: job " not in refused.stderr  # refused before submitting: no worker started, nothing rendered
+    assert {p: p.read_bytes() for p in frames} == before
+    _check_files(tmp_path, reference)
+    replaced = render(other, "--overwrite")
+    assert replaced.returncode == 0, replaced.stderr
+    assert all(p.read_bytes() != before[p] for p in frames if p.suffix == ".exr")
+    from rayfarm.scheduler.output import read_attributes
+
+    assert json.loads(read_attributes(frames[0])["settings"])["samples"] == 8
 
 
 def test_kill_9_a_real_worker_mid_job_frames_still_identical(redis_url, tmp_path, reference_slow):

@@ -97,7 +97,7 @@ def test_a_frame_verified_in_many_strips_reads_back_exactly(tmp_path, monkeypatc
     rgba = _image()
     exr, png = write_frame(rgba, tmp_path / "frame", {})
     assert np.array_equal(read_exr(exr).view(np.uint32), rgba.view(np.uint32))
-    assert np.array_equal(read_png(png), images.encode_srgb8(rgba))
+    assert np.array_equal(read_png(png), images.png_codes(rgba))
 
 
 def test_a_difference_in_the_last_strip_is_caught(tmp_path, monkeypatch):

@@ -70,15 +70,18 @@ def test_a_png_truncated_by_a_full_disk_is_caught_and_nothing_is_left(tmp_path, 
     assert os.listdir(fs.path / "out") == []  # no truncated PNG, no EXR without its PNG, no temp
 
 
+REPLACE = {"overwrite": True}  # the job's [output] options: these tests replace an older frame
+
+
 def test_a_full_disk_keeps_the_previous_complete_files(tmp_path, fs):
     old = write_frame(_noisy(seed=1), fs.path / "out" / "frame", {})
     before = {p.name: p.read_bytes() for p in old}
     fs.fill(leave=0)
     with pytest.raises(OutputError, match="disk full|No space"):
-        write_frame(_noisy(seed=2), fs.path / "out" / "frame", {})
+        write_frame(_noisy(seed=2), fs.path / "out" / "frame", {}, REPLACE)
     assert {p.name: p.read_bytes() for p in (fs.path / "out").iterdir()} == before
     fs.unfill()
-    write_frame(_noisy(seed=2), fs.path / "out" / "frame", {})
+    write_frame(_noisy(seed=2), fs.path / "out" / "frame", {}, REPLACE)
     assert np.array_equal(images.read_exr(fs.path / "out" / "frame.exr"), _noisy(seed=2))
 
 
@@ -88,14 +91,14 @@ def test_a_read_only_filesystem_is_an_output_error_with_erofs_as_cause(fs):
     fs.remount("ro")
     try:
         with pytest.raises(OutputError, match="frame.exr.*Read-only") as info:
-            write_frame(_noisy(seed=2), fs.path / "out" / "frame", {})
+            write_frame(_noisy(seed=2), fs.path / "out" / "frame", {}, REPLACE)
         assert info.value.__cause__.errno == errno.EROFS
         with pytest.raises(OutputError, match="cannot create the output directory"):
             write_frame(_noisy(seed=2), fs.path / "new" / "frame", {})
         assert {p.name: p.read_bytes() for p in (fs.path / "out").iterdir()} == before
     finally:
         fs.remount("rw")
-    write_frame(_noisy(seed=2), fs.path / "out" / "frame", {})
+    write_frame(_noisy(seed=2), fs.path / "out" / "frame", {}, REPLACE)
     assert np.array_equal(images.read_exr(fs.path / "out" / "frame.exr"), _noisy(seed=2))
 
 
@@ -103,7 +106,7 @@ def test_a_read_only_filesystem_is_an_output_error_with_erofs_as_cause(fs):
 def test_render_still_writes_through_the_safe_writer(tmp_path, fs, name):
     rgba = _noisy()
     path = write_still(rgba, tmp_path / name)
-    expected = images.encode_srgb8(rgba) if name.endswith(".png") else rgba
+    expected = images.png_codes(rgba) if name.endswith(".png") else rgba
     assert np.array_equal(_raw(path), expected)
     fs.fill(leave=PAGE)
     with pytest.raises(OutputError, match=name):
@@ -144,6 +147,48 @@ def test_different_pixels_are_caught_by_the_read_back(tmp_path, monkeypatch):
     monkeypatch.setattr(images, "_write_image", write_other_pixels)
     with pytest.raises(OutputError, match="pixels differ"):
         write_frame(_noisy(), tmp_path / "frame", {})
+    assert os.listdir(tmp_path) == []
+
+
+CHANNELS = ("Z", "R", "G", "B", "A", "N.X", "albedo.R")  # OpenImageIO reads these back as R, G, B, A, Z, ...
+
+
+def _aov_image(path, exr):
+    """An EXR image of seven named channels (not in the order they read back)."""
+    pixels = np.random.default_rng(4).random((40, 30, len(CHANNELS))).astype(np.float32)
+    return images.exr_image(pixels, path, channels=CHANNELS, exr=exr)
+
+
+@pytest.mark.parametrize("exr", ["float", "half"])
+def test_one_differing_value_in_a_named_channel_is_caught_by_the_read_back(tmp_path, monkeypatch, exr):
+    real = images._write_image
+
+    def write_other_pixels(path, image):
+        pixels = image.pixels.copy()
+        pixels[3, 5, 0] = np.nextafter(pixels[3, 5, 0], pixels.dtype.type(2))  # one ulp more Z
+        real(path, images.Image(image.path, pixels, image.attributes, image.channels))
+
+    images.write_images([_aov_image(tmp_path / "good.exr", exr)])  # the same image, unchanged, passes
+    monkeypatch.setattr(images, "_write_image", write_other_pixels)
+    with pytest.raises(OutputError, match="aov.exr: the written file failed its check: its pixels differ"):
+        images.write_images([_aov_image(tmp_path / "aov.exr", exr)])
+    assert os.listdir(tmp_path) == ["good.exr"]
+
+
+def test_a_renamed_channel_is_caught_by_the_read_back(tmp_path, monkeypatch):
+    real = images._write_image
+    renamed = tuple("Y" if name == "Z" else name for name in CHANNELS)
+    monkeypatch.setattr(images, "_write_image",
+                        lambda path, image: real(path, images.Image(image.path, image.pixels, image.attributes, renamed)))
+    with pytest.raises(OutputError, match="its channels are R, G, B, Y, A, N.X, albedo.R, expected Z, R, G"):
+        images.write_images([_aov_image(tmp_path / "aov.exr", "half")])
+    assert os.listdir(tmp_path) == []
+
+
+def test_half_pixels_cannot_go_into_a_png(tmp_path):
+    image = images.Image(tmp_path / "x.png", np.zeros((2, 2, 4), np.float16), {})
+    with pytest.raises(OutputError, match="png files hold uint8 pixels, not float16"):
+        images.write_images([image])
     assert os.listdir(tmp_path) == []
 
 

@@ -24,7 +24,7 @@ import redis
 
 from rayfarm import queue as q
 from rayfarm.errors import OutputError
-from rayfarm.images import encode_srgb8, read_exr, read_png
+from rayfarm.images import png_codes, read_exr, read_png
 from rayfarm.queue.frames import FRAME_WRITE_ATTEMPTS
 from rayfarm.scheduler.output import write_frame
 from rayfarm.scheduler.service import Scheduler, check_out_root
@@ -89,7 +89,7 @@ def _assert_frame_is_verified(farm, job_id, out_root):
     reference = standin_reference(farm.job(job_id), 1)
     base = out_root / "out" / "t" / "f_0001"
     assert np.array_equal(read_exr(f"{base}.exr"), reference)
-    assert np.array_equal(read_png(f"{base}.png"), encode_srgb8(reference))
+    assert np.array_equal(read_png(f"{base}.png"), png_codes(reference))
     assert farm.outputs(job_id) == {1: [f"{base}.exr", f"{base}.png"]}
 
 
@@ -123,7 +123,8 @@ def test_a_full_disk_leaves_the_frame_unwritten_and_a_retry_writes_it_after_spac
     assert farm.frame_written(job_id, 1) and farm.frame_errors(job_id) == {}
     assert farm.state(job_id) == q.DONE
     _assert_frame_is_verified(farm, job_id, out_fs.path)
-    assert _listing(out_fs.path / "out") == ["t/f_0001.exr", "t/f_0001.png"]
+    # the frame, and the done job's contact sheet beside it (written by the scheduler)
+    assert _listing(out_fs.path / "out") == ["t/f_0001.exr", "t/f_0001.png", "t/t_contact_sheet.png"]
 
 
 def test_a_read_only_out_root_leaves_the_frame_unwritten_until_it_is_writable_again(redis_url, tmp_path, out_fs):
@@ -155,7 +156,7 @@ def test_a_write_that_keeps_failing_backs_off_then_fails_the_job(redis_url, tmp_
     farm, job_id, job = _submit(redis_url, tmp_path, frames="1-2")
     calls = []
 
-    def broken_disk(rgba, base, metadata):
+    def broken_disk(rgba, base, metadata, output=None):
         calls.append(base.name)
         if base.name == "f_0002":
             raise OutputError(f"cannot write {base}.exr: [Errno 5] Input/output error")
