@@ -355,10 +355,17 @@ def _tile_cell(tid: str, rect, written: bool, stored, leased: dict, dead: dict) 
 def farm_totals(jobs: list, workers: list) -> dict:
     """Farm-wide sums of a snapshot's jobs and workers, what ``/metrics`` exports: tiles
     done, failed (at least once), dead, queued and running; rays; jobs by state and
-    workers by :func:`worker_activity`."""
+    workers by :func:`worker_activity`; queued tiles by job priority; the live workers'
+    BVH cache hits by tier and builds."""
     totals = {name: sum(int(p.get(field) or 0) for p in jobs) for name, field in
               (("tiles_done", "tiles_done"), ("tiles_failed", "tiles_failed"), ("tiles_dead", "dead"),
                ("tiles_queued", "queued"), ("tiles_running", "running"), ("rays", "rays"))}
     totals["jobs"] = {s: sum(1 for p in jobs if p["state"] == s) for s in sorted(q.TRANSITIONS)}
+    totals["queued_by_priority"] = {}
+    for p in jobs:  # what the workers take first: higher priority
+        key = str(p["priority"]) if p.get("priority") is not None else "unknown"
+        totals["queued_by_priority"][key] = totals["queued_by_priority"].get(key, 0) + int(p.get("queued") or 0)
+    totals["bvh_hits"] = {t: sum(int(w.get(f"bvh_hits_{t}") or 0) for w in workers) for t in CACHE_TIERS}
+    totals["bvh_builds"] = sum(int(w.get("bvh_builds") or 0) for w in workers)
     totals["workers"] = {a: sum(1 for w in workers if worker_activity(w) == a) for a in WORKER_ACTIVITY}
     return totals

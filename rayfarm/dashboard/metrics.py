@@ -51,6 +51,20 @@ class FarmCollector:
             yield GaugeMetricFamily(f"rayfarm_{name}", text, value=totals[name])
         yield GaugeMetricFamily("rayfarm_queue_depth", "tiles queued farm-wide (LLEN rayfarm:queued-tiles)",
                                 value=self.farm.queued_tiles())
+        by_priority = GaugeMetricFamily("rayfarm_queue_depth_by_priority", "tiles queued, by their job's priority",
+                                        labels=["priority"])
+        for priority, n in sorted(totals["queued_by_priority"].items()):
+            by_priority.add_metric([priority], n)
+        yield by_priority
+        yield CounterMetricFamily("rayfarm_lease_expiries", "tile leases that ran out (worker died or hung)",
+                                  value=self.farm.lease_expiries())
+        hits = CounterMetricFamily("rayfarm_bvh_cache_hits", "BVH cache hits by tier, over the live workers",
+                                   labels=["tier"])
+        for tier, n in totals["bvh_hits"].items():
+            hits.add_metric([tier], n)
+        yield hits
+        yield CounterMetricFamily("rayfarm_bvh_builds", "BVHs built (cache misses), over the live workers",
+                                  value=totals["bvh_builds"])
         for family, text in (("jobs", "jobs by state"), ("workers", "workers by state")):
             g = GaugeMetricFamily(f"rayfarm_{family}", text, labels=["state"])
             for label, n in totals[family].items():

@@ -17,8 +17,8 @@ from rayfarm.queue.codec import decode, encode, sha256_hex, text
 from rayfarm.queue.keys import (
     DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
     drained_streams_key, ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key,
-    jobs_key, outputs_index_key, queued_tiles_key, renders_key, scene_key, scenes_seen_key, stores_key,
-    submitted_stream, tiles_stream, written_key
+    jobs_key, lease_expiries_key, outputs_index_key, queued_tiles_key, renders_key, scene_key, scenes_seen_key,
+    stores_key, submitted_stream, tiles_stream, written_key
 )
 from rayfarm.queue.tiles import count_queued, tile_entry
 
@@ -298,6 +298,11 @@ class JobsMixin:
         """In ``pipe``: delete the job's tiles stream, its queued tiles leaving the farm's
         queue depth with it (:data:`~rayfarm.queue.scripts.DROP_TILES`)."""
         self._drop_tiles(keys=[tiles_stream(job_id), queued_tiles_key()], args=[WORKERS_GROUP], client=pipe)
+
+    def lease_expiries(self) -> int:
+        """Tile leases that ran out, farm-wide, since the farm's Redis began
+        (:func:`lease_expiries_key`)."""
+        return int(self.r.get(lease_expiries_key()) or 0)
 
     def queued_tiles(self) -> int:
         """The farm's queue depth: tiles of every job queued and not yet delivered (the

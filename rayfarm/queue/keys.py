@@ -280,6 +280,12 @@ def events_stream(job_id: str) -> str:
     return f"{PREFIX}:job:{job_id}:events"
 
 
+def lease_expiries_key() -> str:
+    """Farm-wide count of tile leases that ran out (INCR per expiry, never reset: a
+    Prometheus counter; kept when jobs are collected)."""
+    return f"{PREFIX}:stats:lease-expiries"
+
+
 def queued_tiles_key() -> str:
     """List with one element per queued tile (not yet delivered to a worker) of every job:
     LLEN is the farm's queue depth, the signal KEDA's ``redis`` scaler reads (tiles live in

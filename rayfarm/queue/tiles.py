@@ -12,7 +12,8 @@ from rayfarm.failure import is_last_attempt
 from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
     EXPAND_BATCH_QUEUED, REAPER_CONSUMER, WORKERS_GROUP, attempts_key, dead_key, drained_streams_key, errors_key,
-    events_stream, frame_tiles_key, frames_stream, job_key, queued_tiles_key, renders_key, stores_key, tile_id,
+    events_stream, frame_tiles_key, frames_stream, job_key, lease_expiries_key, queued_tiles_key, renders_key,
+    stores_key, tile_id,
     tile_result_key, tiles_stream, written_key
 )
 from rayfarm.queue.scripts import CLAIM_TILE, STORE_TILE
@@ -212,6 +213,7 @@ class TilesMixin:
                     self.requeue(claim, error=lost)
                     requeued += 1
                     outcome = "requeued"
+                self.r.incr(lease_expiries_key())
                 self.record_event(job_id, "lease-expired", tile=claim.tile_id, attempt=attempts, outcome=outcome)
             if start == "0-0":
                 return requeued, dead

@@ -82,3 +82,36 @@ def test_metrics_of_an_empty_farm_are_zero(redis_url):
     m = _samples(TestClient(create_app(q.FarmQueue(connect(redis_url)))).get("/metrics").text)
     assert m[("rayfarm_tiles_done_total",)] == 0 and m[("rayfarm_queue_depth",)] == 0
     assert m[("rayfarm_workers", ("state", "active"))] == 0
+
+
+def test_queue_depth_by_priority_lease_expiries_and_bvh_cache_counters(redis_url, tmp_path):
+    """Queued tiles by job priority (two jobs, priorities written into the job hashes),
+    lease expiries counted once per expired lease (a claim whose worker never extends
+    it, reaped with lease 0), and the live workers' BVH counters summed by tier."""
+    from rayfarm.scheduler.service import Scheduler
+    from rayfarm.scheduler.submit import submit_job
+    from tests.scheduler.farm_helpers import make_job
+
+    for name in "ab":
+        (tmp_path / name).mkdir()
+    client = connect(redis_url)
+    farm = q.FarmQueue(client)
+    a = submit_job(farm, make_job(tmp_path / "a", name="a", frames="1-2", priority=80))  # 12 tiles
+    b = submit_job(farm, make_job(tmp_path / "b", name="b", frames="1", priority=20))  # 6 tiles
+    Scheduler(client, out_root=tmp_path).tick()
+    before = _samples(TestClient(create_app(farm)).get("/metrics").text).get(("rayfarm_lease_expiries_total",))
+    farm.claim(a, "w-dead")
+    farm.claim(b, "w-dead")
+    assert farm.reclaim_expired(a, lease_s=0.0, max_attempts=3) == (1, 0)
+    assert farm.reclaim_expired(b, lease_s=0.0, max_attempts=3) == (1, 0)
+    farm.heartbeat("w-1", {"state": "idle", "beat_every_s": 10.0, "bvh_hits_memory": 5, "bvh_hits_disk": 2,
+                           "bvh_hits_redis": 1, "bvh_builds": 3}, ttl_s=60)
+    farm.heartbeat("w-2", {"state": "idle", "beat_every_s": 10.0, "bvh_hits_memory": 4, "bvh_builds": 1}, ttl_s=60)
+    m = _samples(TestClient(create_app(farm)).get("/metrics").text)
+    assert m[("rayfarm_queue_depth_by_priority", ("priority", "80"))] == 12
+    assert m[("rayfarm_queue_depth_by_priority", ("priority", "20"))] == 6
+    assert m[("rayfarm_lease_expiries_total",)] == (before or 0) + 2
+    assert m[("rayfarm_bvh_cache_hits_total", ("tier", "memory"))] == 9
+    assert m[("rayfarm_bvh_cache_hits_total", ("tier", "disk"))] == 2
+    assert m[("rayfarm_bvh_cache_hits_total", ("tier", "redis"))] == 1
+    assert m[("rayfarm_bvh_builds_total",)] == 4
