@@ -168,7 +168,8 @@ def unpremultiply(rgba) -> np.ndarray:
     x = np.array(rgba, dtype=np.float32)
     alpha = x[..., 3:4]
     partial = (alpha > 0.0) & (alpha < 1.0)
-    np.divide(x[..., :3], alpha, out=x[..., :3], where=partial)
+    with np.errstate(over="ignore"):  # colour over a tiny alpha: inf, which the encode clamps to 1
+        np.divide(x[..., :3], alpha, out=x[..., :3], where=partial)
     return x
 
 

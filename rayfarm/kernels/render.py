@@ -42,6 +42,7 @@ BUILD_OPTIONS = ("-cl-std=CL1.2",)
 NO_HIT = 0xFFFFFFFF
 
 _kernels = {}
+_program_kernels = {}  # (id of a program device.py keeps, kernel name) -> the kernel
 _cell_buffers = {}
 _dummy_buffers = {}
 # A pyopencl Kernel holds its arguments: setting them and enqueueing must not
@@ -287,7 +288,11 @@ def kernel_for(device, name: str, features: KernelFeatures):
     found = _kernels.get(key)
     if found is None:
         program = devmod.build_program(device, kernel_source(features), BUILD_OPTIONS)
-        found = _kernels[key] = (program, getattr(program, name))  # keep program alive with its kernel
+        # features that make the same source share one program: retrieve its kernel once
+        kernel = _program_kernels.get((id(program), name))
+        if kernel is None:
+            kernel = _program_kernels[(id(program), name)] = getattr(program, name)
+        found = _kernels[key] = (program, kernel)  # keep program alive with its kernel
     return found[1]
 
 

@@ -48,6 +48,24 @@ def rayfarm(*args, timeout=180, env=None):
                           timeout=timeout, env=env)
 
 
+def render_job(redis_url: str, tmp_path, name: str) -> None:
+    """``rayfarm render`` of :func:`job_toml` ``name`` to the end on ``redis_url``, one worker."""
+    spec = tmp_path / f"{name}.toml"
+    spec.write_text(job_toml(name))
+    done = rayfarm("render", str(spec), "--redis", redis_url, "--out-root", str(tmp_path), "--workers", "1",
+                   "--cache-dir", str(tmp_path / "cache"))
+    assert done.returncode == 0, done.stderr
+
+
+def submit_job(redis_url: str, tmp_path, name: str, **job) -> str:
+    """``rayfarm submit`` of :func:`job_toml` ``name`` (``job``: its other arguments); the job id."""
+    spec = tmp_path / f"{name}.toml"
+    spec.write_text(job_toml(name, **job))
+    submitted = rayfarm("submit", str(spec), "--redis", redis_url, "--out-root", str(tmp_path))
+    assert submitted.returncode == 0, submitted.stderr
+    return submitted.stdout.strip()
+
+
 def tile_blob(rays: int = 16) -> bytes:
     """A stored tile's bytes (4 x 4 RGBA zeros)."""
     from rayfarm.tileformat import encode_tile

@@ -10,7 +10,7 @@ from starlette.testclient import TestClient
 from rayfarm import queue as q
 from rayfarm.dashboard.app import create_app
 from rayfarm.redisconn import connect
-from tests.dashboard.helpers import TILES_PER_FRAME, TOKEN, job_toml, rayfarm, tile_blob
+from tests.dashboard.helpers import TILES_PER_FRAME, TOKEN, rayfarm, render_job, submit_job, tile_blob
 
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
@@ -18,11 +18,7 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 @pytest.fixture
 def rendered(redis_url, tmp_path):
     """A Redis holding job ``dash`` rendered to the end (2 frames) by ``rayfarm render``."""
-    spec = tmp_path / "dash.toml"
-    spec.write_text(job_toml("dash"))
-    done = rayfarm("render", str(spec), "--redis", redis_url, "--out-root", str(tmp_path), "--workers", "1",
-                   "--cache-dir", str(tmp_path / "cache"))
-    assert done.returncode == 0, done.stderr
+    render_job(redis_url, tmp_path, "dash")
     return redis_url, tmp_path
 
 
@@ -97,11 +93,7 @@ def test_unknown_jobs_are_404(redis_url):
 
 
 def test_actions_need_the_token_and_do_what_the_cli_does(redis_url, tmp_path):
-    spec = tmp_path / "held.toml"
-    spec.write_text(job_toml("held"))
-    submitted = rayfarm("submit", str(spec), "--redis", redis_url, "--out-root", str(tmp_path))
-    assert submitted.returncode == 0, submitted.stderr
-    job_id = submitted.stdout.strip()
+    job_id = submit_job(redis_url, tmp_path, "held")
     farm = q.FarmQueue(connect(redis_url))
     api = _client(redis_url)
 

@@ -20,7 +20,7 @@ import pytest
 from rayfarm import queue as q
 from rayfarm.redisconn import connect
 from tests.conftest import REPO
-from tests.dashboard.helpers import TOKEN, job_toml, rayfarm
+from tests.dashboard.helpers import TOKEN, submit_job
 
 CHROMIUM = Path("/usr/bin/chromium")
 WAIT_MS = 60_000  # the deadline of each wait in the page
@@ -83,12 +83,8 @@ def farm(redis_url, tmp_path):
 def test_a_running_job_in_the_browser(farm, redis_url, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright (no browser download)")
     base, out = farm
-    spec = tmp_path / "watched.toml"
     # 60 frames of 24 tiles: far longer than the test, which cancels it
-    spec.write_text(job_toml("watched", frames="1-60", width=96, height=64, samples=256))
-    submitted = rayfarm("submit", str(spec), "--redis", redis_url, "--out-root", str(tmp_path))
-    assert submitted.returncode == 0, submitted.stderr
-    job_id = submitted.stdout.strip()
+    job_id = submit_job(redis_url, tmp_path, "watched", frames="1-60", width=96, height=64, samples=256)
     queue = q.FarmQueue(connect(redis_url))
 
     with sync_api.sync_playwright() as pw:

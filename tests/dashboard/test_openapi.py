@@ -9,7 +9,7 @@ from starlette.testclient import TestClient
 from rayfarm import queue as q
 from rayfarm.dashboard.app import create_app
 from rayfarm.redisconn import connect
-from tests.dashboard.helpers import TOKEN, job_toml, rayfarm
+from tests.dashboard.helpers import TOKEN, render_job
 
 
 def _check(schema: dict, value, where: str) -> None:
@@ -38,11 +38,7 @@ def _check(schema: dict, value, where: str) -> None:
 
 @pytest.fixture
 def farm_url(redis_url, tmp_path):
-    spec = tmp_path / "api.toml"
-    spec.write_text(job_toml("api"))
-    done = rayfarm("render", str(spec), "--redis", redis_url, "--out-root", str(tmp_path), "--workers", "1",
-                   "--cache-dir", str(tmp_path / "cache"))
-    assert done.returncode == 0, done.stderr
+    render_job(redis_url, tmp_path, "api")
     return redis_url
 
 

@@ -15,7 +15,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from rayfarm import queue as q
 from rayfarm.redisconn import connect
 from tests.conftest import REPO
-from tests.dashboard.helpers import TILES_PER_FRAME, job_toml, rayfarm
+from tests.dashboard.helpers import TILES_PER_FRAME, submit_job
 
 DEADLINE_S = 120.0
 
@@ -60,11 +60,7 @@ def test_worker_and_scheduler_histograms_count_a_real_job(redis_url, tmp_path):
                  ("worker", ["worker", "--metrics-port", str(wport), "--cache-dir", str(tmp_path)]),
                  ("scheduler", ["scheduler", "--metrics-port", str(sport), "--out-root", str(tmp_path)]))]
     try:
-        spec = tmp_path / "timed.toml"
-        spec.write_text(job_toml("timed"))
-        submitted = rayfarm("submit", str(spec), "--redis", redis_url, "--out-root", str(tmp_path))
-        assert submitted.returncode == 0, submitted.stderr
-        job_id = submitted.stdout.strip()
+        job_id = submit_job(redis_url, tmp_path, "timed")
         farm = q.FarmQueue(connect(redis_url))
         _until(lambda: farm.state(job_id) == q.DONE, "job done", procs)
         worker = _until(lambda: _scrape(wport), "worker metrics", procs)
