@@ -32,6 +32,9 @@ MAX_OBJECTS = 100_000  # [[object]] tables per job
 MAX_OBJECT_KEYS = 10_000  # keys per object
 MAX_CAMERA_KEYS = 10_000
 MAX_SCENE_BYTES = 400 * 2**20  # one mesh blob; Redis strings cap at 512 MiB
+# Triangles in one scene. Kernels index nodes and triangles with 32-bit ints, and a
+# binary tree of n triangles has 2n - 1 nodes, so n must stay below 2**30.
+MAX_SCENE_TRIANGLES = 2**30 - 1
 MAX_MESH_FILE_BYTES = 8 * 2**30  # a mesh file, checked before it is read
 # Texels in one texture, checked before it is decoded: 8192 x 8192 is 1 GiB of float32
 # RGBA (a mesh blob over MAX_SCENE_BYTES is refused at submit anyway).
@@ -42,3 +45,14 @@ MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first
 MAX_NAME_LENGTH = 64
 MAX_NAME_BYTES = 255  # one path component, the usual filesystem limit (NAME_MAX)
 MAX_PATH_BYTES = 4096  # a whole output path (PATH_MAX)
+
+
+def check_scene_triangles(triangles: int, what: str) -> None:
+    """A SceneError naming ``what`` (a file, a scene) when ``triangles`` is past
+    :data:`MAX_SCENE_TRIANGLES`. Loaders call this as soon as a header tells the count,
+    before the geometry is read."""
+    from rayfarm.errors import SceneError
+
+    if triangles > MAX_SCENE_TRIANGLES:
+        raise SceneError(f"{what}: {triangles:,} triangles is over the {MAX_SCENE_TRIANGLES:,} "
+                         "MAX_SCENE_TRIANGLES limit (32-bit node and triangle indices)")
