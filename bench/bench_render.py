@@ -109,6 +109,20 @@ class DeviceRays:
 
         return run
 
+    def closest_packets(self):
+        """Callable tracing every ray for the closest hit in packets of 16 (wide layout)."""
+        from rayfarm.kernels import render
+
+        s, f = self.scene, self.frame
+        k = render.kernel_for(s.device, "closest_hit_packets", render.scene_features(s, f, packets=True))
+        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t, self.leaf, self.slot)
+
+        def run():
+            k(s.queue, render.ray_packet_launch(self.n), (render.PACKET_GROUP,), *args)
+            s.queue.finish()
+
+        return run
+
     def any(self, traversal):
         """Callable tracing every ray for any hit with ``traversal`` (tmax in origin.w)."""
         from rayfarm.kernels import render
@@ -251,7 +265,8 @@ def bench_scene(name, entry, args, threads):
                               sampler="cosine", ao_radius=float(entry["ao_radius"]), albedo=1.0, tile=args.width)
     frame = Tile(0, 0, args.width, args.height)
     rays = render.export_rays(scene, camera, settings, frame)
-    prim_d = rays["primary_dir"]
+    # 4 x 4 pixel blocks in a row, the packets' order (every side traces the same order)
+    prim_d = np.ascontiguousarray(block_order(rays["primary_dir"], args.width, args.height))
     prim_o = np.ascontiguousarray(np.broadcast_to(rays["primary_origin"], prim_d.shape), dtype=np.float32)
     ao_o, ao_d, ao_t = rays["ao_origin"], rays["ao_dir"], rays["ao_tmax"]
     out = {"scene": name, "triangles": len(mesh.triangles), "primary": len(prim_d), "ao": len(ao_d),
@@ -267,6 +282,7 @@ def bench_scene(name, entry, args, threads):
         "prim_B": (len(prim_d), prim.closest("ordered")),
         "prim_A": (len(prim_d), prim.closest("skip")),
         "prim_W": (len(prim_d), prim_w.closest("ordered")),
+        "prim_P": (len(prim_d), prim_w.closest_packets()),
         "ao_A": (len(ao_d), ao.any("skip")),
         "ao_B": (len(ao_d), ao.any("ordered")),
         "ao_W": (len(ao_d), ao_w.any("skip")),
@@ -276,8 +292,9 @@ def bench_scene(name, entry, args, threads):
         "ao_embree_1t": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, 1, "OCCLUDED", ao_t)),
     }
     # the farm's path: render_tile on the whole frame (camera + AO rays in one kernel)
-    for tr, key, sc in (("ordered", "B", scene), ("skip", "A", scene), ("ordered", "W", wide)):
-        s = RenderSettings(**{**settings.__dict__, "traversal": tr})
+    for tr, key, sc, packets in (("ordered", "B", scene, False), ("skip", "A", scene, False),
+                                 ("ordered", "W1", wide, False), ("ordered", "W", wide, True)):
+        s = RenderSettings(**{**settings.__dict__, "traversal": tr, "packets": packets})
         rays_traced = render.render_tile(sc, camera, s, frame)[1].rays
         runs[f"tile_{key}"] = (rays_traced, lambda s=s, sc=sc: render.render_tile(sc, camera, s, frame))
     # interleaved rounds: a burst of load from other processes hits every variant alike
@@ -307,11 +324,17 @@ def bench_scene(name, entry, args, threads):
     # the wide walk answers exactly as the seed's (tests/kernels/test_wide.py); checked here too
     out["wide_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d)[1], seed_leaf)
                             and np.array_equal(render.any_hit(wide, np.c_[ao_o, ao_t], ao_d), occluded))
+    out["packets_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d, packets=True)[1], seed_leaf))
 
     image, _ = render_tiles(PreparedScene(scene), SceneLayout.single(name), camera,
                             RenderSettings(**{**settings.__dict__, "samples": 32, "albedo": "materials", "tile": 64}))
     write_still(image, DOCS / f"render_{name}.png")
     return out
+
+
+def block_order(rows, width, height):
+    """Per-pixel rows (row-major, width x height) reordered into 4 x 4 blocks."""
+    return rows.reshape(height // 4, 4, width // 4, 4, -1).transpose(0, 2, 1, 3, 4).reshape(width * height, -1)
 
 
 RING_COUNTS = (16, 64, 256)
@@ -403,23 +426,29 @@ def table(rows, args, threads) -> str:
         "Wide layout (the default: 4 children per node, up to 4 triangles per leaf, float4 lanes; "
         "bvh_cache/wide.py), the same rays and the same Embree runs. \"Same\" = every closest hit and "
         "any-hit answer equal to the seed layout's (bit for bit). Goals: primary and AO ≥ 1.0× Embree; "
-        "render_tile ≥ 1.7× today's kernels (the seed layout, B).",
+        "render_tile ≥ 1.7× today's kernels (the seed layout, B). Packets: primary rays 16 at a time, "
+        "4 × 4 pixel blocks (kernels/packets.cl; the default on CPU devices); `render_tile wide` uses them for "
+        "its primary rays, `1 ray` is the same kernel with one primary ray per work-item. Primary rays are in "
+        "4 × 4 block order for every column.",
         "",
-        "| scene | wide prim | Embree prim (call; embreex ns/ray) | wide/Embree prim | wide/seed B prim | wide AO "
+        "| scene | wide prim | wide packets prim | Embree prim (call; embreex ns/ray) | wide/Embree prim "
+        "| packets/Embree prim | packets/wide prim | wide/seed B prim | wide AO "
         "| Embree AO (call; embreex ns/ray) | wide/Embree AO | wide/seed A AO "
-        "| render_tile wide | render_tile wide / seed B | same as seed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| render_tile wide (1 ray) | render_tile wide / seed B | packets / 1 ray | same as seed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
-            f"| {r['scene']} | {r['prim_W'] / m:.2f} "
+            f"| {r['scene']} | {r['prim_W'] / m:.2f} | {r['prim_P'] / m:.2f} "
             f"| {r['prim_embree'] / m:.2f} ({r['prim_embree_call'] / m:.2f}; {r['prim_embree_floor_ns']:.0f}) "
-            f"| {r['prim_W'] / r['prim_embree']:.2f} "
+            f"| {r['prim_W'] / r['prim_embree']:.2f} | {r['prim_P'] / r['prim_embree']:.2f} "
+            f"| {r['prim_P'] / r['prim_W']:.2f} "
             f"| {r['prim_W'] / r['prim_B']:.2f} | {r['ao_W'] / m:.2f} "
             f"| {r['ao_embree'] / m:.2f} ({r['ao_embree_call'] / m:.2f}; {r['ao_embree_floor_ns']:.0f}) "
             f"| {r['ao_W'] / r['ao_embree']:.2f} "
-            f"| {r['ao_W'] / r['ao_A']:.2f} | {r['tile_W'] / m:.2f} | {r['tile_W'] / r['tile_B']:.2f} "
-            f"| {'yes' if r['wide_same'] else '**no**'} |"
+            f"| {r['ao_W'] / r['ao_A']:.2f} | {r['tile_W'] / m:.2f} ({r['tile_W1'] / m:.2f}) "
+            f"| {r['tile_W'] / r['tile_B']:.2f} | {r['tile_W'] / r['tile_W1']:.2f} "
+            f"| {'yes' if r['wide_same'] and r['packets_same'] else '**no**'} |"
         )
     lines += ["", "Views measured: " + ", ".join(f"`docs/render_{r['scene']}.png`" for r in rows) + "."]
     lines += ["", "Ring sampler bias on the analytic AO cases (tests/kernels/_analytic.py; 16×16 pixels at one "
@@ -469,17 +498,20 @@ def json_row(r: dict) -> dict:
     m = 1e6
     return {
         "scene": r["scene"],
-        "primary_mrays": round(r["prim_W"] / m, 4),
+        "primary_mrays": round(r["prim_P"] / m, 4),
+        "primary_single_ray_mrays": round(r["prim_W"] / m, 4),
         "ao_mrays": round(r["ao_W"] / m, 4),
         "embree_primary_mrays": round(r["prim_embree"] / m, 4),
         "embree_ao_mrays": round(r["ao_embree"] / m, 4),
         "embreex_overhead_ns_per_ray": {"primary": round(r["prim_embree_floor_ns"], 1),
                                         "ao": round(r["ao_embree_floor_ns"], 1)},
-        "primary_vs_embree": round(r["prim_W"] / r["prim_embree"], 4),
+        "primary_vs_embree": round(r["prim_P"] / r["prim_embree"], 4),
+        "primary_single_ray_vs_embree": round(r["prim_W"] / r["prim_embree"], 4),
         "ao_vs_embree": round(r["ao_W"] / r["ao_embree"], 4),
         "seed_primary_mrays": round(r["prim_B"] / m, 4),
         "seed_ao_mrays": round(r["ao_A"] / m, 4),
         "render_tile_vs_seed": round(r["tile_W"] / r["tile_B"], 4),
+        "render_tile_packets_vs_single_ray": round(r["tile_W"] / r["tile_W1"], 4),
     }
 
 

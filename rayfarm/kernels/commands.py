@@ -61,6 +61,8 @@ def register(subparsers) -> None:
     p.add_argument("--frame", type=int, default=0, help="frame number (feeds the random hash)")
     p.add_argument("--tile", type=int, default=DEFAULTS.tile, help="tile edge in output pixels")
     p.add_argument("--traversal", default=DEFAULTS.traversal, help="closest-hit traversal: ordered | skip")
+    p.add_argument("--no-packets", dest="packets", action="store_false",
+                   help="trace one primary ray per work-item instead of 4x4 packets (the same image; for comparison)")
     p.add_argument("--device", help="OpenCL device index or name substring (default: PoCL CPU)")
     p.add_argument("--builder", default="sweep", help="BVH builder: sweep | binned | median")
     p.add_argument("--layout", default=DEFAULT_LAYOUT,
@@ -228,7 +230,7 @@ def _settings(args, entry) -> RenderSettings:
     table = dict(
         width=args.width, height=args.height, supersampling=args.supersampling, tile=args.tile,
         ao_radius=radius, albedo=albedo, background=list(args.background), seed=args.seed,
-        traversal=args.traversal, pixel_jitter=bool(args.pixel_jitter),
+        traversal=args.traversal, pixel_jitter=bool(args.pixel_jitter), packets=bool(args.packets),
     )
     # only the sampling options given, so a preset or a target can fill in the rest
     optional = dict(samples=args.samples, sampler=args.sampler, quality=args.quality,

@@ -20,6 +20,10 @@ settings and its scene:
   ``wide`` (bvh_cache/wide.py); a top level is always in the seed layout;
 * ``traversal`` / ``any_traversal``: closest-hit and any-hit traversal of the seed
   layout, B (``ordered``) or A (``skip``);
+* ``packets``: primary rays traced 16 at a time, a 4 x 4 block of subpixels per
+  work-item (kernels/packets.cl); only on the wide layout, single-level, and only where
+  :func:`rayfarm.kernels.render.scene_features` finds a CPU device (16 rays of private
+  state per work-item is what a CPU core wants and a GPU does not);
 * ``stack_size`` / ``tlas_stack_size``: traversal B's stacks, bucketed to powers of
   two (:func:`stack_bucket`), so a new tree depth does not cost a compile;
 * ``passes``: the AOV passes (:mod:`rayfarm.passes`) the render kernels also write,
@@ -37,6 +41,7 @@ from rayfarm.errors import JobSpecError
 TRAVERSALS = {"ordered": 1, "skip": 0}  # B (near child first) or A (the seed's skip)
 LAYOUTS = {name: int(name == "wide") for name in LAYOUT_NAMES}  # RF_WIDE
 MIN_STACK = 16
+PACKET_RAYS = 16  # RF_PACKET: rays per packet (packets.cl is written for float16 lanes)
 
 
 def stack_bucket(depth: int) -> int:
@@ -63,6 +68,7 @@ class KernelFeatures:
     stack_size: int = 64
     tlas_stack_size: int = MIN_STACK
     passes: tuple = ()
+    packets: bool = False
 
     def __post_init__(self):
         for name in (self.traversal, self.any_traversal):
@@ -72,6 +78,8 @@ class KernelFeatures:
             raise JobSpecError(f"unknown BVH layout {self.layout!r}; choose one of {', '.join(LAYOUTS)}")
         if self.affine and not self.two_level:
             raise ValueError("affine instance transforms need the two-level kernels")
+        if self.packets and (self.layout != "wide" or self.two_level):
+            raise ValueError("packets need the wide layout and a single-level scene")
         try:  # canonical, so two orders of one set of passes are one program
             object.__setattr__(self, "passes", aov.canonical(self.passes))
         except ValueError as exc:
@@ -96,6 +104,8 @@ class KernelFeatures:
             f"#define RF_PIXEL_JITTER {int(bool(self.pixel_jitter))}",
             f"#define RF_TWO_LEVEL {int(bool(self.two_level))}",
             f"#define RF_AFFINE {int(bool(self.affine))}",
+            f"#define RF_PACKETS {int(bool(self.packets))}",
+            f"#define RF_PACKET {PACKET_RAYS}",
             *aov_switches(self.passes),
         ]
 
@@ -103,7 +113,7 @@ class KernelFeatures:
         """The fields as a tuple: equal keys mean the same program."""
         return (self.sampler, self.layout, self.traversal, self.any_traversal, self.two_level, self.affine,
                 self.radius_finite, self.grey, self.textures, self.vertex_colours, self.pixel_jitter,
-                int(self.stack_size), int(self.tlas_stack_size), self.passes)
+                int(self.stack_size), int(self.tlas_stack_size), self.passes, self.packets)
 
 
 def aov_switches(passes) -> list:

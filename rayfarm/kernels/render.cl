@@ -172,10 +172,12 @@ inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key,
 #define RF_AOV_KERNEL_PARAMS , __global float* aov, const float4 aov_origin
 #define RF_AOV_PARAMS , __global float* aov, float4 aov_origin, uint aov_idx, int aov_write
 #define RF_AOV_TO(idx, write) , aov, aov_origin, (idx), (write)
+#define RF_AOV_FORWARD , aov, aov_origin /* a kernel's AOV arguments, passed on */
 #else
 #define RF_AOV_KERNEL_PARAMS
 #define RF_AOV_PARAMS
 #define RF_AOV_TO(idx, write)
+#define RF_AOV_FORWARD
 #endif
 
 /* Every requested pass's value for a subpixel whose primary ray missed. */
@@ -229,19 +231,21 @@ inline void rf_store_hit_aovs(RF_SCENE_PARAMS, __global float* o, float4 cam_o, 
 #endif
 }
 
-/* The primary hit of subpixel (X, Y) through the point `point_key` picks in it: the
+/* The primary ray of subpixel (X, Y) through the point `point_key` picks in it. */
+inline rf_ray rf_primary_ray(float4 cam_o, float4 cam_f, float4 cam_r, float4 cam_u, uint X, uint Y, uint WS,
+                             uint HS, uint point_key)
+{
+    return rf_make_ray(cam_o.xyz, rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS, rf_subpixel_offset(point_key)));
+}
+
+/* What a primary ray's closest hit (leaf, slot; leaf RF_NO_HIT on a miss) gives: the
  * AO ray origin (w = 1) and the unit normal facing the ray, and the albedo; on a miss
  * origin.w = 0 and the colour is the background. Returns whether it hit. With AOV
  * passes and aov_write, the subpixel's surface passes go to aov[aov_idx]. */
-inline int rf_primary_hit(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, float4 cam_o, float4 cam_f, float4 cam_r,
-                          float4 cam_u, uint X, uint Y, uint WS, uint HS, uint point_key, float grey,
-                          float4 background, float4* origin, float4* normal, float4* colour RF_AOV_PARAMS)
+inline int rf_primary_shade(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, float4 cam_o, float4 cam_f, const rf_ray* ray,
+                            uint leaf, uint slot, float grey, float4 background, float4* origin, float4* normal,
+                            float4* colour RF_AOV_PARAMS)
 {
-    float3 dir = rf_camera_dir(cam_f, cam_r, cam_u, X, Y, WS, HS, rf_subpixel_offset(point_key));
-    rf_ray ray = rf_make_ray(cam_o.xyz, dir);
-    float best_t = INFINITY;
-    uint slot;
-    uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
     if (leaf == RF_NO_HIT) {
         *origin = (float4)(0.0f);
         *normal = (float4)(0.0f, 0.0f, 1.0f, 0.0f);
@@ -253,16 +257,30 @@ inline int rf_primary_hit(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, float4 cam_o, floa
         return 0;
     }
     float3 p, p_abs, n;
-    rf_scene_surface(RF_SCENE_ARGS, slot, leaf, &ray, &p, &p_abs, &n);
-    *origin = (float4)(rf_offset_ray(p, p_abs, n, ray.d), 1.0f);
+    rf_scene_surface(RF_SCENE_ARGS, slot, leaf, ray, &p, &p_abs, &n);
+    *origin = (float4)(rf_offset_ray(p, p_abs, n, ray->d), 1.0f);
     *normal = (float4)(n, 0.0f);
-    *colour = (float4)(rf_surface_albedo(RF_SCENE_ARGS, RF_SURFACE_ARGS, slot, leaf, &ray, grey), 1.0f);
+    *colour = (float4)(rf_surface_albedo(RF_SCENE_ARGS, RF_SURFACE_ARGS, slot, leaf, ray, grey), 1.0f);
 #if RF_AOV_FLOATS > 0
     if (aov_write)
         rf_store_hit_aovs(RF_SCENE_ARGS, aov + aov_idx * RF_AOV_FLOATS, cam_o, cam_f, aov_origin, p, n, colour->xyz,
                           slot);
 #endif
     return 1;
+}
+
+/* The primary hit of subpixel (X, Y) through the point `point_key` picks in it
+ * (rf_primary_ray, its closest hit, rf_primary_shade). */
+inline int rf_primary_hit(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, float4 cam_o, float4 cam_f, float4 cam_r,
+                          float4 cam_u, uint X, uint Y, uint WS, uint HS, uint point_key, float grey,
+                          float4 background, float4* origin, float4* normal, float4* colour RF_AOV_PARAMS)
+{
+    rf_ray ray = rf_primary_ray(cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, point_key);
+    float best_t = INFINITY;
+    uint slot;
+    uint leaf = rf_scene_closest(RF_SCENE_ARGS, &ray, &best_t, &slot);
+    return rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &ray, leaf, slot, grey, background, origin,
+                            normal, colour RF_AOV_TO(aov_idx, aov_write));
 }
 
 /* The point key of pass `first` (its first AO sample): pass 0 uses the subpixel's key,
@@ -274,6 +292,64 @@ inline uint rf_point_key(uint key, uint first)
     return first == 0u ? key : rf_mix(key ^ first);
 }
 
+/* The AO and the writes of subpixel idx once its primary hit is shaded (`hit_ok`). */
+RF_INLINE void rf_finish_subpixel(RF_SCENE_PARAMS, __global const float* cells, uint n_samples, float radius,
+                                  uint key, uint idx, int hit_ok, float4 origin, float4 normal, float4 colour,
+                                  float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
+{
+    if (!hit_ok) {
+        out[idx] = (float4)(colour.xyz, background.w);
+        hit[idx] = 0;
+        return;
+    }
+    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normal.xyz, key, 0u, n_samples, cells, radius);
+    out[idx] = (float4)(colour.xyz * ao, 1.0f);
+    hit[idx] = 1;
+#if RF_AOV_AO >= 0
+    aov[idx * RF_AOV_FLOATS + RF_AOV_AO] = ao;
+#endif
+}
+
+#if RF_PACKETS
+/* One 4 x 4 block of subpixels per work-item (global size ceil(ws / 4), ceil(hs / 4)):
+ * the 16 primary rays as one packet (packets.cl), then each subpixel's shading and AO
+ * as below. The same values as one subpixel per work-item, bit for bit. */
+__kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
+                          __global const float* cells, const uint n_samples,
+                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
+                          const uint x0s, const uint y0s, const uint ws, const uint hs,
+                          const uint WS, const uint HS, const uint k,
+                          const uint seed, const uint frame, const float radius, const float grey,
+                          const float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
+{
+    uint i0 = get_global_id(0) * 4u, j0 = get_global_id(1) * 4u;
+    if (i0 >= ws || j0 >= hs)
+        return;
+    rf_ray rays[RF_PACKET];
+    uint keys[RF_PACKET];
+    uint live = 0u;
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        uint i = min(i0 + (l & 3u), ws - 1u), j = min(j0 + (l >> 2u), hs - 1u);
+        if (i0 + (l & 3u) < ws && j0 + (l >> 2u) < hs)
+            live |= 1u << l;
+        keys[l] = rf_subpixel_key(seed, frame, x0s + i, y0s + j, k);
+        rays[l] = rf_primary_ray(cam_o, cam_f, cam_r, cam_u, x0s + i, y0s + j, WS, HS, keys[l]);
+    }
+    float best_t[RF_PACKET];
+    uint best_leaf[RF_PACKET];
+    rf_closest_packet(nodes, n_nodes, rays, live, best_t, best_leaf);
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        if (!(live & (1u << l)))
+            continue;
+        uint idx = (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
+        float4 origin, normal, colour;
+        int ok = rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &rays[l], best_leaf[l], 0u, grey,
+                                  background, &origin, &normal, &colour RF_AOV_TO(idx, 1));
+        rf_finish_subpixel(RF_SCENE_ARGS, cells, n_samples, radius, keys[l], idx, ok, origin, normal, colour,
+                           background, out, hit RF_AOV_FORWARD);
+    }
+}
+#else
 /* One subpixel per work-item. (x0s, y0s) is the tile origin and (ws, hs) its
  * size, both in subpixels; (WS, HS) is the whole frame in subpixels; k is the
  * supersampling factor. out is (hs, ws) float4: alpha 1 on a hit, background.w (the
@@ -293,19 +369,12 @@ __kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
     uint idx = j * ws + i;
     uint key = rf_subpixel_key(seed, frame, X, Y, k);
     float4 origin, normal, colour;
-    if (!rf_primary_hit(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, key, grey, background,
-                        &origin, &normal, &colour RF_AOV_TO(idx, 1))) {
-        out[idx] = (float4)(colour.xyz, background.w);
-        hit[idx] = 0;
-        return;
-    }
-    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normal.xyz, key, 0u, n_samples, cells, radius);
-    out[idx] = (float4)(colour.xyz * ao, 1.0f);
-    hit[idx] = 1;
-#if RF_AOV_AO >= 0
-    aov[idx * RF_AOV_FLOATS + RF_AOV_AO] = ao;
-#endif
+    int ok = rf_primary_hit(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, cam_r, cam_u, X, Y, WS, HS, key, grey,
+                            background, &origin, &normal, &colour RF_AOV_TO(idx, 1));
+    rf_finish_subpixel(RF_SCENE_ARGS, cells, n_samples, radius, key, idx, ok, origin, normal, colour, background, out,
+                       hit RF_AOV_FORWARD);
 }
+#endif
 
 /* Error-target passes (rayfarm/kernels/adaptive.py), one work-item per entry of
  * `items`: the subpixels (j * ws + i in the tile) of the output pixels still active,
@@ -382,6 +451,37 @@ __kernel void closest_hit_rays(RF_SCENE_PARAMS, __global const float4* origins, 
     slot_out[g] = slot;
     t_out[g] = best_t;
 }
+
+#if RF_PACKETS
+/* closest_hit_rays by packets: rays 16 g .. 16 g + 15 as one packet per work-item
+ * (the caller orders coherent rays together: a 4 x 4 pixel block, say). */
+__kernel void closest_hit_packets(RF_SCENE_PARAMS, __global const float4* origins, __global const float4* dirs,
+                                  const uint n_rays, __global float* t_out, __global uint* leaf_out,
+                                  __global uint* slot_out)
+{
+    uint base = get_global_id(0) * RF_PACKET;
+    if (base >= n_rays)
+        return;
+    rf_ray rays[RF_PACKET];
+    uint live = 0u;
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        uint g = min(base + l, n_rays - 1u);
+        rays[l] = rf_make_ray(origins[g].xyz, dirs[g].xyz);
+        if (base + l < n_rays)
+            live |= 1u << l;
+    }
+    float best_t[RF_PACKET];
+    uint best_leaf[RF_PACKET];
+    rf_closest_packet(nodes, n_nodes, rays, live, best_t, best_leaf);
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        if (live & (1u << l)) {
+            t_out[base + l] = best_t[l];
+            leaf_out[base + l] = best_leaf[l];
+            slot_out[base + l] = 0u;
+        }
+    }
+}
+#endif
 
 /* Any hit in (0, origins.w] by traversal A: 1 if occluded. */
 __kernel void any_hit_rays(RF_SCENE_PARAMS, __global const float4* origins, __global const float4* dirs, const uint n_rays,

@@ -34,11 +34,17 @@ from rayfarm.bvh_cache.tlas import MeshSlot
 from rayfarm.errors import JobSpecError, SceneError
 from rayfarm.kernels import device as devmod
 from rayfarm.kernels import adaptive, samplers, surface
-from rayfarm.kernels.features import TRAVERSALS, KernelFeatures, stack_bucket
+from rayfarm.kernels.features import PACKET_RAYS, TRAVERSALS, KernelFeatures, stack_bucket
 
 KERNEL_DIR = pathlib.Path(__file__).resolve().parent
-KERNEL_FILES = ("intersect.cl", "wide.cl", "samplers.cl", "instances.cl", "surface.cl", "render.cl")
+KERNEL_FILES = ("intersect.cl", "wide.cl", "packets.cl", "samplers.cl", "instances.cl", "surface.cl", "render.cl")
 BUILD_OPTIONS = ("-cl-std=CL1.2",)
+# Work-items per group for the packet kernels (4 x 2 blocks of 4 x 4 subpixels):
+# 8 per group measured fastest (Sibenik primary rays: 8 vs 32 per group, 11.0 vs 9.9
+# Mrays/s per CPU second).
+PACKET_LOCAL = (4, 2)
+PACKET_GROUP = PACKET_LOCAL[0] * PACKET_LOCAL[1]  # the same for 1-D ray packets
+
 NO_HIT = 0xFFFFFFFF
 
 _kernels = {}
@@ -299,6 +305,8 @@ def kernel_for(device, name: str, features: KernelFeatures):
 def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
     """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
     shape = dict(stack_size=scene.stack_size, layout=scene.layout)
+    shape["packets"] = bool(chosen.pop("packets", False)) and scene.layout == "wide" and frame is None \
+        and is_cpu(scene.device)
     if not chosen.get("grey"):  # a grey albedo overrides every surface colour
         shape.update(textures=scene.textured, vertex_colours=scene.coloured)
     if frame is not None:
@@ -315,7 +323,30 @@ def settings_features(settings) -> dict:
         grey=_grey_albedo(settings) is not None,
         pixel_jitter=bool(settings.pixel_jitter),
         passes=tuple(settings.passes),
+        packets=bool(settings.packets),
     )
+
+
+def is_cpu(device) -> bool:
+    """Whether an OpenCL device is a CPU (where packets pay; see features.py)."""
+    return bool(device.type & _cl().device_type.CPU)
+
+
+def tile_launch(features: KernelFeatures, ws: int, hs: int):
+    """render_tile's (global, local) sizes for a (ws x hs) subpixel tile: one work-item
+    per subpixel, or with packets one per 4 x 4 block in groups of PACKET_LOCAL (PoCL's
+    own group size for that kernel crashed its pthread device)."""
+    if not features.packets:
+        return (ws, hs), None
+    lx, ly = PACKET_LOCAL
+    bx, by = -(-ws // 4), -(-hs // 4)
+    return (-(-bx // lx) * lx, -(-by // ly) * ly), PACKET_LOCAL
+
+
+def ray_packet_launch(n: int) -> tuple:
+    """closest_hit_packets' global size for n rays: one work-item per 16, padded to groups."""
+    items = -(-n // PACKET_RAYS)
+    return (max(1, -(-items // PACKET_GROUP)) * PACKET_GROUP,)
 
 
 def _dummy(context):
@@ -476,7 +507,8 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
     k = settings.supersampling
     ws, hs = tile.w * k, tile.h * k
     start = time.perf_counter()
-    kernel = kernel_for(scene.device, "render_tile", scene_features(scene, instances, **settings_features(settings)))
+    features = scene_features(scene, instances, **settings_features(settings))
+    kernel = kernel_for(scene.device, "render_tile", features)
     rgba = np.empty((hs, ws, 4), dtype=np.float32)
     hits = np.empty((hs, ws), dtype=np.uint8)
     out_buf = cl.Buffer(scene.context, cl.mem_flags.WRITE_ONLY, rgba.nbytes)
@@ -487,7 +519,7 @@ def render_tile(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
     args += _frame_args(scene, camera, settings, tile, frame, kernel_origin(scene, camera, instances, translate))
     args += [np.float32(1.0 if grey is None else grey), background_colour(settings), out_buf, hit_buf, *aov_args]
     with _launch_lock:
-        kernel(scene.queue, (ws, hs), None, *args)
+        kernel(scene.queue, *tile_launch(features, ws, hs), *args)
     cl.enqueue_copy(scene.queue, rgba, out_buf)
     cl.enqueue_copy(scene.queue, hits, hit_buf)
     if aovs is not None:
@@ -593,11 +625,13 @@ def _float4(a, w=0.0):
 
 
 def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered", instances: FrameBuffers = None,
-                with_instance=False):
+                with_instance=False, packets=False):
     """Closest hits: (t float32, leaf uint32, input triangle int64 or -1) per ray.
 
     Rays are in the kernel's frame (world for :func:`upload_scene`; camera-relative
     with ``instances``). ``with_instance`` adds the instance index (-1 on a miss).
+    ``packets``: trace rays 16 g .. 16 g + 15 as one packet (kernels/packets.cl) where
+    the kernels can (a wide single-level scene on a CPU), else one by one.
     """
     cl = _cl()
     o, d = _float4(origins), _float4(dirs)
@@ -611,9 +645,14 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered", instanc
     l_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(leaf.nbytes, 4))
     slot = np.empty(n, dtype=np.uint32)
     s_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(slot.nbytes, 4))
-    kernel = kernel_for(scene.device, "closest_hit_rays", scene_features(scene, instances, traversal=traversal))
+    features = scene_features(scene, instances, traversal=traversal, packets=packets)
+    name, size, local = "closest_hit_rays", (n,), None
+    if features.packets:
+        name, size, local = "closest_hit_packets", ray_packet_launch(n), (PACKET_GROUP,)
+    kernel = kernel_for(scene.device, name, features)
     with _launch_lock:
-        kernel(scene.queue, (n,), None, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), t_buf, l_buf, s_buf)
+        kernel(scene.queue, size, local, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), t_buf, l_buf,
+               s_buf)
     cl.enqueue_copy(scene.queue, t, t_buf)
     cl.enqueue_copy(scene.queue, leaf, l_buf)
     cl.enqueue_copy(scene.queue, slot, s_buf)
@@ -673,6 +712,7 @@ def export_rays(scene: SceneBuffers, camera, settings, tile, frame: int = 0, ins
     chosen = settings_features(settings)
     chosen.pop("grey")
     chosen.pop("passes")  # export_rays writes no passes
+    chosen.pop("packets")  # nor traces packets
     kernel = kernel_for(scene.device, "export_rays", scene_features(scene, instances, **chosen))
     origin = kernel_origin(scene, camera, instances, translate)
     args = scene_args(scene, instances) + _frame_args(scene, camera, settings, tile, frame, origin) + bufs

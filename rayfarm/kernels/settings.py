@@ -39,6 +39,10 @@ class RenderSettings:
     # AOV passes (rayfarm/passes.py) in canonical order, written as extra EXR channels.
     # The job spec fills it from [output].passes, render-still from --passes.
     passes: tuple = ()
+    # Trace primary rays 16 at a time (kernels/packets.cl) where the kernels can: the wide
+    # layout, a single-level scene, a CPU device. The same image bit for bit; False keeps
+    # one ray per work-item, for the comparison.
+    packets: bool = True
 
     def to_dict(self) -> dict:
         """JSON-safe dict (inf as the string "inf")."""

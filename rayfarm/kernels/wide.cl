@@ -126,20 +126,23 @@ RF_INLINE void rf_wide_take(int4 ok, float4 t, float4 t_box, uint first, float* 
     if (ok.s3) rf_take_if_nearer(rf_hit_key(t.s3, t_box.s3), first + 3u, best_t, best_leaf);
 }
 
-/* Closest hit: the leaf index (or RF_NO_HIT), its key in *best_t. */
-inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float* best_t)
+/* Closest hit within the subtree at `start` (a node word: node index, or LEAF_BIT |
+ * block), keeping a nearer hit than *best_t / *best_leaf: the packet walk
+ * (packets.cl) finishes single rays from a node with it. */
+inline void rf_closest_wide_from(__global const float4* nodes, uint n_nodes, const rf_ray* r, uint start,
+                                 float* best_t, uint* best_leaf)
 {
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
     uint stack[RF_STACK_SIZE];
     float stack_t[RF_STACK_SIZE];
-    uint sp = 0u, cur = 0u, best_leaf = RF_NO_HIT;
+    uint sp = 0u, cur = start;
     for (;;) {
         if (cur & RF_WIDE_LEAF_BIT) {
             __global const float4* blk = blocks + (cur & ~RF_WIDE_LEAF_BIT) * RF_WIDE_BLOCK_FLOAT4S;
             float4 t, t_box;
             int4 ok = rf_leaf4(blk, r, *best_t, &t, &t_box);
             if (RF_ANY4(ok))
-                rf_wide_take(ok, t, t_box, as_uint4(blk[0]).x, best_t, &best_leaf);
+                rf_wide_take(ok, t, t_box, as_uint4(blk[0]).x, best_t, best_leaf);
         } else {
             __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
             float4 tn;
@@ -148,13 +151,21 @@ inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf
         }
         for (;;) {
             if (sp == 0u)
-                return best_leaf;
+                return;
             --sp;
             if (stack_t[sp] <= *best_t * RF_CULL_SCALE)
                 break;
         }
         cur = stack[sp];
     }
+}
+
+/* Closest hit: the leaf index (or RF_NO_HIT), its key in *best_t. */
+inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float* best_t)
+{
+    uint best_leaf = RF_NO_HIT;
+    rf_closest_wide_from(nodes, n_nodes, r, 0u, best_t, &best_leaf);
+    return best_leaf;
 }
 
 /* Any hit in (0, tmax]. Children in lane order: nearest first was 6-7 % slower on AO

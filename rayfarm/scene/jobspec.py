@@ -910,6 +910,7 @@ RENDER_CHECKS = {
     "seed": lambda p, w, v: _check_int(p, w, v, 0, MAX_SEED, "MAX_SEED"),
     "traversal": lambda p, w, v: _check_choice(p, w, v, TRAVERSALS),
     "pixel_jitter": _check_bool,
+    "packets": _check_bool,
     "background_alpha": lambda p, w, v: _check_number(p, w, v, lo=0.0, hi=1.0),
     "passes": lambda p, w, v: _check_passes(p, w, v),
     "target_error": lambda p, w, v: _check_number(p, w, v, lo=0.0, hi=1.0),

@@ -78,10 +78,10 @@ def random_rays(tris64, n, rng):
     return o.astype(np.float32).astype(np.float64), d.astype(np.float32).astype(np.float64)
 
 
-def check_closest(scene, tris64, o, d, traversal, reference=None):
+def check_closest(scene, tris64, o, d, traversal, reference=None, packets=False):
     """Device closest hit agrees with the reference (default: brute force): same
     triangle unless tied, t close. ``reference`` is (input triangle or -1, t)."""
-    t_dev, _, tri_dev = render.closest_hit(scene, o, d, traversal)
+    t_dev, _, tri_dev = render.closest_hit(scene, o, d, traversal, packets=packets)
     tri_ref, t_ref = reference if reference is not None else brute_closest_hit(tris64, o, d)
     extent = float(np.ptp(tris64.reshape(-1, 3), axis=0).max())
     tol = 1e-5 * extent + 1e-5 * np.where(np.isfinite(t_ref), t_ref, 0)

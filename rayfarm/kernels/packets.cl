@@ -1,0 +1,272 @@
+/* packets.cl: closest hits of 16 coherent rays at once on the wide layout (RF_PACKETS).
+ *
+ * A packet is 16 rays, a 4 x 4 block of primary rays in practice, held as float16
+ * lanes: one node visit tests a child box against all 16 rays in one float16 slab test,
+ * and one leaf visit tests each triangle against all 16. The walk keeps a mask of the
+ * rays that entered each pushed node, and a node with fewer than RF_PACKET_SINGLE_BELOW
+ * rays left is finished ray by ray (rf_closest_wide_from). A packet whose rays do not
+ * share their direction signs and watertight permutation is traced ray by ray from the
+ * root: the packet test picks near planes and sheared axes once for all lanes.
+ *
+ * Exactness: each lane does the single-ray walk's arithmetic (rf_slab4's lane, rf_leaf4's
+ * lane: rf_slab_t and rf_triangle in the same order), the hit key max(t, box entry) and
+ * the tie rule (smaller leaf) do not depend on the walk, and a node is culled only when
+ * every lane would cull it (its smallest entry past the largest lane's best key). So a
+ * packet returns the single-ray walk's closest hit, bit for bit
+ * (tests/kernels/test_packets.py).
+ *
+ * Measured (docs/BENCHMARKS.md, Wide BVH notes): 16 lanes over 8 (float8): Sibenik 11.0
+ * vs 8.1 Mrays/s per CPU second; with leaves tested ray by ray (rf_leaf4 per lane) 8
+ * lanes gained only 10-20 % over single rays. PoCL's pthread device crashed at its own
+ * local size for this kernel (16 rays of private state per work-item): the host launches
+ * it with RF_PACKET_LOCAL work-items per group.
+ */
+
+#if RF_PACKETS
+
+/* Below this many rays a node's subtree is walked ray by ray: 2 measured as fast as 4
+ * and 5 (Sibenik and Conference primary rays, within noise). */
+#define RF_PACKET_SINGLE_BELOW 2
+
+typedef char rf_check_packet[(RF_PACKET == 16) ? 1 : -1];
+
+RF_INLINE float16 rf_pmax_nan(float16 a, float16 b)
+{
+    int16 m = b > a;
+    return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
+}
+
+RF_INLINE float16 rf_pmin_nan(float16 a, float16 b)
+{
+    int16 m = b < a;
+    return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
+}
+
+/* A lane mask (-1 / 0 per lane) as 16 bits, lane l in bit l. */
+RF_INLINE uint rf_pbits(int16 m)
+{
+    int16 b = m & (int16)(1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1024, 2048, 4096, 8192, 16384, 32768);
+    int8 s8 = b.lo | b.hi;
+    int4 s4 = s8.lo | s8.hi;
+    int2 s2 = s4.lo | s4.hi;
+    return (uint)(s2.x | s2.y);
+}
+
+/* 16 bits as a lane mask. */
+RF_INLINE int16 rf_planes(uint bits)
+{
+    return -(((int16)((int)bits) >> (int16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15)) & 1);
+}
+
+RF_INLINE float rf_phmin(float16 v)
+{
+    float8 a = v.lo < v.hi ? v.lo : v.hi;
+    float4 b = a.lo < a.hi ? a.lo : a.hi;
+    float2 c = b.lo < b.hi ? b.lo : b.hi;
+    return c.x < c.y ? c.x : c.y;
+}
+
+RF_INLINE float rf_phmax(float16 v)
+{
+    float8 a = v.lo > v.hi ? v.lo : v.hi;
+    float4 b = a.lo > a.hi ? a.lo : a.hi;
+    float2 c = b.lo > b.hi ? b.lo : b.hi;
+    return c.x > c.y ? c.x : c.y;
+}
+
+RF_INLINE float rf_smin(float a, float b) { return a < b ? a : b; }
+RF_INLINE float rf_smax(float a, float b) { return a > b ? a : b; }
+
+/* A packet's rays as lanes; signs and permutation are shared by all lanes. */
+typedef struct {
+    float16 ox, oy, oz, ix, iy, iz; /* origin, 1 / d */
+    float16 okx, oky, okz;          /* origin on the sheared axes kx, ky, kz */
+    float16 sx, sy, sz;             /* the watertight shear */
+    int nx, ny, nz, kx, ky, kz;
+} rf_packet;
+
+#define RF_PLANES(rays, f)                                                                                          \
+    (float16)(rays[0].f, rays[1].f, rays[2].f, rays[3].f, rays[4].f, rays[5].f, rays[6].f, rays[7].f, rays[8].f,    \
+              rays[9].f, rays[10].f, rays[11].f, rays[12].f, rays[13].f, rays[14].f, rays[15].f)
+
+/* Whether the rays of `live` share direction signs and permutation (the packet test's need). */
+RF_INLINE int rf_packet_uniform(const rf_ray* rays, uint live)
+{
+    uint first = 31u - clz(live & (0u - live)); /* lowest live lane */
+    const rf_ray* a = &rays[first];
+    int same = 1;
+    for (uint l = 0u; l < RF_PACKET; ++l)
+        if (live & (1u << l))
+            same &= (rays[l].perm == a->perm) & (rays[l].neg.x == a->neg.x) & (rays[l].neg.y == a->neg.y) &
+                    (rays[l].neg.z == a->neg.z);
+    return same;
+}
+
+RF_INLINE rf_packet rf_make_packet(const rf_ray* rays, uint first)
+{
+    rf_packet p;
+    p.ox = RF_PLANES(rays, o.x); p.oy = RF_PLANES(rays, o.y); p.oz = RF_PLANES(rays, o.z);
+    p.ix = RF_PLANES(rays, inv_d.x); p.iy = RF_PLANES(rays, inv_d.y); p.iz = RF_PLANES(rays, inv_d.z);
+    p.sx = RF_PLANES(rays, sx); p.sy = RF_PLANES(rays, sy); p.sz = RF_PLANES(rays, sz);
+    p.nx = rays[first].neg.x; p.ny = rays[first].neg.y; p.nz = rays[first].neg.z;
+    p.kx = rays[first].kx; p.ky = rays[first].ky; p.kz = rays[first].kz;
+    p.okx = p.kx == 0 ? p.ox : (p.kx == 1 ? p.oy : p.oz);
+    p.oky = p.ky == 0 ? p.ox : (p.ky == 1 ? p.oy : p.oz);
+    p.okz = p.kz == 0 ? p.ox : (p.kz == 1 ? p.oy : p.oz);
+    return p;
+}
+
+/* One box (near and far planes per axis, by the packet's signs) against every lane:
+ * rf_slab_t per lane, with each lane's own tmax. */
+RF_INLINE int16 rf_packet_slab(float nx, float fx, float ny, float fy, float nz, float fz, const rf_packet* p,
+                               float16 tmax, float16* t_enter)
+{
+    float16 tn = (float16)(0.0f);
+    tn = rf_pmax_nan(tn, ((float16)(nx) - p->ox) * p->ix);
+    tn = rf_pmax_nan(tn, ((float16)(ny) - p->oy) * p->iy);
+    tn = rf_pmax_nan(tn, ((float16)(nz) - p->oz) * p->iz);
+    float16 tf = (float16)(INFINITY);
+    tf = rf_pmin_nan(tf, ((float16)(fx) - p->ox) * p->ix);
+    tf = rf_pmin_nan(tf, ((float16)(fy) - p->oy) * p->iy);
+    tf = rf_pmin_nan(tf, ((float16)(fz) - p->oz) * p->iz);
+    tf = rf_pmin_nan(tmax * RF_CULL_SCALE, tf * RF_SLAB_FAR_SCALE);
+    *t_enter = tn;
+    return tn <= tf;
+}
+
+/* Lane `lane` of a float4 row, lane a loop variable. */
+RF_INLINE float rf_row_lane(float4 row, int lane)
+{
+    return lane == 0 ? row.s0 : (lane == 1 ? row.s1 : (lane == 2 ? row.s2 : row.s3));
+}
+
+/* Triangle `lane` of a leaf block (global leaf index `leaf`) against the active lanes:
+ * rf_leaf4's arithmetic for that triangle per ray, then rf_take_if_nearer per lane. */
+RF_INLINE void rf_packet_triangle(__global const float4* blk, int lane, uint leaf, const rf_packet* p, int16 active,
+                                  float16* best_t, uint16* best_leaf)
+{
+    float a[3] = {rf_row_lane(blk[1], lane), rf_row_lane(blk[2], lane), rf_row_lane(blk[3], lane)};
+    float b[3] = {rf_row_lane(blk[4], lane), rf_row_lane(blk[5], lane), rf_row_lane(blk[6], lane)};
+    float c[3] = {rf_row_lane(blk[7], lane), rf_row_lane(blk[8], lane), rf_row_lane(blk[9], lane)};
+    /* the triangle's own box, as rf_leaf_boxes (sah.triangle_boxes) */
+    float lx = rf_smin(rf_smin(a[0], b[0]), c[0]), hx = rf_smax(rf_smax(a[0], b[0]), c[0]);
+    float ly = rf_smin(rf_smin(a[1], b[1]), c[1]), hy = rf_smax(rf_smax(a[1], b[1]), c[1]);
+    float lz = rf_smin(rf_smin(a[2], b[2]), c[2]), hz = rf_smax(rf_smax(a[2], b[2]), c[2]);
+    float16 t_box;
+    int16 box = active & rf_packet_slab(p->nx ? hx : lx, p->nx ? lx : hx, p->ny ? hy : ly, p->ny ? ly : hy,
+                                        p->nz ? hz : lz, p->nz ? lz : hz, p, *best_t, &t_box);
+    if (rf_pbits(box) == 0u)
+        return;
+    float16 Az = (float16)(a[p->kz]) - p->okz, Bz = (float16)(b[p->kz]) - p->okz, Cz = (float16)(c[p->kz]) - p->okz;
+    float16 Xa = ((float16)(a[p->kx]) - p->okx) - p->sx * Az, Ya = ((float16)(a[p->ky]) - p->oky) - p->sy * Az;
+    float16 Xb = ((float16)(b[p->kx]) - p->okx) - p->sx * Bz, Yb = ((float16)(b[p->ky]) - p->oky) - p->sy * Bz;
+    float16 Xc = ((float16)(c[p->kx]) - p->okx) - p->sx * Cz, Yc = ((float16)(c[p->ky]) - p->oky) - p->sy * Cz;
+    float16 U = Xc * Yb - Yc * Xb;
+    float16 V = Xa * Yc - Ya * Xc;
+    float16 W = Xb * Ya - Yb * Xa;
+    int16 outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f)) & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
+    float16 det = U + V + W;
+    float16 T = U * (p->sz * Az) + V * (p->sz * Bz) + W * (p->sz * Cz);
+    float16 t = T / det;
+    int16 ok = box & ~outside & (det != 0.0f) & (t > 0.0f) & (t <= *best_t);
+    int16 later = t_box > t; /* rf_hit_key */
+    float16 key = as_float16((as_int16(t) & ~later) | (as_int16(t_box) & later));
+    uint16 id = (uint16)(leaf);
+    int16 take = ok & ((key < *best_t) | ((key == *best_t) & as_int16(id < *best_leaf)));
+    *best_t = as_float16((as_int16(*best_t) & ~take) | (as_int16(key) & take));
+    *best_leaf = as_uint16((as_int16(*best_leaf) & ~take) | (as_int16(id) & take));
+}
+
+/* Push (child, lanes, smallest entry), keeping this node's pushes sorted with the nearest on top. */
+RF_INLINE void rf_packet_push(uint* stack, uint* stack_lanes, float* stack_t, uint* sp, uint base, uint child,
+                              uint lanes, float t)
+{
+    uint j = *sp;
+    while (j > base && stack_t[j - 1u] < t) {
+        stack[j] = stack[j - 1u];
+        stack_lanes[j] = stack_lanes[j - 1u];
+        stack_t[j] = stack_t[j - 1u];
+        --j;
+    }
+    stack[j] = child;
+    stack_lanes[j] = lanes;
+    stack_t[j] = t;
+    *sp += 1u;
+}
+
+/* Closest hits of the rays of `live` (bit l: rays[l] is a ray): best_t[l] (keys,
+ * INFINITY on a miss) and best_leaf[l] (RF_NO_HIT), as rf_closest_wide gives them. */
+inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const rf_ray* rays, uint live,
+                              float* best_t, uint* best_leaf)
+{
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        best_t[l] = INFINITY;
+        best_leaf[l] = RF_NO_HIT;
+    }
+    if (live == 0u)
+        return;
+    if (!rf_packet_uniform(rays, live)) {
+        for (uint l = 0u; l < RF_PACKET; ++l)
+            if (live & (1u << l))
+                rf_closest_wide_from(nodes, n_nodes, &rays[l], 0u, &best_t[l], &best_leaf[l]);
+        return;
+    }
+    rf_packet p = rf_make_packet(rays, 31u - clz(live & (0u - live)));
+    __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
+    uint stack[RF_STACK_SIZE];
+    uint stack_lanes[RF_STACK_SIZE];
+    float stack_t[RF_STACK_SIZE];
+    uint sp = 0u, cur = 0u, lanes = live;
+    float16 bt = (float16)(INFINITY);
+    uint16 bl = (uint16)(RF_NO_HIT);
+    float worst = INFINITY; /* the largest lane's best key: an entry past it is culled for all */
+    for (;;) {
+        if (popcount(lanes) < RF_PACKET_SINGLE_BELOW) {
+            vstore16(bt, 0, best_t);
+            vstore16(bl, 0, best_leaf);
+            for (uint l = 0u; l < RF_PACKET; ++l)
+                if (lanes & (1u << l))
+                    rf_closest_wide_from(nodes, n_nodes, &rays[l], cur, &best_t[l], &best_leaf[l]);
+            bt = vload16(0, best_t);
+            bl = vload16(0, best_leaf);
+            worst = rf_phmax(bt);
+        } else if (cur & RF_WIDE_LEAF_BIT) {
+            __global const float4* blk = blocks + (cur & ~RF_WIDE_LEAF_BIT) * RF_WIDE_BLOCK_FLOAT4S;
+            uint4 head = as_uint4(blk[0]);
+            int16 active = rf_planes(lanes);
+            for (int j = 0; j < (int)head.y; ++j)
+                rf_packet_triangle(blk, j, head.x + (uint)j, &p, active, &bt, &bl);
+            worst = rf_phmax(bt);
+        } else {
+            __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
+            float4 nx = p.nx ? nd[1] : nd[0], fx = p.nx ? nd[0] : nd[1];
+            float4 ny = p.ny ? nd[3] : nd[2], fy = p.ny ? nd[2] : nd[3];
+            float4 nz = p.nz ? nd[5] : nd[4], fz = p.nz ? nd[4] : nd[5];
+            uint4 child = as_uint4(nd[RF_WIDE_ROW_CHILD]);
+            uint base = sp, m;
+            float16 tn;
+            m = rf_pbits(rf_packet_slab(nx.s0, fx.s0, ny.s0, fy.s0, nz.s0, fz.s0, &p, bt, &tn)) & lanes;
+            if (m) rf_packet_push(stack, stack_lanes, stack_t, &sp, base, child.s0, m, rf_phmin(tn));
+            m = rf_pbits(rf_packet_slab(nx.s1, fx.s1, ny.s1, fy.s1, nz.s1, fz.s1, &p, bt, &tn)) & lanes;
+            if (m) rf_packet_push(stack, stack_lanes, stack_t, &sp, base, child.s1, m, rf_phmin(tn));
+            m = rf_pbits(rf_packet_slab(nx.s2, fx.s2, ny.s2, fy.s2, nz.s2, fz.s2, &p, bt, &tn)) & lanes;
+            if (m) rf_packet_push(stack, stack_lanes, stack_t, &sp, base, child.s2, m, rf_phmin(tn));
+            m = rf_pbits(rf_packet_slab(nx.s3, fx.s3, ny.s3, fy.s3, nz.s3, fz.s3, &p, bt, &tn)) & lanes;
+            if (m) rf_packet_push(stack, stack_lanes, stack_t, &sp, base, child.s3, m, rf_phmin(tn));
+        }
+        for (;;) {
+            if (sp == 0u) {
+                vstore16(bt, 0, best_t);
+                vstore16(bl, 0, best_leaf);
+                return;
+            }
+            --sp;
+            if (stack_t[sp] <= worst * RF_CULL_SCALE)
+                break;
+        }
+        cur = stack[sp];
+        lanes = stack_lanes[sp];
+    }
+}
+
+#endif /* RF_PACKETS */

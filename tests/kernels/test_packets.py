@@ -1,0 +1,183 @@
+"""Packets (kernels/packets.cl): 16 rays per work-item give the single-ray walk's closest
+hits bit for bit, and render_tile with packets renders the same subpixels bit for bit.
+
+The packet walk tests each node and triangle against 16 rays in float16 lanes, each lane
+doing the single-ray arithmetic, so (t, leaf) must be identical on every ray: coherent
+packets (camera-like 4 x 4 blocks), packets whose rays disagree in sign or permutation
+(traced ray by ray), packets that thin out below two rays (finished ray by ray from a
+node), a last packet with fewer than 16 rays, and ties. The single-ray walk itself is
+held against the float64 brute force in test_wide.py and test_intersect.py; the packets
+are held against it here too.
+"""
+
+import dataclasses
+import tomllib
+
+import numpy as np
+import pytest
+
+from rayfarm.bvh_cache.builders import build_bvh
+from rayfarm.errors import JobSpecError
+from rayfarm.kernels import render
+from rayfarm.kernels.features import KernelFeatures
+from rayfarm.kernels.settings import RenderSettings, Tile
+from rayfarm.scene.camera import Camera
+from tests.conftest import REPO, SCENES, requires_shared
+from tests.kernels import _scenes
+from tests.kernels.test_intersect import check_closest, random_rays
+
+
+def _wide(mesh, builder="sweep"):
+    return render.upload_scene(None, mesh, build_bvh(mesh.triangles, builder), "wide")
+
+
+def block_rays(origin, look, width, height, fov_deg, rng=None):
+    """Pinhole rays of a (width x height) grid in 4 x 4 block order (the packets' order):
+    rays 16 g .. 16 g + 15 are one block. ``rng`` jitters each ray inside its pixel."""
+    origin, look = np.asarray(origin, float), np.asarray(look, float)
+    f = (look - origin) / np.linalg.norm(look - origin)
+    r = np.cross(f, [0.0, 1.0, 0.0])
+    r /= np.linalg.norm(r)
+    u = np.cross(r, f)
+    x, y = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    if rng is not None:
+        x, y = x + rng.uniform(-0.5, 0.5, x.shape), y + rng.uniform(-0.5, 0.5, y.shape)
+    s = np.tan(np.radians(fov_deg) / 2)
+    d = (f + ((2 * x / width - 1) * s * width / height)[..., None] * r + ((1 - 2 * y / height) * s)[..., None] * u)
+    d = d.reshape(height // 4, 4, width // 4, 4, 3).transpose(0, 2, 1, 3, 4).reshape(-1, 3)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = np.broadcast_to(origin, d.shape)
+    return o.astype(np.float32).astype(np.float64), d.astype(np.float32).astype(np.float64)
+
+
+def assert_packets_match(scene, o, d):
+    """Packets and single rays: the same (t, leaf) on every ray, bit for bit; the leaves."""
+    t1, leaf1, _ = render.closest_hit(scene, o, d)
+    t16, leaf16, _ = render.closest_hit(scene, o, d, packets=True)
+    assert np.array_equal(leaf1, leaf16), f"{np.count_nonzero(leaf1 != leaf16)} of {len(o)} leaves differ"
+    assert np.array_equal(t1.view(np.uint32), t16.view(np.uint32)), f"{np.count_nonzero(t1 != t16)} t differ"
+    return leaf16
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_coherent_blocks_on_random_soups(seed):
+    """Camera blocks over a soup of 600 triangles, from outside and from inside it, with and
+    without jitter; also held against the float64 brute force."""
+    rng = np.random.default_rng(seed)
+    tris = _scenes.random_soup(600, rng)
+    mesh = _scenes.soup(tris)
+    scene = _wide(mesh, ["sweep", "binned", "median"][seed - 1])
+    tris64 = mesh.triangles.astype(np.float64)
+    for origin in ((0.3, 0.4, 2.5), (0.1, 0.2, 0.1)):  # outside the cube [-1, 1]^3, and inside
+        o, d = block_rays(origin, (0.0, 0.0, 0.0), 64, 48, 60.0, rng if seed == 2 else None)
+        leaf = assert_packets_match(scene, o, d)
+        assert np.count_nonzero(leaf != render.NO_HIT) > len(o) // 4
+        assert check_closest(scene, tris64, o, d, "ordered", packets=True) > len(o) // 4
+
+
+def test_incoherent_packets_and_a_short_last_packet():
+    """Isotropic rays (packets mixing signs and permutations go ray by ray) and a ray count
+    that leaves the last packet with 5 rays."""
+    rng = np.random.default_rng(7)
+    mesh = _scenes.soup(_scenes.random_soup(400, rng))
+    scene = _wide(mesh)
+    o, d = random_rays(mesh.triangles.astype(np.float64), 16 * 200 + 5, rng)
+    leaf = assert_packets_match(scene, o, d)
+    assert np.count_nonzero(leaf != render.NO_HIT) > 1000
+
+
+def test_packets_that_split_and_thin_out():
+    """Blocks straddling a box's silhouette and corners: packets whose rays part at nodes,
+    some lanes miss everything, others go on alone (the ray-by-ray finish)."""
+    mesh = _scenes.soup(np.concatenate([_scenes.box(0.3, (x, y, 0.0)) for x in (-1, 0, 1) for y in (-1, 0, 1)]))
+    scene = _wide(mesh)
+    o, d = block_rays((0.05, 0.1, 4.0), (0.0, 0.0, 0.0), 96, 64, 50.0)
+    leaf = assert_packets_match(scene, o, d)
+    hits = np.count_nonzero(leaf != render.NO_HIT)
+    assert 0.1 * len(o) < hits < 0.9 * len(o)
+
+
+def test_ties_go_to_the_same_leaf():
+    """Twenty copies of one square seen through coherent blocks: every hit is a tie in t."""
+    mesh = _scenes.soup(np.concatenate([np.array(_scenes.floor_square(1.0))] * 20))
+    scene = _wide(mesh)
+    o, d = block_rays((0.3, 2.0, 0.9), (0.0, 0.0, 0.0), 32, 32, 45.0)
+    leaf = assert_packets_match(scene, o, d)
+    assert np.count_nonzero(leaf != render.NO_HIT) > 0.5 * len(o)
+
+
+def test_axis_parallel_packets():
+    """Every ray along -z (inv_d = +-inf on x and y, NaN slabs in the face planes)."""
+    mesh = _scenes.soup(_scenes.box(1.0))
+    scene = _wide(mesh)
+    g = np.linspace(-1.0, 1.0, 32)
+    x, y = np.meshgrid(g, g)
+    o = np.c_[x.ravel(), y.ravel(), np.full(x.size, 3.0)]
+    d = np.broadcast_to([0.0, 0.0, -1.0], o.shape)
+    leaf = assert_packets_match(scene, o, d)
+    assert np.all(leaf != render.NO_HIT)
+
+
+def test_render_tile_with_packets_is_bit_identical():
+    """The Cornell box through render_tile, packets on and off: every channel of every
+    subpixel, AOV passes included, on whole frames and on ragged tiles (edges that cut
+    4 x 4 blocks), at k = 1 and 2, with and without pixel jitter."""
+    from rayfarm.scene.mesh import load_mesh
+
+    scene = _wide(load_mesh(REPO / "examples/cornell-box/CornellBox-Original.obj"))
+    camera = Camera((0.0, 1.0, 3.4), (0.0, 1.0, 0.0), (0.0, 1.0, 0.0), 45.0)
+    cases = [
+        (RenderSettings(width=48, height=40, supersampling=2, samples=6, sampler="cosine", ao_radius=0.5,
+                        passes=("depth", "normal", "albedo", "ao")), Tile(0, 0, 48, 40)),
+        (RenderSettings(width=50, height=37, supersampling=1, samples=4, sampler="fibonacci", pixel_jitter=True),
+         Tile(7, 5, 23, 19)),
+        (RenderSettings(width=50, height=37, supersampling=3, samples=2, sampler="ring"), Tile(30, 20, 1, 1)),
+    ]
+    for settings, tile in cases:
+        on, stats_on = render.render_tile(scene, camera, settings, tile)
+        off, stats_off = render.render_tile(scene, camera, dataclasses.replace(settings, packets=False), tile)
+        assert on.tobytes() == off.tobytes()
+        assert stats_on.rays == stats_off.rays
+        assert np.count_nonzero(on[..., 3] == 1.0) > 0
+
+
+@requires_shared
+@pytest.mark.parametrize("name", ["sibenik", "conference"])
+def test_standard_views_in_packets(name):
+    """Every camera ray of the standard view, in 4 x 4 blocks, packets against single rays."""
+    from rayfarm.scene.mesh import load_mesh
+
+    entry = tomllib.loads((SCENES / "cameras.toml").read_text())[name]
+    scene = _wide(load_mesh(SCENES.parent / entry["mesh"]))
+    camera = Camera(tuple(entry["position"]), tuple(entry["look_at"]), tuple(entry["up"]), entry["fov"])
+    settings = RenderSettings(width=160, height=96, supersampling=1, samples=1, sampler="cosine")
+    rays = render.export_rays(scene, camera, settings, Tile(0, 0, 160, 96))
+    d = rays["primary_dir"].reshape(24, 4, 40, 4, 3).transpose(0, 2, 1, 3, 4).reshape(-1, 3)
+    o = np.broadcast_to(rays["primary_origin"], d.shape)
+    leaf = assert_packets_match(scene, o, d)
+    assert np.count_nonzero(leaf != render.NO_HIT) > len(d) // 2
+
+
+def test_packets_only_where_the_kernels_have_them():
+    """The seed layout and two-level scenes have no packet walk: asking is a ValueError in
+    KernelFeatures, and scene_features turns the setting off for them."""
+    with pytest.raises(ValueError, match="packets need the wide layout"):
+        KernelFeatures(layout="seed", packets=True)
+    with pytest.raises(ValueError, match="single-level"):
+        KernelFeatures(layout="wide", two_level=True, packets=True)
+    mesh = _scenes.soup(_scenes.box(1.0))
+    bvh = build_bvh(mesh.triangles)
+    seed = render.upload_scene(None, mesh, bvh)
+    wide = render.upload_scene(None, mesh, bvh, "wide")
+    assert not render.scene_features(seed, packets=True).packets
+    assert render.scene_features(wide, packets=True).packets == render.is_cpu(wide.device)
+    assert not render.scene_features(wide, packets=False).packets
+
+
+def test_job_spec_packets_must_be_a_bool():
+    from rayfarm.scene.jobspec import render_settings
+
+    assert render_settings({"packets": False}).packets is False
+    assert render_settings({}).packets is True
+    with pytest.raises(JobSpecError, match="packets"):
+        render_settings({"packets": "yes"})
