@@ -174,7 +174,7 @@ def _write_pair(a, b, path) -> None:
     """Instanced (left) and baked (right) side by side, as one PNG."""
     from rayfarm.kernels.stillio import write_still
 
-    write_still(np.concatenate([a, np.ones((a.shape[0], 4, 4), np.float32), b], axis=1), path)
+    write_still(np.concatenate([a, np.ones((a.shape[0], 4, 4), np.float32), b], axis=1), path, overwrite=True)
 
 
 # --- 3. against today: the farm ------------------------------------------------------------

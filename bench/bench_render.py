@@ -123,6 +123,20 @@ class DeviceRays:
 
         return run
 
+    def any_packets(self):
+        """Callable tracing every ray for any hit in packets of 16 (wide layout)."""
+        from rayfarm.kernels import render
+
+        s, f = self.scene, self.frame
+        k = render.kernel_for(s.device, "any_hit_packets", render.scene_features(s, f, packets=True))
+        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t)
+
+        def run():
+            k(s.queue, render.ray_packet_launch(self.n), (render.PACKET_GROUP,), *args)
+            s.queue.finish()
+
+        return run
+
     def any(self, traversal):
         """Callable tracing every ray for any hit with ``traversal`` (tmax in origin.w)."""
         from rayfarm.kernels import render
@@ -286,6 +300,7 @@ def bench_scene(name, entry, args, threads):
         "ao_A": (len(ao_d), ao.any("skip")),
         "ao_B": (len(ao_d), ao.any("ordered")),
         "ao_W": (len(ao_d), ao_w.any("skip")),
+        "ao_P": (len(ao_d), ao_w.any_packets()),
         "prim_embree_threads": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, threads, "INTERSECT")),
         "ao_embree_threads": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t)),
         "prim_embree_1t": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT")),
@@ -324,11 +339,13 @@ def bench_scene(name, entry, args, threads):
     # the wide walk answers exactly as the seed's (tests/kernels/test_wide.py); checked here too
     out["wide_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d)[1], seed_leaf)
                             and np.array_equal(render.any_hit(wide, np.c_[ao_o, ao_t], ao_d), occluded))
-    out["packets_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d, packets=True)[1], seed_leaf))
+    out["packets_same"] = bool(np.array_equal(render.closest_hit(wide, prim_o, prim_d, packets=True)[1], seed_leaf)
+                               and np.array_equal(render.any_hit(wide, np.c_[ao_o, ao_t], ao_d, packets=True),
+                                                  occluded))
 
     image, _ = render_tiles(PreparedScene(scene), SceneLayout.single(name), camera,
                             RenderSettings(**{**settings.__dict__, "samples": 32, "albedo": "materials", "tile": 64}))
-    write_still(image, DOCS / f"render_{name}.png")
+    write_still(image, DOCS / f"render_{name}.png", overwrite=True)
     return out
 
 
@@ -427,15 +444,16 @@ def table(rows, args, threads) -> str:
         "bvh_cache/wide.py), the same rays and the same Embree runs. \"Same\" = every closest hit and "
         "any-hit answer equal to the seed layout's (bit for bit). Goals: primary and AO ≥ 1.0× Embree; "
         "render_tile ≥ 1.7× today's kernels (the seed layout, B). Packets: primary rays 16 at a time, "
-        "4 × 4 pixel blocks (kernels/packets.cl; the default on CPU devices); `render_tile wide` uses them for "
-        "its primary rays, `1 ray` is the same kernel with one primary ray per work-item. Primary rays are in "
-        "4 × 4 block order for every column.",
+        "4 × 4 pixel blocks, and AO rays 16 at a time in render_tile's order (a subpixel's samples, then the "
+        "next subpixel's) (kernels/packets.cl; the default on CPU devices); `render_tile wide` uses both, "
+        "`1 ray` is the same kernel with one ray per work-item. Primary rays are in 4 × 4 block order for "
+        "every column.",
         "",
         "| scene | wide prim | wide packets prim | Embree prim (call; embreex ns/ray) | wide/Embree prim "
-        "| packets/Embree prim | packets/wide prim | wide/seed B prim | wide AO "
-        "| Embree AO (call; embreex ns/ray) | wide/Embree AO | wide/seed A AO "
+        "| packets/Embree prim | packets/wide prim | wide/seed B prim | wide AO | wide packets AO "
+        "| Embree AO (call; embreex ns/ray) | wide/Embree AO | packets/Embree AO | packets/wide AO | wide/seed A AO "
         "| render_tile wide (1 ray) | render_tile wide / seed B | packets / 1 ray | same as seed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
@@ -443,9 +461,9 @@ def table(rows, args, threads) -> str:
             f"| {r['prim_embree'] / m:.2f} ({r['prim_embree_call'] / m:.2f}; {r['prim_embree_floor_ns']:.0f}) "
             f"| {r['prim_W'] / r['prim_embree']:.2f} | {r['prim_P'] / r['prim_embree']:.2f} "
             f"| {r['prim_P'] / r['prim_W']:.2f} "
-            f"| {r['prim_W'] / r['prim_B']:.2f} | {r['ao_W'] / m:.2f} "
+            f"| {r['prim_W'] / r['prim_B']:.2f} | {r['ao_W'] / m:.2f} | {r['ao_P'] / m:.2f} "
             f"| {r['ao_embree'] / m:.2f} ({r['ao_embree_call'] / m:.2f}; {r['ao_embree_floor_ns']:.0f}) "
-            f"| {r['ao_W'] / r['ao_embree']:.2f} "
+            f"| {r['ao_W'] / r['ao_embree']:.2f} | {r['ao_P'] / r['ao_embree']:.2f} | {r['ao_P'] / r['ao_W']:.2f} "
             f"| {r['ao_W'] / r['ao_A']:.2f} | {r['tile_W'] / m:.2f} ({r['tile_W1'] / m:.2f}) "
             f"| {r['tile_W'] / r['tile_B']:.2f} | {r['tile_W'] / r['tile_W1']:.2f} "
             f"| {'yes' if r['wide_same'] and r['packets_same'] else '**no**'} |"
@@ -500,14 +518,16 @@ def json_row(r: dict) -> dict:
         "scene": r["scene"],
         "primary_mrays": round(r["prim_P"] / m, 4),
         "primary_single_ray_mrays": round(r["prim_W"] / m, 4),
-        "ao_mrays": round(r["ao_W"] / m, 4),
+        "ao_mrays": round(r["ao_P"] / m, 4),
+        "ao_single_ray_mrays": round(r["ao_W"] / m, 4),
         "embree_primary_mrays": round(r["prim_embree"] / m, 4),
         "embree_ao_mrays": round(r["ao_embree"] / m, 4),
         "embreex_overhead_ns_per_ray": {"primary": round(r["prim_embree_floor_ns"], 1),
                                         "ao": round(r["ao_embree_floor_ns"], 1)},
         "primary_vs_embree": round(r["prim_P"] / r["prim_embree"], 4),
         "primary_single_ray_vs_embree": round(r["prim_W"] / r["prim_embree"], 4),
-        "ao_vs_embree": round(r["ao_W"] / r["ao_embree"], 4),
+        "ao_vs_embree": round(r["ao_P"] / r["ao_embree"], 4),
+        "ao_single_ray_vs_embree": round(r["ao_W"] / r["ao_embree"], 4),
         "seed_primary_mrays": round(r["prim_B"] / m, 4),
         "seed_ao_mrays": round(r["ao_A"] / m, 4),
         "render_tile_vs_seed": round(r["tile_W"] / r["tile_B"], 4),

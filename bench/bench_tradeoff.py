@@ -217,7 +217,7 @@ def main() -> int:
         for result in results:
             plot_view(result, DOCS / f"tradeoff_{result['name']}.png")
             error_map_sheet(result, DOCS / f"tradeoff_errors_{result['name']}.png")
-            write_still(result["refs"][2].image.astype(np.float32), DOCS / f"tradeoff_reference_{result['name']}.png")
+            write_still(result["refs"][2].image.astype(np.float32), DOCS / f"tradeoff_reference_{result['name']}.png", overwrite=True)
         write_section("Speed vs accuracy", text, keep_from="### Findings")
     return 0
 

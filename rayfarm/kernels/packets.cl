@@ -1,4 +1,5 @@
-/* packets.cl: closest hits of 16 coherent rays at once on the wide layout (RF_PACKETS).
+/* packets.cl: 16 rays at once on the wide layout (RF_PACKETS): closest hits of coherent
+ * rays (rf_closest_packet) and any hits of AO rays (rf_any_packet, below).
  *
  * A packet is 16 rays, a 4 x 4 block of primary rays in practice, held as float16
  * lanes: one node visit tests a child box against all 16 rays in one float16 slab test,
@@ -264,6 +265,158 @@ inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const 
             if (stack_t[sp] <= worst * RF_CULL_SCALE)
                 break;
         }
+        cur = stack[sp];
+        lanes = stack_lanes[sp];
+    }
+}
+
+/* Any-hit packets: 16 rays of any directions (an AO ray set: consecutive samples of a
+ * subpixel, then the next subpixel's), so signs and permutations are per lane, picked
+ * with bit blends instead of once per packet. A ray leaves the packet once occluded;
+ * a node left with fewer than RF_PACKET_SINGLE_BELOW rays is finished ray by ray
+ * (rf_any_hit_wide_from). Children in lane order, as the single-ray any hit. */
+
+/* a or b per lane: b where m is set */
+RF_INLINE float16 rf_pblend(float a, float b, int16 m)
+{
+    return as_float16((as_int16((float16)(a)) & ~m) | (as_int16((float16)(b)) & m));
+}
+
+/* x0 where k0, x1 where k1, else x2 (one of three per lane) */
+RF_INLINE float16 rf_ppick(float16 x0, float16 x1, float16 x2, int16 k0, int16 k1)
+{
+    return as_float16((as_int16(x0) & k0) | (as_int16(x1) & k1) | (as_int16(x2) & ~(k0 | k1)));
+}
+
+typedef struct {
+    float16 ox, oy, oz, ix, iy, iz; /* origin, 1 / d */
+    float16 okx, oky, okz;          /* origin on each lane's sheared axes */
+    float16 sx, sy, sz, tmax;
+    int16 nx, ny, nz;               /* sign masks */
+    int16 kx0, kx1, ky0, ky1, kz0, kz1; /* lane's kx == 0, kx == 1, ... */
+} rf_any_packet_rays;
+
+#define RF_IPLANES(rays, f)                                                                                         \
+    (int16)(rays[0].f, rays[1].f, rays[2].f, rays[3].f, rays[4].f, rays[5].f, rays[6].f, rays[7].f, rays[8].f,      \
+            rays[9].f, rays[10].f, rays[11].f, rays[12].f, rays[13].f, rays[14].f, rays[15].f)
+
+RF_INLINE rf_any_packet_rays rf_make_any_packet(const rf_ray* rays, float16 tmax)
+{
+    rf_any_packet_rays p;
+    p.ox = RF_PLANES(rays, o.x); p.oy = RF_PLANES(rays, o.y); p.oz = RF_PLANES(rays, o.z);
+    p.ix = RF_PLANES(rays, inv_d.x); p.iy = RF_PLANES(rays, inv_d.y); p.iz = RF_PLANES(rays, inv_d.z);
+    p.sx = RF_PLANES(rays, sx); p.sy = RF_PLANES(rays, sy); p.sz = RF_PLANES(rays, sz);
+    p.nx = RF_IPLANES(rays, neg.x); p.ny = RF_IPLANES(rays, neg.y); p.nz = RF_IPLANES(rays, neg.z);
+    int16 kx = RF_IPLANES(rays, kx), ky = RF_IPLANES(rays, ky), kz = RF_IPLANES(rays, kz);
+    p.kx0 = kx == 0; p.kx1 = kx == 1;
+    p.ky0 = ky == 0; p.ky1 = ky == 1;
+    p.kz0 = kz == 0; p.kz1 = kz == 1;
+    p.okx = rf_ppick(p.ox, p.oy, p.oz, p.kx0, p.kx1);
+    p.oky = rf_ppick(p.ox, p.oy, p.oz, p.ky0, p.ky1);
+    p.okz = rf_ppick(p.ox, p.oy, p.oz, p.kz0, p.kz1);
+    p.tmax = tmax;
+    return p;
+}
+
+/* One box (lo, hi per axis) against every lane within its tmax: rf_slab_t per lane. */
+RF_INLINE int16 rf_any_packet_slab(float lx, float hx, float ly, float hy, float lz, float hz,
+                                   const rf_any_packet_rays* p, float16* t_enter)
+{
+    float16 tn = (float16)(0.0f);
+    tn = rf_pmax_nan(tn, (rf_pblend(lx, hx, p->nx) - p->ox) * p->ix);
+    tn = rf_pmax_nan(tn, (rf_pblend(ly, hy, p->ny) - p->oy) * p->iy);
+    tn = rf_pmax_nan(tn, (rf_pblend(lz, hz, p->nz) - p->oz) * p->iz);
+    float16 tf = (float16)(INFINITY);
+    tf = rf_pmin_nan(tf, (rf_pblend(hx, lx, p->nx) - p->ox) * p->ix);
+    tf = rf_pmin_nan(tf, (rf_pblend(hy, ly, p->ny) - p->oy) * p->iy);
+    tf = rf_pmin_nan(tf, (rf_pblend(hz, lz, p->nz) - p->oz) * p->iz);
+    tf = rf_pmin_nan(p->tmax * RF_CULL_SCALE, tf * RF_SLAB_FAR_SCALE);
+    *t_enter = tn;
+    return tn <= tf;
+}
+
+/* The active lanes that triangle `lane` of a leaf block occludes (rf_leaf4's lane). */
+RF_INLINE int16 rf_any_packet_triangle(__global const float4* blk, int lane, const rf_any_packet_rays* p,
+                                       int16 active)
+{
+    float a0 = rf_row_lane(blk[1], lane), a1 = rf_row_lane(blk[2], lane), a2 = rf_row_lane(blk[3], lane);
+    float b0 = rf_row_lane(blk[4], lane), b1 = rf_row_lane(blk[5], lane), b2 = rf_row_lane(blk[6], lane);
+    float c0 = rf_row_lane(blk[7], lane), c1 = rf_row_lane(blk[8], lane), c2 = rf_row_lane(blk[9], lane);
+    float16 t_box;
+    int16 box = active & rf_any_packet_slab(rf_smin(rf_smin(a0, b0), c0), rf_smax(rf_smax(a0, b0), c0),
+                                            rf_smin(rf_smin(a1, b1), c1), rf_smax(rf_smax(a1, b1), c1),
+                                            rf_smin(rf_smin(a2, b2), c2), rf_smax(rf_smax(a2, b2), c2), p, &t_box);
+    if (rf_pbits(box) == 0u)
+        return box;
+    float16 A0 = (float16)(a0), A1 = (float16)(a1), A2 = (float16)(a2);
+    float16 B0 = (float16)(b0), B1 = (float16)(b1), B2 = (float16)(b2);
+    float16 C0 = (float16)(c0), C1 = (float16)(c1), C2 = (float16)(c2);
+    float16 Az = rf_ppick(A0, A1, A2, p->kz0, p->kz1) - p->okz;
+    float16 Bz = rf_ppick(B0, B1, B2, p->kz0, p->kz1) - p->okz;
+    float16 Cz = rf_ppick(C0, C1, C2, p->kz0, p->kz1) - p->okz;
+    float16 Xa = (rf_ppick(A0, A1, A2, p->kx0, p->kx1) - p->okx) - p->sx * Az;
+    float16 Ya = (rf_ppick(A0, A1, A2, p->ky0, p->ky1) - p->oky) - p->sy * Az;
+    float16 Xb = (rf_ppick(B0, B1, B2, p->kx0, p->kx1) - p->okx) - p->sx * Bz;
+    float16 Yb = (rf_ppick(B0, B1, B2, p->ky0, p->ky1) - p->oky) - p->sy * Bz;
+    float16 Xc = (rf_ppick(C0, C1, C2, p->kx0, p->kx1) - p->okx) - p->sx * Cz;
+    float16 Yc = (rf_ppick(C0, C1, C2, p->ky0, p->ky1) - p->oky) - p->sy * Cz;
+    float16 U = Xc * Yb - Yc * Xb;
+    float16 V = Xa * Yc - Ya * Xc;
+    float16 W = Xb * Ya - Yb * Xa;
+    int16 outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f)) & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
+    float16 det = U + V + W;
+    float16 T = U * (p->sz * Az) + V * (p->sz * Bz) + W * (p->sz * Cz);
+    float16 t = T / det;
+    return box & ~outside & (det != 0.0f) & (t > 0.0f) & (t <= p->tmax);
+}
+
+/* Which rays of `live` are occluded within their tmax (bit l for rays[l]). */
+inline uint rf_any_packet(__global const float4* nodes, uint n_nodes, const rf_ray* rays, float16 tmax, uint live)
+{
+    if (live == 0u)
+        return 0u;
+    rf_any_packet_rays p = rf_make_any_packet(rays, tmax);
+    float tm[RF_PACKET];
+    vstore16(tmax, 0, tm);
+    __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
+    uint stack[RF_STACK_SIZE];
+    uint stack_lanes[RF_STACK_SIZE];
+    uint sp = 0u, cur = 0u, lanes = live, hit = 0u;
+    for (;;) {
+        lanes &= ~hit;
+        if (lanes == 0u) {
+            /* every ray that entered this node is occluded already */
+        } else if (popcount(lanes) < RF_PACKET_SINGLE_BELOW) {
+            for (uint l = 0u; l < RF_PACKET; ++l)
+                if ((lanes & (1u << l)) && rf_any_hit_wide_from(nodes, n_nodes, &rays[l], tm[l], cur))
+                    hit |= 1u << l;
+        } else if (cur & RF_WIDE_LEAF_BIT) {
+            __global const float4* blk = blocks + (cur & ~RF_WIDE_LEAF_BIT) * RF_WIDE_BLOCK_FLOAT4S;
+            int16 active = rf_planes(lanes);
+            int count = (int)as_uint4(blk[0]).y;
+            for (int j = 0; j < count; ++j) {
+                int16 occluded = rf_any_packet_triangle(blk, j, &p, active);
+                active &= ~occluded;
+                hit |= rf_pbits(occluded);
+            }
+        } else {
+            __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
+            float4 lx = nd[0], hx = nd[1], ly = nd[2], hy = nd[3], lz = nd[4], hz = nd[5];
+            uint4 child = as_uint4(nd[RF_WIDE_ROW_CHILD]);
+            float16 tn;
+            uint m;
+            m = rf_pbits(rf_any_packet_slab(lx.s0, hx.s0, ly.s0, hy.s0, lz.s0, hz.s0, &p, &tn)) & lanes;
+            if (m) { stack[sp] = child.s0; stack_lanes[sp++] = m; }
+            m = rf_pbits(rf_any_packet_slab(lx.s1, hx.s1, ly.s1, hy.s1, lz.s1, hz.s1, &p, &tn)) & lanes;
+            if (m) { stack[sp] = child.s1; stack_lanes[sp++] = m; }
+            m = rf_pbits(rf_any_packet_slab(lx.s2, hx.s2, ly.s2, hy.s2, lz.s2, hz.s2, &p, &tn)) & lanes;
+            if (m) { stack[sp] = child.s2; stack_lanes[sp++] = m; }
+            m = rf_pbits(rf_any_packet_slab(lx.s3, hx.s3, ly.s3, hy.s3, lz.s3, hz.s3, &p, &tn)) & lanes;
+            if (m) { stack[sp] = child.s3; stack_lanes[sp++] = m; }
+        }
+        if (sp == 0u || (hit & live) == live)
+            return hit & live;
+        --sp;
         cur = stack[sp];
         lanes = stack_lanes[sp];
     }

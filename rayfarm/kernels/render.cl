@@ -128,39 +128,53 @@ inline void rf_kahan_add(float* sum, float* comp, float x)
     *sum = t;
 }
 
+/* The AO estimator's running sums: Kahan-compensated weights, counts in an integer
+ * (exact), so the estimate is within a few float32 roundings of its float64 value at
+ * any sample count. */
+typedef struct {
+    float acc, comp;
+    uint unoccluded;
+} rf_ao_sum;
+
+RF_INLINE void rf_ao_add(rf_ao_sum* a, float weight, int occluded)
+{
+#if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
+    if (occluded)
+        rf_kahan_add(&a->acc, &a->comp, weight);
+#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
+    if (!occluded)
+        rf_kahan_add(&a->acc, &a->comp, weight);
+#else
+    a->unoccluded += occluded ? 0u : 1u;
+#endif
+}
+
+RF_INLINE float rf_ao_value(const rf_ao_sum* a, uint n_samples)
+{
+#if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
+    return fmax(0.0f, (1.0f - a->acc) + a->comp);  /* 1 - (acc - comp) */
+#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
+    return a->acc - a->comp;
+#else
+    return (float)a->unoccluded / (float)n_samples;
+#endif
+}
+
 /* Ambient occlusion at p (offset origin o) with normal n: the sampler's estimator over
- * samples first .. first + n_samples (first > 0 only for extensible samplers). Weights
- * are summed with Kahan compensation, counts in an integer (exact), so the estimate is
- * within a few float32 roundings of its float64 value at any sample count. */
+ * samples first .. first + n_samples (first > 0 only for extensible samplers). */
 inline float rf_ambient_occlusion(RF_SCENE_PARAMS, float3 o, float3 n, uint key, uint first, uint n_samples,
                                   __global const float* cells, float radius)
 {
     float3 b1, b2;
     rf_tangent_frame(n, &b1, &b2);
     float tmax = rf_ao_tmax(radius);
-    float acc = 0.0f, comp = 0.0f;
-    uint unoccluded = 0u;
+    rf_ao_sum sum = {0.0f, 0.0f, 0u};
     for (uint i = 0u; i < n_samples; ++i) {
         float4 s = rf_sample(first + i, n_samples, key, cells);
         rf_ray ray = rf_make_ray(o, rf_to_world(s, b1, b2, n));
-        int occluded = rf_scene_any(RF_SCENE_ARGS, &ray, tmax);
-#if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
-        if (occluded)
-            rf_kahan_add(&acc, &comp, s.w);
-#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
-        if (!occluded)
-            rf_kahan_add(&acc, &comp, s.w);
-#else
-        unoccluded += occluded ? 0u : 1u;
-#endif
+        rf_ao_add(&sum, s.w, rf_scene_any(RF_SCENE_ARGS, &ray, tmax));
     }
-#if RF_SAMPLER == RF_SAMPLER_RING || RF_SAMPLER == RF_SAMPLER_RING_JITTERED
-    return fmax(0.0f, (1.0f - acc) + comp);  /* 1 - (acc - comp) */
-#elif RF_SAMPLER == RF_SAMPLER_UNIFORM
-    return acc - comp;
-#else
-    return (float)unoccluded / (float)n_samples;
-#endif
+    return rf_ao_value(&sum, n_samples);
 }
 
 /* AOV passes (rayfarm/passes.py, defines from features.py): with RF_AOV_FLOATS > 0 the
@@ -312,8 +326,10 @@ RF_INLINE void rf_finish_subpixel(RF_SCENE_PARAMS, __global const float* cells, 
 
 #if RF_PACKETS
 /* One 4 x 4 block of subpixels per work-item (global size ceil(ws / 4), ceil(hs / 4)):
- * the 16 primary rays as one packet (packets.cl), then each subpixel's shading and AO
- * as below. The same values as one subpixel per work-item, bit for bit. */
+ * the 16 primary rays as one packet (packets.cl), each subpixel's shading, then the AO
+ * rays of the block's hits 16 at a time. The same values as one subpixel per
+ * work-item, bit for bit: every ray is the one rf_ambient_occlusion traces, its answer
+ * is exact, and each sum adds its samples in the same order. */
 __kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
                           __global const float* cells, const uint n_samples,
                           const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
@@ -338,15 +354,61 @@ __kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
     float best_t[RF_PACKET];
     uint best_leaf[RF_PACKET];
     rf_closest_packet(nodes, n_nodes, rays, live, best_t, best_leaf);
+    /* shade; the subpixels that hit are listed for their AO */
+    uint hit_lane[RF_PACKET];
+    float3 hit_o[RF_PACKET], hit_n[RF_PACKET], hit_b1[RF_PACKET], hit_b2[RF_PACKET];
+    float4 hit_colour[RF_PACKET];
+    uint n_hit = 0u;
     for (uint l = 0u; l < RF_PACKET; ++l) {
         if (!(live & (1u << l)))
             continue;
         uint idx = (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
         float4 origin, normal, colour;
-        int ok = rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &rays[l], best_leaf[l], 0u, grey,
-                                  background, &origin, &normal, &colour RF_AOV_TO(idx, 1));
-        rf_finish_subpixel(RF_SCENE_ARGS, cells, n_samples, radius, keys[l], idx, ok, origin, normal, colour,
-                           background, out, hit RF_AOV_FORWARD);
+        if (!rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &rays[l], best_leaf[l], 0u, grey,
+                              background, &origin, &normal, &colour RF_AOV_TO(idx, 1))) {
+            out[idx] = (float4)(colour.xyz, background.w);
+            hit[idx] = 0;
+            continue;
+        }
+        hit_lane[n_hit] = l;
+        hit_o[n_hit] = origin.xyz;
+        hit_n[n_hit] = normal.xyz;
+        rf_tangent_frame(normal.xyz, &hit_b1[n_hit], &hit_b2[n_hit]);
+        hit_colour[n_hit] = colour;
+        ++n_hit;
+    }
+    /* AO: the (subpixel, sample) pairs in that order, 16 rays per packet; each subpixel's
+     * sum sees its samples in order, as rf_ambient_occlusion adds them */
+    float tmax = rf_ao_tmax(radius);
+    rf_ao_sum sums[RF_PACKET];
+    for (uint h = 0u; h < n_hit; ++h)
+        sums[h] = (rf_ao_sum){0.0f, 0.0f, 0u};
+    uint total = n_hit * n_samples;
+    for (uint c = 0u; c < total; c += RF_PACKET) {
+        rf_ray ao_rays[RF_PACKET];
+        float weight[RF_PACKET];
+        uint in_packet = 0u;
+        for (uint l = 0u; l < RF_PACKET; ++l) {
+            uint q = min(c + l, total - 1u), h = q / n_samples;
+            float4 s = rf_sample(q % n_samples, n_samples, keys[hit_lane[h]], cells);
+            ao_rays[l] = rf_make_ray(hit_o[h], rf_to_world(s, hit_b1[h], hit_b2[h], hit_n[h]));
+            weight[l] = s.w;
+            if (c + l < total)
+                in_packet |= 1u << l;
+        }
+        uint occluded = rf_any_packet(nodes, n_nodes, ao_rays, (float16)(tmax), in_packet);
+        for (uint l = 0u; l < RF_PACKET && c + l < total; ++l)
+            rf_ao_add(&sums[(c + l) / n_samples], weight[l], (int)((occluded >> l) & 1u));
+    }
+    for (uint h = 0u; h < n_hit; ++h) {
+        uint l = hit_lane[h];
+        uint idx = (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
+        float ao = rf_ao_value(&sums[h], n_samples);
+        out[idx] = (float4)(hit_colour[h].xyz * ao, 1.0f);
+        hit[idx] = 1;
+#if RF_AOV_AO >= 0
+        aov[idx * RF_AOV_FLOATS + RF_AOV_AO] = ao;
+#endif
     }
 }
 #else
@@ -493,6 +555,31 @@ __kernel void any_hit_rays(RF_SCENE_PARAMS, __global const float4* origins, __gl
     rf_ray ray = rf_make_ray(origins[g].xyz, dirs[g].xyz);
     hit_out[g] = (uchar)rf_scene_any(RF_SCENE_ARGS, &ray, origins[g].w);
 }
+
+#if RF_PACKETS
+/* any_hit_rays by packets: rays 16 g .. 16 g + 15 as one packet per work-item. */
+__kernel void any_hit_packets(RF_SCENE_PARAMS, __global const float4* origins, __global const float4* dirs,
+                              const uint n_rays, __global uchar* hit_out)
+{
+    uint base = get_global_id(0) * RF_PACKET;
+    if (base >= n_rays)
+        return;
+    rf_ray rays[RF_PACKET];
+    float tmax[RF_PACKET];
+    uint live = 0u;
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        uint g = min(base + l, n_rays - 1u);
+        rays[l] = rf_make_ray(origins[g].xyz, dirs[g].xyz);
+        tmax[l] = origins[g].w;
+        if (base + l < n_rays)
+            live |= 1u << l;
+    }
+    uint occluded = rf_any_packet(nodes, n_nodes, rays, vload16(0, tmax), live);
+    for (uint l = 0u; l < RF_PACKET; ++l)
+        if (live & (1u << l))
+            hit_out[base + l] = (uchar)((occluded >> l) & 1u);
+}
+#endif
 
 /* The rays render_tile traces for one tile: primary (origin, dir) per subpixel
  * and, for subpixels that hit, n_samples AO rays (origin with w = tmax, dir);

@@ -667,10 +667,12 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered", instanc
     return t, leaf, tri, inst
 
 
-def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip", instances: FrameBuffers = None):
+def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip", instances: FrameBuffers = None,
+            packets=False):
     """Any hit in (0, tmax]: bool per ray, by traversal A (``skip``, the renderer's) or B.
 
-    ``origins`` given as (n, 4) carry tmax in w.
+    ``origins`` given as (n, 4) carry tmax in w. ``packets``: rays 16 g .. 16 g + 15 as
+    one packet where the kernels can (see :func:`closest_hit`).
     """
     cl = _cl()
     o = _float4(origins)
@@ -683,9 +685,13 @@ def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip", i
     o_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=o)
     d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
     h_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(hit.nbytes, 4))
-    kernel = kernel_for(scene.device, "any_hit_rays", scene_features(scene, instances, any_traversal=traversal))
+    features = scene_features(scene, instances, any_traversal=traversal, packets=packets)
+    name, size, local = "any_hit_rays", (n,), None
+    if features.packets:
+        name, size, local = "any_hit_packets", ray_packet_launch(n), (PACKET_GROUP,)
+    kernel = kernel_for(scene.device, name, features)
     with _launch_lock:
-        kernel(scene.queue, (n,), None, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), h_buf)
+        kernel(scene.queue, size, local, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), h_buf)
     cl.enqueue_copy(scene.queue, hit, h_buf)
     scene.queue.finish()
     return hit.astype(bool)

@@ -168,14 +168,15 @@ inline uint rf_closest_wide(__global const float4* nodes, uint n_nodes, const rf
     return best_leaf;
 }
 
-/* Any hit in (0, tmax]. Children in lane order: nearest first was 6-7 % slower on AO
+/* Any hit in (0, tmax] within the subtree at `start` (the packet walk finishes single
+ * rays from a node with it). Children in lane order: nearest first was 6-7 % slower on AO
  * rays (Sibenik 9.4 vs 10.2 Mrays/s, Conference 14.9 vs 15.8), the sort costing more
  * than the earlier exits save. */
-inline int rf_any_hit_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float tmax)
+inline int rf_any_hit_wide_from(__global const float4* nodes, uint n_nodes, const rf_ray* r, float tmax, uint start)
 {
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
     uint stack[RF_STACK_SIZE];
-    uint sp = 0u, cur = 0u;
+    uint sp = 0u, cur = start;
     for (;;) {
         if (cur & RF_WIDE_LEAF_BIT) {
             float4 t, t_box;
@@ -195,4 +196,10 @@ inline int rf_any_hit_wide(__global const float4* nodes, uint n_nodes, const rf_
             return 0;
         cur = stack[--sp];
     }
+}
+
+/* Any hit in (0, tmax]. */
+inline int rf_any_hit_wide(__global const float4* nodes, uint n_nodes, const rf_ray* r, float tmax)
+{
+    return rf_any_hit_wide_from(nodes, n_nodes, r, tmax, 0u);
 }

@@ -1,5 +1,6 @@
 """Packets (kernels/packets.cl): 16 rays per work-item give the single-ray walk's closest
-hits bit for bit, and render_tile with packets renders the same subpixels bit for bit.
+hits bit for bit and its any-hit answers exactly, and render_tile with packets (primary
+rays by 4 x 4 blocks, AO rays 16 at a time) renders the same subpixels bit for bit.
 
 The packet walk tests each node and triangle against 16 rays in float16 lanes, each lane
 doing the single-ray arithmetic, so (t, leaf) must be identical on every ray: coherent
@@ -118,6 +119,71 @@ def test_axis_parallel_packets():
     assert np.all(leaf != render.NO_HIT)
 
 
+def assert_any_packets_match(scene, o, d, tmax):
+    """Packets and single rays: the same any-hit answer on every ray; the answers."""
+    single = render.any_hit(scene, o, d, tmax)
+    packed = render.any_hit(scene, o, d, tmax, packets=True)
+    assert np.array_equal(single, packed), f"{np.count_nonzero(single != packed)} of {len(o)} answers differ"
+    return packed
+
+
+def hemisphere_rays(points, normals, per_point, rng):
+    """AO-like rays: ``per_point`` cosine-ish directions around each normal, consecutive
+    per point (render_tile's order), from points pushed off the surface."""
+    o = np.repeat(points + 1e-4 * normals, per_point, axis=0)
+    n = np.repeat(normals, per_point, axis=0)
+    d = rng.normal(size=o.shape)
+    d = np.where((d * n).sum(1, keepdims=True) < 0, -d, d) + n
+    return o, d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_any_hit_packets_on_random_soups(seed):
+    """Random rays with random tmax (0 included) and a short last packet; also held
+    against the float64 brute force, as the single-ray any hit is."""
+    from rayfarm.bvh_cache.reference import brute_any_hit
+    from tests.kernels.test_intersect import _ambiguous_any
+
+    rng = np.random.default_rng(seed)
+    mesh = _scenes.soup(_scenes.random_soup(500, rng))
+    scene = _wide(mesh)
+    o, d = random_rays(mesh.triangles.astype(np.float64), 16 * 150 + 11, rng)
+    tmax = rng.uniform(0.0, 2.0, len(o)).astype(np.float32).astype(np.float64)
+    tmax[:50] = 0.0
+    packed = assert_any_packets_match(scene, o, d, tmax)
+    assert 0.1 * len(o) < np.count_nonzero(packed) < 0.9 * len(o)
+    assert not packed[:50].any()
+    tris64 = mesh.triangles.astype(np.float64)
+    reference = brute_any_hit(tris64, o, d, tmax)
+    for i in np.nonzero(packed != reference)[0]:  # only where float32 cannot decide, as test_intersect allows
+        assert _ambiguous_any(tris64, o[i], d[i], tmax[i]), f"ray {i}"
+
+
+def test_any_hit_packets_of_ao_rays():
+    """Sixteen hemisphere rays per point on the floor of a box of boxes: packets share an
+    origin, mix signs and permutations, and leave the packet as they are occluded."""
+    rng = np.random.default_rng(3)
+    boxes = [_scenes.box(0.2, (x, 0.2, z)) for x in (-0.6, 0.0, 0.6) for z in (-0.6, 0.0, 0.6)]
+    mesh = _scenes.soup(np.concatenate([np.array(_scenes.floor_square(1.0))] + boxes))
+    scene = _wide(mesh)
+    points = np.c_[rng.uniform(-1, 1, 300), np.zeros(300), rng.uniform(-1, 1, 300)]
+    normals = np.broadcast_to([0.0, 1.0, 0.0], points.shape)
+    for per_point, radius in ((16, 0.5), (8, np.inf), (5, 0.3)):
+        o, d = hemisphere_rays(points, normals, per_point, rng)
+        packed = assert_any_packets_match(scene, o, d, np.full(len(o), radius))
+        assert 0.05 * len(o) < np.count_nonzero(packed) < 0.95 * len(o)
+
+
+def test_any_hit_packets_inside_a_closed_sphere():
+    """Every ray from inside a watertight icosphere is occluded, packets included."""
+    rng = np.random.default_rng(11)
+    scene = _wide(_scenes.soup(_scenes.icosphere(4)))
+    o = np.repeat(rng.uniform(-0.3, 0.3, (2000, 3)), 16, axis=0)
+    d = rng.normal(size=o.shape)
+    packed = assert_any_packets_match(scene, o, d, np.full(len(o), np.inf))
+    assert packed.all()
+
+
 def test_render_tile_with_packets_is_bit_identical():
     """The Cornell box through render_tile, packets on and off: every channel of every
     subpixel, AOV passes included, on whole frames and on ragged tiles (edges that cut
@@ -132,6 +198,10 @@ def test_render_tile_with_packets_is_bit_identical():
         (RenderSettings(width=50, height=37, supersampling=1, samples=4, sampler="fibonacci", pixel_jitter=True),
          Tile(7, 5, 23, 19)),
         (RenderSettings(width=50, height=37, supersampling=3, samples=2, sampler="ring"), Tile(30, 20, 1, 1)),
+        (RenderSettings(width=30, height=22, supersampling=1, samples=20, sampler="uniform", ao_radius=0.8,
+                        background_alpha=1.0), Tile(0, 0, 30, 22)),
+        (RenderSettings(width=30, height=22, supersampling=2, samples=16, sampler="ring-jittered"),
+         Tile(3, 2, 9, 7)),
     ]
     for settings, tile in cases:
         on, stats_on = render.render_tile(scene, camera, settings, tile)
