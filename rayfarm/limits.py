@@ -31,14 +31,21 @@ MAX_MESHES = 64  # mesh files in [scene].mesh
 MAX_OBJECTS = 100_000  # [[object]] tables per job
 MAX_OBJECT_KEYS = 10_000  # keys per object
 MAX_CAMERA_KEYS = 10_000
-MAX_SCENE_BYTES = 400 * 2**20  # one mesh blob; Redis strings cap at 512 MiB
 # Triangles in one scene. Kernels index nodes and triangles with 32-bit ints, and a
 # binary tree of n triangles has 2n - 1 nodes, so n must stay below 2**30.
 MAX_SCENE_TRIANGLES = 2**30 - 1
 MAX_MESH_FILE_BYTES = 8 * 2**30  # a mesh file, checked before it is read
-# Texels in one texture, checked before it is decoded: 8192 x 8192 is 1 GiB of float32
-# RGBA (a mesh blob over MAX_SCENE_BYTES is refused at submit anyway).
+# Texels in one texture, checked before it is decoded: 8192 x 8192 is 1 GiB of float32 RGBA.
 MAX_TEXTURE_TEXELS = 2**26
+# A scene's size is limited by memory, not by Redis: its blob is stored in chunks
+# (rayfarm/queue/scenes.py). Submit refuses a blob that would not fit the Redis server's
+# maxmemory; a worker refuses, before fetching it, a scene whose estimated peak (the blob
+# plus this many bytes a triangle: BVH build, cache entry, upload, render) is over the
+# memory available to it (rayfarm/worker/scenes.py). Measured peak RSS of a `rayfarm
+# worker` (PoCL CPU device) above its idle RSS and the blob, in B a triangle: 474 sweep,
+# 473 binned (wide layout, the default), 406 median (seed layout) at 10.5M triangles,
+# 498 sweep at 2.6M; the largest rounded up by ~12% (docs/farm.md, "Scene size").
+WORKER_BYTES_PER_TRIANGLE = 560
 
 # Names and paths.
 MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first

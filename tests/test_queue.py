@@ -142,7 +142,7 @@ def test_scene_blob_is_stored_once_and_verified(redis_url):
     digest = farm.put_scene(b"scene bytes")
     assert farm.put_scene(b"scene bytes") == digest
     assert farm.get_scene(digest) == b"scene bytes"
-    farm.r.set(q.scene_key(digest), b"scene bytez")
+    farm.r.hset(q.scene_key(digest), "c0", b"scene bytez")
     with pytest.raises(CacheIntegrityError, match="corrupt"):
         farm.get_scene(digest)
     assert farm.put_scene(b"scene bytes") == digest  # a resubmit repairs it

@@ -389,14 +389,6 @@ def mesh_cases(sizes) -> list:
                         "predicted": predicted})
 
 
-def farm_mesh_limit() -> int:
-    """Triangles in the largest mesh the farm accepts: one mesh blob (float32 local
-    triangles + int32 material index, 40 bytes a triangle) within MAX_SCENE_BYTES."""
-    from rayfarm.limits import MAX_SCENE_BYTES
-
-    return MAX_SCENE_BYTES // (9 * 4 + 4)
-
-
 # ------------------------------------------------------------------ rows and plot
 
 
@@ -439,6 +431,7 @@ def frame_rows(frames: list, quick: bool) -> list:
 
 def mesh_rows(meshes: list, quick: bool) -> list:
     """One row per mesh size, and one naming the largest that built and rendered."""
+    from rayfarm.limits import WORKER_BYTES_PER_TRIANGLE
     rows, largest = [], None
     for m in meshes:
         n = m["triangles"]
@@ -471,8 +464,9 @@ def mesh_rows(meshes: list, quick: bool) -> list:
             passed=True,
             command=COMMAND + (" --quick" if quick else ""),
             notes=(f"{why}. " if why else "") +
-                  f"Through the farm a mesh file is capped at ~{farm_mesh_limit() / 1e6:.1f}M triangles: its blob "
-                  "(40 B a triangle) must fit MAX_SCENE_BYTES (400 MiB, rayfarm/limits.py); the measured meshes "
+                  "Through the farm a mesh is limited by memory, not by a Redis string: a worker takes one whose "
+                  f"blob plus {WORKER_BYTES_PER_TRIANGLE} B a triangle (WORKER_BYTES_PER_TRIANGLE, rayfarm/limits.py) "
+                  "fits its available memory (docs/farm.md, Scene size); the measured meshes "
                   "used the kernel API (build_bvh, upload_scene, render_tile) directly",
         ))
     return rows

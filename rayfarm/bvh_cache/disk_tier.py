@@ -1,9 +1,10 @@
 """Tier 2: BVH entries as files under the local cache directory, bounded, LRU.
 
 Layout: ``<cache_dir>/bvh/<key>.rfbvh``, one :mod:`~rayfarm.bvh_cache.entry` blob
-per file. The default directory is ``$XDG_CACHE_HOME/rayfarm``, else
-``~/.cache/rayfarm`` (the XDG base-directory rule: an unset, empty or relative
-``XDG_CACHE_HOME`` is ignored).
+per file. Workers keep scene blobs the same way, in ``<cache_dir>/scenes/<hash>.rfscene``
+(:mod:`rayfarm.worker.scenes`: a :class:`DiskTier` with its own folder and bound). The
+default directory is ``$XDG_CACHE_HOME/rayfarm``, else ``~/.cache/rayfarm`` (the XDG
+base-directory rule: an unset, empty or relative ``XDG_CACHE_HOME`` is ignored).
 
 * **Atomic writes**: a temp file in the same directory, then ``os.replace``; a
   crashed process leaves either no entry or the whole entry, never a torn one. There
@@ -81,22 +82,23 @@ def check_cache_dir(cache_dir=None) -> pathlib.Path:
 def check_key(key: str) -> str:
     """A cache key is 64 lowercase hex digits (it becomes a file name)."""
     if not isinstance(key, str) or not _KEY_RE.match(key):
-        raise ValueError(f"not a BVH cache key: {key!r}")
+        raise ValueError(f"not a cache key (64 hex digits): {key!r}")
     return key
 
 
 class DiskTier:
-    """BVH entry files in ``cache_dir/bvh``, at most ``max_bytes`` in total."""
+    """Entry files in ``cache_dir/folder`` (BVH entries by default), at most ``max_bytes`` in total."""
 
-    def __init__(self, cache_dir=None, max_bytes: int = 4 * 2**30, clock=time.time):
+    def __init__(self, cache_dir=None, max_bytes: int = 4 * 2**30, clock=time.time, folder="bvh", suffix=SUFFIX):
         self.root = pathlib.Path(cache_dir) if cache_dir is not None else default_cache_dir()
-        self.dir = self.root / "bvh"
+        self.dir = self.root / folder
+        self.suffix = suffix
         self.max_bytes = int(max_bytes)
         self.clock = clock
 
     def path(self, key: str) -> pathlib.Path:
         """Where ``key``'s entry lives."""
-        return self.dir / (check_key(key) + SUFFIX)
+        return self.dir / (check_key(key) + self.suffix)
 
     def load(self, key: str):
         """The entry's bytes (and mark it used now), or None if absent."""
@@ -143,7 +145,7 @@ class DiskTier:
         if not self.dir.is_dir():
             return out
         for path in self.dir.iterdir():
-            if path.suffix != SUFFIX or not _KEY_RE.match(path.stem):
+            if path.suffix != self.suffix or not _KEY_RE.match(path.stem):
                 continue
             try:
                 st = path.stat()

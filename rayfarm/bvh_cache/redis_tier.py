@@ -1,13 +1,17 @@
 """Tier 3: BVH entries shared through Redis, and the farm-wide build lock.
 
-An entry is one Redis hash (key name from :func:`rayfarm.queue.bvh_entry_key`):
-field ``meta`` is JSON ``{"nbytes", "chunks"}`` and fields ``c0 .. cN`` hold the
-entry blob in chunks of ``chunk_bytes``, so no single Redis value or command
-argument grows with the mesh. All fields are written in one MULTI/EXEC, so a reader
-sees the whole entry or none of it. A missing chunk or a wrong total length is
-caught here; a changed byte is caught by the entry's own digest (one hash pass over
-the entry, not two). Entries larger than ``max_entry_bytes`` are not shared (the cap
-keeps one huge scene from filling the farm's Redis); the local tiers still keep them.
+An entry is one Redis hash (key name from :func:`rayfarm.queue.bvh_entry_key`) in the
+farm's chunked layout (:mod:`rayfarm.queue.chunks`): field ``meta`` is JSON
+``{"nbytes", "chunks"}`` and fields ``c0 .. cN`` hold the entry blob in chunks of
+``chunk_bytes``, so no single Redis value or command argument grows with the mesh.
+All fields are written in one MULTI/EXEC, so a reader sees the whole entry or none of it.
+A missing chunk or a wrong total length is caught here; a changed byte is caught by
+the entry's own digest (one hash pass over the entry, not two). The reader takes the
+chunks one at a time into one buffer (``chunks.read_into``: no second copy), so one
+that races a discard of the same key finds a chunk missing and counts the entry as
+corrupt: one rebuild, never a torn entry traced. Entries larger than
+``max_entry_bytes`` are not shared (the cap keeps one huge scene from filling the
+farm's Redis); the local tiers still keep them.
 
 The build lock (:func:`rayfarm.queue.bvh_lock_key`) is ``SET NX PX ttl`` with a
 random owner token and a JSON note (who, when, estimated seconds). The builder
@@ -25,11 +29,9 @@ import time
 
 from rayfarm import queue
 from rayfarm.errors import CacheIntegrityError
+from rayfarm.queue import chunks
+from rayfarm.queue.chunks import DEFAULT_CHUNK_BYTES, bulk_client
 
-DEFAULT_CHUNK_BYTES = 8 * 2**20
-# redis-py reads replies in socket_read_size pieces (64 KiB by default); for
-# multi-MiB chunks 1 MiB reads are ~3x faster (5 MiB: 9 ms -> 3 ms on loopback).
-BULK_READ_BYTES = 2**20
 DEFAULT_MAX_ENTRY_BYTES = 256 * 2**20
 DEFAULT_LOCK_TTL_S = 10.0
 
@@ -47,22 +49,6 @@ if v and string.sub(v, 1, string.len(ARGV[1])) == ARGV[1] then
 end
 return 0
 """
-
-
-def bulk_client(client):
-    """A client to the same server as ``client`` that reads big replies in 1 MiB pieces.
-
-    Falls back to ``client`` itself when its pool cannot be cloned (e.g. a cluster client).
-    """
-    import redis
-
-    pool = getattr(client, "connection_pool", None)
-    try:
-        kwargs = dict(pool.connection_kwargs)
-        kwargs["socket_read_size"] = BULK_READ_BYTES
-        return redis.Redis(connection_pool=redis.ConnectionPool(connection_class=pool.connection_class, **kwargs))
-    except (AttributeError, TypeError):
-        return client
 
 
 class RedisTier:
@@ -87,20 +73,21 @@ class RedisTier:
         name = queue.bvh_entry_key(key)
         if only_if_absent and self.r.exists(name):
             return False
-        chunks = [data[i : i + self.chunk_bytes] for i in range(0, len(data), self.chunk_bytes)] or [b""]
-        meta = {"nbytes": len(data), "chunks": len(chunks)}
+        pieces = chunks.split(data, self.chunk_bytes)
+        meta = {"nbytes": len(data), "chunks": len(pieces)}
         pipe = self.r.pipeline(transaction=True)
         pipe.delete(name)
-        pipe.hset(name, "meta", queue.encode(meta))
-        for i, chunk in enumerate(chunks):
-            pipe.hset(name, f"c{i}", chunk)
+        pipe.hset(name, chunks.META_FIELD, queue.encode(meta))
+        for i, piece in enumerate(pieces):
+            pipe.hset(name, chunks.chunk_field(i), piece)
         pipe.execute()
         return True
 
     def load(self, key: str):
-        """The entry's bytes, or None if absent; CacheIntegrityError naming the bad chunk."""
+        """The entry's bytes (one bytearray), or None if absent; CacheIntegrityError naming
+        the bad chunk."""
         name = queue.bvh_entry_key(key)
-        raw_meta = self.r.hget(name, "meta")
+        raw_meta = self.r.hget(name, chunks.META_FIELD)
         if raw_meta is None:
             return None
         try:
@@ -108,14 +95,7 @@ class RedisTier:
             n, nbytes = int(meta["chunks"]), int(meta["nbytes"])
         except (ValueError, KeyError, TypeError):
             raise CacheIntegrityError(f"Redis BVH entry {key[:16]}: unreadable meta") from None
-        chunks = self.bulk.hmget(name, [f"c{i}" for i in range(n)]) if n > 0 else []
-        for i, chunk in enumerate(chunks):
-            if chunk is None:
-                raise CacheIntegrityError(f"Redis BVH entry {key[:16]}: chunk {i} of {n} is missing")
-        data = chunks[0] if len(chunks) == 1 else b"".join(chunks)
-        if len(data) != nbytes:
-            raise CacheIntegrityError(f"Redis BVH entry {key[:16]}: {len(data)} bytes, meta says {nbytes} (truncated)")
-        return data
+        return chunks.read_into(self.bulk, name, nbytes, n, f"Redis BVH entry {key[:16]}")
 
     def discard(self, key: str) -> None:
         """Delete an entry (a corrupt one, or on ``cache clear``)."""
@@ -127,7 +107,7 @@ class RedisTier:
         prefix_len = len(queue.bvh_entry_key(""))
         for name in self.r.scan_iter(match=queue.bvh_entry_pattern(), count=500):
             name = queue.text(name)
-            meta = queue.decode(self.r.hget(name, "meta") or b"null") or {}
+            meta = queue.decode(self.r.hget(name, chunks.META_FIELD) or b"null") or {}
             out.append((name[prefix_len:], int(meta.get("nbytes", 0))))
         return sorted(out)
 

@@ -24,7 +24,8 @@ Global: ``rayfarm:jobs`` (zset of job ids by submit order), ``rayfarm:active``
 streams a claim found with every entry leased: claims skip them until tiles are queued
 again), ``rayfarm:submitted`` (stream, group
 ``schedulers``: jobs to expand into tiles), ``rayfarm:scene:H`` (scene blobs by the
-sha256 of their bytes, stored once), ``rayfarm:worker:W`` (heartbeat hash with a TTL)
+sha256 of their bytes, stored once, as a hash of 8 MiB chunks and a manifest:
+:mod:`.scenes`), ``rayfarm:worker:W`` (heartbeat hash with a TTL)
 and ``rayfarm:workers`` (zset of worker ids by last heartbeat), ``rayfarm:queued-tiles``
 (list, one element per queued tile of every job: the queue depth KEDA scales workers on).
 Per job also ``rayfarm:job:J:events`` (capped stream): what workers and schedulers did
@@ -32,7 +33,8 @@ to its tiles and frames, for ``rayfarm logs``.
 
 The package, by concern: :mod:`.keys` (every key, stream and group; lease defaults),
 :mod:`.codec` (JSON payloads, no pickle), :mod:`.scripts` (the Lua steps),
-:mod:`.jobs` (state machine, submit, expand, control, progress), :mod:`.tiles`
+:mod:`.chunks` (big values as hashes of chunks), :mod:`.scenes` (scene blobs: chunked,
+verified, stored once), :mod:`.jobs` (state machine, submit, expand, control, progress), :mod:`.tiles`
 (claims, leases, store once), :mod:`.frames` (assembly hand-off), :mod:`.workers`
 (heartbeats, BVH bookkeeping), :mod:`.events` (the per-job event log) and :mod:`.farm`
 (``FarmQueue``, all of them on one client). Everything is re-exported here, so callers
@@ -50,7 +52,7 @@ from rayfarm.queue.keys import *  # noqa: F401,F403
 from rayfarm.queue.keys import ensure_group  # noqa: F401
 from rayfarm.queue.events import decode_event, event_fields  # noqa: F401
 from rayfarm.queue.scripts import (  # noqa: F401
-    CLAIM_TILE, DROP_TILES, MARK_WRITTEN, PUT_SCENE, RECOUNT_QUEUED, STORE_TILE, TRANSITION
+    CLAIM_TILE, DROP_TILES, MARK_WRITTEN, RECOUNT_QUEUED, STORE_TILE, TRANSITION
 )
 from rayfarm.queue.tiles import Claim, tile_entry  # noqa: F401
 

@@ -4,7 +4,6 @@ A job moves through :data:`TRANSITIONS` only (the one state machine); the schedu
 expands a submitted job into its tile stream in one transaction.
 """
 
-import hashlib
 import json
 import re
 import secrets
@@ -12,12 +11,12 @@ import secrets
 import redis
 
 from rayfarm.errors import CacheIntegrityError, JobSpecError, QueueError  # noqa: F401
-from rayfarm.limits import EXPAND_BATCH, MAX_QUEUED_TILES, MAX_SCENE_BYTES
-from rayfarm.queue.codec import decode, encode, sha256_hex, text
+from rayfarm.limits import EXPAND_BATCH, MAX_QUEUED_TILES
+from rayfarm.queue.codec import decode, encode, text
 from rayfarm.queue.keys import (
     DONE_RETENTION_S, PREFIX, SCHEDULERS_GROUP, WORKERS_GROUP, active_key, attempts_key, dead_key,
     drained_streams_key, ensure_group, errors_key, job_bvh_key, job_key, job_key_prefix, job_seq_key,
-    jobs_key, lease_expiries_key, outputs_index_key, queued_tiles_key, renders_key, scene_key, scenes_seen_key,
+    jobs_key, lease_expiries_key, outputs_index_key, queued_tiles_key, renders_key,
     stores_key, submitted_stream, tiles_stream, written_key
 )
 from rayfarm.queue.tiles import count_queued, tile_entry
@@ -59,33 +58,6 @@ def _slug(name: str) -> str:
 
 class JobsMixin:
     """FarmQueue's job operations (``self.r`` is the client)."""
-
-    # scenes ---------------------------------------------------------------------
-
-    def put_scene(self, blob: bytes) -> str:
-        """Store a scene blob under the sha256 of its bytes, once (an intact copy is kept,
-        a corrupt one replaced); return the hash."""
-        if len(blob) > MAX_SCENE_BYTES:
-            raise QueueError(
-                f"scene blob is {len(blob) / 2**20:.0f} MiB, over the {MAX_SCENE_BYTES / 2**20:.0f} MiB cap"
-            )
-        digest = sha256_hex(blob)
-        self._put_scene(keys=[scene_key(digest)], args=[blob, hashlib.sha1(blob).hexdigest()])
-        self.r.zadd(scenes_seen_key(), {digest: self.clock()})  # gc's grace period starts now
-        return digest
-
-    def get_scene(self, scene_hash: str) -> bytes:
-        """The scene blob ``scene_hash``, verified against its hash."""
-        blob = self.r.get(scene_key(scene_hash))
-        if blob is None:
-            raise QueueError(f"scene {scene_hash[:12]} is not in Redis; resubmit the job")
-        actual = sha256_hex(blob)
-        if actual != scene_hash:
-            raise CacheIntegrityError(
-                f"scene blob {scene_hash[:12]} in Redis is corrupt (its bytes hash to {actual[:12]}); "
-                "resubmit the job to store it again"
-            )
-        return blob
 
     # jobs -----------------------------------------------------------------------
 

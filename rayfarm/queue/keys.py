@@ -128,7 +128,8 @@ def job_bvh_key(job_id: str) -> str:
 
 
 def scene_key(scene_hash: str) -> str:
-    """String: a scene blob, content-addressed by the sha256 of its bytes."""
+    """Hash: a scene blob, content-addressed by the sha256 of its bytes, in chunks ``c0..cN``
+    with its manifest in ``meta``, written last (:mod:`rayfarm.queue.scenes`)."""
     return f"{PREFIX}:scene:{scene_hash}"
 
 

@@ -14,7 +14,9 @@ The policy (every number here; ``rayfarm gc`` takes overrides):
   worker wrote after the job was collected.
 * **Scene blobs** go when no remaining job names them and they were last stored more
   than :data:`SCENE_GRACE_S` (1 hour) ago (a submit in progress stores its blobs
-  before its job record).
+  before its job record). A scene is one key, its chunks and manifest together
+  (:mod:`rayfarm.queue.scenes`); the chunks of a submit that died before publishing
+  its manifest go the same way, since a put records the scene before its first chunk.
 * **BVH entries in Redis** (the cache's shared tier) go when no client read or wrote
   them for :data:`BVH_IDLE_S` (7 days), by Redis's own per-key idle time; a worker
   that needs one again rebuilds it once for the farm.

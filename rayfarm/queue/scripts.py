@@ -177,14 +177,12 @@ for i = 8, #ARGV do redis.call('DEL', ARGV[i]) end
 return 1
 """
 
-# Store a scene blob unless an intact copy is already there (so a resubmit repairs a
-# corrupt one). The check runs on the server: sha1 of the stored bytes vs the new ones'.
-# KEYS: scene key; ARGV: blob, its sha1 hex. Returns 1 if written, 0 if already intact.
-PUT_SCENE = """
-local cur = redis.call('GET', KEYS[1])
-if cur and redis.sha1hex(cur) == ARGV[2] then return 0 end
-redis.call('SET', KEYS[1], ARGV[1])
-return 1
+# After a failed scene put (rayfarm.queue.scenes): delete its chunks, unless the scene
+# is published (its manifest is there: an intact copy being checked, or another put
+# that finished). KEYS: scene key. Returns 1 if deleted.
+DROP_UNPUBLISHED_SCENE = """
+if redis.call('HEXISTS', KEYS[1], 'meta') == 1 then return 0 end
+return redis.call('DEL', KEYS[1])
 """
 
 # Claim a job's output paths, all or none: refuse when another job that is not failed

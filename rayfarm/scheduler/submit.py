@@ -1,8 +1,13 @@
 """Submitting a job: validate, store each distinct mesh by content hash, record the job.
 
 Nothing is queued unless the whole spec is valid (``load_job`` raises
-:class:`~rayfarm.errors.JobSpecError` listing every problem first) and every mesh
-loads (:func:`rayfarm.scene.instancing.load_scene`). Workers need no shared
+:class:`~rayfarm.errors.JobSpecError` listing every problem first), every mesh
+loads (:func:`rayfarm.scene.instancing.load_scene`) within
+:data:`~rayfarm.limits.MAX_SCENE_TRIANGLES`, and every mesh blob fits the Redis
+server's ``maxmemory`` (:class:`~rayfarm.errors.QueueError`, checked before its
+chunks are written: :mod:`rayfarm.queue.scenes`). A refused blob leaves nothing
+half-written; the blobs of a job's earlier meshes, stored whole, go with ``rayfarm gc``
+an hour later if no job names them. Workers need no shared
 filesystem: everything they read is in the job's metadata (settings, one camera per
 frame, BVH settings, the :class:`~rayfarm.scene.instancing.SceneLayout` with every
 frame's instances in float64) and the mesh blobs.
@@ -17,6 +22,7 @@ that writes the frames reads it.
 import dataclasses
 
 from rayfarm import queue as q
+from rayfarm.limits import check_scene_triangles
 from rayfarm.metadata import camera_record  # noqa: F401 - the job's cameras, as frame headers show them
 from rayfarm.tiling import tile_count
 
@@ -56,6 +62,11 @@ def output_bases(job) -> list:
     return [job.output_template.format(name=job.name, frame=int(f)) for f in job.frames]
 
 
+def mesh_name(mesh) -> str:
+    """A mesh as messages name it: its first source file, else its content hash."""
+    return f"mesh {mesh.sources[0]}" if mesh.sources else f"mesh {mesh.content_hash()[:12]}"
+
+
 def with_overwrite(job, overwrite: bool):
     """``job``, with ``--overwrite`` recorded in its ``[output]`` options when given."""
     if not overwrite or job.output_options["overwrite"]:
@@ -85,6 +96,9 @@ def submit_job(farm: q.FarmQueue, job, scene=None, max_attempts: int = DEFAULT_M
 
         scene = load_scene(job)
     meshes, layout = scene
-    blob_hashes = [farm.put_scene(mesh.to_blob()) for mesh in meshes]
+    for mesh in meshes:
+        check_scene_triangles(len(mesh), mesh_name(mesh))
+    # one blob at a time: the manifest records the triangles, for the workers' memory check
+    blob_hashes = [farm.put_scene(mesh.to_blob(), triangles=len(mesh)) for mesh in meshes]
     layout = dataclasses.replace(layout, meshes=blob_hashes)
     return farm.submit(job_meta(job, layout, max_attempts), overwrite=overwrite)

@@ -19,7 +19,8 @@ def register(subparsers) -> None:
     p.add_argument("--redis", default=os.environ.get("RAYFARM_REDIS"), metavar="URL",
                    help="redis://[user:pass@]host:port/db, rediss://... or unix:///path?db=0 (default $RAYFARM_REDIS)")
     p.add_argument("--device", default=None, metavar="D", help="OpenCL device index or name (default PoCL CPU)")
-    p.add_argument("--cache-dir", default=None, metavar="DIR", help="BVH disk cache (default ~/.cache/rayfarm)")
+    p.add_argument("--cache-dir", default=None, metavar="DIR",
+                   help="BVH and scene disk cache (default ~/.cache/rayfarm)")
     p.add_argument("--lease", type=float, default=q.DEFAULT_LEASE_S, metavar="S",
                    help=f"lease seconds; heartbeat every lease/3 (default {q.DEFAULT_LEASE_S:g})")
     p.add_argument("--id", default=None, help="worker id (default host-pid-random)")
@@ -65,7 +66,9 @@ def run(args) -> int:
     self_check(renderer.queue, renderer.cache.disk.root)
     stop = threading.Event()
     install_stop_handlers(stop)
-    worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop)
+    # scene blobs are kept beside the BVH entries: <cache-dir>/scenes (rayfarm.worker.scenes)
+    worker = Worker(client, renderer, worker_id=args.id, lease_s=args.lease, stop=stop,
+                    scene_cache_dir=renderer.cache.disk.root)
     logformat.set_context(worker=worker.id)  # on every JSON log line
     worker.run()
     return 0

@@ -5,8 +5,9 @@ injected (the CLI wires :class:`rayfarm.worker.renderer.OpenCLRenderer`), so the
 queue protocol is tested on its own. A renderer has three methods:
 
 * ``prepare(meta, scene_blobs) -> Prepared``: load the scene's meshes (blobs in
-  :func:`rayfarm.queue.scene_hashes` order) and their BVHs once per scene and build
-  setting (the worker keeps the result);
+  :func:`rayfarm.queue.scene_hashes` order, verified, from this worker's disk copies
+  or Redis after the memory check: :mod:`rayfarm.worker.scenes`) and their BVHs once
+  per scene and build setting (the worker keeps the result);
 * ``render(handle, meta, frame, tile) -> (rgba, stats)``: ``rgba`` is float32
   ``(h*k, w*k, 4)``, the supersampled tile (5 channels with an error target: the
   last is each pixel's error estimate); ``stats`` a dict with ``rays``;
@@ -42,6 +43,7 @@ from rayfarm.kernels.settings import Tile
 from rayfarm import passes
 from rayfarm.procmetrics import TILE_RENDER_SECONDS
 from rayfarm.tileformat import encode_tile
+from rayfarm.worker.scenes import SceneSource, available_memory_bytes
 
 log = logging.getLogger("rayfarm.worker")
 
@@ -114,9 +116,11 @@ class Worker:
     thread publishes state and extends the leases of every tile in hand."""
 
     def __init__(self, client, renderer, clock=time.time, sleep=time.sleep, worker_id=None,
-                 lease_s=q.DEFAULT_LEASE_S, poll_s=0.05, stop=None, downsample=None):
+                 lease_s=q.DEFAULT_LEASE_S, poll_s=0.05, stop=None, downsample=None, scene_cache_dir=None,
+                 available_memory=available_memory_bytes):
         self.farm = q.FarmQueue(client, clock)
         self.renderer = renderer
+        self.scenes = SceneSource(self.farm, scene_cache_dir, available_memory, count=self.count)
         self.clock = clock
         self.sleep = sleep
         self.id = worker_id or default_worker_id()
@@ -141,7 +145,7 @@ class Worker:
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
                          "busy_seconds": 0.0, "filter_seconds": 0.0, "finish_seconds": 0.0,
                          "bvh_builds": 0, "bvh_build_seconds": 0.0, "bvh_wait_seconds": 0.0,
-                         "tlas_builds": 0}
+                         "tlas_builds": 0, "scene_fetches_redis": 0, "scene_hits_disk": 0}
         self.state = "starting"
         self._downsample = downsample
 
@@ -481,8 +485,8 @@ class Worker:
                 self.farm.record_bvh(meta["id"], {"hits_memory": 1})
                 self.count(bvh_hits_memory=1)
             return prepared
-        # each raises CacheIntegrityError if corrupt
-        blobs = [self.farm.get_scene(h) for h in q.scene_hashes(meta, mesh_ids)]
+        # SceneError if over this worker's memory, CacheIntegrityError if corrupt: both fail the job
+        blobs = self.scenes.fetch(q.scene_hashes(meta, mesh_ids))
         prepared = self.renderer.prepare(meta, blobs, mesh_ids)
         with self._lock:
             self.prepared[held] = prepared

@@ -202,6 +202,27 @@ def main(argv=None) -> int:
 
 
 
+def run_opencl_worker(url, job_ids, out_root, cache_dir, timeout_s=120.0, worker_id="real-w"):
+    """One real worker (OpenCL on PoCL, its BVH cache in ``cache_dir``) in a thread and a
+    scheduler in this thread, until every job in ``job_ids`` settles or ``timeout_s`` passes."""
+    from rayfarm.worker.renderer import OpenCLRenderer
+
+    client = connect(url)
+    farm = q.FarmQueue(client)
+    worker = Worker(connect(url), OpenCLRenderer(cache_dir=cache_dir, redis_client=client),
+                    worker_id=worker_id, poll_s=0.01)
+    thread = threading.Thread(target=worker.run, daemon=True)
+    thread.start()
+    sched = Scheduler(client, out_root=out_root)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while any(farm.state(j) not in q.SETTLED_STATES for j in job_ids) and time.monotonic() < deadline:
+            sched.step(block_s=0.02)
+    finally:
+        worker.stop.set()
+        thread.join(60)
+
+
 def single_process_frames(job) -> dict:
     """frame -> float32 (H, W, 4): each frame of ``job`` rendered as one tile in this
     process through the render pipeline, box-downsampled: the farm's reference (with an

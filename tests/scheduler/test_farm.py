@@ -148,9 +148,9 @@ def test_bad_spec_is_rejected_with_every_problem_and_nothing_queued(redis_url, t
 def test_corrupt_scene_blob_is_detected_and_never_rendered(redis_url, tmp_path):
     farm, job_id, job = _submit(redis_url, tmp_path, frames="1", max_attempts=2)
     scene_key = q.scene_key(farm.job(job_id)["scene"])
-    blob = bytearray(farm.r.get(scene_key))
+    blob = bytearray(farm.r.hget(scene_key, "c0"))  # the blob's one chunk (rayfarm.queue.scenes)
     blob[len(blob) // 2] ^= 0x01
-    farm.r.set(scene_key, bytes(blob))
+    farm.r.hset(scene_key, "c0", bytes(blob))
     renderer = StandInRenderer()
     run_farm(redis_url, [job_id], [renderer], tmp_path)
     assert renderer.rendered == []

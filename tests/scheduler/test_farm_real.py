@@ -6,7 +6,6 @@ tile size and worker count."""
 import json
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -17,7 +16,7 @@ from rayfarm import queue as q
 from rayfarm.scheduler.service import Scheduler
 from rayfarm.scheduler.submit import submit_job
 from tests.conftest import EXAMPLES, REPO
-from tests.scheduler.farm_helpers import connect
+from tests.scheduler.farm_helpers import connect, run_opencl_worker
 
 MESH = EXAMPLES / "cornell-box" / "CornellBox-Original.obj"
 
@@ -89,25 +88,10 @@ def _check_files(out_root: Path, reference: dict):
 
 def test_three_frame_job_files_equal_single_process_render(redis_url, tmp_path, reference):
     from rayfarm.scene.jobspec import load_job
-    from rayfarm.worker.loop import Worker
-    from rayfarm.worker.renderer import OpenCLRenderer
 
-    client = connect(redis_url)
-    farm = q.FarmQueue(client)
+    farm = q.FarmQueue(connect(redis_url))
     job_id = submit_job(farm, load_job(_write_job(tmp_path, 16), out_root=tmp_path))
-    worker = Worker(connect(redis_url), OpenCLRenderer(cache_dir=tmp_path / "cache", redis_client=client),
-                    worker_id="real-w", poll_s=0.01)
-    thread = threading.Thread(target=worker.run, daemon=True)
-    thread.start()
-    sched = Scheduler(client, out_root=tmp_path)
-    try:
-        deadline = time.monotonic() + 120
-        while farm.state(job_id) not in q.SETTLED_STATES and time.monotonic() < deadline:
-            if sched.step() == 0:
-                time.sleep(0.02)
-    finally:
-        worker.stop.set()
-        thread.join(30)
+    run_opencl_worker(redis_url, [job_id], tmp_path, tmp_path / "cache")
     p = farm.progress(job_id)
     assert p["state"] == q.DONE, p
     assert p["rays"] >= 3 * 40 * 28 * 4  # at least the primary rays
@@ -281,8 +265,6 @@ def test_same_triangles_other_materials_are_not_mixed_up(redis_url, tmp_path):
     from rayfarm.scene.mesh import load_mesh
     from rayfarm.downsample import box_downsample
     from rayfarm.scheduler.output import read_exr
-    from rayfarm.worker.loop import Worker
-    from rayfarm.worker.renderer import OpenCLRenderer
 
     geometry = "v -2 0 -2\nv 2 0 -2\nv 2 0 2\nv -2 0 2\nv 0 0 0\nv 0 1.5 0\nv 1 0 0\n"
     jobs = []
@@ -295,21 +277,9 @@ def test_same_triangles_other_materials_are_not_mixed_up(redis_url, tmp_path):
         toml = toml.replace('name = "real"', f'name = "{name}"').replace('frames = "1-3"', 'frames = "1"')
         (d / "job.toml").write_text(toml)
         jobs.append(load_job(d / "job.toml", out_root=tmp_path))
-    client = connect(redis_url)
-    farm = q.FarmQueue(client)
+    farm = q.FarmQueue(connect(redis_url))
     ids = [submit_job(farm, job) for job in jobs]
-    sched = Scheduler(client, out_root=tmp_path)
-    worker = Worker(connect(redis_url), OpenCLRenderer(cache_dir=tmp_path / "cache", redis_client=client),
-                    worker_id="w", poll_s=0.01)
-    thread = threading.Thread(target=worker.run, daemon=True)
-    thread.start()
-    try:
-        deadline = time.monotonic() + 120
-        while any(farm.state(j) not in q.SETTLED_STATES for j in ids) and time.monotonic() < deadline:
-            sched.step(block_s=0.02)
-    finally:
-        worker.stop.set()
-        thread.join(30)
+    run_opencl_worker(redis_url, ids, tmp_path, tmp_path / "cache", worker_id="w")
     assert farm.job(ids[1])["bvh"] == farm.job(ids[0])["bvh"]
     assert farm.progress(ids[1])["bvh"].get("builds", 0) == 0  # the BVH was shared ...
     for job in jobs:  # ... the materials were not

@@ -267,26 +267,6 @@ def test_the_out_root_check_refuses_a_file_and_accepts_a_new_directory(tmp_path)
 # --- Redis out of memory ------------------------------------------------------------
 
 
-@pytest.fixture
-def redis_memory(redis_url):
-    """Set the embedded server's maxmemory (noeviction); restored afterwards.
-
-    Only on the embedded server: CONFIG SET on a shared redis-server would disturb others.
-    """
-    if not redis_url.startswith("unix://"):
-        pytest.skip("changes maxmemory: only on the embedded server, never on a shared redis-server")
-    client = connect(redis_url)
-    saved = client.config_get("maxmemory*")
-
-    def set_limit(nbytes):
-        client.config_set("maxmemory-policy", "noeviction")
-        client.config_set("maxmemory", int(nbytes))
-
-    yield set_limit
-    client.config_set("maxmemory", saved["maxmemory"])
-    client.config_set("maxmemory-policy", saved["maxmemory-policy"])
-
-
 def test_redis_out_of_memory_never_stops_the_scheduler(redis_url, tmp_path, redis_memory):
     farm, job_id, job = _submit(redis_url, tmp_path)
     sleeps = []
