@@ -14,7 +14,11 @@ So when a file has ``TEXCOORD_0``, ``COLOR_0`` or a ``baseColorTexture``, the re
 3. decodes each base colour image itself (:func:`base_colour_textures`, OpenImageIO,
    from a buffer view, a ``data:`` URI or a file beside the glTF).
 
-A file with none of the three is read exactly as before, by trimesh alone.
+A file with none of the three is read exactly as before, by trimesh alone. Either way the
+header's accessor counts give the scene's triangles (:func:`triangle_count`), checked
+against the scene limit before any buffer is read. trimesh views each accessor with
+``np.frombuffer`` (strided views for interleaved buffers), so nothing is copied element
+by element; the BIN chunk itself is copied once, into the marked copy.
 
 What is kept: ``TEXCOORD_0`` with ``v`` flipped to ``1 - v`` (trimesh does it, to put
 the origin at the bottom left; the OBJ convention of :mod:`rayfarm.scene.textures`);
@@ -65,7 +69,8 @@ def read_header(path: pathlib.Path) -> dict:
 
 
 def read_binary(path: pathlib.Path):
-    """The BIN chunk of a .glb file (bytes), or None (a .gltf, or a GLB without one)."""
+    """The BIN chunk of a .glb file (a memoryview of the file's bytes: the chunk is not
+    copied), or None (a .gltf, or a GLB without one)."""
     data = path.read_bytes()
     if data[:4] != GLB_MAGIC or len(data) < 20:
         return None
@@ -73,7 +78,47 @@ def read_binary(path: pathlib.Path):
     if offset + 8 > len(data):
         return None
     length, kind = struct.unpack_from("<II", data, offset)
-    return data[offset + 8 : offset + 8 + length] if kind == _BIN_CHUNK else None
+    return memoryview(data)[offset + 8 : offset + 8 + length] if kind == _BIN_CHUNK else None
+
+
+# Triangles per index (or vertex) of each primitive mode: 4 TRIANGLES, 5 STRIP, 6 FAN.
+_MODE_TRIANGLES = {4: lambda n: n // 3, 5: lambda n: max(n - 2, 0), 6: lambda n: max(n - 2, 0)}
+
+
+def triangle_count(header: dict) -> int:
+    """The triangles the accessor counts promise, every mesh counted once per node of the
+    default scene that instances it: what the scene will hold, known before any buffer is
+    read. 0 where the header is too malformed to say (trimesh then reports it)."""
+    try:
+        per_mesh = [sum(_primitive_triangles(header, p) for p in (m.get("primitives") or []))
+                    for m in header.get("meshes") or []]
+        return sum(per_mesh[node["mesh"]] for node in _scene_nodes(header) if "mesh" in node)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError, RecursionError):
+        return 0
+
+
+def _primitive_triangles(header: dict, primitive: dict) -> int:
+    """Triangles of one primitive, from its index accessor's count (or its positions')."""
+    accessor = primitive.get("indices", (primitive.get("attributes") or {}).get("POSITION"))
+    if accessor is None:
+        return 0
+    count = int(header["accessors"][accessor]["count"])
+    return _MODE_TRIANGLES.get(int(primitive.get("mode", 4)), lambda n: 0)(count)
+
+
+def _scene_nodes(header: dict) -> list:
+    """Every node reachable from the default scene's roots (glTF nodes form trees)."""
+    scenes = header.get("scenes") or []
+    roots = scenes[int(header.get("scene", 0))].get("nodes", []) if scenes else range(len(header.get("nodes") or []))
+    nodes, todo, seen = [], list(roots), set()
+    while todo:
+        i = int(todo.pop())
+        if i in seen:
+            continue
+        seen.add(i)
+        nodes.append(header["nodes"][i])
+        todo.extend(header["nodes"][i].get("children", []))
+    return nodes
 
 
 def _base_colour_texture(material: dict):
@@ -115,9 +160,11 @@ def marked_copy(header: dict, binary) -> tuple:
     if binary is None:
         return io.BytesIO(text), "gltf"
     text += b" " * (-len(text) % 4)
-    binary = binary + b"\0" * (-len(binary) % 4)
-    body = struct.pack("<II", len(text), _JSON_CHUNK) + text + struct.pack("<II", len(binary), _BIN_CHUNK) + binary
-    return io.BytesIO(GLB_MAGIC + struct.pack("<II", 2, 12 + len(body)) + body), "glb"
+    pad = b"\0" * (-len(binary) % 4)
+    size = 12 + 8 + len(text) + 8 + len(binary) + len(pad)
+    # One join: the binary chunk is copied once (BytesIO shares a bytes object's buffer).
+    return io.BytesIO(b"".join([GLB_MAGIC, struct.pack("<II", 2, size), struct.pack("<II", len(text), _JSON_CHUNK),
+                                text, struct.pack("<II", len(binary) + len(pad), _BIN_CHUNK), binary, pad])), "glb"
 
 
 def material_index_of(geometry) -> int:

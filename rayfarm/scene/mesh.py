@@ -4,8 +4,12 @@
 appended). OBJ (+ .mtl) goes through our own reader, :mod:`rayfarm.scene.obj`,
 because trimesh reads some OBJ files with the right face count but the wrong
 geometry (tabs after ``v`` and negative indices in the McGuire Cornell boxes; the
-details are in that module). PLY, glTF/GLB, STL and OFF go through trimesh with
-``process=False``, so nothing is merged or reordered.
+details are in that module). Binary PLY goes through our own reader too
+(:mod:`rayfarm.scene.ply`: numpy views of the file, at disk speed). ASCII PLY,
+glTF/GLB, STL and OFF go through trimesh with ``process=False``, so nothing is merged
+or reordered. Where a header says how many triangles a file holds (PLY, glTF), that
+count is checked against the scene limit (:func:`rayfarm.limits.check_scene_triangles`)
+before the geometry is read; every scene's total is checked after it.
 
 Then, on every format alike:
 
@@ -27,6 +31,11 @@ Then, on every format alike:
   corners as another, in any order. Dropping them could change what a test expects
   to hit (and the Cornell box's duplicated faces are the upstream file's own
   quirk). Sibenik has 153, CornellBox-Original 4.
+
+These passes, and the finiteness check and the float32 conversion before them, are
+linear and go through the triangles a chunk at a time (:data:`CHUNK_TRIANGLES`): no
+float64 temporary the size of the mesh, and the duplicate count hashes and sorts 64-bit
+keys instead of sorting 36-byte rows (:func:`count_duplicates`).
 
 Any problem with the input (missing, garbled or truncated file, NaN/Inf, bad index,
 no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file. A missing
@@ -51,7 +60,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rayfarm import blob
+from rayfarm import blob, limits
 from rayfarm.errors import CacheIntegrityError, SceneError
 from rayfarm.limits import MAX_MESH_FILE_BYTES
 from rayfarm.scene import gltf, parts, ply
@@ -303,10 +312,34 @@ def _attribute_problem(mesh: Mesh):
 DECIMAL_NOISE_FACTOR = 8.0
 
 
+# The per-triangle passes below take this many triangles at a time: 64K float64 triangles
+# are 4.5 MiB, so a pass's temporaries stay in the last-level cache and none is the size
+# of the mesh.
+CHUNK_TRIANGLES = 1 << 16
+
+
+def _chunks(n: int) -> list:
+    """Slices of CHUNK_TRIANGLES covering ``range(n)``."""
+    return [slice(i, i + CHUNK_TRIANGLES) for i in range(0, n, CHUNK_TRIANGLES)]
+
+
+def corner_box(triangles: np.ndarray) -> tuple:
+    """``(lo, hi)``: float64 (3,) min and max over every corner; NaN where a coordinate is
+    NaN (min and max propagate it). A column at a time: numpy's axis-0 reduction of an
+    (n, 3) array is 5-8 times slower than three strided 1-D ones."""
+    flat = np.asarray(triangles).reshape(-1, 3)
+    lo = np.array([flat[:, k].min() for k in range(3)], dtype=np.float64)
+    hi = np.array([flat[:, k].max() for k in range(3)], dtype=np.float64)
+    return lo, hi
+
+
 def box_centre(triangles64: np.ndarray) -> tuple:
     """The float64 centre of the triangles' box: the origin of a mesh's local frame."""
-    flat = np.asarray(triangles64, dtype=np.float64).reshape(-1, 3)
-    return tuple(float(c) for c in (flat.min(axis=0) + flat.max(axis=0)) * 0.5)
+    return _centre(*corner_box(triangles64))
+
+
+def _centre(lo: np.ndarray, hi: np.ndarray) -> tuple:
+    return tuple(float(c) for c in (lo + hi) * 0.5)
 
 
 def triangle_areas_x2(triangles: np.ndarray) -> np.ndarray:
@@ -337,24 +370,97 @@ def zero_area_mask(source: np.ndarray, triangles32: np.ndarray) -> np.ndarray:
     """True for triangles that are degenerate in the file's coordinates (every component of
     the cross product within DECIMAL_NOISE_FACTOR times its decimal_noise: what exactly
     collinear decimals can come out as) or in the float32 local corners the renderer sees
-    (exactly collinear)."""
-    t = np.asarray(source, dtype=np.float64)
-    cross = np.abs(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
-    collinear = np.all(cross <= DECIMAL_NOISE_FACTOR * decimal_noise(t), axis=1)
-    return collinear | (triangle_areas_x2(triangles32) == 0.0)
+    (exactly collinear: ``triangle_areas_x2(triangles32) == 0``).
+
+    A chunk of triangles at a time (:data:`CHUNK_TRIANGLES`), each turned to coordinate
+    rows (:func:`_rows`) so that every operation runs over contiguous arrays; the same
+    operations in the same order as :func:`decimal_noise` and ``np.cross``, so the same
+    bits (tests/scene/test_mesh_checks.py compares them)."""
+    mask = np.empty(len(source), dtype=bool)
+    for part in _chunks(len(source)):
+        v0, v1, v2 = _rows(source[part])
+        e1, e2 = v1 - v0, v2 - v0
+        a0, a1, a2 = np.abs(v0), np.abs(v1), np.abs(v2)
+        noise = 2.0**-53 * (_abs_cross_rows(a0 + a1, np.abs(e2)) + _abs_cross_rows(np.abs(e1), a0 + a2))
+        collinear = (np.abs(_cross_rows(e1, e2)) <= DECIMAL_NOISE_FACTOR * noise).all(axis=0)
+        w0, w1, w2 = _rows(triangles32[part])
+        mask[part] = collinear | ~_cross_rows(w1 - w0, w2 - w0).any(axis=0)
+    return mask
+
+
+def _rows(triangles: np.ndarray) -> np.ndarray:
+    """float64 (3 corners, 3 coordinates, n): each coordinate of each corner one
+    contiguous row (numpy is several times faster on those than on (n, 3) columns)."""
+    return np.ascontiguousarray(np.asarray(triangles).transpose(1, 2, 0), dtype=np.float64)
+
+
+def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b of (3, n) rows, as ``np.cross`` computes it: (a1 b2 - a2 b1, a2 b0 - a0 b2,
+    a0 b1 - a1 b0), each product rounded, then the difference. The float32 corners' one is
+    zero or at least ~1e-106 in each component (products of nonzero differences of
+    float32 values are at least 2^-298), so "any component nonzero" is "area > 0"."""
+    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _abs_cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`_abs_cross` of (3, n) rows."""
+    return np.stack([a[1] * b[2] + a[2] * b[1], a[2] * b[0] + a[0] * b[2], a[0] * b[1] + a[1] * b[0]])
 
 
 def count_duplicates(triangles: np.ndarray) -> int:
-    """Triangles whose three corners (in any order) equal an earlier triangle's."""
-    if len(triangles) < 2:
+    """Triangles whose three corners (in any order) equal an earlier triangle's.
+
+    Each triangle's corners are put in one order (:func:`_canonical`) and hashed to 64
+    bits; after one sort of the hashes, triangles whose hash no other has are distinct,
+    and only those sharing a hash (the duplicates, and any hash collision) are compared
+    byte for byte. Linear passes and one sort of integers: 0.25 s for 4M triangles, where
+    ``np.unique`` of the 36-byte rows took 2 s."""
+    n = len(triangles)
+    if n < 2:
         return 0
-    t = np.ascontiguousarray(triangles, dtype=np.float32)
-    # Canonical corner order: sort the 3 corners of each triangle lexicographically.
-    order = np.lexsort((t[:, :, 2], t[:, :, 1], t[:, :, 0]), axis=1)
-    canon = np.take_along_axis(t, order[:, :, None], axis=1).reshape(len(t), 9)
-    canon = canon + np.float32(0.0)  # -0.0 and 0.0 are the same corner
-    unique = np.unique(canon.view(np.dtype((np.void, 36))).ravel())
-    return len(t) - len(unique)
+    hashes = np.empty(n, np.uint64)
+    for part in _chunks(n):
+        hashes[part] = _hashes(_canonical(triangles[part]))
+    ordered = np.sort(hashes)
+    repeat = ordered[1:] == ordered[:-1]
+    if not repeat.any():
+        return 0
+    shared = np.unique(ordered[1:][repeat])
+    rows = np.flatnonzero(shared[np.minimum(np.searchsorted(shared, hashes), len(shared) - 1)] == hashes)
+    exact = np.ascontiguousarray(_canonical(np.asarray(triangles)[rows]).reshape(9, -1).T)
+    return len(rows) - len(np.unique(exact.view(np.dtype((np.void, 36))).ravel()))
+
+
+def _canonical(triangles: np.ndarray) -> np.ndarray:
+    """float32 (3 corners, 3 coordinates, n): each triangle's corners sorted
+    lexicographically (x, then y, then z; three compare-exchanges), -0.0 written as 0.0
+    (the same corner)."""
+    t = np.ascontiguousarray(np.asarray(triangles, dtype=np.float32).reshape(-1, 3, 3).transpose(1, 2, 0))
+    for i, j in ((0, 1), (1, 2), (0, 1)):
+        a, b = t[i], t[j]
+        later = (a[0] > b[0]) | ((a[0] == b[0]) & ((a[1] > b[1]) | ((a[1] == b[1]) & (a[2] > b[2]))))
+        t[i], t[j] = np.where(later, b, a), np.where(later, a, b)
+    return t + np.float32(0.0)
+
+
+# splitmix64's multipliers: each 64-bit word is mixed before it is folded in, so triangles
+# that differ only in a few high bits (float exponents) still hash apart.
+_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
+_SEEDS = np.arange(1, 6, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)  # one per word (wraps: an array op)
+
+
+def _hashes(canon: np.ndarray) -> np.ndarray:
+    """uint64 hash of each triangle's 9 canonical float32 coordinates (the bits), from
+    :func:`_canonical`'s rows: paired into 5 64-bit words."""
+    bits = canon.reshape(9, -1).view(np.uint32).astype(np.uint64)
+    words = [bits[k] | (bits[k + 1] << np.uint64(32)) for k in range(0, 8, 2)] + [bits[8]]
+    h = np.zeros(bits.shape[1], np.uint64)
+    for seed, w in zip(_SEEDS, words):
+        x = (w + seed) * _MIX1
+        x ^= x >> np.uint64(31)
+        h = (h ^ x) * _MIX2
+        h ^= h >> np.uint64(29)
+    return h
 
 
 def _trimesh_material(geometry, index: int) -> Material:
@@ -382,10 +488,17 @@ def _trimesh_material(geometry, index: int) -> Material:
 def _gltf_prepass(path: pathlib.Path) -> tuple:
     """``(header, binary chunk)`` of a glTF file that has UVs, colours or base colour
     textures, else ``(None, None)``: trimesh then reads it alone, as before (and reports
-    a malformed file its own way)."""
+    a malformed file its own way). The header's triangle count is checked against the
+    scene limit first, before any buffer is read."""
     try:
         header = gltf.read_header(path)
-        if isinstance(header, dict) and gltf.needs_attributes(header):
+    except (OSError, ValueError, TypeError, AttributeError, RecursionError, struct.error):
+        return None, None
+    if not isinstance(header, dict):
+        return None, None
+    limits.check_scene_triangles(gltf.triangle_count(header), str(path))
+    try:
+        if gltf.needs_attributes(header):
             return header, gltf.read_binary(path)
     except (OSError, ValueError, TypeError, AttributeError, RecursionError, struct.error):
         pass
@@ -486,29 +599,60 @@ def _read_one(path, strict: bool = False) -> parts.MeshPart:
         raise SceneError(f"{path}: {size / 2**30:.1f} GiB is over the {MAX_MESH_FILE_BYTES / 2**30:.0f} GiB "
                          "MAX_MESH_FILE_BYTES cap for one mesh file")
     suffix = path.suffix.lower()
-    if suffix == ".obj":
-        try:
+    try:
+        if suffix == ".obj":
             return read_obj(path, strict)
-        except OSError as exc:
-            raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
+        if suffix == ".ply":
+            part = _read_ply(path, strict)
+            if part is not None:
+                return part
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot read: {exc.strerror or exc}") from None
     if suffix in TRIMESH_SUFFIXES:
         return _read_with_trimesh(path, strict)
     raise SceneError(f"{path}: unsupported mesh format {suffix!r} (supported: {', '.join(SUPPORTED_SUFFIXES)})")
 
 
-def _check_finite(path, triangles):
-    """NaN or Inf anywhere is a SceneError (trimesh readers do not check)."""
-    bad = ~np.isfinite(triangles).all(axis=(1, 2))
-    if bad.any():
+def _read_ply(path: pathlib.Path, strict: bool):
+    """A binary PLY file by :mod:`rayfarm.scene.ply`, or None for trimesh (ASCII, or a
+    header it does not parse); the header's face count is checked first either way."""
+    header = ply.read_header(path)
+    ply.check_size(path, header)
+    if header is None or header.format == "ascii":
+        return None
+    return ply.read_binary(path, header, strict)
+
+
+def _check_finite(path, triangles) -> tuple:
+    """The corner box ``(lo, hi)`` of one file's triangles; NaN or Inf anywhere is a
+    SceneError (trimesh readers do not check), and so is a coordinate past float32. The
+    box says both: min and max propagate NaN and are +-Inf where any coordinate is."""
+    lo, hi = corner_box(triangles)
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        bad = ~np.isfinite(triangles).all(axis=(1, 2))
         raise SceneError(f"{path}: {int(bad.sum())} triangles have NaN or Inf vertex coordinates")
-    big = np.abs(triangles).max()
+    big = max(np.abs(lo).max(), np.abs(hi).max())
     if big > np.finfo(np.float32).max:
         raise SceneError(f"{path}: coordinate {big:g} overflows float32")
+    return lo, hi
+
+
+def _local32(triangles64: np.ndarray, centre: tuple) -> np.ndarray:
+    """float32 ``triangles64 - centre``, rounded once, a chunk at a time (no float64
+    temporary the size of the mesh)."""
+    local = np.empty(triangles64.shape, np.float32)
+    c = np.asarray(centre, dtype=np.float64)
+    for part in _chunks(len(local)):
+        np.subtract(triangles64[part], c, out=local[part], casting="same_kind")
+    return local
 
 
 def _kept(array, keep):
-    """``array[keep]`` contiguous, or None for an absent attribute."""
-    return None if array is None else np.ascontiguousarray(array[keep])
+    """``array[keep]`` contiguous (``keep`` None: all of it, not copied), or None for an
+    absent attribute."""
+    if array is None:
+        return None
+    return np.ascontiguousarray(array if keep is None else array[keep])
 
 
 def load_mesh(paths, strict: bool = False) -> Mesh:
@@ -519,21 +663,25 @@ def load_mesh(paths, strict: bool = False) -> Mesh:
     paths = [pathlib.Path(p) for p in paths]
     if not paths:
         raise SceneError("no mesh files given")
-    read = []
+    read, boxes = [], []
     for path in paths:
         read.append(_read_one(path, strict))
-        _check_finite(path, read[-1].triangles)
+        boxes.append(_check_finite(path, read[-1].triangles))
     part = parts.concatenate(read)
+    limits.check_scene_triangles(len(part), ", ".join(map(str, paths)))
     triangles64 = part.triangles
-    centre = box_centre(triangles64)
-    local = (triangles64 - np.asarray(centre)).astype(np.float32)
-    keep = ~zero_area_mask(triangles64, local)
-    dropped = int((~keep).sum())
-    local, material_index = np.ascontiguousarray(local[keep]), np.ascontiguousarray(part.material_index[keep])
+    # The box of all files from each file's: min and max are exact, so this is box_centre(triangles64).
+    centre = _centre(np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
+    local = _local32(triangles64, centre)
+    zero = zero_area_mask(triangles64, local)
+    dropped = int(zero.sum())
+    keep = ~zero if dropped else None  # nothing dropped: keep the arrays as they are, no copies
+    local, material_index = _kept(local, keep), _kept(part.material_index, keep)
     if len(local) == 0:
         raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
     if dropped:
         log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
     stats = MeshStats(len(triangles64), dropped, count_duplicates(local))
-    return Mesh(local, material_index.astype(np.int32), part.materials, stats, tuple(str(p) for p in paths), centre,
-                _kept(part.uv, keep), _kept(part.vertex_colour, keep), tuple(part.textures))
+    return Mesh(local, material_index.astype(np.int32, copy=False), part.materials, stats,
+                tuple(str(p) for p in paths), centre, _kept(part.uv, keep), _kept(part.vertex_colour, keep),
+                tuple(part.textures))

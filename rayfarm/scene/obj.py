@@ -15,28 +15,48 @@ to come out right (tests/scene/test_mesh.py). Two things in those files trip it:
   is still wrong on CornellBox-Original (bbox (-0.71, 0, -0.67)..(0.23, 1.98, 0.16),
   checked with trimesh 5.2.5), so its relative-index handling is off as well.
 
-This reader splits on any whitespace (tabs, CRLF), resolves negative indices against
-the number of ``v`` lines seen before the face, fan-triangulates polygons, and checks
-every index. It is used for every OBJ file, so OBJ behaviour never depends on the
-library. Only the per-line tokenising is a Python loop; number parsing, index
-resolution and triangulation are vectorised numpy.
+What a file means (both readers below): tokens are split on any whitespace (tabs,
+CRLF); negative indices count back from the ``v`` lines seen before the face; polygons
+are fan-triangulated (0, k, k+1); every index is checked. It is used for every OBJ
+file, so OBJ behaviour never depends on the library.
+
+Two readers, one meaning:
+
+* **The bulk reader** (:func:`_read_bulk`) reads the file as bytes and never loops over
+  lines in Python: numpy finds the line starts and classifies each line by its first
+  bytes; all ``v`` lines are parsed in one ``np.fromstring`` call (fixed-point decimals
+  such as ``%.6f`` as integers, then one exact division: :func:`_fixed_point`), all
+  ``f`` lines in another, with the keyword turned into a 0 that marks where each face
+  begins. Only the rare other statements (``usemtl``, ``mtllib``, ...) are read one by
+  one. 110-150 MB/s on one core (a 160 MB, 4M-triangle file in 1.3 s); about two thirds
+  of that time is ``np.fromstring`` itself.
+* **The reference reader** (:func:`_read_reference`) tokenises line by line in Python
+  (10-20 MB/s): the reader this module always had.
+
+The bulk reader reads a file only when it can promise the reference's result; on
+anything it does not know (any error, a statement after leading whitespace, a comment
+at the end of a ``v`` line, a control character that ``str.splitlines`` breaks at, ...)
+it stops (:class:`_NotBulk`) and the reference reads the file. So every error message
+is the reference's, with its line number, and tests compare the two readers bit for
+bit on every shared scene.
 
 Texture coordinates: ``vt u [v [w]]`` (``v`` defaults to 0, ``w`` is ignored), indexed
 by the second field of a face corner (``v/vt``, ``v/vt/vn``), negative indices counting
 back from the ``vt`` lines so far, like positions. A corner that names none
-(``v``, ``v//vn``) gets ``(0, 0)``. Files without ``vt`` lines pay nothing for this: the
-corner loop only splits out the second field once a ``vt`` line has been seen.
-Textures are read only for materials some face uses, each file once, relative to the
-MTL's folder; a missing library or texture is a warning unless ``strict``
+(``v``, ``v//vn``) gets ``(0, 0)``; so do the corners of faces before the first ``vt``
+line. Textures are read only for materials some face uses, each file once, relative to
+the MTL's folder; a missing library or texture is a warning unless ``strict``
 (:func:`rayfarm.scene.materials.missing_asset`).
 """
 
 import dataclasses
 import logging
 import pathlib
+import warnings
 
 import numpy as np
 
+from rayfarm import limits
 from rayfarm.errors import SceneError
 from rayfarm.scene.materials import (DEFAULT_MATERIAL_NAME, FALLBACK_GREY, Material, default_material,
                                      missing_asset, read_mtl)
@@ -58,6 +78,431 @@ _IGNORED = frozenset(
 EXCERPT_CHARS = 32
 
 
+def read_obj(path, strict: bool = False) -> MeshPart:
+    """Parse an OBJ file into a :class:`~rayfarm.scene.parts.MeshPart`: float64 triangles,
+    int32 material indices, materials, per-corner UVs when the file has ``vt`` lines, and
+    the textures of the used materials (``strict``: a missing MTL or texture is an error)."""
+    path = pathlib.Path(path)
+    data = path.read_bytes()
+    try:
+        faces = _read_bulk(path, data)
+    except _NotBulk as why:
+        log.debug("%s: read line by line (%s)", path, why)
+        faces = _read_reference(path, data)
+    return _mesh_part(path, faces, strict)
+
+
+@dataclasses.dataclass
+class _Faces:
+    """What either reader makes of a file, before triangulation and materials."""
+
+    positions: np.ndarray  # float64 (n, 3), every "v" line, finite
+    index: np.ndarray  # int64 (corners,): zero-based position of every face corner, checked
+    sizes: np.ndarray  # int64 (faces,): corners per face, >= 3
+    face_material: np.ndarray  # int64 (faces,): slot in material_names, -1 before any usemtl
+    material_names: list  # usemtl names in first-use order
+    mtllibs: list  # mtllib names as written, in order
+    uv: np.ndarray | None  # float32 (corners, 2) or None (no face after a "vt" line)
+
+
+def _mesh_part(path, faces: _Faces, strict: bool) -> MeshPart:
+    """Triangles, materials and textures of a read file."""
+    materials, per_face, material_lib = _materials(path, faces, faces.face_material, strict)
+    used = np.flatnonzero(np.bincount(per_face, minlength=len(materials)))
+    materials, textures = _textures(materials, material_lib, used, strict)
+    if (faces.sizes == 3).all():  # no polygons: the corners are the triangles already
+        material_index, corners = per_face, faces.index.reshape(-1, 3)
+        uv = None if faces.uv is None else faces.uv.reshape(-1, 3, 2)
+    else:
+        slots, face_of_tri = _fan_triangulate(faces.sizes, np.cumsum(faces.sizes) - faces.sizes)
+        material_index, corners = per_face[face_of_tri], faces.index[slots]
+        uv = None if faces.uv is None else faces.uv[slots]
+    # np.take, not positions[...]: the same gather, 2-3 times as fast (numpy 2.4)
+    triangles = np.take(faces.positions, corners, axis=0)
+    return MeshPart(triangles, material_index.astype(np.int32, copy=False), materials, uv, None, textures)
+
+
+def _check_size(path, sizes) -> None:
+    """The scene triangle limit, as soon as the faces' corner counts are known."""
+    limits.check_scene_triangles(int(np.sum(sizes, dtype=np.int64)) - 2 * len(sizes), str(path))
+
+
+def _fan_triangulate(sizes, starts):
+    """Corner slots (t, 3) of the fan (0, k, k+1) of each polygon, and the face of each."""
+    per_face = sizes - 2
+    face_of_tri = np.repeat(np.arange(len(sizes)), per_face)
+    first_tri = np.concatenate([[0], np.cumsum(per_face)[:-1]])
+    k = np.arange(len(face_of_tri)) - first_tri[face_of_tri]
+    base = starts[face_of_tri]
+    return np.stack([base, base + k + 1, base + k + 2], axis=1), face_of_tri
+
+
+# --------------------------------------------------------------------------- bulk reader
+
+
+class _NotBulk(Exception):
+    """The bulk reader cannot promise the reference reader's result for this file."""
+
+
+# Line kinds, from a line's first bytes.
+_OTHER, _SKIP, _V, _VT, _F = 0, 1, 2, 3, 4
+# One-letter statements of _IGNORED (groups, smoothing, lines, points), by first byte.
+_SKIPPED_LETTER = np.zeros(256, bool)
+_SKIPPED_LETTER[list(b"goslp")] = True
+
+# Bytes str.splitlines breaks a line at besides "\n" and "\r" (and \x1f, which str.split
+# splits at): the bulk reader knows lines by "\n" alone, so these go to the reference.
+_ODD_CONTROLS = (b"\x0b", b"\x0c", b"\x1c", b"\x1d", b"\x1e", b"\x1f")
+_UNICODE_BREAKS = ("\x85", "\u2028", "\u2029")
+
+# Fixed-point decimals: at most 15 places, so 10**places is exact and so is the mantissa
+# of any value with up to 15 significant digits (< 2**53, the fast path of Clinger 1990).
+_MAX_PLACES = 15
+_EXACT_MANTISSA = 2**53
+_FACE_KEYWORD = bytes.maketrans(b"f/", b"0 ")  # "f" becomes the 0 that starts a face
+_VERTEX_KEYWORD = bytes.maketrans(b"v", b" ")
+
+
+@dataclasses.dataclass
+class _Lines:
+    """Where each line of the file is and what it is."""
+
+    data: bytes
+    starts: np.ndarray  # int64: first byte of each line
+    ends: np.ndarray  # int64: its "\n" (or the end of the file)
+    kind: np.ndarray  # uint8: _OTHER, _SKIP, _V, _VT or _F
+
+
+def _read_bulk(path, data: bytes) -> _Faces:
+    """The file read with whole-file numpy passes (module doc); :class:`_NotBulk` when it
+    cannot promise the reference's result."""
+    encoding = _encoding(data)
+    if b"\r" in data and data.count(b"\r") != data.count(b"\r\n"):
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")  # old Mac line ends, as splitlines
+    lines = _lines(data)
+    face_lines = np.flatnonzero(lines.kind == _F)
+    if not len(face_lines):
+        raise _NotBulk("no faces")  # the reference says so
+    limits.check_scene_triangles(len(face_lines), str(path))  # at least one triangle a face
+    names, used_at, slots, mtllibs = _statements(lines, encoding)
+    positions = _vertex_lines(lines)
+    sizes, corner_v, corner_vt = _face_lines(_block(lines, _F)[0], len(face_lines))
+    _check_size(path, sizes)
+    before = _defined_before(lines, _V, face_lines, sizes) if (corner_v < 0).any() else 0
+    index = _resolved(corner_v, before, len(positions), "position")
+    uv = _bulk_uvs(lines, face_lines, sizes, corner_vt)
+    return _Faces(positions, index, sizes, _face_slots(used_at, slots, face_lines), names, mtllibs, uv)
+
+
+def _encoding(data: bytes) -> str:
+    """The text encoding the reference would decode the file with; :class:`_NotBulk` for
+    NUL bytes (the reference's error) and line breaks other than CR and LF."""
+    if b"\0" in data:
+        raise _NotBulk("NUL bytes")
+    for control in _ODD_CONTROLS:
+        if control in data:
+            raise _NotBulk(f"control character {control!r}")
+    if data.isascii():
+        return "ascii"
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        if b"\x85" in data:  # NEL in Latin-1: a line break to str.splitlines
+            raise _NotBulk("Latin-1 NEL") from None
+        return "latin-1"
+    if any(c in text for c in _UNICODE_BREAKS):
+        raise _NotBulk("Unicode line break")
+    return "utf-8"
+
+
+def _lines(data: bytes) -> _Lines:
+    """Line starts, ends and kinds, from the bytes at each line's start."""
+    buf = np.frombuffer(data, np.uint8)
+    ends = np.flatnonzero(buf == ord("\n"))
+    if data and data[-1:] != b"\n":
+        ends = np.append(ends, len(data))
+    starts = np.empty_like(ends)
+    starts[:1] = 0
+    starts[1:] = ends[:-1] + 1
+    last = max(len(buf) - 1, 0)
+    first, second = buf[starts], buf[np.minimum(starts + 1, last)]
+    space = _is_space(second)
+    kind = np.zeros(len(starts), np.uint8)
+    kind[(first == ord("f")) & space] = _F
+    skip = (first == ord("#")) | (first == ord("\n")) | ((first == ord("\r")) & (second == ord("\n")))
+    kind[skip | (_SKIPPED_LETTER[first] & space)] = _SKIP
+    v = np.flatnonzero(first == ord("v"))  # v, vt, vn, vp: the third byte decides
+    second, third = second[v], buf[np.minimum(starts[v] + 2, last)]
+    kind[v[_is_space(second)]] = _V
+    kind[v[(second == ord("t")) & _is_space(third)]] = _VT
+    kind[v[((second == ord("n")) | (second == ord("p"))) & _is_space(third)]] = _SKIP
+    return _Lines(data, starts, ends, kind)
+
+
+def _is_space(b: np.ndarray) -> np.ndarray:
+    """Bytes that end a keyword: space, tab, CR, LF (the other controls never get here)."""
+    return (b == 32) | (b == 9) | (b == 13) | (b == 10)
+
+
+def _statements(lines: _Lines, encoding: str) -> tuple:
+    """``(usemtl names in first-use order, line of each usemtl, its slot, mtllib names)``
+    from the lines that are neither geometry nor skipped, read one by one as the reference
+    reads them; any other statement there is :class:`_NotBulk`."""
+    names, slot_of, used_at, slots, mtllibs = [], {}, [], [], []
+    for i in np.flatnonzero(lines.kind == _OTHER).tolist():
+        parts = lines.data[lines.starts[i]:lines.ends[i]].decode(encoding).split()
+        if not parts or parts[0][0] == "#":
+            continue
+        key = parts[0]
+        if key == "usemtl":
+            name = " ".join(parts[1:]) or DEFAULT_MATERIAL_NAME
+            if name not in slot_of:
+                slot_of[name] = len(names)
+                names.append(name)
+            used_at.append(i)
+            slots.append(slot_of[name])
+        elif key == "mtllib":
+            mtllibs.extend(parts[1:])
+        elif key not in _IGNORED:  # unknown, or v/vt/f after leading whitespace
+            raise _NotBulk(f"line {i + 1}: {key[:20]!r}")
+    return names, np.asarray(used_at, dtype=np.int64), slots, mtllibs
+
+
+def _face_slots(used_at: np.ndarray, slots: list, face_lines: np.ndarray) -> np.ndarray:
+    """Per face, the material slot in force: that of the last usemtl line before it, -1
+    before any."""
+    if not slots:
+        return np.full(len(face_lines), -1, dtype=np.int64)
+    slot = np.append(np.asarray(slots, dtype=np.int64), -1)  # [-1]: before the first usemtl
+    return slot[np.searchsorted(used_at, face_lines) - 1]
+
+
+def _block(lines: _Lines, kind: int) -> tuple:
+    """``(bytes, line numbers)``: every line of ``kind`` joined, each ending in its "\\n"
+    (one copy: consecutive lines are one slice), and their 0-based line numbers."""
+    which = np.flatnonzero(lines.kind == kind)
+    if not len(which):
+        return b"", which
+    cut = np.flatnonzero(np.diff(which) != 1) + 1
+    first, last = which[np.r_[0, cut]], which[np.r_[cut - 1, len(which) - 1]]
+    view = memoryview(lines.data)
+    return b"".join([view[a:b] for a, b in zip(lines.starts[first].tolist(), (lines.ends[last] + 1).tolist())]), which
+
+
+def _numbers(text: bytes, dtype) -> np.ndarray:
+    """Every whitespace-separated number of ``text``, parsed in C; :class:`_NotBulk` at
+    anything else (older numpy warns there, newer raises)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        try:
+            return np.fromstring(text, dtype=dtype, sep=" ")
+        except (ValueError, DeprecationWarning):
+            raise _NotBulk(f"not a number in {text[:40]!r}...") from None
+
+
+def _vertex_lines(lines: _Lines) -> np.ndarray:
+    """(n, 3) float64 positions of the ``v`` lines, finite."""
+    block, which = _block(lines, _V)
+    if not len(which):
+        return np.zeros((0, 3))
+    length = lines.ends[which] - lines.starts[which]
+    start = np.cumsum(length + 1) - (length + 1)  # each line's start in the block
+    positions = _fixed_point(block, start, start + length)
+    if positions is None:
+        positions = _leading_numbers(block.replace(b"v", b"nan"), len(which), 3)
+    if not np.isfinite(positions).all():
+        raise _NotBulk("a non-finite position")  # the reference names its line
+    return positions
+
+
+def _fixed_point(block: bytes, line_start, line_end):
+    """(n, 3) float64 from ``v`` lines of exactly three decimals with the same number of
+    places each (``%.6f`` and the like), or None for any other layout.
+
+    ``m / 10**places`` with both exact (|m| < 2**53, places <= 15) is one correctly
+    rounded division: the nearest double to the decimal, which is what ``float()``
+    returns. ``m`` is the token without its dot, parsed as an integer, which numpy does
+    about three times as fast as a float. The layout checks make each token one integer
+    with one dot and ``places`` digits after it: whitespace ``places + 1`` bytes after
+    each dot, more than that between dots (so no dot or token starts in between), 3 dots
+    a line, and exactly as many integers as dots (so every token has its dot, and reads
+    as one integer: digits, and a sign only in front)."""
+    u = np.frombuffer(block, np.uint8)
+    dots = np.flatnonzero(u == ord("."))
+    n = len(line_start)
+    if len(dots) != 3 * n:
+        return None
+    per_line = dots.reshape(n, 3)
+    if not ((per_line[:, 0] > line_start).all() and (per_line[:, 2] < line_end).all()):
+        return None
+    places = _digits_after(u, int(dots[0]))
+    if not 1 <= places <= _MAX_PLACES or dots[-1] + places + 1 >= len(u):
+        return None
+    if not ((u[dots + places + 1] <= 32).all() and (np.diff(dots) > places + 1).all()):
+        return None
+    mantissa = _numbers(block.translate(_VERTEX_KEYWORD, b"."), np.int64)
+    if len(mantissa) != 3 * n or not ((mantissa < _EXACT_MANTISSA) & (mantissa > -_EXACT_MANTISSA)).all():
+        return None
+    values = mantissa / 10.0**places
+    _negative_zeros(u, dots, mantissa, values)
+    return values.reshape(n, 3)
+
+
+def _digits_after(u: np.ndarray, dot: int) -> int:
+    """How many digits follow the dot at ``dot``."""
+    k = dot + 1
+    while k < len(u) and 48 <= u[k] <= 57 and k - dot <= _MAX_PLACES + 1:
+        k += 1
+    return k - dot - 1
+
+
+def _negative_zeros(u: np.ndarray, dots: np.ndarray, mantissa: np.ndarray, values: np.ndarray) -> None:
+    """``-0.000`` is -0.0 to ``float()`` but its integer mantissa has no sign: find the
+    sign before the integer digits of each zero and put it back (in place)."""
+    zero = np.flatnonzero(mantissa == 0)
+    if not len(zero):
+        return
+    p = dots[zero] - 1
+    while True:  # back over the integer digits; a line starts with "v", so this stops
+        digit = (u[p] - ord("0")) < 10
+        if not digit.any():
+            break
+        p[digit] -= 1
+    values[zero[u[p] == ord("-")]] = -0.0
+
+
+def _leading_numbers(text: bytes, n: int, want: int) -> np.ndarray:
+    """(n, want) float64: the first ``want`` numbers of each of the ``n`` lines of
+    ``text`` whose keyword was replaced by ``nan`` (the mark of a line start: a NaN in
+    the file is an error the reference reports). :class:`_NotBulk` when a line has fewer."""
+    values = _numbers(text, np.float64)
+    marks = np.flatnonzero(np.isnan(values))
+    if len(marks) != n or marks[0] != 0:
+        raise _NotBulk("a NaN coordinate or a stray keyword")
+    if (np.diff(np.append(marks, len(values))) <= want).any():
+        raise _NotBulk("a line with too few numbers")
+    return values[marks[:, None] + np.arange(1, want + 1)]
+
+
+def _face_lines(block: bytes, n: int) -> tuple:
+    """``(sizes, position field, vt field)`` of the ``n`` ``f`` lines in ``block``: corners
+    per face and, per corner, the raw (1-based or negative) indices; vt 0 for none, or
+    None when no corner names one (no "/" at all)."""
+    if b"/" in block:
+        return _slashed_faces(block, n)
+    values = _numbers(block.replace(b"f", b"0"), np.int64)
+    if len(values) == 4 * n:  # all triangles, the common case: no per-face work at all
+        rows = values.reshape(n, 4)
+        if not rows[:, 0].any() and rows[:, 1:].all():
+            return np.full(n, 3, dtype=np.int64), rows[:, 1:], None
+    marks = np.flatnonzero(values == 0)  # one per face, where it starts; index 0 is an error
+    if len(marks) != n or marks[0] != 0:
+        raise _NotBulk("a face index 0 or a stray 'f'")
+    sizes = np.diff(np.append(marks, len(values))) - 1
+    if (sizes < 3).any():
+        raise _NotBulk("a face with fewer than 3 corners")
+    return sizes, np.delete(values, marks), None
+
+
+def _slashed_faces(block: bytes, n: int) -> tuple:
+    """:func:`_face_lines` for corners ``v/vt``, ``v/vt/vn`` and ``v//vn`` in any mix.
+
+    With ``//`` written ``/0/`` (no vt) and each ``/`` a space, every field is one integer;
+    a field is a corner's first (its position) when the byte before it is not ``/``,
+    and its second (vt) when it follows a first."""
+    if b" /" in block or b"\t/" in block:
+        raise _NotBulk("a corner without a position")  # the reference's error
+    if b"//" in block:
+        block = block.replace(b"//", b"/0/")
+    u = np.frombuffer(block, np.uint8)
+    in_field = (u > 32) & (u != ord("/"))
+    field_start = np.flatnonzero(in_field[1:] & ~in_field[:-1]) + 1
+    if in_field[0]:
+        field_start = np.r_[0, field_start]
+    after_slash = u[field_start - 1] == ord("/")
+    after_slash[0] = False  # the block starts with "f" (u[-1] is its last byte)
+    values = _numbers(block.translate(_FACE_KEYWORD), np.int64)
+    if len(values) != len(field_start):
+        raise _NotBulk("a field that is not one integer")
+    first = ~after_slash
+    mark = first & (values == 0)
+    marks = np.flatnonzero(mark)
+    if len(marks) != n or marks[0] != 0:
+        raise _NotBulk("a face index 0 or a stray 'f'")
+    corner = np.flatnonzero(first & ~mark)
+    following = np.minimum(corner + 1, len(values) - 1)
+    has_vt = after_slash[following] & (corner + 1 < len(values))
+    sizes = np.bincount(np.cumsum(mark)[corner] - 1, minlength=n)
+    if (sizes < 3).any():
+        raise _NotBulk("a face with fewer than 3 corners")
+    return sizes, values[corner], np.where(has_vt, values[following], 0)
+
+
+def _defined_before(lines: _Lines, kind: int, face_lines: np.ndarray, sizes: np.ndarray) -> np.ndarray:
+    """Per corner: how many lines of ``kind`` come before its face (what a negative index
+    counts back from)."""
+    so_far = np.cumsum(lines.kind == kind)
+    return np.repeat(so_far[face_lines], sizes)
+
+
+def _resolved(raw: np.ndarray, before, count: int, what: str) -> np.ndarray:
+    """Zero-based indices, flat: ``i > 0`` from the start, ``i < 0`` back from ``before``
+    (0: no negative index); :class:`_NotBulk` when one is out of range (the reference
+    names its line). ``raw`` may be a strided view: the arithmetic makes it contiguous."""
+    if np.isscalar(before):
+        index = (raw - 1).reshape(-1)
+    else:
+        flat = raw.reshape(-1)
+        index = np.where(flat > 0, flat - 1, before + flat)
+    if len(index) and (index.min() < 0 or index.max() >= count):
+        raise _NotBulk(f"a {what} index out of range")
+    return index
+
+
+def _bulk_uvs(lines: _Lines, face_lines: np.ndarray, sizes: np.ndarray, raw):
+    """float32 (corners, 2) texture coordinates, as :func:`_uv_corners` makes them, or None.
+    ``raw``: every corner's vt field (0: none), None when no corner has one."""
+    vt_lines = lines.kind == _VT
+    if not vt_lines.any():
+        return None
+    block, which = _block(lines, _VT)
+    table = _uv_table(block.replace(b"vt", b"nan"), len(which))  # even if unused: "vt" alone is an error
+    vt_so_far = np.cumsum(vt_lines)[face_lines]
+    if vt_so_far[-1] == 0:
+        return None  # no face after a vt line
+    first_face = int(np.argmax(vt_so_far > 0))  # faces before it have no UVs
+    first_corner = int(sizes[:first_face].sum())
+    before = np.repeat(vt_so_far[first_face:], sizes[first_face:])
+    raw = np.zeros(len(before), np.int64) if raw is None else raw[first_corner:]
+    index = np.where(raw > 0, raw - 1, np.where(raw < 0, before + raw, -1))
+    if ((index >= len(table)) | ((raw < 0) & (index < 0))).any():
+        raise _NotBulk("a texture coordinate index out of range")
+    table = np.concatenate([table, np.zeros((1, 2))]).astype(np.float32)  # row -1: (0, 0)
+    uv = table[index]
+    return np.concatenate([np.zeros((first_corner, 2), np.float32), uv]) if first_corner else uv
+
+
+def _uv_table(text: bytes, n: int) -> np.ndarray:
+    """(n, 2) float64 ``(u, v)`` of the ``vt`` lines (keyword replaced by ``nan``), v 0
+    where a line has only u; finite in float32."""
+    values = _numbers(text, np.float64)
+    marks = np.flatnonzero(np.isnan(values))
+    if len(marks) != n or marks[0] != 0:
+        raise _NotBulk("a NaN texture coordinate or a stray keyword")
+    count = np.diff(np.append(marks, len(values))) - 1
+    if (count < 1).any():
+        raise _NotBulk("a vt line without u")
+    padded = np.append(values, 0.0)
+    table = np.stack([values[marks + 1], np.where(count >= 2, padded[np.minimum(marks + 2, len(values))], 0.0)],
+                     axis=1)
+    if not (np.abs(table) <= np.finfo(np.float32).max).all():
+        raise _NotBulk("a texture coordinate past float32")
+    return table
+
+
+# --------------------------------------------------------------------------- reference reader
+
+
 def _excerpt(text: str) -> str:
     """A short, printable quote of file content for an error message."""
     text = text.strip()
@@ -73,6 +518,19 @@ def _decode(path, data: bytes) -> str:
         return data.decode("utf-8")
     except UnicodeDecodeError:
         return data.decode("latin-1")  # old exporters write Latin-1 comments and names
+
+
+def _read_reference(path, data: bytes) -> _Faces:
+    """The file read line by line in Python, every problem a SceneError naming its line."""
+    tok = _tokenise(path, _decode(path, data))
+    if not tok.face_sizes:
+        raise SceneError(f"{path}: no faces ({len(tok.v_lines)} positions): empty mesh or not an OBJ file")
+    _check_size(path, np.asarray(tok.face_sizes, dtype=np.int64))
+    positions = _positions(path, tok)
+    index, sizes, _ = _corner_indices(path, tok, len(positions))
+    uv = _uv_corners(path, tok)
+    return _Faces(positions, index, sizes, np.asarray(tok.face_material, dtype=np.int64), tok.material_names,
+                  tok.mtllibs, uv)
 
 
 class _ObjTokens:
@@ -118,7 +576,7 @@ def _tokenise(path, text: str) -> _ObjTokens:
                 raise SceneError(f"{path}:{lineno}: face needs at least 3 corners, got {_excerpt(line)} (truncated?)")
             if not tok.uv_lines:
                 tok.corner_tokens.extend(p.partition("/")[0] for p in parts[1:])
-            else:  # inline, not a call per face: this loop is most of an OBJ's load time
+            else:  # inline, not a call per face: this loop is most of the reference's time
                 if tok.uv_first_face is None:
                     tok.uv_first_face, tok.uv_first_corner = len(tok.face_sizes), len(tok.corner_tokens)
                 for corner in parts[1:]:
@@ -228,21 +686,14 @@ def _uv_corners(path, tok: _ObjTokens):
     return np.concatenate([before, table[index]]) if len(before) else table[index]
 
 
-def _fan_triangulate(sizes, starts):
-    """Corner slots (t, 3) of the fan (0, k, k+1) of each polygon, and the face of each."""
-    per_face = sizes - 2
-    face_of_tri = np.repeat(np.arange(len(sizes)), per_face)
-    first_tri = np.concatenate([[0], np.cumsum(per_face)[:-1]])
-    k = np.arange(len(face_of_tri)) - first_tri[face_of_tri]
-    base = starts[face_of_tri]
-    return np.stack([base, base + k + 1, base + k + 2], axis=1), face_of_tri
+# --------------------------------------------------------------------------- materials
 
 
-def _libraries(path, tok: _ObjTokens, strict: bool):
+def _libraries(path, faces: _Faces, strict: bool):
     """``(materials, the MTL path each came from, whether a library was missing)`` of the
     file's ``mtllib``s; a missing one is :func:`missing_asset` (grey materials)."""
     defined, libs, missing = [], [], False
-    for lib in dict.fromkeys(tok.mtllibs):  # each library once, however often it is named
+    for lib in dict.fromkeys(faces.mtllibs):  # each library once, however often it is named
         # (4000 "mtllib m.mtl" lines were 4000 reads: 0.2 s for a 52 KB file, found by fuzzing)
         lib_path = path.parent / lib
         if not lib_path.exists():
@@ -256,23 +707,24 @@ def _libraries(path, tok: _ObjTokens, strict: bool):
     return defined, libs, missing
 
 
-def _materials(path, tok: _ObjTokens, face_material: np.ndarray, strict: bool = False):
+def _materials(path, faces: _Faces, face_material: np.ndarray, strict: bool = False):
     """(materials, per-face index into them, MTL path of each defined material): MTL
     materials in file order, then any extras."""
-    defined, libs, missing = _libraries(path, tok, strict)
+    defined, libs, missing = _libraries(path, faces, strict)
     by_name, materials, material_lib = {}, [], []
     for m, lib in zip(defined, libs):  # a name defined twice keeps its first definition
         if m.name not in by_name:
             by_name[m.name] = len(materials)
             materials.append(m)
             material_lib.append(lib)
-    slot_to_index = np.empty(len(tok.material_names) + 1, dtype=np.int32)
-    for slot, name in enumerate(tok.material_names):
+    slot_to_index = np.empty(len(faces.material_names) + 1, dtype=np.int32)
+    for slot, name in enumerate(faces.material_names):
         if name not in by_name:
             if missing:  # perhaps defined in the missing library, which was warned about
                 materials.append(Material(name, FALLBACK_GREY))
             else:
-                log.warning("%s: usemtl %r is not defined in %s; using white", path, name, tok.mtllibs or "any mtllib")
+                log.warning("%s: usemtl %r is not defined in %s; using white", path, name,
+                            faces.mtllibs or "any mtllib")
                 materials.append(Material(name))
             by_name[name] = len(materials) - 1
         slot_to_index[slot] = by_name[name]
@@ -298,24 +750,3 @@ def _textures(materials, material_lib, used, strict: bool):
                 failed.add(file)
                 missing_asset(f"{material_lib[i]}: material {m.name!r}: map_Kd {exc}", "using its Kd", strict)
     return out, table.textures
-
-
-def read_obj(path, strict: bool = False) -> MeshPart:
-    """Parse an OBJ file into a :class:`~rayfarm.scene.parts.MeshPart`: float64 triangles,
-    int32 material indices, materials, per-corner UVs when the file has ``vt`` lines, and
-    the textures of the used materials (``strict``: a missing MTL or texture is an error)."""
-    path = pathlib.Path(path)
-    text = _decode(path, path.read_bytes())
-    tok = _tokenise(path, text)
-    if not tok.face_sizes:
-        raise SceneError(f"{path}: no faces ({len(tok.v_lines)} positions): empty mesh or not an OBJ file")
-    positions = _positions(path, tok)
-    index, sizes, starts = _corner_indices(path, tok, len(positions))
-    slots, face_of_tri = _fan_triangulate(sizes, starts)
-    uv = _uv_corners(path, tok)
-    face_material = np.asarray(tok.face_material, dtype=np.int64)
-    materials, per_face, material_lib = _materials(path, tok, face_material, strict)
-    material_index = per_face[face_of_tri].astype(np.int32)
-    materials, textures = _textures(materials, material_lib, np.unique(per_face), strict)
-    return MeshPart(positions[index[slots]], material_index, materials,
-                    None if uv is None else uv[slots], None, textures)

@@ -1,0 +1,147 @@
+"""load_mesh's per-triangle passes (chunked, on coordinate rows, hashed) against the
+plain numpy formulas they replace, on adversarial triangles: the same bits."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import trimesh
+
+from rayfarm import limits
+from rayfarm.errors import SceneError
+from rayfarm.scene import mesh as mesh_module
+from rayfarm.scene.mesh import (DECIMAL_NOISE_FACTOR, box_centre, count_duplicates, decimal_noise, load_mesh,
+                                triangle_areas_x2, zero_area_mask)
+
+
+def reference_zero_area(source, triangles32):
+    """The rule as one numpy expression over (n, 3) columns (the loader's before chunking)."""
+    t = np.asarray(source, dtype=np.float64)
+    cross = np.abs(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]))
+    collinear = np.all(cross <= DECIMAL_NOISE_FACTOR * decimal_noise(t), axis=1)
+    return collinear | (triangle_areas_x2(triangles32) == 0.0)
+
+
+def reference_duplicates(triangles):
+    """Sort each triangle's corners with lexsort, count distinct 36-byte rows."""
+    t = np.ascontiguousarray(triangles, dtype=np.float32)
+    order = np.lexsort((t[:, :, 2], t[:, :, 1], t[:, :, 0]), axis=1)
+    canon = np.take_along_axis(t, order[:, :, None], axis=1).reshape(len(t), 9) + np.float32(0.0)
+    return len(t) - len(np.unique(canon.view(np.dtype((np.void, 36))).ravel()))
+
+
+def adversarial(n, seed=5):
+    """Triangles at scales 1e-30..1e30, far from the origin, decimal-collinear, exactly
+    collinear, with repeated corners, rounded to few decimals (so, many duplicates)."""
+    rng = np.random.default_rng(seed)
+    t = rng.normal(size=(n, 3, 3)) * 10.0 ** rng.integers(-30, 30, size=(n, 1, 1))
+    t[::7, 2] = t[::7, 0] + 0.5 * (t[::7, 1] - t[::7, 0])
+    t[::11, 1] = t[::11, 0]
+    t[::13] += 1e7
+    t[::17] = np.round(t[::17], 2)
+    t[::19, 2] = t[::19, 0] * (1 + 1e-15)
+    t[::23] = np.round(rng.normal(size=t[::23].shape), 1)
+    return t
+
+
+def local32(t):
+    return (t - np.asarray(box_centre(t))).astype(np.float32)
+
+
+def test_zero_area_mask_is_the_formula_bit_for_bit(monkeypatch):
+    monkeypatch.setattr(mesh_module, "CHUNK_TRIANGLES", 1000)  # many chunks, one ragged
+    t = adversarial(20_345)
+    local = local32(t)
+    mask = zero_area_mask(t, local)
+    np.testing.assert_array_equal(mask, reference_zero_area(t, local))
+    assert 0 < mask.sum() < len(mask)
+
+
+def test_local_corners_and_centre_are_as_before():
+    t = adversarial(5_000)
+    flat = t.reshape(-1, 3)
+    assert box_centre(t) == tuple(float(c) for c in (flat.min(axis=0) + flat.max(axis=0)) * 0.5)
+    assert mesh_module._local32(t, box_centre(t)).tobytes() == local32(t).tobytes()
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_count_duplicates_is_the_sorted_row_count(seed):
+    rng = np.random.default_rng(seed)
+    t = local32(adversarial(30_000, seed))
+    copies = t[rng.integers(0, len(t), 500)][:, rng.permutation(3)]  # same corners, other order
+    zeros = np.zeros((3, 3, 3), np.float32)
+    zeros[1, 0, 0] = -0.0  # -0.0 is the same corner as 0.0
+    t = np.concatenate([t, copies, zeros])
+    assert count_duplicates(t) == reference_duplicates(t) > 500
+
+
+def test_count_duplicates_survives_hash_collisions(monkeypatch):
+    """Every hash equal: each row is then compared exactly, and the count still holds."""
+    monkeypatch.setattr(mesh_module, "_hashes", lambda canon: np.zeros(canon.shape[-1], np.uint64))
+    t = local32(adversarial(3_000))
+    assert count_duplicates(t) == reference_duplicates(t)
+    distinct = np.random.default_rng(0).normal(size=(100, 3, 3)).astype(np.float32)
+    assert count_duplicates(distinct) == 0
+
+
+def test_count_duplicates_of_distinct_triangles_is_zero():
+    t = np.random.default_rng(3).normal(size=(200_000, 3, 3)).astype(np.float32)
+    assert count_duplicates(t) == 0 and count_duplicates(t[:1]) == 0
+
+
+@pytest.mark.parametrize("value, words", [(np.nan, "NaN or Inf"), (np.inf, "NaN or Inf"), (-np.inf, "NaN or Inf"),
+                                          (1e39, "overflows float32")])
+@pytest.mark.parametrize("encoding", ["ascii", "binary_little_endian"])
+def test_non_finite_and_float32_overflow(tmp_path, value, words, encoding):
+    """Found from the corner box alone (min and max propagate NaN and Inf)."""
+    vertices = [(0, 0, 0), (1, 0, 0), (0, 1, 0), (value, 1, 1)]
+    header = (f"ply\nformat {encoding} 1.0\nelement vertex 4\nproperty double x\nproperty double y\n"
+              "property double z\nelement face 2\nproperty list uchar int vertex_indices\nend_header\n").encode()
+    if encoding == "ascii":
+        body = "".join(f"{x!r} {y} {z}\n" for x, y, z in vertices).encode() + b"3 0 1 2\n3 1 2 3\n"
+    else:
+        body = b"".join(struct.pack("<3d", *v) for v in vertices) + struct.pack("<B3iB3i", 3, 0, 1, 2, 3, 1, 2, 3)
+    (tmp_path / "n.ply").write_bytes(header + body)
+    with pytest.raises(SceneError, match=words):
+        load_mesh(tmp_path / "n.ply")
+
+
+def test_the_total_of_several_files_is_checked(tmp_path, monkeypatch):
+    one = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 1 3 2\n"
+    for name in ("a.obj", "b.obj"):
+        (tmp_path / name).write_text(one)
+    monkeypatch.setattr(limits, "MAX_SCENE_TRIANGLES", 3)
+    load_mesh(tmp_path / "a.obj")
+    with pytest.raises(SceneError, match="4 triangles is over the 3"):
+        load_mesh([tmp_path / "a.obj", tmp_path / "b.obj"])
+
+
+def _glb(path, triangles: int, instances: int):
+    """A GLB of one mesh of ``triangles`` (indexed) instanced by ``instances`` nodes."""
+    positions = np.random.default_rng(0).normal(size=(triangles * 3, 3)).astype(np.float32)
+    indices = np.arange(triangles * 3, dtype=np.uint32)
+    binary = positions.tobytes() + indices.tobytes()
+    header = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": list(range(instances))}],
+              "nodes": [{"mesh": 0, "translation": [i, 0, 0]} for i in range(instances)],
+              "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+              "buffers": [{"byteLength": len(binary)}],
+              "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": positions.nbytes},
+                              {"buffer": 0, "byteOffset": positions.nbytes, "byteLength": indices.nbytes}],
+              "accessors": [{"bufferView": 0, "componentType": 5126, "count": len(positions), "type": "VEC3",
+                             "min": positions.min(0).tolist(), "max": positions.max(0).tolist()},
+                            {"bufferView": 1, "componentType": 5125, "count": len(indices), "type": "SCALAR"}]}
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 4)
+    body = struct.pack("<II", len(text), 0x4E4F534A) + text + struct.pack("<II", len(binary), 0x004E4942) + binary
+    path.write_bytes(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+    return path
+
+
+def test_gltf_accessor_counts_are_checked_before_trimesh_reads_the_file(tmp_path, monkeypatch):
+    path = _glb(tmp_path / "g.glb", triangles=4, instances=3)
+    assert len(load_mesh(path)) == 12
+    monkeypatch.setattr(limits, "MAX_SCENE_TRIANGLES", 11)  # 4 triangles x 3 instances
+    monkeypatch.setattr(trimesh, "load", lambda *a, **k: pytest.fail("the buffers were read"))
+    with pytest.raises(SceneError, match="12 triangles is over the 11"):
+        load_mesh(path)
