@@ -396,7 +396,7 @@ def process_costs(view, parts, folder, repeats) -> dict:
     ours = [rayfarm, "render-still", *map(str, view.meshes), "--position", *map(str, cam.position),
             "--look-at", *map(str, cam.look_at), "--up", *map(str, cam.up), "--fov", str(cam.fov),
             "--width", "8", "--height", "8", "--supersampling", "1", "--samples", "1", "--radius", "inf",
-            "--albedo", "1", "--tile", "8", "-o", str(pathlib.Path(folder) / "ours.exr")]
+            "--albedo", "1", "--tile", "8", "--overwrite", "-o", str(pathlib.Path(folder) / "ours.exr")]
     xml = pathlib.Path(folder) / "scene.xml"
     xml.write_text(peer.scene_xml(parts, cam, 8, 8, 1))
     mitsuba = shutil.which("mitsuba", path=str(pathlib.Path(sys.executable).parent)) or "mitsuba"
