@@ -141,6 +141,22 @@ RF_INLINE float rf_row_lane(float4 row, int lane)
     return lane == 0 ? row.s0 : (lane == 1 ? row.s1 : (lane == 2 ? row.s2 : row.s3));
 }
 
+/* The watertight test's second half on sheared coordinates, per lane (rf_triangle's
+ * arithmetic): the lanes hit at 0 < t <= tmax, with t. */
+RF_INLINE int16 rf_packet_sheared(float16 Az, float16 Bz, float16 Cz, float16 Xa, float16 Ya, float16 Xb,
+                                  float16 Yb, float16 Xc, float16 Yc, float16 sz, float16 tmax, float16* t_out)
+{
+    float16 U = Xc * Yb - Yc * Xb;
+    float16 V = Xa * Yc - Ya * Xc;
+    float16 W = Xb * Ya - Yb * Xa;
+    int16 outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f)) & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
+    float16 det = U + V + W;
+    float16 T = U * (sz * Az) + V * (sz * Bz) + W * (sz * Cz);
+    float16 t = T / det;
+    *t_out = t;
+    return ~outside & (det != 0.0f) & (t > 0.0f) & (t <= tmax);
+}
+
 /* Triangle `lane` of a leaf block (global leaf index `leaf`) against the active lanes:
  * rf_leaf4's arithmetic for that triangle per ray, then rf_take_if_nearer per lane. */
 RF_INLINE void rf_packet_triangle(__global const float4* blk, int lane, uint leaf, const rf_packet* p, int16 active,
@@ -162,14 +178,8 @@ RF_INLINE void rf_packet_triangle(__global const float4* blk, int lane, uint lea
     float16 Xa = ((float16)(a[p->kx]) - p->okx) - p->sx * Az, Ya = ((float16)(a[p->ky]) - p->oky) - p->sy * Az;
     float16 Xb = ((float16)(b[p->kx]) - p->okx) - p->sx * Bz, Yb = ((float16)(b[p->ky]) - p->oky) - p->sy * Bz;
     float16 Xc = ((float16)(c[p->kx]) - p->okx) - p->sx * Cz, Yc = ((float16)(c[p->ky]) - p->oky) - p->sy * Cz;
-    float16 U = Xc * Yb - Yc * Xb;
-    float16 V = Xa * Yc - Ya * Xc;
-    float16 W = Xb * Ya - Yb * Xa;
-    int16 outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f)) & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
-    float16 det = U + V + W;
-    float16 T = U * (p->sz * Az) + V * (p->sz * Bz) + W * (p->sz * Cz);
-    float16 t = T / det;
-    int16 ok = box & ~outside & (det != 0.0f) & (t > 0.0f) & (t <= *best_t);
+    float16 t;
+    int16 ok = box & rf_packet_sheared(Az, Bz, Cz, Xa, Ya, Xb, Yb, Xc, Yc, p->sz, *best_t, &t);
     int16 later = t_box > t; /* rf_hit_key */
     float16 key = as_float16((as_int16(t) & ~later) | (as_int16(t_box) & later));
     uint16 id = (uint16)(leaf);
@@ -360,14 +370,8 @@ RF_INLINE int16 rf_any_packet_triangle(__global const float4* blk, int lane, con
     float16 Yb = (rf_ppick(B0, B1, B2, p->ky0, p->ky1) - p->oky) - p->sy * Bz;
     float16 Xc = (rf_ppick(C0, C1, C2, p->kx0, p->kx1) - p->okx) - p->sx * Cz;
     float16 Yc = (rf_ppick(C0, C1, C2, p->ky0, p->ky1) - p->oky) - p->sy * Cz;
-    float16 U = Xc * Yb - Yc * Xb;
-    float16 V = Xa * Yc - Ya * Xc;
-    float16 W = Xb * Ya - Yb * Xa;
-    int16 outside = ((U < 0.0f) | (V < 0.0f) | (W < 0.0f)) & ((U > 0.0f) | (V > 0.0f) | (W > 0.0f));
-    float16 det = U + V + W;
-    float16 T = U * (p->sz * Az) + V * (p->sz * Bz) + W * (p->sz * Cz);
-    float16 t = T / det;
-    return box & ~outside & (det != 0.0f) & (t > 0.0f) & (t <= p->tmax);
+    float16 t;
+    return box & rf_packet_sheared(Az, Bz, Cz, Xa, Ya, Xb, Yb, Xc, Yc, p->sz, p->tmax, &t);
 }
 
 /* Which rays of `live` are occluded within their tmax (bit l for rays[l]). */

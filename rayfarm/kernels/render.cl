@@ -324,19 +324,21 @@ RF_INLINE void rf_finish_subpixel(RF_SCENE_PARAMS, __global const float* cells, 
 #endif
 }
 
+/* render_tile's parameters, one list for its two forms (packets or not). */
+#define RF_RENDER_TILE_PARAMS                                                                                       \
+    RF_SCENE_PARAMS, RF_SURFACE_PARAMS, __global const float *cells, const uint n_samples, const float4 cam_o,     \
+        const float4 cam_f, const float4 cam_r, const float4 cam_u, const uint x0s, const uint y0s, const uint ws, \
+        const uint hs, const uint WS, const uint HS, const uint k, const uint seed, const uint frame,              \
+        const float radius, const float grey, const float4 background, __global float4 *out,                      \
+        __global uchar *hit RF_AOV_KERNEL_PARAMS
+
 #if RF_PACKETS
 /* One 4 x 4 block of subpixels per work-item (global size ceil(ws / 4), ceil(hs / 4)):
  * the 16 primary rays as one packet (packets.cl), each subpixel's shading, then the AO
  * rays of the block's hits 16 at a time. The same values as one subpixel per
  * work-item, bit for bit: every ray is the one rf_ambient_occlusion traces, its answer
  * is exact, and each sum adds its samples in the same order. */
-__kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
-                          __global const float* cells, const uint n_samples,
-                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
-                          const uint x0s, const uint y0s, const uint ws, const uint hs,
-                          const uint WS, const uint HS, const uint k,
-                          const uint seed, const uint frame, const float radius, const float grey,
-                          const float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
+__kernel void render_tile(RF_RENDER_TILE_PARAMS)
 {
     uint i0 = get_global_id(0) * 4u, j0 = get_global_id(1) * 4u;
     if (i0 >= ws || j0 >= hs)
@@ -416,13 +418,7 @@ __kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
  * size, both in subpixels; (WS, HS) is the whole frame in subpixels; k is the
  * supersampling factor. out is (hs, ws) float4: alpha 1 on a hit, background.w (the
  * background alpha) on a miss; hit is (hs, ws) bytes. */
-__kernel void render_tile(RF_SCENE_PARAMS, RF_SURFACE_PARAMS,
-                          __global const float* cells, const uint n_samples,
-                          const float4 cam_o, const float4 cam_f, const float4 cam_r, const float4 cam_u,
-                          const uint x0s, const uint y0s, const uint ws, const uint hs,
-                          const uint WS, const uint HS, const uint k,
-                          const uint seed, const uint frame, const float radius, const float grey,
-                          const float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
+__kernel void render_tile(RF_RENDER_TILE_PARAMS)
 {
     uint i = get_global_id(0), j = get_global_id(1);
     if (i >= ws || j >= hs)
