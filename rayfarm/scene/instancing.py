@@ -157,8 +157,11 @@ def layout_for(mesh_hashes: list, frame_instances: dict, mesh_triangles=(), forc
 def load_scene(job, force_two_level=False, strict=False):
     """``(meshes, layout)`` for a validated job: each distinct file set loaded once, meshes
     deduplicated by content hash; SceneError (naming the file) on any bad mesh, and with
-    ``strict`` on a missing material library or texture too (else a warning)."""
+    ``strict`` (or the job's ``[scene].strict``) on a missing material library or texture
+    too (else a warning)."""
     from rayfarm.scene.mesh import load_mesh
+
+    strict = strict or bool(getattr(job, "strict", False))
 
     by_ref, by_hash, meshes, frames = {}, {}, [], {}
     for frame in job.frames:

@@ -95,7 +95,7 @@ def _render_defaults() -> dict:
 RENDER_FROM_OUTPUT = ("passes",)
 SECTION_KEYS = {
     "job": ("name", "frames", "output", "priority"),
-    "scene": ("mesh", "transform"),
+    "scene": ("mesh", "transform", "strict"),
     "render": tuple(f.name for f in dataclasses.fields(RenderSettings) if f.name not in RENDER_FROM_OUTPUT)
     + ("quality",),
     "bvh": ("builder", "bins", "layout"),
@@ -131,6 +131,7 @@ class Job:
     objects: tuple = ()  # SceneObject, in spec order
     scene_transform: dict = None  # {translate, rotate, scale} as 3-lists; None is the identity
     output_options: dict = field(default_factory=lambda: dict(OUTPUT_DEFAULTS))  # [output]
+    strict: bool = False  # [scene].strict: a missing material library or texture is an error
 
     def output_base(self, frame: int) -> Path:
         """Where ``frame`` is written, resolved under ``out_root``, without extension.
@@ -290,6 +291,7 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
     has_objects = bool(data.get(OBJECT_TABLE)) if isinstance(data, dict) else False
     meshes = _scene_meshes(problems, scene_t, Path(base_dir), has_objects)
     transform = _scene_transform(problems, scene_t)
+    strict = _check_bool(problems, "[scene].strict", scene_t.get("strict", False))
     objects, object_meshes = _scene_objects(problems, object_ts, Path(base_dir))
     render = _render_settings(problems, render_t)
     bvh = _bvh_settings(problems, bvh_t)
@@ -331,6 +333,7 @@ def parse_job(data: dict, base_dir, out_root=".", source="job spec") -> Job:
         objects=tuple(objects),
         scene_transform=transform,
         output_options=output_options,
+        strict=strict,
     )
 
 

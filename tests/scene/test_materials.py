@@ -102,6 +102,22 @@ def test_submit_without_strict_loads_and_goes_on(job_without_mtl, capsys, caplog
     assert any("gone.mtl" in m for m in _warnings(caplog))
 
 
+@pytest.mark.parametrize("command", ["render", "submit"])
+def test_scene_strict_in_the_job_spec_exits_3(job_without_mtl, capsys, command):
+    """``[scene] strict = true`` does what --strict does, without the flag."""
+    job = job_without_mtl / "job.toml"
+    job.write_text(job.read_text().replace('mesh = "m.obj"\n', 'mesh = "m.obj"\nstrict = true\n'))
+    assert main([command, str(job), "--out-root", str(job_without_mtl)]) == 3
+    assert "gone.mtl" in capsys.readouterr().err
+
+
+def test_scene_strict_must_be_a_bool(job_without_mtl, capsys):
+    job = job_without_mtl / "job.toml"
+    job.write_text(job.read_text().replace('mesh = "m.obj"\n', 'mesh = "m.obj"\nstrict = "yes"\n'))
+    assert main(["submit", str(job), "--out-root", str(job_without_mtl)]) == 2
+    assert "[scene].strict must be true or false" in capsys.readouterr().err
+
+
 def test_render_still_strict_exits_3(job_without_mtl, capsys):
     out = job_without_mtl / "out.png"
     argv = ["render-still", str(job_without_mtl / "m.obj"), "--position", "0.2", "0.2", "3", "--look-at", "0.2",
