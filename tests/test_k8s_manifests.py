@@ -149,3 +149,15 @@ def test_keda_scales_the_workers_on_the_queue_depth_key():
     secret = _by_kind("Secret")["rayfarm-redis"]
     assert (target["parameter"], target["name"]) == ("password", secret["metadata"]["name"])
     assert target["key"] in secret["stringData"]
+
+
+def test_workers_serve_their_metrics_on_the_declared_port():
+    """The worker's --metrics-port is the container's `metrics` port and the scrape annotation."""
+    deployment = _by_kind("Deployment")["rayfarm-worker"]
+    [worker] = deployment["spec"]["template"]["spec"]["containers"]
+    args = worker["args"]
+    port = int(args[args.index("--metrics-port") + 1])
+    assert args[args.index("--metrics-host") + 1] == "0.0.0.0"  # reachable from outside the pod
+    assert {"name": "metrics", "containerPort": port} in worker["ports"]
+    annotations = deployment["spec"]["template"]["metadata"]["annotations"]
+    assert annotations["prometheus.io/port"] == str(port)

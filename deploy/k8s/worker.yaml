@@ -24,6 +24,9 @@ spec:
       labels:
         app.kubernetes.io/name: rayfarm
         app.kubernetes.io/component: worker
+      annotations:  # the worker's own histograms (tile render seconds, BVH waits) for Prometheus
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9464"
     spec:
       securityContext:
         runAsNonRoot: true
@@ -34,7 +37,10 @@ spec:
       containers:
         - name: worker
           image: rayfarm:latest
-          args: ["worker", "--cache-dir", "/cache"]
+          args: ["worker", "--cache-dir", "/cache", "--metrics-port", "9464", "--metrics-host", "0.0.0.0"]
+          ports:
+            - name: metrics
+              containerPort: 9464
           env:
             - name: REDIS_PASSWORD
               valueFrom:
