@@ -42,10 +42,13 @@ MAX_TEXTURE_TEXELS = 2**26
 # maxmemory; a worker refuses, before fetching it, a scene whose estimated peak (the blob
 # plus this many bytes a triangle: BVH build, cache entry, upload, render) is over the
 # memory available to it (rayfarm/worker/scenes.py). Measured peak RSS of a `rayfarm
-# worker` (PoCL CPU device) above its idle RSS and the blob, in B a triangle: 474 sweep,
-# 473 binned (wide layout, the default), 406 median (seed layout) at 10.5M triangles,
-# 498 sweep at 2.6M; the largest rounded up by ~12% (docs/farm.md, "Scene size").
-WORKER_BYTES_PER_TRIANGLE = 560
+# worker` (PoCL CPU device, sweep, wide layout) through `rayfarm render`, per triangle
+# (the slope between sizes, so the idle worker is left out): 303-324 B with the blob,
+# 263-284 B above it, between 1M, 4M and 16M triangles in two runs
+# (bench/bench_scale.py); the largest rounded up by ~12% (docs/farm.md, "Scene size").
+# Before the builder, collapse and upload stopped holding their temporaries beside
+# their results (issue 15, "Memory") it was 474-498 B (560).
+WORKER_BYTES_PER_TRIANGLE = 320
 
 # Names and paths.
 MIN_PRIORITY, MAX_PRIORITY = 0, 100  # higher runs first

@@ -195,19 +195,29 @@ def _cutoff(n: int) -> int:
 
 def _build_cl(tris: np.ndarray, builder: str, bins: int):
     """Run one builder's kernels over triangles: returns (nodes, tri_order, waves)."""
-    lo, hi = triangle_boxes(tris)
-    return _build_cl_boxes(lo, hi, builder, bins)
+    return _build_cl_from(lambda: triangle_boxes(tris), builder, bins)
 
 
 def _build_cl_boxes(lo: np.ndarray, hi: np.ndarray, builder: str, bins: int):
     """Run one builder's kernels over (n, 3) float32 boxes: (nodes, order, waves)."""
+    return _build_cl_from(lambda: (lo, hi), builder, bins)
+
+
+def _build_cl_from(boxes, builder: str, bins: int):
+    """Run one builder's kernels over the boxes ``boxes()`` returns: (nodes, order, waves).
+
+    ``boxes`` is called here so that the triangle boxes live only in this frame and
+    are dropped once packed.
+
+    Memory: each host input is copied to its buffer and dropped at once, and the
+    inputs' buffers are released before the nodes come back, so the peak is the
+    device buffers (~140 B a triangle for ``sweep``) rather than those plus every
+    host array (~300 B: issue 15, "Memory"). PoCL's device memory is host memory.
+    """
     import pyopencl as cl
 
     from rayfarm.kernels.device import get_queue
 
-    n = len(lo)
-    tbox = np.ascontiguousarray(np.concatenate([lo, hi], axis=1), dtype=np.float32)
-    cents = np.ascontiguousarray(box_centroids(lo, hi))
     device, program = _program(bins if builder == "binned" else DEFAULT_BINS)
     queue = get_queue(device)
     ctx = queue.context
@@ -216,33 +226,55 @@ def _build_cl_boxes(lo: np.ndarray, hi: np.ndarray, builder: str, bins: int):
     def buf(array, flags=mf.READ_WRITE):
         return cl.Buffer(ctx, flags | mf.COPY_HOST_PTR, hostbuf=array)
 
-    nodes = empty_nodes(n)
-    tri_order = np.empty(n, dtype=np.int32)
-    nodes_buf = cl.Buffer(ctx, mf.WRITE_ONLY, nodes.nbytes)
-    order_buf = cl.Buffer(ctx, mf.WRITE_ONLY, tri_order.nbytes)
-    tbox_buf = buf(tbox, mf.READ_ONLY)
-    cent_buf = buf(cents, mf.READ_ONLY)
+    lo, hi = boxes()
+    n = len(lo)
+    cents = box_centroids(lo, hi)
+    tbox_buf = buf(_packed_boxes(lo, hi), mf.READ_ONLY)
+    del lo, hi
+    nodes_buf = cl.Buffer(ctx, mf.WRITE_ONLY, max(2 * n - 1, 0) * NODE_DTYPE.itemsize)
+    order_buf = cl.Buffer(ctx, mf.WRITE_ONLY, 4 * n)
     if builder == "binned":
-        idx_buf = buf(np.arange(n, dtype=np.int32))
+        cent_buf = buf(cents, mf.READ_ONLY)
+        del cents
+        inputs = [tbox_buf, cent_buf, buf(np.arange(n, dtype=np.int32))]
         kernel = _kernel(program, "build_binned")
-        fixed = ([tbox_buf, cent_buf, idx_buf, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
+        fixed = ([*inputs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
     else:
-        idx = np.stack([np.argsort(cents[:, a], kind="stable") for a in range(3)]).astype(np.int32)
-        idx_buf = buf(idx)
-        tmp_buf = cl.Buffer(ctx, mf.READ_WRITE, 4 * n)
-        flag_buf = cl.Buffer(ctx, mf.READ_WRITE, n)
-        scratch_buf = cl.Buffer(ctx, mf.READ_WRITE, 8 * n)
+        idx_buf = buf(_axis_orders(cents))
+        cent_buf = buf(cents, mf.READ_ONLY)
+        del cents
+        inputs = [tbox_buf, cent_buf, idx_buf, cl.Buffer(ctx, mf.READ_WRITE, 4 * n),
+                  cl.Buffer(ctx, mf.READ_WRITE, n), cl.Buffer(ctx, mf.READ_WRITE, 8 * n)]
         kernel = _kernel(program, "build_sorted")
         mode = 1 if builder == "median" else 0
-        fixed = (
-            [tbox_buf, cent_buf, idx_buf, tmp_buf, flag_buf, scratch_buf, nodes_buf, order_buf],
-            [np.int32(n), np.int32(_cutoff(n)), np.int32(mode)],
-        )
+        fixed = ([*inputs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n)), np.int32(mode)])
     waves = _run_waves(queue, kernel, fixed, n, _cutoff(n))
+    queue.finish()
+    del fixed, tbox_buf, cent_buf
+    for b in inputs:  # the inputs' memory goes back before the nodes' host copy is made
+        b.release()
+    nodes = empty_nodes(n)
+    tri_order = np.empty(n, dtype=np.int32)
     cl.enqueue_copy(queue, nodes, nodes_buf)
     cl.enqueue_copy(queue, tri_order, order_buf)
     queue.finish()
     return nodes, tri_order, waves
+
+
+def _packed_boxes(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """float32 (n, 6): each box's lo then hi, the layout the kernels read."""
+    tbox = np.empty((len(lo), 6), dtype=np.float32)
+    tbox[:, :3], tbox[:, 3:] = lo, hi
+    return tbox
+
+
+def _axis_orders(cents: np.ndarray) -> np.ndarray:
+    """int32 (3, n): the stable centroid order on each axis, written one axis at a
+    time so only one int64 argsort result is alive at once."""
+    idx = np.empty((3, len(cents)), dtype=np.int32)
+    for axis in range(3):
+        idx[axis] = np.argsort(cents[:, axis], kind="stable")
+    return idx
 
 
 _warmed = set()

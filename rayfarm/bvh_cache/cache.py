@@ -35,6 +35,7 @@ its parameters as canonical JSON, and the layout version: change any of them and
 the key changes; two jobs with the same scene and settings share one.
 """
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -150,6 +151,20 @@ def _default_build(triangles, builder, bins):
     from rayfarm.bvh_cache.builders import build_bvh
 
     return build_bvh(triangles, builder, bins)
+
+
+def _sharing(bvh, data: bytes):
+    """``bvh`` with its arrays replaced by views of its own entry bytes ``data``: the
+    same numbers, one copy instead of two while the entry waits for its disk write
+    (68 B a triangle less; issue 15, "Memory"). A BVH that is not a FlatBVH (the
+    tests' fakes) is returned as it is."""
+    from rayfarm import blob
+    from rayfarm.bvh_cache.entry import BLOB_KIND
+
+    if not dataclasses.is_dataclass(bvh) or not hasattr(bvh, "tri_order"):
+        return bvh
+    _, arrays = blob.unpack(data, BLOB_KIND, what="BVH entry just encoded")
+    return dataclasses.replace(bvh, nodes=arrays["nodes"], tri_order=arrays["tri_order"])
 
 
 @dataclass
@@ -346,7 +361,8 @@ class BVHCache:
         bvh = self._build(tris, builder, bins)
         if bvh.build_seconds > 0 and len(tris) >= 1000:  # tiny builds say nothing about the rate
             self._seconds_per_triangle[builder] = bvh.build_seconds / len(tris)
-        return bvh, encode_entry(key, bvh, len(tris))
+        data = encode_entry(key, bvh, len(tris))
+        return _sharing(bvh, data), data
 
     def _publish(self, key, data, only_if_absent=False) -> None:
         if not self.redis.store(key, data, only_if_absent=only_if_absent):

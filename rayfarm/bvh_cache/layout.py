@@ -80,10 +80,25 @@ def empty_nodes(n_triangles: int) -> np.ndarray:
     return np.zeros(max(2 * n_triangles - 1, 0), dtype=NODE_DTYPE)
 
 
+# Device buffers may use host arrays in place (kernels/render.py): OpenCL's
+# CL_DEVICE_MEM_BASE_ADDR_ALIGN is 1024 bits on PoCL's CPU device, and kernels load whole
+# vectors, so an array used in place starts on a 128-byte boundary.
+HOST_ALIGN = 128
+
+
+def aligned_zeros(shape, dtype) -> np.ndarray:
+    """A zeroed array whose data starts on a HOST_ALIGN boundary (numpy's own start on 16)."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    raw = np.zeros(nbytes + HOST_ALIGN, dtype=np.uint8)
+    start = (-raw.ctypes.data) % HOST_ALIGN
+    return raw[start:start + nbytes].view(dtype).reshape(shape)
+
+
 def pack_triangles(triangles: np.ndarray) -> np.ndarray:
     """Pack an (n, 3, 3) float array into the padded (n, 12) float32 device layout."""
     tris = np.asarray(triangles, dtype=np.float32).reshape(-1, 3, 3)
-    packed = np.zeros((tris.shape[0], 3, 4), dtype=np.float32)
+    packed = aligned_zeros((tris.shape[0], 3, 4), np.float32)
     packed[:, :, :3] = tris
     return packed.reshape(-1, TRIANGLE_FLOATS)
 

@@ -67,29 +67,45 @@ class WideBVH:
 
 
 def _binary_facts(nodes: np.ndarray):
-    """Per binary node: left, right child (-1 at leaves), triangles, first leaf index, area,
-    and the (n, 8) float32 view of the nodes (bmin in 0:3, bmax in 4:7)."""
+    """Per binary node: left, right child (-1 at leaves), its subtree's node count
+    (2 t - 1 for t triangles), area, and the (n, 8) float32 view of the nodes (bmin in
+    0:3, bmax in 4:7).
+
+    Indices are int32 (a tree has 2n - 1 < 2**31 nodes: MAX_SCENE_TRIANGLES) and the
+    area is summed axis by axis: these arrays are per binary node, two per triangle,
+    and int64 with an (n, 3) extent array made the collapse the worker's peak
+    (~250 B a triangle at 2M triangles; issue 15, "Memory").
+    """
     words = nodes.view(np.float32).reshape(-1, 8)
-    count = words[:, 3].view(np.uint32).astype(np.int64)
+    count = words[:, 3].view(np.uint32).astype(np.int32)
     n = len(count)
     is_leaf = count == 1
-    left = np.arange(1, n + 1, dtype=np.int64)
+    left = np.arange(1, n + 1, dtype=np.int32)
     left[is_leaf] = -1
-    right = np.full(n, -1, dtype=np.int64)
-    inner = np.flatnonzero(~is_leaf)
+    right = np.full(n, -1, dtype=np.int32)
+    inner = np.flatnonzero(~is_leaf).astype(np.int32)
     right[inner] = inner + 1 + count[inner + 1]
-    triangles = (count + 1) // 2
-    first_leaf = np.cumsum(is_leaf) - is_leaf
-    ext = words[:, 4:7] - words[:, 0:3]
-    area = ext[:, 0] * ext[:, 1] + ext[:, 1] * ext[:, 2] + ext[:, 2] * ext[:, 0]
-    return left, right, triangles, first_leaf, area, words
+    return left, right, count, _half_areas(words), words
+
+
+def _half_areas(words: np.ndarray) -> np.ndarray:
+    """float32 xy + yz + zx of each node's box extent, the same sums in the same order
+    as over an (n, 3) extent array, one axis pair at a time."""
+    ex = words[:, 4] - words[:, 0]
+    ey = words[:, 5] - words[:, 1]
+    area = ex * ey
+    ez = words[:, 6] - words[:, 2]
+    area += ey * ez
+    del ey
+    area += ez * ex
+    return area
 
 
 def _wide_children(candidates: np.ndarray, left, right, openable, area) -> np.ndarray:
     """(m, 4) binary node ids (-1 for none): each row's two children opened, largest area
     first, while a row has an openable child and a free slot."""
     m = len(candidates)
-    slots = np.full((m, WIDTH), -1, dtype=np.int64)
+    slots = np.full((m, WIDTH), -1, dtype=np.int32)
     slots[:, 0], slots[:, 1] = left[candidates], right[candidates]
     for filled in range(2, WIDTH):
         ok = slots >= 0
@@ -104,61 +120,86 @@ def _wide_children(candidates: np.ndarray, left, right, openable, area) -> np.nd
     return slots
 
 
+# A binary subtree of at most LEAF_TRIANGLES triangles (2 t - 1 nodes) is a wide leaf.
+LEAF_NODE_COUNT = 2 * LEAF_TRIANGLES - 1
+
+
+def _wide_levels(nodes: np.ndarray):
+    """(levels, slots, words, count): the binary node of each wide node, level by level
+    (breadth first from the root), their (m, 4) child slots, and the node words and
+    subtree node counts. The per-node child and area arrays live only in here, so they
+    are gone before the wide rows are made."""
+    left, right, count, area, words = _binary_facts(nodes)
+    openable = count > LEAF_NODE_COUNT
+    if not openable[0]:  # a tiny mesh: one node holding one leaf
+        return [np.array([0])], np.array([[0] + [-1] * (WIDTH - 1)], dtype=np.int32), words, count
+    levels, slot_rows = [np.array([0], dtype=np.int32)], []
+    while True:
+        slots = _wide_children(levels[-1], left, right, openable, area)
+        slot_rows.append(slots)
+        nxt = slots[(slots >= 0) & openable[np.maximum(slots, 0)]]
+        if nxt.size == 0:
+            return levels, np.concatenate(slot_rows), words, count
+        levels.append(nxt)
+
+
+def _first_leaves(count: np.ndarray, subtrees: np.ndarray) -> np.ndarray:
+    """The leaf index of each of ``subtrees``' first leaf: leaves before it in depth-first order."""
+    is_leaf = count == 1
+    return (np.cumsum(is_leaf, dtype=np.int32)[subtrees] - is_leaf[subtrees]).astype(np.int32)
+
+
 def collapse(nodes: np.ndarray, triangles_leaf_order: np.ndarray) -> WideBVH:
     """The wide tree of a seed-layout binary tree and its leaf-ordered (n, 3, 3) triangles."""
-    left, right, tri_count, first_leaf, area, words = _binary_facts(nodes)
     tris = np.asarray(triangles_leaf_order, dtype=np.float32).reshape(-1, 9)
-    if len(tris) != int(tri_count[0]):
-        raise CacheIntegrityError(f"wide collapse: {len(tris)} triangles for a tree of {int(tri_count[0])} leaves")
-    leafish = tri_count <= LEAF_TRIANGLES  # a wide leaf when reached
-    openable = ~leafish
-    # breadth first from the root: wide node k is binary node wide_of[k]
-    if leafish[0]:  # a tiny mesh: one node holding one leaf
-        levels, slot_rows = [np.array([0])], [np.array([[0] + [-1] * (WIDTH - 1)])]
-    else:
-        levels, slot_rows = [np.array([0])], []
-        while True:
-            slots = _wide_children(levels[-1], left, right, openable, area)
-            slot_rows.append(slots)
-            nxt = slots[(slots >= 0) & openable[np.maximum(slots, 0)]]
-            if nxt.size == 0:
-                break
-            levels.append(nxt)
+    root_triangles = (int(nodes.view(np.float32).reshape(-1, 8)[0, 3:4].view(np.uint32)[0]) + 1) // 2
+    if len(tris) != root_triangles:
+        raise CacheIntegrityError(f"wide collapse: {len(tris)} triangles for a tree of {root_triangles} leaves")
+    levels, slots, words, count = _wide_levels(nodes)
     wide_of = np.concatenate(levels)
-    slots = np.concatenate(slot_rows)
     n_nodes = len(wide_of)
-    node_index = np.full(len(nodes), -1, dtype=np.int64)
-    node_index[wide_of] = np.arange(n_nodes)
     used = slots >= 0
-    leaf_slot = used & leafish[np.maximum(slots, 0)]
+    safe = np.maximum(slots, 0)
+    leaf_slot = used & (count[safe] <= LEAF_NODE_COUNT)
     leaf_nodes = slots[leaf_slot]
     n_blocks = len(leaf_nodes)
-    block_of = np.full(slots.shape, -1, dtype=np.int64)
-    block_of[leaf_slot] = np.arange(n_blocks)
 
-    rows = np.zeros((n_nodes * NODE_FLOAT4S + n_blocks * BLOCK_FLOAT4S, 4), dtype=np.float32)
+    rows = seed_layout.aligned_zeros((n_nodes * NODE_FLOAT4S + n_blocks * BLOCK_FLOAT4S, 4), np.float32)
     node_rows = rows[: n_nodes * NODE_FLOAT4S].reshape(n_nodes, NODE_ROWS, WIDTH)
-    boxes = words[np.maximum(slots, 0)]  # (n_nodes, WIDTH, 8): bmin 0:3, bmax 4:7
-    for axis in range(3):
-        node_rows[:, 2 * axis] = np.where(used, boxes[:, :, axis], np.inf)
-        node_rows[:, 2 * axis + 1] = np.where(used, boxes[:, :, 4 + axis], -np.inf)
+    for axis in range(3):  # one plane at a time, not an (n_nodes, WIDTH, 8) gather of whole boxes
+        node_rows[:, 2 * axis] = np.where(used, words[:, axis][safe], np.inf)
+        node_rows[:, 2 * axis + 1] = np.where(used, words[:, 4 + axis][safe], -np.inf)
+    del safe
+    node_rows.view(np.uint32)[:, ROW_CHILD] = _child_words(slots, used, leaf_slot, wide_of)
+    _fill_blocks(rows[n_nodes * NODE_FLOAT4S:].reshape(n_blocks, BLOCK_FLOAT4S, 4), tris,
+                 _first_leaves(count, leaf_nodes), (count[leaf_nodes] + 1) // 2)
+    return WideBVH(rows=rows, n_nodes=n_nodes, n_blocks=n_blocks, depth=len(levels))
+
+
+def _child_words(slots, used, leaf_slot, wide_of) -> np.ndarray:
+    """(m, 4) uint32 child words: a wide node index (found by binary node id in the sorted
+    ``wide_of``, not through an index array over every binary node), ``LEAF_BIT | block``
+    for a leaf, ``EMPTY`` for an unused slot. Blocks are numbered in slot order."""
     child = np.full(slots.shape, EMPTY, dtype=np.uint32)
     inner_slot = used & ~leaf_slot
-    child[inner_slot] = node_index[slots[inner_slot]]
-    child[leaf_slot] = LEAF_BIT | block_of[leaf_slot]
-    node_rows.view(np.uint32)[:, ROW_CHILD] = child
+    order = np.argsort(wide_of, kind="stable")
+    child[inner_slot] = order[np.searchsorted(wide_of[order], slots[inner_slot])]
+    child[leaf_slot] = LEAF_BIT | np.arange(int(leaf_slot.sum()), dtype=np.int64)
+    return child
 
-    blocks = rows[n_nodes * NODE_FLOAT4S:].reshape(n_blocks, BLOCK_FLOAT4S, 4)
-    first, count = first_leaf[leaf_nodes], tri_count[leaf_nodes]
+
+def _fill_blocks(blocks, tris, first, count) -> None:
+    """Each leaf block's header (first leaf, count) and its 9 coordinate rows, one lane a
+    triangle, unused lanes zero."""
     header = blocks.view(np.uint32)[:, 0]
     header[:, 0], header[:, 1] = first, count
-    lanes = first[:, None] + np.arange(LEAF_TRIANGLES)
-    has = np.arange(LEAF_TRIANGLES) < count[:, None]
-    coords = tris[np.where(has, lanes, 0)]  # (n_blocks, lanes, 9): v0.xyz v1.xyz v2.xyz
-    coords[~has] = 0.0
-    blocks[:, 1:] = coords.transpose(0, 2, 1)
-    depth = len(levels)
-    return WideBVH(rows=rows, n_nodes=n_nodes, n_blocks=n_blocks, depth=depth)
+    lane = np.arange(LEAF_TRIANGLES, dtype=np.int32)
+    has = lane < count[:, None]
+    lanes = np.where(has, first[:, None] + lane, 0)
+    for c in range(9):  # coordinate rows v0.x .. v2.z, one at a time (no (n_blocks, 4, 9) copy)
+        row = tris[:, c][lanes]
+        row[~has] = 0.0
+        blocks[:, 1 + c] = row
 
 
 def opencl_defines() -> str:

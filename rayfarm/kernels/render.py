@@ -199,21 +199,24 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
             raise SceneError("the scene has no triangles to render")
         bvh_depth = _check_bvh(nodes, tri_order, len(triangles))
         centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
-        tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, triangles[tri_order])
+        leaf_order = triangles[tri_order]  # gathered once, dropped once packed
+        tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, leaf_order)
         slots.append(MeshSlot(node_off, tree.n_nodes, tri_off, len(triangles), nodes["bmin"][0].copy(),
                               nodes["bmax"][0].copy(), centre))
         nodes_all.append(tree.rows)
-        tris_all.append(layout.pack_triangles(triangles[tri_order]))
+        tris_all.append(layout.pack_triangles(leaf_order))
+        del leaf_order
         albedo_all.append(_leaf_albedo(mesh, tri_order))
         order_all.append(tri_order)
         node_off += len(tree.rows)
         tri_off += len(triangles)
         stack_need = max(stack_need, tree.stack_need)
     paint = surface.pack_surfaces(meshes, order_all)
-    host = [np.concatenate(nodes_all), np.concatenate(tris_all), np.concatenate(albedo_all), *paint.arrays()]
+    host = [_joined(nodes_all), _joined(tris_all), _joined(albedo_all), *paint.arrays()]
+    del nodes_all[:], tris_all[:], albedo_all[:]  # ``host`` holds the only references now
     n_nodes, stack = slots[0].n_nodes, stack_bucket(stack_need)
-    flags = cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR
-    bufs = [cl.Buffer(ctx, flags, hostbuf=a) for a in host]
+    device_bytes = sum(a.nbytes for a in host)
+    bufs = _device_copies(cl, ctx, host, dev)
     first = slots[0]
     return SceneBuffers(
         device=dev,
@@ -228,12 +231,38 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
         n_nodes=n_nodes,
         n_triangles=tri_off,
         stack_size=stack,
-        tri_order=np.concatenate(order_all),
+        tri_order=_joined(order_all),
         bounds=(tuple(map(float, first.local_lo)), tuple(map(float, first.local_hi))),
         slots=slots,
-        device_bytes=sum(a.nbytes for a in host),
+        device_bytes=device_bytes,
         layout=bvh_layout,
     )
+
+
+def _joined(arrays: list) -> np.ndarray:
+    """The arrays end to end; one array as it is (a concatenate would copy it)."""
+    return arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+
+
+def _device_copies(cl, ctx, host: list, dev) -> list:
+    """A read-only device buffer of each array in ``host``, emptying the list as it goes.
+
+    A CPU device's memory is host memory (PoCL), so there a buffer uses an array itself
+    (USE_HOST_PTR; pyopencl keeps the array alive with its buffer) instead of a copy
+    beside it, when the array starts on the device's base address alignment (the
+    kernels' vector loads need it: a BVH entry's arrays inside its bytes do not, and
+    crash there). Any other array is copied and freed once copied. Either way the
+    scene is held once (issue 15, "Memory")."""
+    mf = cl.mem_flags
+    align = dev.mem_base_addr_align // 8 if dev.type & cl.device_type.CPU else 0
+    bufs = []
+    while host:
+        array = host.pop(0)
+        in_place = align and array.ctypes.data % align == 0
+        bufs.append(cl.Buffer(ctx, mf.READ_ONLY | (mf.USE_HOST_PTR if in_place else mf.COPY_HOST_PTR),
+                              hostbuf=array))
+        del array
+    return bufs
 
 
 def upload_frame(scene: SceneBuffers, frame_instances) -> FrameBuffers:

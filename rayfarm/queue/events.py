@@ -8,6 +8,9 @@ numeric ones are decoded by :data:`NUMERIC_FIELDS`):
 
 ==================  ======================================================================
 ``expanded``        the job was queued: ``tiles``, ``frames``, ``scheduler``
+``prepared``        ``worker`` got the job's scene ready: ``<stage>_seconds`` (``fetch``,
+                    ``verify``, ``bvh``, ``upload``) and ``bvh_source`` (built or the cache
+                    tier it came from); ``render --json`` reads its stages from it
 ``claimed``         ``tile`` taken by ``worker`` on ``attempt`` (the CLAIM_TILE script)
 ``rendered``        ``tile`` rendered by ``worker`` in ``seconds`` (``rays``); ``stored`` is
                     STORE_TILE's code: 1 stored, 2 frame already written, 3 duplicate,

@@ -402,17 +402,23 @@ def cmd_render(args) -> int:
         raise RayfarmError("--workers must be at least 1")
     _check_lease(args, "render")
     job = load_job(args.job, out_root=args.out_root)
-    scene = load_scene(job, strict=args.strict)  # scene errors before Redis or workers start
+    t0 = time.perf_counter()
+    # Scene errors come before Redis or workers start. The scene travels in a list that
+    # _render_with empties once it is stored: this process then holds no copy while
+    # the workers prepare and render (40 B a triangle; issue 15, "Memory").
+    held = [load_scene(job, strict=args.strict)]
+    stages = {"load": time.perf_counter() - t0}
     if args.redis:
-        return _render_with(args, job, scene, args.redis)
+        return _render_with(args, job, held, args.redis, stages)
     from rayfarm.redisconn import EmbeddedRedis
 
     with EmbeddedRedis() as server:
-        return _render_with(args, job, scene, server.url)
+        return _render_with(args, job, held, server.url, stages)
 
 
-def _render_with(args, job, scene, url: str) -> int:
-    """The body of ``render`` once a Redis URL exists."""
+def _render_with(args, job, held: list, url: str, stages: dict) -> int:
+    """The body of ``render`` once a Redis URL exists; ``held`` is ``[scene]``, emptied
+    once the scene is stored, and ``stages`` the seconds spent so far (load)."""
     from rayfarm.redisconn import connect
     from rayfarm.scheduler.progress import ProgressBar
     from rayfarm.scheduler.service import Scheduler
@@ -420,7 +426,10 @@ def _render_with(args, job, scene, url: str) -> int:
 
     client = connect(url)
     farm = q.FarmQueue(client)
-    job_id = submit_job(farm, job, scene=scene, max_attempts=args.max_attempts, overwrite=args.overwrite)
+    started = time.time()  # the wall clock the job's events are stamped in, for the first tile
+    t0 = time.perf_counter()
+    job_id = submit_job(farm, job, scene=held.pop(), max_attempts=args.max_attempts, overwrite=args.overwrite)
+    stages["store"] = time.perf_counter() - t0
     print(f"rayfarm: job {job_id}: {len(job.frames)} frame(s), {args.workers} worker(s)", file=sys.stderr)
     sched = Scheduler(client, out_root=args.out_root, lease_s=args.lease)
     bar = ProgressBar()
@@ -438,12 +447,39 @@ def _render_with(args, job, scene, url: str) -> int:
         workers = spawned_workers(farm.workers(), prefix, args.workers)
     bar.close(p)
     summary = render_summary(farm, job_id, seconds, workers)
+    summary["stages"] = render_stages(stages, farm.events(job_id), started)
     _report(farm, job_id, summary, embedded=not args.redis)
     if summary["contact_sheet"]:  # the frames as one grid of thumbnails, written by the scheduler
         print(f"rayfarm: contact sheet: {summary['contact_sheet']}", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, sort_keys=True))
     return 0 if summary["state"] == q.DONE else 1
+
+
+# The stages a worker's "prepared" event times (rayfarm.worker.loop), in order.
+WORKER_STAGES = ("fetch", "verify", "bvh", "upload")
+
+
+def render_stages(stages: dict, events: list, started: float) -> dict:
+    """``render --json``'s ``stages``: seconds of each step from the file to the first
+    tile, so a big scene shows where its time goes. ``load`` and ``store`` (encode, hash
+    and write the blob) are this process's; ``fetch`` (chunks checked as they arrive),
+    ``verify`` (the blob's digest and fields), ``bvh`` (a build or a cache hit,
+    ``bvh_source`` names the tier) and ``upload`` are the first worker's to prepare the
+    scene; ``first_tile`` is the render of the first tile rendered, and
+    ``to_first_tile`` the wall time from the submit to that tile's event."""
+    out = {name: round(float(v), 4) for name, v in stages.items()}
+    prepared = next((e for e in events if e.get("event") == "prepared"), None)
+    if prepared is not None:
+        for name in WORKER_STAGES:
+            if f"{name}_seconds" in prepared:
+                out[name] = round(float(prepared[f"{name}_seconds"]), 4)
+        out["bvh_source"] = prepared.get("bvh_source")
+    rendered = next((e for e in events if e.get("event") == "rendered"), None)
+    if rendered is not None:
+        out["first_tile"] = round(float(rendered.get("seconds", 0.0)), 4)
+        out["to_first_tile"] = round(float(rendered["at"]) - started, 4)
+    return out
 
 
 def spawned_workers(records: list, prefix: str, n: int) -> list:

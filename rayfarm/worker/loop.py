@@ -78,6 +78,10 @@ class Prepared:
     bvh_counters: dict = field(default_factory=dict)  # builds, hits_<tier>, build_seconds, wait_seconds
     build_seconds: float = None
     jobs: set = field(default_factory=set)  # jobs whose BVH counters already count this scene
+    # seconds of each stage of the prepare (verify, bvh, upload; the worker adds fetch)
+    # and where the BVH came from: the job's "prepared" event (rayfarm.queue.events)
+    stages: dict = field(default_factory=dict)
+    bvh_source: str = None
 
 
 def stats_dict(stats) -> dict:
@@ -486,8 +490,12 @@ class Worker:
                 self.count(bvh_hits_memory=1)
             return prepared
         # SceneError if over this worker's memory, CacheIntegrityError if corrupt: both fail the job
+        t0 = time.perf_counter()
         blobs = self.scenes.fetch(q.scene_hashes(meta, mesh_ids))
+        fetch_s = time.perf_counter() - t0
         prepared = self.renderer.prepare(meta, blobs, mesh_ids)
+        del blobs  # the device holds the scene now; the blobs go with the renderer's meshes
+        self._record_stages(meta["id"], prepared, fetch_s)
         with self._lock:
             self.prepared[held] = prepared
             while len(self.prepared) > PREPARED_KEEP:
@@ -503,6 +511,13 @@ class Worker:
             self.farm.learn_bvh_key(field_, prepared.bvh_key, prepared.build_seconds)
         self.beat_now()  # publish the new key at once, for affinity
         return prepared
+
+    def _record_stages(self, job_id: str, prepared: Prepared, fetch_s: float) -> None:
+        """One "prepared" event with the seconds of each stage of getting the scene onto the
+        device (``render --json`` reports them: where a big scene's time goes)."""
+        stages = {"fetch": fetch_s, **prepared.stages}
+        fields = {f"{name}_seconds": round(float(v), 6) for name, v in stages.items()}
+        self.farm.record_event(job_id, "prepared", worker=self.id, bvh_source=prepared.bvh_source, **fields)
 
     # heartbeat ----------------------------------------------------------------
 

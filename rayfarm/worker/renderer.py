@@ -11,6 +11,7 @@ through :class:`rayfarm.kernels.pipeline.PreparedScene`, the same code as
 """
 
 import logging
+import time
 
 from rayfarm.kernels.settings import RenderSettings
 from rayfarm.scene.camera import Camera
@@ -34,24 +35,33 @@ class OpenCLRenderer:
     def prepare(self, meta: dict, blobs: list, mesh_ids=None) -> Prepared:
         """Meshes from their verified blobs, each bottom level from the cache (or one build),
         uploaded once. The counters add up over the meshes; the affinity key is the
-        largest mesh's (the build that matters)."""
+        largest mesh's (the build that matters). ``stages`` times the blob decode and
+        check (verify), the BVH lookups (bvh: a build or a hit, ``bvh_source`` says which
+        tier) and the upload."""
         from rayfarm.kernels.pipeline import prepare_scene
         from rayfarm.scene.mesh import Mesh
 
+        t0 = time.perf_counter()
         meshes = [Mesh.from_blob(b) for b in blobs]  # each verifies its hash: CacheIntegrityError
+        stages = {"verify": time.perf_counter() - t0, "bvh": 0.0}
         builder, bins = meta["bvh"]["builder"], int(meta["bvh"]["bins"])
-        counters, keys = {}, []
+        counters, keys, tiers = {}, [], []
 
         def bvh_for(mesh):
             bvh, event = self.cache.get(mesh.local, builder, bins)
+            stages["bvh"] += event.seconds
+            tiers.append(event.tier)
             for name, value in event.counters().items():
                 counters[name] = counters.get(name, 0) + value
             keys.append((len(mesh), event.key))
             return bvh
 
+        t1 = time.perf_counter()
         prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins, mesh_ids, job_bvh_layout(meta))
+        stages["upload"] = time.perf_counter() - t1 - stages["bvh"]
         key = max(keys)[1] if keys else None
-        return Prepared(prepared, key, counters, counters.get("build_seconds") or None)
+        return Prepared(prepared, key, counters, counters.get("build_seconds") or None, stages=stages,
+                        bvh_source=",".join(sorted(set(tiers))) or None)
 
     def render(self, handle, meta: dict, frame: int, tile):
         """One supersampled tile of ``frame`` and its stats."""
