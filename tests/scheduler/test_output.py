@@ -79,7 +79,8 @@ def test_png_equals_an_independent_float64_srgb_encode(tmp_path):
     for idx in np.ndindex(rgba.shape):
         v, a = float(rgba[idx]), float(rgba[idx[:2] + (3,)])
         if idx[2] < 3 and 0.0 < a < 1.0:  # the frame is premultiplied; PNG's alpha is straight
-            v = float(np.float32(rgba[idx]) / np.float32(a))
+            with np.errstate(over="ignore"):  # a tiny alpha overflows to inf, which encodes as 255
+                v = float(np.float32(rgba[idx]) / np.float32(a))
         expected[idx] = _srgb_code_reference(v) if idx[2] < 3 else int(math.floor(min(max(v, 0), 1) * 255 + 0.5))
     assert np.array_equal(pixels, expected)  # alpha kept as written; colour divided by it where partial
 
