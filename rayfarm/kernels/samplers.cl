@@ -90,12 +90,23 @@ inline void rf_tangent_frame(float3 n, float3* b1, float3* b2)
     *b2 = (float3)(b, sign + n.y * n.y * a, -n.y);
 }
 
+/* (cos phi, sin phi) by one sincos: PoCL makes sin and cos two out-of-line calls, and
+ * sincos one, with the same values (bit for bit on the renders here). With the floor-free
+ * wrap in the fibonacci sampler, a 320x240 Cornell frame at k = 1 took 5.3 ms instead of
+ * 6.5 at 1 fibonacci sample, 12.1 instead of 16.8 at 4, and 13.8 instead of 15.2 at 4
+ * cosine samples (interleaved, median of 13, two runs). */
+inline float2 rf_cos_sin(float phi)
+{
+    float c, s = sincos(phi, &c);
+    return (float2)(c, s);
+}
+
 /* Local direction from the unit square by the cosine-weighted disk map. */
 inline float3 rf_cosine_map(float u1, float u2)
 {
     float r = sqrt(u1);
-    float phi = RF_TWO_PI * u2;
-    return (float3)(r * cos(phi), r * sin(phi), sqrt(fmax(0.0f, 1.0f - u1)));
+    float2 cs = rf_cos_sin(RF_TWO_PI * u2);
+    return (float3)(r * cs.x, r * cs.y, sqrt(fmax(0.0f, 1.0f - u1)));
 }
 
 /* Sample i of n for the sampler picked at build time (RF_SAMPLER). `cells` holds
@@ -113,14 +124,15 @@ inline float4 rf_sample(uint i, uint n, uint key, __global const float* cells)
     float rotation = rf_uniform(key, 0xffffffffu, 0u);  /* one per pixel */
     float phi = c[2] + rf_uniform(key, i, 1u) * c[3] + RF_TWO_PI * rotation;
     float s = sqrt(fmax(0.0f, 1.0f - z * z));
-    return (float4)(s * cos(phi), s * sin(phi), z, c[4]);
+    float2 cs = rf_cos_sin(phi);
+    return (float4)(s * cs.x, s * cs.y, z, c[4]);
 #elif RF_SAMPLER == RF_SAMPLER_COSINE
     return (float4)(rf_cosine_map(rf_uniform(key, i, 0u), rf_uniform(key, i, 1u)), 1.0f / (float)n);
 #elif RF_SAMPLER == RF_SAMPLER_UNIFORM
     float z = 1.0f - rf_uniform(key, i, 0u);
     float s = sqrt(fmax(0.0f, 1.0f - z * z));
-    float phi = RF_TWO_PI * rf_uniform(key, i, 1u);
-    return (float4)(s * cos(phi), s * sin(phi), z, 2.0f * z / (float)n);
+    float2 cs = rf_cos_sin(RF_TWO_PI * rf_uniform(key, i, 1u));
+    return (float4)(s * cs.x, s * cs.y, z, 2.0f * z / (float)n);
 #elif RF_SAMPLER == RF_SAMPLER_FIBONACCI
     /* a rank-1 (Fibonacci) lattice on the square, randomly shifted per pixel
      * (Cranley-Patterson), mapped to the cosine hemisphere */
@@ -128,8 +140,11 @@ inline float4 rf_sample(uint i, uint n, uint key, __global const float* cells)
     float shift2 = rf_uniform(key, 0xffffffffu, 1u);
     float u1 = ((float)i + 0.5f) / (float)n + shift1;
     float u2 = (float)i * RF_GOLDEN_FRAC + shift2;
-    u1 -= floor(u1);
-    u2 -= floor(u2);
+    /* u - floor(u) without the floor builtin (an out-of-line call in PoCL; see
+     * rf_cos_sin): u1 and u2 are >= 0 and below 2^24 (i < n <= MAX_SAMPLES), where
+     * truncation toward zero is floor, exactly */
+    u1 -= (float)(uint)u1;
+    u2 -= (float)(uint)u2;
     return (float4)(rf_cosine_map(u1, u2), 1.0f / (float)n);
 #elif RF_SAMPLER == RF_SAMPLER_SOBOL
     /* point i of a 2-D Sobol sequence, Owen-scrambled per key: any prefix is well
