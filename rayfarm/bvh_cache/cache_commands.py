@@ -2,15 +2,17 @@
 
 ``--cache-dir DIR`` (default ``$XDG_CACHE_HOME/rayfarm`` or ``~/.cache/rayfarm``) names
 the local tier; ``--redis URL`` (default ``$RAYFARM_REDIS``) adds the shared tier.
-Without a Redis URL only the disk is shown or cleared. The memory tier lives inside
-each worker; ``rayfarm status`` shows its hits.
+Without a Redis URL only the disk is shown or cleared. The same directory holds the
+workers' scene copies (``scenes/``, tier ``scenes``): listed, counted and cleared with
+the disk tier, since they are local copies of what Redis holds. The memory tier lives
+inside each worker; ``rayfarm status`` shows its hits.
 """
 
 import datetime
 import json
 import os
 
-from rayfarm.bvh_cache.disk_tier import DiskTier, default_cache_dir
+from rayfarm.bvh_cache.disk_tier import SCENE_FOLDER, SCENE_SUFFIX, DiskTier, default_cache_dir
 from rayfarm.bvh_cache.redis_tier import RedisTier
 
 
@@ -32,6 +34,11 @@ def register(subparsers) -> None:
         p.set_defaults(func=func)
 
 
+def _scene_copies(args) -> DiskTier:
+    """The workers' scene copies under the command's cache directory."""
+    return DiskTier(args.cache_dir, folder=SCENE_FOLDER, suffix=SCENE_SUFFIX)
+
+
 def _tiers(args):
     """(DiskTier, RedisTier or None) for the command's options."""
     disk = DiskTier(args.cache_dir)
@@ -51,6 +58,8 @@ def cmd_ls(args) -> int:
     """One line per entry: tier, key, size, and last use (disk)."""
     disk, shared = _tiers(args)
     rows = [{"tier": "disk", "key": k, "bytes": size, "last_used": _when(t)} for k, size, t in disk.entries()]
+    rows += [{"tier": "scenes", "key": k, "bytes": size, "last_used": _when(t)}
+             for k, size, t in _scene_copies(args).entries()]
     if shared is not None:
         rows += [{"tier": "redis", "key": k, "bytes": size, "last_used": None} for k, size in shared.entries()]
     if args.json:
@@ -58,7 +67,7 @@ def cmd_ls(args) -> int:
         return 0
     print(f"disk tier: {disk.root}" + ("" if shared is None else f"; redis tier: {args.redis}"))
     for r in rows:
-        print(f"{r['tier']:5}  {r['key']}  {r['bytes'] / 2**20:9.2f} MiB  {r['last_used'] or ''}")
+        print(f"{r['tier']:6}  {r['key']}  {r['bytes'] / 2**20:9.2f} MiB  {r['last_used'] or ''}")
     if not rows:
         print("(empty)")
     return 0
@@ -68,17 +77,19 @@ def cmd_stats(args) -> int:
     """Entries and bytes per tier."""
     disk, shared = _tiers(args)
     entries = disk.entries()
+    scenes = _scene_copies(args).entries()
     out = {"cache_dir": str(disk.root),
-           "disk": {"entries": len(entries), "bytes": sum(e[1] for e in entries)}}
+           "disk": {"entries": len(entries), "bytes": sum(e[1] for e in entries)},
+           "scenes": {"entries": len(scenes), "bytes": sum(e[1] for e in scenes)}}
     if shared is not None:
         red = shared.entries()
         out["redis"] = {"entries": len(red), "bytes": sum(size for _, size in red)}
     if args.json:
         print(json.dumps(out))
         return 0
-    for tier in ("disk", "redis"):
+    for tier in ("disk", "scenes", "redis"):
         if tier in out:
-            print(f"{tier:5}  {out[tier]['entries']:5d} entries  {out[tier]['bytes'] / 2**20:10.2f} MiB")
+            print(f"{tier:6}  {out[tier]['entries']:5d} entries  {out[tier]['bytes'] / 2**20:10.2f} MiB")
     return 0
 
 
@@ -88,6 +99,7 @@ def cmd_clear(args) -> int:
     cleared = {}
     if args.tier in ("disk", "all"):
         cleared["disk"] = disk.clear()
+        cleared["scenes"] = _scene_copies(args).clear()
     if args.tier in ("redis", "all"):
         if shared is None:
             if args.tier == "redis":

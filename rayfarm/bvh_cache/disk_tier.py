@@ -32,6 +32,9 @@ import time
 from rayfarm.errors import SetupError
 
 SUFFIX = ".rfbvh"
+# Workers' scene copies (rayfarm.worker.scenes) under the same cache directory; named
+# here so `rayfarm cache` can list and clear them without importing the worker.
+SCENE_FOLDER, SCENE_SUFFIX = "scenes", ".rfscene"
 _KEY_RE = re.compile(r"^[0-9a-f]{64}$")
 # Temp files older than this are a crashed writer's leftovers and are removed.
 STALE_TEMP_S = 3600.0

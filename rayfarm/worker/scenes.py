@@ -32,7 +32,6 @@ from rayfarm.limits import WORKER_BYTES_PER_TRIANGLE
 
 log = logging.getLogger("rayfarm.worker")
 
-DISK_FOLDER, DISK_SUFFIX = "scenes", ".rfscene"
 DEFAULT_DISK_BYTES = 16 * 2**30  # scene copies kept per cache directory, least recently used go first
 _CGROUP = pathlib.Path("/sys/fs/cgroup")
 # Per cgroup hierarchy (v2, v1): its folder, the controller's name in /proc/self/cgroup,
@@ -126,11 +125,11 @@ class SceneSource:
 
     def __init__(self, farm, cache_dir=None, available_memory=available_memory_bytes, count=lambda **n: None,
                  disk_bytes=DEFAULT_DISK_BYTES):
-        from rayfarm.bvh_cache.disk_tier import DiskTier
+        from rayfarm.bvh_cache.disk_tier import SCENE_FOLDER, SCENE_SUFFIX, DiskTier
 
         self.farm = farm
-        self.disk = None if cache_dir is None else DiskTier(cache_dir, disk_bytes, folder=DISK_FOLDER,
-                                                            suffix=DISK_SUFFIX)
+        self.disk = None if cache_dir is None else DiskTier(cache_dir, disk_bytes, folder=SCENE_FOLDER,
+                                                            suffix=SCENE_SUFFIX)
         self.available_memory = available_memory
         self.count = count
 

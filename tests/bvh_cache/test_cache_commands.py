@@ -49,7 +49,7 @@ def test_stats_counts_bytes(populated, capsys):
 def test_clear_disk_only_then_all(populated, capsys):
     cache_dir, url, keys, client = populated
     code, out = run(capsys, "cache", "clear", "--cache-dir", str(cache_dir), "--tier", "disk", "--json")
-    assert code == 0 and json.loads(out)["cleared"] == {"disk": 2}
+    assert code == 0 and json.loads(out)["cleared"] == {"disk": 2, "scenes": 0}
     assert list((cache_dir / "bvh").glob("*.rfbvh")) == []
     assert all(client.exists(queue.bvh_entry_key(k)) for k in keys)
     code, out = run(capsys, "cache", "clear", "--cache-dir", str(cache_dir), "--redis", url)
@@ -67,3 +67,21 @@ def test_ls_on_an_empty_dir(tmp_path, capsys, monkeypatch):
     monkeypatch.delenv("RAYFARM_REDIS", raising=False)
     code, out = run(capsys, "cache", "ls", "--cache-dir", str(tmp_path / "none"))
     assert code == 0 and "(empty)" in out
+
+
+def test_scene_copies_are_listed_counted_and_cleared_with_the_disk(tmp_path, capsys, monkeypatch):
+    """A worker's scene copies (``scenes/`` under the cache directory) are the cache's too."""
+    from rayfarm.bvh_cache.disk_tier import SCENE_FOLDER, SCENE_SUFFIX, DiskTier
+
+    monkeypatch.delenv("RAYFARM_REDIS", raising=False)
+    copies = DiskTier(tmp_path, folder=SCENE_FOLDER, suffix=SCENE_SUFFIX)
+    scene = "ab" * 32
+    copies.store(scene, b"x" * 1000)
+    code, out = run(capsys, "cache", "ls", "--cache-dir", str(tmp_path), "--json")
+    assert code == 0 and json.loads(out)["entries"] == [
+        {"tier": "scenes", "key": scene, "bytes": 1000, "last_used": json.loads(out)["entries"][0]["last_used"]}]
+    code, out = run(capsys, "cache", "stats", "--cache-dir", str(tmp_path), "--json")
+    assert json.loads(out)["scenes"] == {"entries": 1, "bytes": 1000}
+    code, out = run(capsys, "cache", "clear", "--cache-dir", str(tmp_path), "--json")
+    assert code == 0 and json.loads(out)["cleared"] == {"disk": 0, "scenes": 1}
+    assert not (tmp_path / SCENE_FOLDER / f"{scene}{SCENE_SUFFIX}").exists()
