@@ -162,15 +162,17 @@ class Mesh:
         then, only for what the mesh has, its UVs, vertex colours, the materials' texture
         indices and each texture's hash (so a mesh without them hashes as it always did,
         and the caches that key on this keep hitting)."""
+        # the arrays go to sha256 through the buffer protocol: the same bytes as tobytes(),
+        # without a copy of the triangles (36 B a triangle at submit)
         h = hashlib.sha256()
-        h.update(np.ascontiguousarray(self.local, dtype="<f4").tobytes())
+        h.update(np.ascontiguousarray(self.local, dtype="<f4"))
         h.update(np.asarray(self.centre, dtype="<f8").tobytes())
-        h.update(np.ascontiguousarray(self.material_index, dtype="<i4").tobytes())
+        h.update(np.ascontiguousarray(self.material_index, dtype="<i4"))
         h.update(self._kd_array().tobytes())
         for name, array in (("uv", self.uv), ("vertex_colour", self.vertex_colour)):
             if array is not None:
                 h.update(f"\0{name}\0".encode())
-                h.update(np.ascontiguousarray(array, dtype="<f4").tobytes())
+                h.update(np.ascontiguousarray(array, dtype="<f4"))
         if self.textures:
             h.update(b"\0textures\0")
             h.update(np.asarray([m.texture_index for m in self.materials], dtype="<i4").tobytes())
