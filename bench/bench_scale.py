@@ -241,14 +241,15 @@ def child_hit(args) -> dict:
 
 
 def child_embree(args) -> dict:
-    """Embree's commit on the PLY's triangles (bench_build.py's timing)."""
-    from bench_build import time_embree
+    """Embree's commit on the PLY's triangles, and embreex's copy apart (bench_build.py's
+    ``embree_sample``): the anchor is the commit alone."""
+    from bench_build import embree_sample
     from rayfarm.scene.mesh import load_mesh
 
     mesh = load_mesh([Path(args.file)])
     rss = PeakRSS()
-    seconds, _, peak = rss.stage(lambda: time_embree(mesh.local, 1))
-    return {"seconds": seconds, "peak": peak}
+    (copy, commit), _, peak = rss.stage(lambda: embree_sample(np.ascontiguousarray(mesh.local, np.float32)))
+    return {"seconds": commit, "copy_seconds": copy, "peak": peak}
 
 
 CHILDREN = {"load": child_load, "store": child_store, "worker": child_worker, "hit": child_hit,
@@ -294,6 +295,7 @@ def measure(n_triangles: int, tmp: Path, url: str) -> dict:
         row[f"{tier}_hit"] = (r["seconds"], r["peak"])
     r = run_child("embree", file=ply)
     row["embree_commit"] = (r["seconds"], r["peak"])
+    row["embree_copy"] = r["copy_seconds"]  # embreex's Python-side copy: reported apart, in no fit
     obj.unlink()
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
@@ -385,6 +387,9 @@ def table(rows, fits) -> str:
         cells = [f"{r[name][0]:.3f}" for r in rows]
         fit = fits.get(name)
         lines.append(f"| {name} | " + " | ".join(cells) + (f" | {fit:.2f} |" if fit is not None else " | - |"))
+    if all("embree_copy" in r for r in rows):  # the anchor's overhead, not the anchor
+        lines.append("| (embreex copy, not in the anchor) | " + " | ".join(f"{r['embree_copy']:.3f}" for r in rows)
+                     + " | - |")
     return "\n".join(lines)
 
 
