@@ -95,58 +95,32 @@ class DeviceRays:
         self.slot = cl.Buffer(scene.context, mf.READ_WRITE, 4 * self.n)
         self.frame = frame
 
-    def closest(self, traversal):
-        """Callable tracing every ray for the closest hit with ``traversal``."""
+    def closest(self, traversal, packets=False):
+        """Callable tracing every ray for the closest hit with ``traversal``, or in packets
+        of 16 (wide layout)."""
         from rayfarm.kernels import render
 
-        s, f = self.scene, self.frame
-        k = render.kernel_for(s.device, "closest_hit_rays", render.scene_features(s, f, traversal=traversal))
-        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t, self.leaf, self.slot)
+        features = render.scene_features(self.scene, self.frame, traversal=traversal, packets=packets)
+        return self._run("closest_hit", features, self.t, self.leaf, self.slot)
 
-        def run():
-            k(s.queue, (self.n,), None, *args)
-            s.queue.finish()
-
-        return run
-
-    def closest_packets(self):
-        """Callable tracing every ray for the closest hit in packets of 16 (wide layout)."""
+    def any(self, traversal, packets=False):
+        """Callable tracing every ray for any hit with ``traversal`` (tmax in origin.w), or
+        in packets of 16 (wide layout)."""
         from rayfarm.kernels import render
 
-        s, f = self.scene, self.frame
-        k = render.kernel_for(s.device, "closest_hit_packets", render.scene_features(s, f, packets=True))
-        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t, self.leaf, self.slot)
+        features = render.scene_features(self.scene, self.frame, any_traversal=traversal, packets=packets)
+        return self._run("any_hit", features, self.t)
 
-        def run():
-            k(s.queue, render.ray_packet_launch(self.n), (render.PACKET_GROUP,), *args)
-            s.queue.finish()
-
-        return run
-
-    def any_packets(self):
-        """Callable tracing every ray for any hit in packets of 16 (wide layout)."""
+    def _run(self, query, features, *outputs):
+        """Callable launching ray query ``query`` over every ray (render.ray_query)."""
         from rayfarm.kernels import render
 
-        s, f = self.scene, self.frame
-        k = render.kernel_for(s.device, "any_hit_packets", render.scene_features(s, f, packets=True))
-        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t)
+        s = self.scene
+        k, size, local = render.ray_query(s.device, query, features, self.n)
+        args = (*render.scene_args(s, self.frame), self.o, self.d, np.uint32(self.n), *outputs)
 
         def run():
-            k(s.queue, render.ray_packet_launch(self.n), (render.PACKET_GROUP,), *args)
-            s.queue.finish()
-
-        return run
-
-    def any(self, traversal):
-        """Callable tracing every ray for any hit with ``traversal`` (tmax in origin.w)."""
-        from rayfarm.kernels import render
-
-        s, f = self.scene, self.frame
-        k = render.kernel_for(s.device, "any_hit_rays", render.scene_features(s, f, any_traversal=traversal))
-        args = (*render.scene_args(s, f), self.o, self.d, np.uint32(self.n), self.t)
-
-        def run():
-            k(s.queue, (self.n,), None, *args)
+            k(s.queue, size, local, *args)
             s.queue.finish()
 
         return run
@@ -296,11 +270,11 @@ def bench_scene(name, entry, args, threads):
         "prim_B": (len(prim_d), prim.closest("ordered")),
         "prim_A": (len(prim_d), prim.closest("skip")),
         "prim_W": (len(prim_d), prim_w.closest("ordered")),
-        "prim_P": (len(prim_d), prim_w.closest_packets()),
+        "prim_P": (len(prim_d), prim_w.closest("ordered", packets=True)),
         "ao_A": (len(ao_d), ao.any("skip")),
         "ao_B": (len(ao_d), ao.any("ordered")),
         "ao_W": (len(ao_d), ao_w.any("skip")),
-        "ao_P": (len(ao_d), ao_w.any_packets()),
+        "ao_P": (len(ao_d), ao_w.any("skip", packets=True)),
         "prim_embree_threads": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, threads, "INTERSECT")),
         "ao_embree_threads": (len(ao_d), lambda: embree_run(emb, ao_o, ao_d, threads, "OCCLUDED", ao_t)),
         "prim_embree_1t": (len(prim_d), lambda: embree_run(emb, prim_o, prim_d, 1, "INTERSECT")),

@@ -31,17 +31,7 @@
 
 typedef char rf_check_packet[(RF_PACKET == 16) ? 1 : -1];
 
-RF_INLINE float16 rf_pmax_nan(float16 a, float16 b)
-{
-    int16 m = b > a;
-    return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
-}
-
-RF_INLINE float16 rf_pmin_nan(float16 a, float16 b)
-{
-    int16 m = b < a;
-    return as_float16((as_int16(a) & ~m) | (as_int16(b) & m));
-}
+RF_DEFINE_LANE_MIN_MAX_NAN(float16, int16, rf_pmax_nan, rf_pmin_nan)
 
 /* A lane mask (-1 / 0 per lane) as 16 bits, lane l in bit l. */
 RF_INLINE uint rf_pbits(int16 m)
@@ -90,10 +80,10 @@ typedef struct {
     (float16)(rays[0].f, rays[1].f, rays[2].f, rays[3].f, rays[4].f, rays[5].f, rays[6].f, rays[7].f, rays[8].f,    \
               rays[9].f, rays[10].f, rays[11].f, rays[12].f, rays[13].f, rays[14].f, rays[15].f)
 
-/* Whether the rays of `live` share direction signs and permutation (the packet test's need). */
-RF_INLINE int rf_packet_uniform(const rf_ray* rays, uint live)
+/* Whether the rays of `live` share direction signs and permutation with rays[first]
+ * (the packet test's need). */
+RF_INLINE int rf_packet_uniform(const rf_ray* rays, uint live, uint first)
 {
-    uint first = 31u - clz(live & (0u - live)); /* lowest live lane */
     const rf_ray* a = &rays[first];
     int same = 1;
     for (uint l = 0u; l < RF_PACKET; ++l)
@@ -216,13 +206,14 @@ inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const 
     }
     if (live == 0u)
         return;
-    if (!rf_packet_uniform(rays, live)) {
+    uint first = 31u - clz(live & (0u - live)); /* the lowest live lane */
+    if (!rf_packet_uniform(rays, live, first)) {
         for (uint l = 0u; l < RF_PACKET; ++l)
             if (live & (1u << l))
                 rf_closest_wide_from(nodes, n_nodes, &rays[l], 0u, &best_t[l], &best_leaf[l]);
         return;
     }
-    rf_packet p = rf_make_packet(rays, 31u - clz(live & (0u - live)));
+    rf_packet p = rf_make_packet(rays, first);
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
     uint stack[RF_STACK_SIZE];
     uint stack_lanes[RF_STACK_SIZE];

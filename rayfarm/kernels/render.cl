@@ -306,22 +306,31 @@ inline uint rf_point_key(uint key, uint first)
     return first == 0u ? key : rf_mix(key ^ first);
 }
 
-/* The AO and the writes of subpixel idx once its primary hit is shaded (`hit_ok`). */
-RF_INLINE void rf_finish_subpixel(RF_SCENE_PARAMS, __global const float* cells, uint n_samples, float radius,
-                                  uint key, uint idx, int hit_ok, float4 origin, float4 normal, float4 colour,
-                                  float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
+/* Subpixel idx's beauty and hit flag (and its ao pass): colour x AO with alpha 1 on a
+ * hit, the background colour with background.w on a miss. */
+RF_INLINE void rf_store_subpixel(uint idx, int hit_ok, float4 colour, float ao, float4 background,
+                                 __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
 {
     if (!hit_ok) {
         out[idx] = (float4)(colour.xyz, background.w);
         hit[idx] = 0;
         return;
     }
-    float ao = rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normal.xyz, key, 0u, n_samples, cells, radius);
     out[idx] = (float4)(colour.xyz * ao, 1.0f);
     hit[idx] = 1;
 #if RF_AOV_AO >= 0
     aov[idx * RF_AOV_FLOATS + RF_AOV_AO] = ao;
 #endif
+}
+
+/* The AO and the writes of subpixel idx once its primary hit is shaded (`hit_ok`). */
+RF_INLINE void rf_finish_subpixel(RF_SCENE_PARAMS, __global const float* cells, uint n_samples, float radius,
+                                  uint key, uint idx, int hit_ok, float4 origin, float4 normal, float4 colour,
+                                  float4 background, __global float4* out, __global uchar* hit RF_AOV_KERNEL_PARAMS)
+{
+    float ao = hit_ok ? rf_ambient_occlusion(RF_SCENE_ARGS, origin.xyz, normal.xyz, key, 0u, n_samples, cells, radius)
+                      : 0.0f;
+    rf_store_subpixel(idx, hit_ok, colour, ao, background, out, hit RF_AOV_FORWARD);
 }
 
 /* render_tile's parameters, one list for its two forms (packets or not). */
@@ -333,6 +342,12 @@ RF_INLINE void rf_finish_subpixel(RF_SCENE_PARAMS, __global const float* cells, 
         __global uchar *hit RF_AOV_KERNEL_PARAMS
 
 #if RF_PACKETS
+/* The tile index (j * ws + i) of lane l of the 4 x 4 block at (i0, j0). */
+RF_INLINE uint rf_block_subpixel(uint i0, uint j0, uint ws, uint l)
+{
+    return (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
+}
+
 /* One 4 x 4 block of subpixels per work-item (global size ceil(ws / 4), ceil(hs / 4)):
  * the 16 primary rays as one packet (packets.cl), each subpixel's shading, then the AO
  * rays of the block's hits 16 at a time. The same values as one subpixel per
@@ -364,12 +379,11 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
     for (uint l = 0u; l < RF_PACKET; ++l) {
         if (!(live & (1u << l)))
             continue;
-        uint idx = (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
+        uint idx = rf_block_subpixel(i0, j0, ws, l);
         float4 origin, normal, colour;
         if (!rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &rays[l], best_leaf[l], 0u, grey,
                               background, &origin, &normal, &colour RF_AOV_TO(idx, 1))) {
-            out[idx] = (float4)(colour.xyz, background.w);
-            hit[idx] = 0;
+            rf_store_subpixel(idx, 0, colour, 0.0f, background, out, hit RF_AOV_FORWARD);
             continue;
         }
         hit_lane[n_hit] = l;
@@ -403,14 +417,8 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
             rf_ao_add(&sums[(c + l) / n_samples], weight[l], (int)((occluded >> l) & 1u));
     }
     for (uint h = 0u; h < n_hit; ++h) {
-        uint l = hit_lane[h];
-        uint idx = (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
-        float ao = rf_ao_value(&sums[h], n_samples);
-        out[idx] = (float4)(hit_colour[h].xyz * ao, 1.0f);
-        hit[idx] = 1;
-#if RF_AOV_AO >= 0
-        aov[idx * RF_AOV_FLOATS + RF_AOV_AO] = ao;
-#endif
+        rf_store_subpixel(rf_block_subpixel(i0, j0, ws, hit_lane[h]), 1, hit_colour[h], rf_ao_value(&sums[h], n_samples),
+                          background, out, hit RF_AOV_FORWARD);
     }
 }
 #else

@@ -254,7 +254,7 @@ def _device_copies(cl, ctx, host: list, dev) -> list:
     crash there). Any other array is copied and freed once copied. Either way the
     scene is held once (issue 15, "Memory")."""
     mf = cl.mem_flags
-    align = dev.mem_base_addr_align // 8 if dev.type & cl.device_type.CPU else 0
+    align = dev.mem_base_addr_align // 8 if is_cpu(dev) else 0
     bufs = []
     while host:
         array = host.pop(0)
@@ -372,10 +372,15 @@ def tile_launch(features: KernelFeatures, ws: int, hs: int):
     return (-(-bx // lx) * lx, -(-by // ly) * ly), PACKET_LOCAL
 
 
-def ray_packet_launch(n: int) -> tuple:
-    """closest_hit_packets' global size for n rays: one work-item per 16, padded to groups."""
+def ray_query(device, query: str, features: KernelFeatures, n: int):
+    """(kernel, global size, local size) of ray query ``query`` ("closest_hit" or
+    "any_hit") over n rays: ``<query>_rays``, one ray per work-item, or with packets
+    ``<query>_packets``, 16 rays per work-item in groups of PACKET_GROUP."""
+    if not features.packets:
+        return kernel_for(device, f"{query}_rays", features), (n,), None
     items = -(-n // PACKET_RAYS)
-    return (max(1, -(-items // PACKET_GROUP)) * PACKET_GROUP,)
+    size = (max(1, -(-items // PACKET_GROUP)) * PACKET_GROUP,)
+    return kernel_for(device, f"{query}_packets", features), size, (PACKET_GROUP,)
 
 
 def _dummy(context):
@@ -675,10 +680,7 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered", instanc
     slot = np.empty(n, dtype=np.uint32)
     s_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(slot.nbytes, 4))
     features = scene_features(scene, instances, traversal=traversal, packets=packets)
-    name, size, local = "closest_hit_rays", (n,), None
-    if features.packets:
-        name, size, local = "closest_hit_packets", ray_packet_launch(n), (PACKET_GROUP,)
-    kernel = kernel_for(scene.device, name, features)
+    kernel, size, local = ray_query(scene.device, "closest_hit", features, n)
     with _launch_lock:
         kernel(scene.queue, size, local, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), t_buf, l_buf,
                s_buf)
@@ -715,10 +717,7 @@ def any_hit(scene: SceneBuffers, origins, dirs, tmax=np.inf, traversal="skip", i
     d_buf = cl.Buffer(scene.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=d)
     h_buf = cl.Buffer(scene.context, mf.WRITE_ONLY, max(hit.nbytes, 4))
     features = scene_features(scene, instances, any_traversal=traversal, packets=packets)
-    name, size, local = "any_hit_rays", (n,), None
-    if features.packets:
-        name, size, local = "any_hit_packets", ray_packet_launch(n), (PACKET_GROUP,)
-    kernel = kernel_for(scene.device, name, features)
+    kernel, size, local = ray_query(scene.device, "any_hit", features, n)
     with _launch_lock:
         kernel(scene.queue, size, local, *scene_args(scene, instances), o_buf, d_buf, np.uint32(n), h_buf)
     cl.enqueue_copy(scene.queue, hit, h_buf)

@@ -17,18 +17,21 @@ typedef char rf_check_wide_node[(RF_WIDE_WIDTH == 4 && RF_WIDE_NODE_FLOAT4S == 8
 typedef char rf_check_wide_child_row[(RF_WIDE_ROW_CHILD == 6u) ? 1 : -1];
 typedef char rf_check_wide_block[(RF_WIDE_BLOCK_FLOAT4S == 10u) ? 1 : -1];
 
-/* Lane-wise rf_max_nan / rf_min_nan (keep a where b is NaN), with bit blends. */
-RF_INLINE float4 rf_vmax_nan(float4 a, float4 b)
-{
-    int4 m = b > a;
-    return as_float4((as_int4(a) & ~m) | (as_int4(b) & m));
-}
+/* Lane-wise rf_max_nan / rf_min_nan (keep a where b is NaN), with bit blends, for one
+ * vector width (float4 here, float16 in packets.cl). */
+#define RF_DEFINE_LANE_MIN_MAX_NAN(F, I, MAX_NAME, MIN_NAME)        \
+    RF_INLINE F MAX_NAME(F a, F b)                                  \
+    {                                                               \
+        I m = b > a;                                                \
+        return as_##F((as_##I(a) & ~m) | (as_##I(b) & m));          \
+    }                                                               \
+    RF_INLINE F MIN_NAME(F a, F b)                                  \
+    {                                                               \
+        I m = b < a;                                                \
+        return as_##F((as_##I(a) & ~m) | (as_##I(b) & m));          \
+    }
 
-RF_INLINE float4 rf_vmin_nan(float4 a, float4 b)
-{
-    int4 m = b < a;
-    return as_float4((as_int4(a) & ~m) | (as_int4(b) & m));
-}
+RF_DEFINE_LANE_MIN_MAX_NAN(float4, int4, rf_vmax_nan, rf_vmin_nan)
 
 /* The slab test of four boxes given as plane rows (lo x, hi x, lo y, hi y, lo z, hi z)
  * against [0, tmax]: rf_slab_t per lane. The ray's sign picks the near row per axis. */
