@@ -29,6 +29,8 @@ def register(subparsers) -> None:
     dev = subparsers.add_parser("devices", help="list OpenCL devices (index | platform | name | CUs)")
     dev.add_argument("--check", action="store_true",
                      help="also build and run a tiny kernel on the default device; exit 5 if it cannot")
+    dev.add_argument("--packets", action="store_true",
+                     help="with --check, also require the 16-ray packet kernels on it; exit 5 if it cannot run them")
     dev.set_defaults(func=cmd_devices)
 
     p = subparsers.add_parser("render-still", help="render one still image in-process")
@@ -94,6 +96,10 @@ def cmd_devices(args) -> int:
     if args.check:
         devmod.check_device(default)
         print(f"check passed on {devmod.describe(default)}")
+        problem = devmod.packets_problem(default)
+        print(f"packets: {'off, ' + problem if problem else 'on'}")
+        if problem and args.packets:
+            raise DeviceError(problem)
     return 0
 
 

@@ -64,6 +64,27 @@ def pocl_version(device) -> tuple:
     return (int(match.group(1)), int(match.group(2))) if match else ()
 
 
+# The oldest PoCL whose compiler builds and runs the 16-lane packet kernels (packets.cl)
+# correctly. pip's pocl-binary-distribution 3.0 (LLVM 14) targets AVX2 on AMD Zen 4
+# ("znver3") and there either aborts the whole process in code generation ("Do not know
+# how to scalarize this operator's operand") or returns wrong closest hits (638 of 3,072
+# rays on a test soup); its kernel cache also reloads any program that uses vstore16 with
+# no kernels in it. Debian's PoCL 3.1 (LLVM 15) runs them bit-identical to single rays.
+MIN_PACKET_POCL = (3, 1)
+
+
+def packets_problem(device) -> str:
+    """Why the packet kernels must not run on ``device``, or "" when they may."""
+    if not device.type & _cl().device_type.CPU:
+        return "packets are for CPU devices (16 rays of private state per work-item)"
+    version = pocl_version(device)
+    if version and version < MIN_PACKET_POCL:
+        return (f"PoCL {'.'.join(map(str, version))} miscompiles the 16-lane packet kernels; "
+                f"packets need PoCL {'.'.join(map(str, MIN_PACKET_POCL))} or newer "
+                "(Debian: apt-get install pocl-opencl-icd)")
+    return ""
+
+
 def default_device(devices):
     """PoCL's CPU device, the newest PoCL first; then any PoCL device; then the first device.
 

@@ -335,7 +335,7 @@ def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
     """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
     shape = dict(stack_size=scene.stack_size, layout=scene.layout)
     shape["packets"] = bool(chosen.pop("packets", False)) and scene.layout == "wide" and frame is None \
-        and is_cpu(scene.device)
+        and packets_supported(scene.device)
     if not chosen.get("grey"):  # a grey albedo overrides every surface colour
         shape.update(textures=scene.textured, vertex_colours=scene.coloured)
     if frame is not None:
@@ -359,6 +359,12 @@ def settings_features(settings) -> dict:
 def is_cpu(device) -> bool:
     """Whether an OpenCL device is a CPU (where packets pay; see features.py)."""
     return bool(device.type & _cl().device_type.CPU)
+
+
+def packets_supported(device) -> bool:
+    """Whether render_tile and the ray queries may use packets on ``device``: a CPU whose
+    compiler builds them right (:func:`rayfarm.kernels.device.packets_problem`)."""
+    return not devmod.packets_problem(device)
 
 
 def tile_launch(features: KernelFeatures, ws: int, hs: int):

@@ -28,6 +28,17 @@ from tests.kernels import _scenes
 from tests.kernels.test_intersect import check_closest, random_rays
 
 
+def _packets_problem() -> str:
+    from rayfarm.kernels import device
+
+    return device.packets_problem(device.get_device())
+
+
+# Where the default device cannot run packets, scene_features turns them off, and a
+# packet-against-single comparison would compare single rays with themselves.
+requires_packets = pytest.mark.skipif(bool(_packets_problem()), reason=f"no packets here: {_packets_problem()}")
+
+
 def _wide(mesh, builder="sweep"):
     return render.upload_scene(None, mesh, build_bvh(mesh.triangles, builder), "wide")
 
@@ -60,6 +71,7 @@ def assert_packets_match(scene, o, d):
     return leaf16
 
 
+@requires_packets
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_coherent_blocks_on_random_soups(seed):
     """Camera blocks over a soup of 600 triangles, from outside and from inside it, with and
@@ -76,6 +88,7 @@ def test_coherent_blocks_on_random_soups(seed):
         assert check_closest(scene, tris64, o, d, "ordered", packets=True) > len(o) // 4
 
 
+@requires_packets
 def test_incoherent_packets_and_a_short_last_packet():
     """Isotropic rays (packets mixing signs and permutations go ray by ray) and a ray count
     that leaves the last packet with 5 rays."""
@@ -87,6 +100,7 @@ def test_incoherent_packets_and_a_short_last_packet():
     assert np.count_nonzero(leaf != render.NO_HIT) > 1000
 
 
+@requires_packets
 def test_packets_that_split_and_thin_out():
     """Blocks straddling a box's silhouette and corners: packets whose rays part at nodes,
     some lanes miss everything, others go on alone (the ray-by-ray finish)."""
@@ -98,6 +112,7 @@ def test_packets_that_split_and_thin_out():
     assert 0.1 * len(o) < hits < 0.9 * len(o)
 
 
+@requires_packets
 def test_ties_go_to_the_same_leaf():
     """Twenty copies of one square seen through coherent blocks: every hit is a tie in t."""
     mesh = _scenes.soup(np.concatenate([np.array(_scenes.floor_square(1.0))] * 20))
@@ -107,6 +122,7 @@ def test_ties_go_to_the_same_leaf():
     assert np.count_nonzero(leaf != render.NO_HIT) > 0.5 * len(o)
 
 
+@requires_packets
 def test_axis_parallel_packets():
     """Every ray along -z (inv_d = +-inf on x and y, NaN slabs in the face planes)."""
     mesh = _scenes.soup(_scenes.box(1.0))
@@ -137,6 +153,7 @@ def hemisphere_rays(points, normals, per_point, rng):
     return o, d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
+@requires_packets
 @pytest.mark.parametrize("seed", [1, 2])
 def test_any_hit_packets_on_random_soups(seed):
     """Random rays with random tmax (0 included) and a short last packet; also held
@@ -159,6 +176,7 @@ def test_any_hit_packets_on_random_soups(seed):
         assert _ambiguous_any(tris64, o[i], d[i], tmax[i]), f"ray {i}"
 
 
+@requires_packets
 def test_any_hit_packets_of_ao_rays():
     """Sixteen hemisphere rays per point on the floor of a box of boxes: packets share an
     origin, mix signs and permutations, and leave the packet as they are occluded."""
@@ -174,6 +192,7 @@ def test_any_hit_packets_of_ao_rays():
         assert 0.05 * len(o) < np.count_nonzero(packed) < 0.95 * len(o)
 
 
+@requires_packets
 def test_any_hit_packets_inside_a_closed_sphere():
     """Every ray from inside a watertight icosphere is occluded, packets included."""
     rng = np.random.default_rng(11)
@@ -184,6 +203,7 @@ def test_any_hit_packets_inside_a_closed_sphere():
     assert packed.all()
 
 
+@requires_packets
 def test_render_tile_with_packets_is_bit_identical():
     """The Cornell box through render_tile, packets on and off: every channel of every
     subpixel, AOV passes included, on whole frames and on ragged tiles (edges that cut
@@ -211,6 +231,7 @@ def test_render_tile_with_packets_is_bit_identical():
         assert np.count_nonzero(on[..., 3] == 1.0) > 0
 
 
+@requires_packets
 @requires_shared
 @pytest.mark.parametrize("name", ["sibenik", "conference"])
 def test_standard_views_in_packets(name):
@@ -240,7 +261,7 @@ def test_packets_only_where_the_kernels_have_them():
     seed = render.upload_scene(None, mesh, bvh)
     wide = render.upload_scene(None, mesh, bvh, "wide")
     assert not render.scene_features(seed, packets=True).packets
-    assert render.scene_features(wide, packets=True).packets == render.is_cpu(wide.device)
+    assert render.scene_features(wide, packets=True).packets == render.packets_supported(wide.device)
     assert not render.scene_features(wide, packets=False).packets
 
 
@@ -251,3 +272,30 @@ def test_job_spec_packets_must_be_a_bool():
     assert render_settings({}).packets is True
     with pytest.raises(JobSpecError, match="packets"):
         render_settings({"packets": "yes"})
+
+
+class _Platform:
+    def __init__(self, version):
+        self.version = version
+
+
+class _Device:
+    """What packets_problem reads of an OpenCL device: its type and its platform's version."""
+
+    def __init__(self, cpu, version):
+        import pyopencl as cl
+
+        self.type = cl.device_type.CPU if cpu else cl.device_type.GPU
+        self.platform = _Platform(version)
+
+
+def test_packets_need_a_cpu_and_pocl_3_1():
+    """PoCL 3.0 miscompiles the packet kernels (device.MIN_PACKET_POCL): no packets there,
+    nor on GPUs; PoCL 3.1 and later and other CPU runtimes get them."""
+    from rayfarm.kernels.device import packets_problem
+
+    assert "PoCL 3.0 miscompiles" in packets_problem(_Device(True, "OpenCL 3.0 PoCL 3.0-rc2  Linux, Release"))
+    assert "CPU" in packets_problem(_Device(False, "OpenCL 3.0 PoCL 3.1 Linux"))
+    assert packets_problem(_Device(True, "OpenCL 3.0 PoCL 3.1+debian  Linux, None+Asserts")) == ""
+    assert packets_problem(_Device(True, "OpenCL 3.0 PoCL 4.0 Linux")) == ""
+    assert packets_problem(_Device(True, "OpenCL 3.0 LINUX")) == ""  # another vendor's CPU runtime
