@@ -59,3 +59,7 @@ class SetupError(RayfarmError):
     """This machine cannot run the part it was asked to (a cache directory it cannot write)."""
 
     exit_code = 8
+
+
+class TooSmallError(SetupError):
+    """This machine has too little memory for the job's scene; a bigger one may render it."""

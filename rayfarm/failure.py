@@ -9,6 +9,12 @@ scheduler's lease reaper, the CLI's summaries). Errors fall in four kinds:
     blob corrupt in Redis (:class:`CacheIntegrityError` reaching the worker loop: BVH
     cache entries are rebuilt inside the cache and never get this far). The job fails
     at once with the reason; no tile attempts are burned.
+``unfit``
+    This worker is too small for the job: its scene's estimated peak is over the
+    worker's available memory (:class:`TooSmallError`, checked before any chunk is
+    read). The tile goes back to the queue uncounted and the worker leaves the job at
+    once, blocklisted for it but not counted toward quarantine: a bigger worker may
+    render it. When no live worker is left for the job, it fails with the reason.
 ``worker``
     This worker cannot render now, whatever the tile: its device
     (:class:`DeviceError`, OpenCL runtime errors), its cache directory (``OSError``),
@@ -36,9 +42,10 @@ The attempt rule is written once: a tile's starts are counted when it is claimed
 
 import redis
 
-from rayfarm.errors import CacheIntegrityError, DeviceError, JobSpecError, OutputError, SceneError, SetupError
+from rayfarm.errors import (CacheIntegrityError, DeviceError, JobSpecError, OutputError, SceneError, SetupError,
+                            TooSmallError)
 
-PERMANENT, WORKER, TRANSIENT, TILE = "permanent", "worker", "transient", "tile"
+PERMANENT, UNFIT, WORKER, TRANSIENT, TILE = "permanent", "unfit", "worker", "transient", "tile"
 
 DEFAULT_MAX_ATTEMPTS = 3  # starts of a tile before it is dead-lettered
 BLOCKLIST_AFTER = 2  # worker-local failures on one job before the worker leaves that job
@@ -76,6 +83,8 @@ def classify(exc: BaseException) -> str:
         return TRANSIENT
     if isinstance(exc, _PERMANENT_TYPES):
         return PERMANENT
+    if isinstance(exc, TooSmallError):
+        return UNFIT
     if isinstance(exc, (DeviceError, SetupError, MemoryError, OSError)) or _is_opencl_error(exc):
         return WORKER
     return TILE

@@ -144,6 +144,7 @@ class Worker:
         self._finish_q = queue.Queue(maxsize=1)  # rendered tiles waiting for the finisher
         self._finisher_busy = False
         self.blocklisted = set()  # jobs this worker failed too often (rayfarm.failure)
+        self.unfit = set()  # jobs whose scenes are too big for this worker's memory
         self.quarantined = False
         self.transient_failures = 0
         self.counters = {"tiles_done": 0, "tiles_failed": 0, "rays": 0, "render_seconds": 0.0,
@@ -257,14 +258,16 @@ class Worker:
         live = {w["id"] for w in self.farm.live_workers()} | {self.id}
         blocked = self.farm.blocklisted(job_id)
         if live <= blocked:
-            self.farm.fail_job(job_id, f"every live worker ({len(live)}) is blocklisted for this job; last error: {err}")
+            self.farm.fail_job(job_id, f"every live worker ({len(live)}) is blocklisted for this job or too small "
+                                       f"for it; last error: {err}")
 
     def candidates(self) -> list:
         """Ids of the jobs this worker may take tiles from now, in the order to try:
         none when quarantined, never a job it is blocklisted for."""
         if self.quarantined:
             return []
-        return [m["id"] for m in self.jobs() if m["id"] not in self.blocklisted and self.may_take(m)]
+        left = self.blocklisted | self.unfit
+        return [m["id"] for m in self.jobs() if m["id"] not in left and self.may_take(m)]
 
     def next_claim(self):
         """The next tile to render, by priority and affinity; None if there is none.
@@ -341,7 +344,7 @@ class Worker:
                 self.farm.drop(claim)
                 self.farm.fail_job(claim.job_id, err)
                 outcome = "job failed"
-            elif kind in (failure.WORKER, failure.TRANSIENT):
+            elif kind in (failure.UNFIT, failure.WORKER, failure.TRANSIENT):
                 self.farm.requeue(claim, error=err, uncount=True)
                 outcome = "handed back"
             elif failure.is_last_attempt(claim.attempts, max_attempts):
@@ -352,7 +355,9 @@ class Worker:
                 outcome = "requeued"
             self.farm.record_event(claim.job_id, "failed", tile=claim.tile_id, worker=self.id, attempt=claim.attempts,
                                    kind=kind, error=err, outcome=outcome)
-            if kind == failure.WORKER:  # every one counts: the worker is at fault whatever the tile
+            if kind == failure.UNFIT:  # too small for this job, not at fault: leave it, count nothing
+                self.leave_job(claim.job_id, err)
+            elif kind == failure.WORKER:  # every one counts: the worker is at fault whatever the tile
                 self.count_against_worker(claim.job_id, f"{claim.tile_id}@{claim.attempts}:{uuid.uuid4().hex[:8]}", err)
             elif kind == failure.TILE:  # once per tile: a poisoned tile is the tile's fault
                 self.count_against_worker(claim.job_id, claim.tile_id, err)
@@ -361,6 +366,16 @@ class Worker:
         if kind == failure.TRANSIENT:
             self.transient_failures += 1
             self.stop.wait(failure.backoff_s(self.transient_failures))
+
+    def leave_job(self, job_id: str, err: str) -> None:
+        """Take no more tiles of ``job_id`` (too small for it): blocklisted for the job, so
+        the job fails when no live worker is left for it, but not toward quarantine."""
+        if job_id in self.unfit:
+            return
+        self.farm.blocklist(job_id, self.id)
+        self.unfit.add(job_id)
+        log.error("worker %s leaves job %s, too small for it: %s", self.id, job_id, err)
+        self._fail_if_nobody_left(job_id, err)
 
     def count_against_worker(self, job_id: str, what: str, err: str) -> None:
         """Count failure ``what`` against this worker on ``job_id``: blocklist it for the job
@@ -550,6 +565,7 @@ class Worker:
             "current": f"{current.job_id}/{current.tile_id}" if current else None,
             "bvh_keys": self.held_keys(),
             "blocklisted": sorted(self.blocklisted),
+            "too_small_for": sorted(self.unfit),
             "bvh_keys_by_tier": {tier: len(keys) for tier, keys in
                                  getattr(self.renderer, "held_keys_by_tier", dict)().items()},
             **counters,

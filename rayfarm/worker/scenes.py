@@ -9,9 +9,10 @@
    triangle (measured: docs/farm.md, "Scene size"), must fit the memory available to
    this process now (:func:`available_memory_bytes`: MemAvailable, or the room left
    under the container's cgroup limit when that is smaller). A scene over it is a
-   :class:`~rayfarm.errors.SceneError` naming the estimate and the limit: by the
-   failure policy a permanent error, so the job fails at once instead of every worker
-   being killed by the kernel's OOM killer in turn.
+   :class:`~rayfarm.errors.TooSmallError` naming the estimate and the limit, before the
+   kernel's OOM killer could kill the worker: by the failure policy (``unfit``) the tile
+   goes back uncounted and this worker leaves the job, so a bigger worker renders it;
+   with no live worker left for it, the job fails with that message.
 3. **The disk copy**, ``<cache_dir>/scenes/<hash>.rfscene`` (a
    :class:`~rayfarm.bvh_cache.disk_tier.DiskTier` of its own, bounded, LRU), checked
    chunk by chunk against the manifest before use. A copy that does not match is
@@ -27,7 +28,7 @@ on fetching from Redis. Without a ``cache_dir`` (the queue tests) nothing is kep
 import logging
 import pathlib
 
-from rayfarm.errors import CacheIntegrityError, SceneError
+from rayfarm.errors import CacheIntegrityError, TooSmallError
 from rayfarm.limits import WORKER_BYTES_PER_TRIANGLE
 
 log = logging.getLogger("rayfarm.worker")
@@ -102,18 +103,18 @@ def available_memory_bytes():
 
 
 def check_fits(manifests, available) -> None:
-    """SceneError naming the scenes' size, the estimate and the limit when their estimated
-    peak is over ``available`` bytes (None: unknown, no check)."""
+    """TooSmallError naming the scenes' size, the estimate and the limit when their
+    estimated peak is over ``available`` bytes (None: unknown, no check)."""
     need = sum(peak_bytes(m) for m in manifests)
     if available is None or need <= available:
         return
     names = ", ".join(m.scene[:12] for m in manifests)
     triangles = sum(m.triangles for m in manifests)
     nbytes = sum(m.nbytes for m in manifests)
-    raise SceneError(
+    raise TooSmallError(
         f"scene {names}: {triangles:,} triangles in {_gib(nbytes)} need about {_gib(need)} on a worker (the blob "
         f"+ {WORKER_BYTES_PER_TRIANGLE} B a triangle, WORKER_BYTES_PER_TRIANGLE), over the {_gib(available)} "
-        "this worker has available; render it on workers with more memory, or split the scene")
+        "this worker has available; a worker with more memory can render it, or split the scene")
 
 
 def _gib(nbytes: int) -> str:

@@ -152,13 +152,14 @@ def connect(url):
 
 
 def run_farm(url, job_ids, workers, out_root, lease_s=5.0, write_frame=npy_writer, timeout_s=60.0,
-             schedulers=1, worker_kw=None):
-    """Run scheduler(s) in this thread and ``workers`` (renderers) in threads until the jobs settle."""
+             schedulers=1, worker_kw=None, worker_kws=None):
+    """Run scheduler(s) in this thread and ``workers`` (renderers) in threads until the jobs
+    settle; ``worker_kw`` goes to every Worker, ``worker_kws[i]`` to the i-th one too."""
     stop = threading.Event()
     threads, wobjs = [], []
     for i, renderer in enumerate(workers):
         w = Worker(connect(url), renderer, worker_id=f"w{i}", lease_s=lease_s, stop=stop, poll_s=0.01,
-                   downsample=reference_downsample, **(worker_kw or {}))
+                   downsample=reference_downsample, **(worker_kw or {}), **((worker_kws or {})[i] if worker_kws else {}))
         wobjs.append(w)
         threads.append(threading.Thread(target=w.run, daemon=True))
     scheds = [Scheduler(connect(url), out_root=out_root, lease_s=lease_s, write_frame=write_frame,

@@ -12,7 +12,7 @@ import redis
 
 from rayfarm import failure
 from rayfarm import queue as q
-from rayfarm.errors import CacheIntegrityError, DeviceError, JobSpecError, OutputError, SceneError
+from rayfarm.errors import CacheIntegrityError, DeviceError, JobSpecError, OutputError, SceneError, TooSmallError
 from rayfarm.redisconn import connect
 from rayfarm.scheduler.submit import submit_job
 from tests.scheduler.farm_helpers import StandInRenderer, make_job, run_farm, standin_reference
@@ -40,6 +40,7 @@ class BrokenScene(StandInRenderer):
     (SceneError("bad mesh"), failure.PERMANENT),
     (OutputError("disk full"), failure.PERMANENT),
     (CacheIntegrityError("scene blob corrupt"), failure.PERMANENT),
+    (TooSmallError("scene needs 30 GiB, 8 GiB available"), failure.UNFIT),
     (DeviceError("lost"), failure.WORKER),
     (NotADirectoryError(20, "Not a directory"), failure.WORKER),
     (PermissionError(13, "denied"), failure.WORKER),

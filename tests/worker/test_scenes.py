@@ -7,7 +7,7 @@ import logging
 import pytest
 
 from rayfarm import queue as q
-from rayfarm.errors import CacheIntegrityError, SceneError
+from rayfarm.errors import CacheIntegrityError, TooSmallError
 from rayfarm.limits import WORKER_BYTES_PER_TRIANGLE
 from rayfarm.queue.scenes import manifest_for
 from rayfarm.scheduler.submit import submit_job
@@ -65,24 +65,42 @@ def test_a_corrupt_disk_copy_is_discarded_with_a_log_line_and_fetched_again(redi
     assert path.read_bytes() == good  # the fresh copy replaced it
 
 
-def test_a_scene_over_the_memory_limit_fails_the_job_before_any_chunk_is_read(redis_url, tmp_path):
+def test_a_scene_over_every_workers_memory_fails_the_job_before_any_chunk_is_read(redis_url, tmp_path):
     farm, meta = _job(redis_url, tmp_path)
     _drop_chunks(farm, meta["scene"])  # a fetch would fail with "missing": the check comes first
     renderer = StandInRenderer()
-    run_farm(redis_url, [meta["id"]], [renderer], tmp_path, worker_kw={"available_memory": lambda: 100})
+    _, (worker,) = run_farm(redis_url, [meta["id"]], [renderer], tmp_path, worker_kw={"available_memory": lambda: 100})
     p = farm.progress(meta["id"])
     assert p["state"] == q.FAILED and p["dead"] == 0 and renderer.rendered == []
     manifest = farm.scene_manifest(meta["scene"])
+    assert "every live worker (1) is blocklisted for this job or too small for it" in p["failure"], p["failure"]
     assert f"scene {meta['scene'][:12]}: 3 triangles in" in p["failure"], p["failure"]
     assert f"need about {scenes.peak_bytes(manifest) / 2**30:.2f} GiB" in p["failure"]
     assert "WORKER_BYTES_PER_TRIANGLE" in p["failure"] and "over the 0.00 GiB this worker has available" in p["failure"]
+    # too small is not a fault: nothing counted toward its quarantine
+    assert worker.unfit == {meta["id"]} and worker.blocklisted == set() and not worker.quarantined
+
+
+def test_a_scene_too_big_for_one_worker_is_rendered_by_a_bigger_one(redis_url, tmp_path):
+    """The small worker hands its tile back uncounted and leaves the job; the big one
+    renders every tile, each stored once, on its first counted attempt."""
+    farm, meta = _job(redis_url, tmp_path)
+    small, big = StandInRenderer(), StandInRenderer()
+    _, (w_small, w_big) = run_farm(redis_url, [meta["id"]], [small, big], tmp_path,
+                                   worker_kws=[{"available_memory": lambda: 100}, {"available_memory": lambda: None}])
+    p = farm.progress(meta["id"])
+    assert p["state"] == q.DONE, p
+    assert small.rendered == [] and len(big.rendered) == p["tiles_total"] == p["tiles_done"]
+    assert len(set(big.rendered)) == len(big.rendered)  # no tile rendered twice
+    assert w_small.unfit == {meta["id"]} and not w_small.quarantined and w_big.unfit == set()
+    assert p["dead"] == 0
 
 
 def test_the_estimate_is_the_blob_plus_the_per_triangle_peak():
     m = manifest_for(b"x" * 1000, triangles=10)
     assert scenes.peak_bytes(m) == 1000 + 10 * WORKER_BYTES_PER_TRIANGLE
     scenes.check_fits([m, m], 2 * scenes.peak_bytes(m))  # exactly at the limit: fits
-    with pytest.raises(SceneError, match="20 triangles in 0.00 GiB need about"):
+    with pytest.raises(TooSmallError, match="20 triangles in 0.00 GiB need about"):
         scenes.check_fits([m, m], 2 * scenes.peak_bytes(m) - 1)
     scenes.check_fits([m], None)  # unknown memory: no check
 
