@@ -275,7 +275,14 @@ inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const 
  * subpixel, then the next subpixel's), so signs and permutations are per lane, picked
  * with bit blends instead of once per packet. A ray leaves the packet once occluded;
  * a node left with fewer than RF_PACKET_SINGLE_BELOW rays is finished ray by ray
- * (rf_any_hit_wide_from). Children in lane order, as the single-ray any hit. */
+ * (rf_any_hit_wide_from). Children in lane order, as the single-ray any hit.
+ *
+ * The caller hands the rays over as lanes (rf_packet_lanes: origins, directions, tmax),
+ * and the per-ray precomputation is done in float16 lanes (rf_any_packet_of). Built
+ * from 16 rf_ray structs instead (scalar rf_make_ray per ray, then a gather), the
+ * setup was about half of the AO cost of a k = 1 Sibenik frame; in lanes the frame took
+ * 7 % less CPU time at 1 and at 2 fibonacci samples (320x180, interleaved medians,
+ * 31.1 vs 33.5 ms and 43.4 vs 46.8 ms on a loaded AMD Zen 4, PoCL 3.1), bit-identical. */
 
 /* a or b per lane: b where m is set */
 RF_INLINE float16 rf_pblend(float a, float b, int16 m)
@@ -297,26 +304,63 @@ typedef struct {
     int16 kx0, kx1, ky0, ky1, kz0, kz1; /* lane's kx == 0, kx == 1, ... */
 } rf_any_packet_rays;
 
-#define RF_IPLANES(rays, f)                                                                                         \
-    (int16)(rays[0].f, rays[1].f, rays[2].f, rays[3].f, rays[4].f, rays[5].f, rays[6].f, rays[7].f, rays[8].f,      \
-            rays[9].f, rays[10].f, rays[11].f, rays[12].f, rays[13].f, rays[14].f, rays[15].f)
-
-RF_INLINE rf_any_packet_rays rf_make_any_packet(const rf_ray* rays, float16 tmax)
+/* rf_make_ray for 16 rays at once, from their origins and directions as lanes: the same
+ * operations lane by lane (1 / d, the sign masks, the largest axis kz, the swap of kx
+ * and ky where d[kz] < 0, the shear), so every lane holds exactly the values rf_make_ray
+ * gives that ray. Built in registers instead of gathered from 16 rf_ray structs: the
+ * gather and the scalar divisions were half of an AO packet's setup. */
+RF_INLINE rf_any_packet_rays rf_any_packet_of(float16 ox, float16 oy, float16 oz, float16 dx, float16 dy,
+                                              float16 dz, float16 tmax)
 {
     rf_any_packet_rays p;
-    p.ox = RF_PLANES(rays, o.x); p.oy = RF_PLANES(rays, o.y); p.oz = RF_PLANES(rays, o.z);
-    p.ix = RF_PLANES(rays, inv_d.x); p.iy = RF_PLANES(rays, inv_d.y); p.iz = RF_PLANES(rays, inv_d.z);
-    p.sx = RF_PLANES(rays, sx); p.sy = RF_PLANES(rays, sy); p.sz = RF_PLANES(rays, sz);
-    p.nx = RF_IPLANES(rays, neg.x); p.ny = RF_IPLANES(rays, neg.y); p.nz = RF_IPLANES(rays, neg.z);
-    int16 kx = RF_IPLANES(rays, kx), ky = RF_IPLANES(rays, ky), kz = RF_IPLANES(rays, kz);
-    p.kx0 = kx == 0; p.kx1 = kx == 1;
-    p.ky0 = ky == 0; p.ky1 = ky == 1;
-    p.kz0 = kz == 0; p.kz1 = kz == 1;
-    p.okx = rf_ppick(p.ox, p.oy, p.oz, p.kx0, p.kx1);
-    p.oky = rf_ppick(p.ox, p.oy, p.oz, p.ky0, p.ky1);
-    p.okz = rf_ppick(p.ox, p.oy, p.oz, p.kz0, p.kz1);
+    p.ox = ox; p.oy = oy; p.oz = oz;
+    p.ix = (float16)(1.0f) / dx; p.iy = (float16)(1.0f) / dy; p.iz = (float16)(1.0f) / dz;
+    p.nx = as_int16(dx) >> 31; p.ny = as_int16(dy) >> 31; p.nz = as_int16(dz) >> 31; /* signbit */
+    float16 ax = as_float16(as_int16(dx) & 0x7fffffff), ay = as_float16(as_int16(dy) & 0x7fffffff),
+            az = as_float16(as_int16(dz) & 0x7fffffff);
+    int16 xy = ax >= ay, xz = ax >= az, yz = ay >= az;
+    int16 z0 = xy & xz, z1 = ~xy & yz, z2 = ~(z0 | z1); /* kz, as rf_make_ray's ternaries */
+    int16 flip = rf_ppick(dx, dy, dz, z0, z1) < 0.0f;   /* kx and ky swapped */
+    /* unswapped (kx, ky) = (1, 2), (2, 0), (0, 1) for kz = 0, 1, 2 */
+    p.kx0 = (z2 & ~flip) | (z1 & flip); p.kx1 = (z0 & ~flip) | (z2 & flip);
+    p.ky0 = (z1 & ~flip) | (z2 & flip); p.ky1 = (z2 & ~flip) | (z0 & flip);
+    p.kz0 = z0; p.kz1 = z1;
+    float16 dkz = rf_ppick(dx, dy, dz, z0, z1);
+    p.sx = rf_ppick(dx, dy, dz, p.kx0, p.kx1) / dkz;
+    p.sy = rf_ppick(dx, dy, dz, p.ky0, p.ky1) / dkz;
+    p.sz = (float16)(1.0f) / dkz;
+    p.okx = rf_ppick(ox, oy, oz, p.kx0, p.kx1);
+    p.oky = rf_ppick(ox, oy, oz, p.ky0, p.ky1);
+    p.okz = rf_ppick(ox, oy, oz, z0, z1);
     p.tmax = tmax;
     return p;
+}
+
+/* 16 rays' origins and directions, lane by lane: x of every lane, then y, then z. The
+ * packet walk builds a lane's rf_ray from it only where it finishes that ray alone. */
+typedef struct {
+    float o[3 * RF_PACKET];
+    float d[3 * RF_PACKET];
+    float tmax[RF_PACKET];
+} rf_packet_lanes;
+
+RF_INLINE void rf_lanes_set(rf_packet_lanes* lanes, uint l, float3 o, float3 d, float tmax)
+{
+    lanes->o[l] = o.x; lanes->o[RF_PACKET + l] = o.y; lanes->o[2 * RF_PACKET + l] = o.z;
+    lanes->d[l] = d.x; lanes->d[RF_PACKET + l] = d.y; lanes->d[2 * RF_PACKET + l] = d.z;
+    lanes->tmax[l] = tmax;
+}
+
+RF_INLINE rf_any_packet_rays rf_any_packet_of_lanes(const rf_packet_lanes* lanes)
+{
+    return rf_any_packet_of(vload16(0, lanes->o), vload16(1, lanes->o), vload16(2, lanes->o), vload16(0, lanes->d),
+                            vload16(1, lanes->d), vload16(2, lanes->d), vload16(0, lanes->tmax));
+}
+
+RF_INLINE rf_ray rf_lane_ray(const rf_packet_lanes* lanes, uint l)
+{
+    return rf_make_ray((float3)(lanes->o[l], lanes->o[RF_PACKET + l], lanes->o[2 * RF_PACKET + l]),
+                       (float3)(lanes->d[l], lanes->d[RF_PACKET + l], lanes->d[2 * RF_PACKET + l]));
 }
 
 /* One box (lo, hi per axis) against every lane within its tmax: rf_slab_t per lane. */
@@ -365,14 +409,12 @@ RF_INLINE int16 rf_any_packet_triangle(__global const float4* blk, int lane, con
     return box & rf_packet_sheared(Az, Bz, Cz, Xa, Ya, Xb, Yb, Xc, Yc, p->sz, p->tmax, &t);
 }
 
-/* Which rays of `live` are occluded within their tmax (bit l for rays[l]). */
-inline uint rf_any_packet(__global const float4* nodes, uint n_nodes, const rf_ray* rays, float16 tmax, uint live)
+/* Which rays of `live` are occluded within their tmax (bit l for lane l of `packet`). */
+inline uint rf_any_packet(__global const float4* nodes, uint n_nodes, const rf_packet_lanes* packet, uint live)
 {
     if (live == 0u)
         return 0u;
-    rf_any_packet_rays p = rf_make_any_packet(rays, tmax);
-    float tm[RF_PACKET];
-    vstore16(tmax, 0, tm);
+    rf_any_packet_rays p = rf_any_packet_of_lanes(packet);
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
     uint stack[RF_STACK_SIZE];
     uint stack_lanes[RF_STACK_SIZE];
@@ -382,9 +424,13 @@ inline uint rf_any_packet(__global const float4* nodes, uint n_nodes, const rf_r
         if (lanes == 0u) {
             /* every ray that entered this node is occluded already */
         } else if (popcount(lanes) < RF_PACKET_SINGLE_BELOW) {
-            for (uint l = 0u; l < RF_PACKET; ++l)
-                if ((lanes & (1u << l)) && rf_any_hit_wide_from(nodes, n_nodes, &rays[l], tm[l], cur))
+            for (uint l = 0u; l < RF_PACKET; ++l) {
+                if (!(lanes & (1u << l)))
+                    continue;
+                rf_ray ray = rf_lane_ray(packet, l);
+                if (rf_any_hit_wide_from(nodes, n_nodes, &ray, packet->tmax[l], cur))
                     hit |= 1u << l;
+            }
         } else if (cur & RF_WIDE_LEAF_BIT) {
             __global const float4* blk = blocks + (cur & ~RF_WIDE_LEAF_BIT) * RF_WIDE_BLOCK_FLOAT4S;
             int16 active = rf_planes(lanes);

@@ -400,21 +400,29 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
     for (uint h = 0u; h < n_hit; ++h)
         sums[h] = (rf_ao_sum){0.0f, 0.0f, 0u};
     uint total = n_hit * n_samples;
+    uint h = 0u, i = 0u; /* the pair of the next lane */
     for (uint c = 0u; c < total; c += RF_PACKET) {
-        rf_ray ao_rays[RF_PACKET];
+        rf_packet_lanes lanes;
         float weight[RF_PACKET];
+        uint owner[RF_PACKET];
         uint in_packet = 0u;
         for (uint l = 0u; l < RF_PACKET; ++l) {
-            uint q = min(c + l, total - 1u), h = q / n_samples;
-            float4 s = rf_sample(q % n_samples, n_samples, keys[hit_lane[h]], cells);
-            ao_rays[l] = rf_make_ray(hit_o[h], rf_to_world(s, hit_b1[h], hit_b2[h], hit_n[h]));
+            /* lanes past the last pair repeat it, outside in_packet */
+            float4 s = rf_sample(i, n_samples, keys[hit_lane[h]], cells);
+            rf_lanes_set(&lanes, l, hit_o[h], rf_to_world(s, hit_b1[h], hit_b2[h], hit_n[h]), tmax);
             weight[l] = s.w;
-            if (c + l < total)
+            owner[l] = h;
+            if (c + l < total) {
                 in_packet |= 1u << l;
+                if (c + l + 1u < total && ++i == n_samples) {
+                    i = 0u;
+                    ++h;
+                }
+            }
         }
-        uint occluded = rf_any_packet(nodes, n_nodes, ao_rays, (float16)(tmax), in_packet);
+        uint occluded = rf_any_packet(nodes, n_nodes, &lanes, in_packet);
         for (uint l = 0u; l < RF_PACKET && c + l < total; ++l)
-            rf_ao_add(&sums[(c + l) / n_samples], weight[l], (int)((occluded >> l) & 1u));
+            rf_ao_add(&sums[owner[l]], weight[l], (int)((occluded >> l) & 1u));
     }
     for (uint h = 0u; h < n_hit; ++h) {
         rf_store_subpixel(rf_block_subpixel(i0, j0, ws, hit_lane[h]), 1, hit_colour[h], rf_ao_value(&sums[h], n_samples),
@@ -568,17 +576,15 @@ __kernel void any_hit_packets(RF_SCENE_PARAMS, __global const float4* origins, _
     uint base = get_global_id(0) * RF_PACKET;
     if (base >= n_rays)
         return;
-    rf_ray rays[RF_PACKET];
-    float tmax[RF_PACKET];
+    rf_packet_lanes lanes;
     uint live = 0u;
     for (uint l = 0u; l < RF_PACKET; ++l) {
         uint g = min(base + l, n_rays - 1u);
-        rays[l] = rf_make_ray(origins[g].xyz, dirs[g].xyz);
-        tmax[l] = origins[g].w;
+        rf_lanes_set(&lanes, l, origins[g].xyz, dirs[g].xyz, origins[g].w);
         if (base + l < n_rays)
             live |= 1u << l;
     }
-    uint occluded = rf_any_packet(nodes, n_nodes, rays, vload16(0, tmax), live);
+    uint occluded = rf_any_packet(nodes, n_nodes, &lanes, live);
     for (uint l = 0u; l < RF_PACKET; ++l)
         if (live & (1u << l))
             hit_out[base + l] = (uchar)((occluded >> l) & 1u);
