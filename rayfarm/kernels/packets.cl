@@ -351,6 +351,13 @@ RF_INLINE void rf_lanes_set(rf_packet_lanes* lanes, uint l, float3 o, float3 d, 
     lanes->tmax[l] = tmax;
 }
 
+/* Lane l's origin and tmax, its direction to be stored by the caller. */
+RF_INLINE void rf_lanes_set_origin(rf_packet_lanes* lanes, uint l, float3 o, float tmax)
+{
+    lanes->o[l] = o.x; lanes->o[RF_PACKET + l] = o.y; lanes->o[2 * RF_PACKET + l] = o.z;
+    lanes->tmax[l] = tmax;
+}
+
 RF_INLINE rf_any_packet_rays rf_any_packet_of_lanes(const rf_packet_lanes* lanes)
 {
     return rf_any_packet_of(vload16(0, lanes->o), vload16(1, lanes->o), vload16(2, lanes->o), vload16(0, lanes->d),

@@ -403,15 +403,21 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
     uint h = 0u, i = 0u; /* the pair of the next lane */
     for (uint c = 0u; c < total; c += RF_PACKET) {
         rf_packet_lanes lanes;
-        float weight[RF_PACKET];
-        uint owner[RF_PACKET];
+        uint sample[RF_PACKET], key[RF_PACKET], owner[RF_PACKET];
+        float frame[9 * RF_PACKET]; /* each lane's b1, b2 and n, x of every lane first */
         uint in_packet = 0u;
         for (uint l = 0u; l < RF_PACKET; ++l) {
             /* lanes past the last pair repeat it, outside in_packet */
-            float4 s = rf_sample(i, n_samples, keys[hit_lane[h]], cells);
-            rf_lanes_set(&lanes, l, hit_o[h], rf_to_world(s, hit_b1[h], hit_b2[h], hit_n[h]), tmax);
-            weight[l] = s.w;
+            sample[l] = i;
+            key[l] = keys[hit_lane[h]];
             owner[l] = h;
+            float3 axes[3] = {hit_b1[h], hit_b2[h], hit_n[h]};
+            for (uint a = 0u; a < 3u; ++a) {
+                frame[(3u * a) * RF_PACKET + l] = axes[a].x;
+                frame[(3u * a + 1u) * RF_PACKET + l] = axes[a].y;
+                frame[(3u * a + 2u) * RF_PACKET + l] = axes[a].z;
+            }
+            rf_lanes_set_origin(&lanes, l, hit_o[h], tmax);
             if (c + l < total) {
                 in_packet |= 1u << l;
                 if (c + l + 1u < total && ++i == n_samples) {
@@ -420,6 +426,15 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
                 }
             }
         }
+        /* the samples in lanes, turned to world directions as rf_to_world does */
+        float16 sx, sy, sz, sw;
+        rf_sample16(vload16(0, sample), n_samples, vload16(0, key), cells, &sx, &sy, &sz, &sw);
+        for (uint a = 0u; a < 3u; ++a) {
+            float16 d = sx * vload16(a, frame) + sy * vload16(3u + a, frame) + sz * vload16(6u + a, frame);
+            vstore16(d, a, lanes.d);
+        }
+        float weight[RF_PACKET];
+        vstore16(sw, 0, weight);
         uint occluded = rf_any_packet(nodes, n_nodes, &lanes, in_packet);
         for (uint l = 0u; l < RF_PACKET && c + l < total; ++l)
             rf_ao_add(&sums[owner[l]], weight[l], (int)((occluded >> l) & 1u));
