@@ -416,12 +416,43 @@ RF_INLINE int16 rf_any_packet_triangle(__global const float4* blk, int lane, con
     return box & rf_packet_sheared(Az, Bz, Cz, Xa, Ya, Xb, Yb, Xc, Yc, p->sz, p->tmax, &t);
 }
 
+/* A box holding every lane's segment o + t d, 0 <= t <= tmax (x, y, z in lo/hi), grown by
+ * a margin, or the whole space where a tmax is infinite. A node or triangle box that
+ * does not meet it cannot hold a hit of any lane, so the walk skips it without the
+ * 16-lane slab test. The margin keeps the skip exact: a triangle is hit at a computed
+ * t <= tmax (the slab tests let in boxes entered up to RF_CULL_SCALE past it), so the
+ * segments run to 1.0001 tmax and the box grows by 1e-4 of its coordinates' size, far
+ * more than the roundings of o + t d. */
+RF_INLINE void rf_segment_bounds(const rf_packet_lanes* lanes, float4* lo, float4* hi)
+{
+    float16 t = vload16(0, lanes->tmax);
+    if (!(rf_phmax(t) < INFINITY)) {
+        *lo = (float4)(-INFINITY);
+        *hi = (float4)(INFINITY);
+        return;
+    }
+    t *= 1.0001f;
+    float l[3], h[3];
+    for (int a = 0; a < 3; ++a) {
+        float16 o = vload16(a, lanes->o), e = o + vload16(a, lanes->d) * t;
+        l[a] = rf_smin(rf_phmin(o), rf_phmin(e));
+        h[a] = rf_smax(rf_phmax(o), rf_phmax(e));
+        float margin = 1e-4f * (fabs(l[a]) + fabs(h[a])) + 1e-30f;
+        l[a] -= margin;
+        h[a] += margin;
+    }
+    *lo = (float4)(l[0], l[1], l[2], 0.0f);
+    *hi = (float4)(h[0], h[1], h[2], 0.0f);
+}
+
 /* Which rays of `live` are occluded within their tmax (bit l for lane l of `packet`). */
 inline uint rf_any_packet(__global const float4* nodes, uint n_nodes, const rf_packet_lanes* packet, uint live)
 {
     if (live == 0u)
         return 0u;
     rf_any_packet_rays p = rf_any_packet_of_lanes(packet);
+    float4 seg_lo, seg_hi;
+    rf_segment_bounds(packet, &seg_lo, &seg_hi);
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
     uint stack[RF_STACK_SIZE];
     uint stack_lanes[RF_STACK_SIZE];
@@ -451,16 +482,27 @@ inline uint rf_any_packet(__global const float4* nodes, uint n_nodes, const rf_p
             __global const float4* nd = nodes + cur * RF_WIDE_NODE_FLOAT4S;
             float4 lx = nd[0], hx = nd[1], ly = nd[2], hy = nd[3], lz = nd[4], hz = nd[5];
             uint4 child = as_uint4(nd[RF_WIDE_ROW_CHILD]);
+            /* the children that meet the segments' box (rf_segment_bounds) */
+            int4 meet = (lx <= seg_hi.x) & (hx >= seg_lo.x) & (ly <= seg_hi.y) & (hy >= seg_lo.y) &
+                        (lz <= seg_hi.z) & (hz >= seg_lo.z);
             float16 tn;
             uint m;
-            m = rf_pbits(rf_any_packet_slab(lx.s0, hx.s0, ly.s0, hy.s0, lz.s0, hz.s0, &p, &tn)) & lanes;
-            if (m) { stack[sp] = child.s0; stack_lanes[sp++] = m; }
-            m = rf_pbits(rf_any_packet_slab(lx.s1, hx.s1, ly.s1, hy.s1, lz.s1, hz.s1, &p, &tn)) & lanes;
-            if (m) { stack[sp] = child.s1; stack_lanes[sp++] = m; }
-            m = rf_pbits(rf_any_packet_slab(lx.s2, hx.s2, ly.s2, hy.s2, lz.s2, hz.s2, &p, &tn)) & lanes;
-            if (m) { stack[sp] = child.s2; stack_lanes[sp++] = m; }
-            m = rf_pbits(rf_any_packet_slab(lx.s3, hx.s3, ly.s3, hy.s3, lz.s3, hz.s3, &p, &tn)) & lanes;
-            if (m) { stack[sp] = child.s3; stack_lanes[sp++] = m; }
+            if (meet.s0) {
+                m = rf_pbits(rf_any_packet_slab(lx.s0, hx.s0, ly.s0, hy.s0, lz.s0, hz.s0, &p, &tn)) & lanes;
+                if (m) { stack[sp] = child.s0; stack_lanes[sp++] = m; }
+            }
+            if (meet.s1) {
+                m = rf_pbits(rf_any_packet_slab(lx.s1, hx.s1, ly.s1, hy.s1, lz.s1, hz.s1, &p, &tn)) & lanes;
+                if (m) { stack[sp] = child.s1; stack_lanes[sp++] = m; }
+            }
+            if (meet.s2) {
+                m = rf_pbits(rf_any_packet_slab(lx.s2, hx.s2, ly.s2, hy.s2, lz.s2, hz.s2, &p, &tn)) & lanes;
+                if (m) { stack[sp] = child.s2; stack_lanes[sp++] = m; }
+            }
+            if (meet.s3) {
+                m = rf_pbits(rf_any_packet_slab(lx.s3, hx.s3, ly.s3, hy.s3, lz.s3, hz.s3, &p, &tn)) & lanes;
+                if (m) { stack[sp] = child.s3; stack_lanes[sp++] = m; }
+            }
         }
         if (sp == 0u || (hit & live) == live)
             return hit & live;

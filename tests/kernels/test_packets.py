@@ -193,6 +193,26 @@ def test_any_hit_packets_of_ao_rays():
 
 
 @requires_packets
+def test_any_hit_packets_with_tmax_at_the_hit():
+    """Short segments ending at their first hit, one float32 step before it, at it and one
+    step past it: where the packets skip nodes outside the box of their segments
+    (rf_segment_bounds), the answers still equal the single-ray walk's on every ray."""
+    from rayfarm.bvh_cache.reference import brute_closest_hit
+
+    rng = np.random.default_rng(5)
+    mesh = _scenes.soup(_scenes.random_soup(400, rng))
+    scene = _wide(mesh)
+    o, d = random_rays(mesh.triangles.astype(np.float64), 16 * 120, rng)
+    _, t = brute_closest_hit(mesh.triangles.astype(np.float64), o, d)
+    hit = np.isfinite(t)
+    o, d, t = o[hit], d[hit], t[hit].astype(np.float32)
+    answers = []
+    for tmax in (np.nextafter(t, np.float32(0)), t, np.nextafter(t, np.float32(np.inf))):
+        answers.append(assert_any_packets_match(scene, o, d, tmax.astype(np.float64)))
+    assert answers[0].mean() < answers[1].mean() <= answers[2].mean() and answers[2].mean() > 0.9  # ends at hits
+
+
+@requires_packets
 def test_any_hit_packets_inside_a_closed_sphere():
     """Every ray from inside a watertight icosphere is occluded, packets included."""
     rng = np.random.default_rng(11)
