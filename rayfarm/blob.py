@@ -102,25 +102,40 @@ def _little_endian(array: np.ndarray) -> np.ndarray:
     return array
 
 
+def _raw_bytes(array: np.ndarray) -> np.ndarray:
+    """A C-contiguous little-endian array's bytes as a flat uint8 view (no copy; also for
+    structured dtypes, which memoryview cannot cast)."""
+    return array.reshape(-1).view(np.uint8)
+
+
 def pack(kind: str, meta: dict, arrays: dict) -> bytes:
-    """Serialise ``arrays`` (name -> ndarray) and JSON ``meta`` into one verified blob."""
-    entries, chunks, offset = [], [], 0
+    """Serialise ``arrays`` (name -> ndarray) and JSON ``meta`` into one verified blob.
+
+    The digest is taken piece by piece and the blob is joined once from views of the
+    arrays: the only copy of the arrays made is the blob itself. (Copying each array,
+    joining them and prefixing the header held up to three blob-sized copies at once:
+    about 120 B a triangle in the submitter, issue 15 "Memory".)
+    """
+    entries, pieces, offset = [], [], 0
     for name, array in arrays.items():
         array = _little_endian(array)
-        raw = array.tobytes()
+        raw = _raw_bytes(array)
         pad = (-offset) % _ALIGN
         if pad:
-            chunks.append(b"\0" * pad)
+            pieces.append(b"\0" * pad)
             offset += pad
         entries.append(
             {"name": name, "dtype": _dtype_to_json(array.dtype), "shape": list(array.shape), "offset": offset, "nbytes": len(raw)}
         )
-        chunks.append(raw)
+        pieces.append(raw)
         offset += len(raw)
     header = json.dumps({"kind": kind, "meta": meta, "arrays": entries}, sort_keys=True).encode()
     header += b" " * ((-len(header)) % _ALIGN)  # keep arrays 8-byte aligned in the blob
-    body = struct.pack("<Q", len(header)) + header + b"".join(chunks)
-    return MAGIC + digest(body) + body
+    body = [struct.pack("<Q", len(header)), header, *pieces]
+    h = xxhash.xxh3_128()
+    for piece in body:
+        h.update(piece)
+    return b"".join([MAGIC, h.digest(), *body])
 
 
 def unpack(blob, kind: str, what: str = "blob"):
