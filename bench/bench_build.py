@@ -316,11 +316,14 @@ def main(argv=None) -> int:
     if not args.quick:
         meshes += [("terrain-1M (generated)", terrain_mesh()), (SOUP, soup_mesh())]
     rows = []
+    load_start = os.getloadavg()[0]
     for name, tris in meshes:
         row = {"scene": name, **measure(tris, args.repeats)}
         rows.append(row)
         print(json.dumps(row), flush=True)
 
+    load_end = os.getloadavg()[0]
+    print(f"load average (1 min): {load_start:.2f} at the start, {load_end:.2f} at the end", flush=True)
     walks, heat = {}, {}
     if not args.quick:
         cams = load_cameras()
@@ -351,6 +354,7 @@ def main(argv=None) -> int:
     date = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     write_section("BVH build", SECTION.format(
         date=date, machine=machine(), repeats=args.repeats, table=report,
+        load=f"{load_start:.2f} and {load_end:.2f}",
         goals=goals_text(rows), targets_1m=targets_1m_text(rows), walk=walk_table(walks) if walks else "(not run)",
     ), keep_from=NOTES)
     return 0
@@ -362,9 +366,12 @@ SECTION = """
 Command: `.venv/bin/python bench/bench_build.py` (part of `make bench`), {date}, {machine}.
 
 Milliseconds, best of {repeats} rounds. Each round runs Embree once and then each builder
-once, so all columns share the shared machine's slow and quiet moments. Builder ms are
-`FlatBVH.build_seconds`: host preparation (triangle boxes, centroids, and for sweep/median
-three stable argsorts) plus every OpenCL kernel wave on PoCL's CPU device, after a warm-up
+once, so all columns share the shared machine's slow and quiet moments. Load average
+(1 min) when the timings started and ended: {load}. Builder ms are `FlatBVH.build_seconds`:
+everything after the input checks, on PoCL's CPU device: the 32-byte primitive
+references made from the triangles (`make_refs`), for sweep/median the per-axis radix
+sort of the references by centroid (`sort_refs`), every kernel wave, and the nodes and
+leaf order, which the kernels write in place into the returned arrays; after a warm-up
 build that pays the one-time program compile and PoCL's first-launch JIT.
 
 Embree (embreex 4.4, which bundles Embree 4; default build quality) has two columns, and

@@ -1,9 +1,9 @@
 // BVH builders as compiled code: sweep SAH, binned SAH and object median.
 //
-// Every kernel here is a set of independent single-work-item tasks. A task is a
-// range [s, e) of the triangle index arrays plus the node index `ni` of the
-// subtree root. With one triangle per leaf a range of n triangles is a subtree of
-// exactly 2n - 1 nodes, so the partition alone fixes where every child goes:
+// Every build kernel here is a set of independent single-work-item tasks. A task
+// is a range [s, e) of the primitive reference arrays plus the node index `ni` of
+// the subtree root. With one triangle per leaf a range of n triangles is a subtree
+// of exactly 2n - 1 nodes, so the partition alone fixes where every child goes:
 // left child at ni + 1, right child at ni + 1 + (2 * nl - 1). Disjoint ranges are
 // therefore built by different work-items without any coordination, and the tree
 // does not depend on which work-item ran first.
@@ -14,18 +14,31 @@
 // triangles are not built here but emitted to `out_tasks`, so the host can run
 // them as the next wave of parallel tasks (cutoff 0 builds everything).
 //
+// The builders never read a triangle through an index: each primitive is a
+// 32-byte reference (its float32 box and its input index, `ref_t`) and the
+// arrays of references themselves are partitioned, so every pass over a node
+// streams memory in order. The centroid is recomputed from the reference as
+// sah.box_centroids computes it, 0.5 * ((double)lo + (double)hi), bit for bit.
+//
 // Split choice, identical in rayfarm/bvh_cache/reference.py (the float64 numpy
 // reference): costs are computed in double from the float32 boxes with
 // FP_CONTRACT off, and ties are broken by (cost, |2 nl - n|, axis, position), so
 // the reference and these kernels build the very same tree.
 //
 // The layout defines (rf_node, RF_*) are prepended from layout.opencl_defines();
-// RF_BINS and RF_STACK come from builders.py.
+// RF_BINS, RF_STACK and RF_SMALL come from builders.py.
 
 #pragma OPENCL FP_CONTRACT OFF
 #pragma OPENCL EXTENSION cl_khr_fp64 : enable
 
 typedef struct { float3 lo; float3 hi; } box_t;
+
+// A primitive reference: its box and its index in the input, 32 bytes laid out
+// lo xyz, tri, hi xyz, pad (builders.REF_DTYPE). The index rides in lo.w as raw
+// bits (ref_tri), so a box is two aligned loads; w is never computed with.
+typedef struct { float4 lo; float4 hi; } ref_t;
+
+inline int ref_tri(ref_t r) { return as_int(r.lo.w); }
 
 inline box_t box_empty(void)
 {
@@ -35,32 +48,67 @@ inline box_t box_empty(void)
     return b;
 }
 
-inline box_t tri_box(__global const float *tbox, int t)
+inline box_t ref_box(ref_t r)
 {
     box_t b;
-    b.lo = vload3(0, tbox + 6 * t);
-    b.hi = vload3(0, tbox + 6 * t + 3);
+    b.lo = r.lo.xyz;
+    b.hi = r.hi.xyz;
     return b;
 }
 
+// The split key of every builder, exactly sah.box_centroids.
+inline double ref_cent(ref_t r, int axis)
+{
+    const float *lo = (const float *)&r.lo, *hi = (const float *)&r.hi;
+    return 0.5 * ((double)lo[axis] + (double)hi[axis]);
+}
+
+inline double comp3(double3 v, int axis)
+{
+    return axis == 0 ? v.x : (axis == 1 ? v.y : v.z);
+}
+
+inline double3 ref_cent3(ref_t r)
+{
+    double3 lo = (double3)((double)r.lo.x, (double)r.lo.y, (double)r.lo.z);
+    double3 hi = (double3)((double)r.hi.x, (double)r.hi.y, (double)r.hi.z);
+    return 0.5 * (lo + hi);
+}
+
+// fmin and fmax as PoCL computes them for non-NaN operands (x < y ? x : y, and
+// y when they are equal, so -0.0 against 0.0 gives the same bits), written with
+// the vector ?: operator, a compare and a blend: PoCL calls its library fmin,
+// fmax, select and abs out of line, which cost ~25% of a build.
+inline float3 vmin3(float3 x, float3 y) { return x < y ? x : y; }
+inline float3 vmax3(float3 x, float3 y) { return x > y ? x : y; }
+inline double3 dvmin3(double3 x, double3 y) { return x < y ? x : y; }
+inline double3 dvmax3(double3 x, double3 y) { return x > y ? x : y; }
+inline int iabs(int x) { return x < 0 ? -x : x; }
+
 inline void box_grow(box_t *b, box_t o)
 {
-    b->lo = fmin(b->lo, o.lo);
-    b->hi = fmax(b->hi, o.hi);
+    b->lo = vmin3(b->lo, o.lo);
+    b->hi = vmax3(b->hi, o.hi);
+}
+
+// box_grow that keeps b's corner where they tie: the fold of box_grow over a
+// sequence visited back to front.
+inline void box_grow_first(box_t *b, box_t o)
+{
+    b->lo = vmin3(o.lo, b->lo);
+    b->hi = vmax3(o.hi, b->hi);
 }
 
 // Surface area in double, in exactly the operation order of sah.surface_area.
+// In vectors: p = (dx * dy, dy * dz, dz * dx), then (p.x + p.y) + p.z, the same
+// IEEE operations (a product does not depend on its operands' order).
 inline double box_area(box_t b)
 {
-    double dx = (double)b.hi.x - (double)b.lo.x;
-    double dy = (double)b.hi.y - (double)b.lo.y;
-    double dz = (double)b.hi.z - (double)b.lo.z;
-    return 2.0 * (dx * dy + dy * dz + dz * dx);
-}
-
-inline double cent(__global const double *c, int t, int axis)
-{
-    return c[3 * t + axis];
+    double3 lo = (double3)((double)b.lo.x, (double)b.lo.y, (double)b.lo.z);
+    double3 hi = (double3)((double)b.hi.x, (double)b.hi.y, (double)b.hi.z);
+    double3 d = hi - lo;
+    double3 p = d * d.yzx;
+    return 2.0 * (p.x + p.y + p.z);
 }
 
 // Is candidate (cost, dist, axis, pos) better than the best so far? Lexicographic.
@@ -73,16 +121,14 @@ inline bool better(double cost, int dist, int axis, int pos,
     return pos < bpos;
 }
 
-inline void write_leaf(__global rf_node *nodes, __global int *tri_order,
-                       __global const float *tbox, int ni, int s, int t)
+inline void write_leaf(__global rf_node *nodes, __global int *tri_order, int ni, int s, ref_t r)
 {
-    box_t b = tri_box(tbox, t);
     __global rf_node *nd = nodes + ni;
-    nd->bmin[0] = b.lo.x; nd->bmin[1] = b.lo.y; nd->bmin[2] = b.lo.z;
-    nd->bmax[0] = b.hi.x; nd->bmax[1] = b.hi.y; nd->bmax[2] = b.hi.z;
+    nd->bmin[0] = r.lo.x; nd->bmin[1] = r.lo.y; nd->bmin[2] = r.lo.z;
+    nd->bmax[0] = r.hi.x; nd->bmax[1] = r.hi.y; nd->bmax[2] = r.hi.z;
     nd->node_count = 1u;
     nd->extra = (uint)s;  // leaf-order triangle index: ordered traversal needs no counting
-    tri_order[s] = t;
+    tri_order[s] = ref_tri(r);
 }
 
 inline void write_inner(__global rf_node *nodes, int ni, int n, box_t b, int axis)
@@ -94,66 +140,214 @@ inline void write_inner(__global rf_node *nodes, int ni, int n, box_t b, int axi
     nd->extra = (uint)axis;  // split axis, for near-child-first traversal
 }
 
-// Queue both children of [s, e) split at s + nl: leaves are written at once, big
-// ranges are emitted for the next wave, the rest go on the stack, smaller on top.
-inline void push_children(int4 *stack, int *sp, int s, int e, int nl, int ni, int depth,
-                          int cutoff, __global int4 *out_tasks, __global volatile int *out_count,
-                          __global rf_node *nodes, __global int *tri_order,
-                          __global const float *tbox, __global const int *leaf_idx)
+// ---------------------------------------------------------------------------
+// References: from triangles, and sorted by centroid per axis.
+// ---------------------------------------------------------------------------
+
+// numpy's minimum / maximum (a < b ? a : b), so that a box corner of -0.0 vs 0.0
+// comes out with the very bits sah.triangle_boxes gives.
+inline float np_min(float a, float b) { return a < b ? a : b; }
+inline float np_max(float a, float b) { return a > b ? a : b; }
+
+// One work-item per triangle: its box, exactly sah.triangle_boxes, and its index.
+__kernel void make_refs(__global const float *tris, __global ref_t *refs)
 {
-    int4 kids[2];
-    kids[0] = (int4)(s, s + nl, ni + 1, depth + 1);
-    kids[1] = (int4)(s + nl, e, ni + 2 * nl, depth + 1);
-    int big = (e - s - nl) >= nl ? 1 : 0;  // push the larger first so the smaller pops first
-    int order[2] = {big, 1 - big};
-    for (int q = 0; q < 2; ++q) {
-        int4 k = kids[order[q]];
-        int n = k.y - k.x;
-        if (n == 1) {
-            write_leaf(nodes, tri_order, tbox, k.z, k.x, leaf_idx[k.x]);
-        } else if (cutoff > 0 && n >= cutoff) {
-            int slot = atomic_inc(out_count);
-            out_tasks[slot] = k;
-        } else {
-            stack[(*sp)++] = k;
-        }
+    int t = get_global_id(0);
+    __global const float *v = tris + 9 * t;
+    float lo[3], hi[3];
+    for (int a = 0; a < 3; ++a) {
+        lo[a] = np_min(np_min(v[a], v[3 + a]), v[6 + a]);
+        hi[a] = np_max(np_max(v[a], v[3 + a]), v[6 + a]);
     }
+    ref_t r;
+    r.lo = (float4)(lo[0], lo[1], lo[2], as_float(t));
+    r.hi = (float4)(hi[0], hi[1], hi[2], 0.0f);
+    refs[t] = r;
+}
+
+// The centroid as an unsigned key with the same order (-0.0 is 0.0, as in numpy).
+inline ulong cent_key(ref_t r, int axis)
+{
+    double c = ref_cent(r, axis);
+    if (c == 0.0) c = 0.0;
+    ulong u = as_ulong(c);
+    return (u >> 63) ? ~u : (u | 0x8000000000000000UL);
+}
+
+// One work-item per axis: LSD radix sort (8 bits a pass, stable) of the
+// references by centroid, starting from input order, so ties go by triangle
+// index: numpy's stable argsort of the centroids. Passes whose byte is the same
+// for every key are skipped. keys/vals: 2 * n each for this axis (ping-pong).
+__kernel void sort_refs(__global const ref_t *refs, __global ref_t *sorted,
+                        __global ulong *keys, __global int *vals, int n)
+{
+    int axis = get_global_id(0);
+    __global ulong *k0 = keys + (size_t)axis * 2 * n, *k1 = k0 + n;
+    __global int *v0 = vals + (size_t)axis * 2 * n, *v1 = v0 + n;
+    uint hist[8][256];
+    for (int d = 0; d < 8; ++d)
+        for (int b = 0; b < 256; ++b) hist[d][b] = 0;
+    for (int j = 0; j < n; ++j) {
+        ulong u = cent_key(refs[j], axis);
+        k0[j] = u;
+        v0[j] = j;
+        for (int d = 0; d < 8; ++d) hist[d][(u >> (8 * d)) & 255] += 1;
+    }
+    for (int d = 0; d < 8; ++d) {
+        if (hist[d][(k0[0] >> (8 * d)) & 255] == (uint)n) continue;  // one bucket: order unchanged
+        uint sum = 0;
+        for (int b = 0; b < 256; ++b) { uint c = hist[d][b]; hist[d][b] = sum; sum += c; }
+        for (int j = 0; j < n; ++j) {
+            ulong u = k0[j];
+            uint o = hist[d][(u >> (8 * d)) & 255]++;
+            k1[o] = u;
+            v1[o] = v0[j];
+        }
+        __global ulong *kt = k0; k0 = k1; k1 = kt;
+        __global int *vt = v0; v0 = v1; v1 = vt;
+    }
+    __global ref_t *out = sorted + (size_t)axis * n;
+    for (int j = 0; j < n; ++j) out[j] = refs[v0[j]];
 }
 
 // ---------------------------------------------------------------------------
-// sweep (mode 0) and median (mode 1) over three centroid-sorted index arrays.
-// idx holds 3 * n_tris ints: axis a's order at idx + a * n_tris.
+// Children and the task stack, shared by both build kernels.
 // ---------------------------------------------------------------------------
 
-// Stable partition of axis b's range by the left/right flag: O(n), keeps the order.
-inline void stable_partition(__global int *ib, __global int *tmp, __global const uchar *flag,
-                             int s, int e, int nl)
+// A stack entry: the range task and, for binned, the node's bounds when they are
+// already known (from the parent's bins and partition; known == 0 otherwise).
+typedef struct {
+    int4 task;
+    box_t box;
+    double3 cmin, cmax;
+    int known;
+} entry_t;
+
+// Builders, for the code they share: which rule a pair of triangles is split by.
+#define RF_PAIR_SWEEP 0
+#define RF_PAIR_MEDIAN 1
+#define RF_PAIR_BINNED 2
+
+// A node of two triangles, written at once with its two leaves: 44% of all inner
+// nodes, whose general pass would cost far more than the rule. r0, r1 are the
+// pair in leaf-array order (axis 0's order for sweep and median).
+//  sweep: every axis costs area(r0) + area(r1) at k = 1, so the tie-break takes
+//    axis 0 and axis 0's order.
+//  median: the axis of the larger centroid extent (the first on ties), its order.
+//  binned: on an axis whose two centroids differ they fall in bins 0 and
+//    RF_BINS - 1, so plane 1 costs the same on each such axis and the first one
+//    wins; the smaller centroid goes left (the partition's swap). With no such
+//    axis, the middle split: axis 0, order kept.
+// The node box is the union in leaf-array order, as the general pass makes it.
+inline void write_pair(int rule, __global rf_node *nodes, __global int *tri_order,
+                       int ni, int s, ref_t r0, ref_t r1)
 {
-    int l = s, r = s + nl;
-    for (int j = s; j < e; ++j) {
-        int t = ib[j];
-        if (flag[t]) tmp[l++] = t; else tmp[r++] = t;
+    box_t b = box_empty();
+    box_grow(&b, ref_box(r0));
+    box_grow(&b, ref_box(r1));
+    double3 c0 = ref_cent3(r0), c1 = ref_cent3(r1);
+    int axis = 0;
+    bool swap = false;
+    if (rule == RF_PAIR_MEDIAN) {
+        double3 d = c1 - c0;
+        double3 ext = d < 0.0 ? -d : d;  // c(last) - c(first) on each axis's order
+        double e0 = ext.x, e1 = ext.y, e2 = ext.z;
+        axis = 0;
+        if (e1 > e0) axis = 1;
+        if (e2 > (axis == 0 ? e0 : e1)) axis = 2;
+        double a0 = comp3(c0, axis), a1 = comp3(c1, axis);
+        swap = a1 < a0 || (a1 == a0 && ref_tri(r1) < ref_tri(r0));
+    } else if (rule == RF_PAIR_BINNED) {
+        axis = c0.x != c1.x ? 0 : (c0.y != c1.y ? 1 : (c0.z != c1.z ? 2 : 3));
+        if (axis == 3) axis = 0;
+        else swap = comp3(c1, axis) < comp3(c0, axis);
     }
-    for (int j = s; j < e; ++j) ib[j] = tmp[j];
+    write_inner(nodes, ni, 2, b, axis);
+    write_leaf(nodes, tri_order, ni + 1, s, swap ? r1 : r0);
+    write_leaf(nodes, tri_order, ni + 2, s + 1, swap ? r0 : r1);
+}
+
+// Queue one child: a leaf or a pair is written at once, a big range is emitted
+// for the next wave, the rest goes on the stack.
+inline void push_child(entry_t *stack, int *sp, entry_t k, int cutoff, int rule,
+                       __global int4 *out_tasks, __global volatile int *out_count,
+                       __global rf_node *nodes, __global int *tri_order, __global const ref_t *leaf_refs)
+{
+    int n = k.task.y - k.task.x;
+    if (n == 1) {
+        write_leaf(nodes, tri_order, k.task.z, k.task.x, leaf_refs[k.task.x]);
+    } else if (n == 2) {
+        write_pair(rule, nodes, tri_order, k.task.z, k.task.x, leaf_refs[k.task.x], leaf_refs[k.task.x + 1]);
+    } else if (cutoff > 0 && n >= cutoff) {
+        int slot = atomic_inc(out_count);
+        out_tasks[slot] = k.task;
+    } else {
+        stack[(*sp)++] = k;
+    }
+}
+
+// Queue both children of [s, e) split at s + nl, the larger first so that the
+// smaller pops first.
+inline void push_children(entry_t *stack, int *sp, entry_t *kids, int cutoff, int rule,
+                          __global int4 *out_tasks, __global volatile int *out_count,
+                          __global rf_node *nodes, __global int *tri_order, __global const ref_t *leaf_refs)
+{
+    int nl = kids[0].task.y - kids[0].task.x, nr = kids[1].task.y - kids[1].task.x;
+    int big = nr >= nl ? 1 : 0;
+    push_child(stack, sp, kids[big], cutoff, rule, out_tasks, out_count, nodes, tri_order, leaf_refs);
+    push_child(stack, sp, kids[1 - big], cutoff, rule, out_tasks, out_count, nodes, tri_order, leaf_refs);
+}
+
+inline void child_tasks(entry_t *kids, int4 task, int nl)
+{
+    kids[0].task = (int4)(task.x, task.x + nl, task.z + 1, task.w + 1);
+    kids[1].task = (int4)(task.x + nl, task.y, task.z + 2 * nl, task.w + 1);
+    kids[0].known = kids[1].known = 0;
+}
+
+// ---------------------------------------------------------------------------
+// sweep (mode 0) and median (mode 1) over three centroid-sorted reference arrays.
+// refs holds 3 * n_tris references: axis a's order at refs + a * n_tris, sorted
+// by (centroid on a, triangle index).
+// ---------------------------------------------------------------------------
+
+// Is r left of the split whose first right reference is p, on the split axis?
+// The split axis's order is (centroid, index), so this is that order's test.
+inline bool left_of(ref_t r, double pc, int pt, int axis)
+{
+    double c = ref_cent(r, axis);
+    return c < pc || (c == pc && ref_tri(r) < pt);
+}
+
+// Stable partition of one axis's range: left references are compacted in place
+// (the write never passes the read), right ones go through tmp.
+inline void stable_partition(__global ref_t *rb, __global ref_t *tmp, int s, int e, int nl,
+                             double pc, int pt, int axis)
+{
+    int l = s, r = s;
+    for (int j = s; j < e; ++j) {
+        ref_t x = rb[j];
+        if (left_of(x, pc, pt, axis)) rb[l++] = x; else tmp[r++] = x;
+    }
+    for (int j = s; j < r; ++j) rb[s + nl + (j - s)] = tmp[j];
 }
 
 // Choose the split of [s, e): returns nl, sets *axis and *node_box.
 inline int choose_sorted_split(int mode, int s, int e, int n_tris,
-                               __global const float *tbox, __global const double *cents,
-                               __global const int *idx, __global double *scratch,
+                               __global const ref_t *refs, __global double *scratch,
                                int *axis, box_t *node_box)
 {
     int n = e - s;
     double ext[3];
     for (int a = 0; a < 3; ++a) {
-        __global const int *ia = idx + a * n_tris;
-        ext[a] = cent(cents, ia[e - 1], a) - cent(cents, ia[s], a);
+        __global const ref_t *ra = refs + a * n_tris;
+        ext[a] = ref_cent(ra[e - 1], a) - ref_cent(ra[s], a);
     }
     if (mode == 1 || (ext[0] == 0.0 && ext[1] == 0.0 && ext[2] == 0.0)) {
         // Object median on the longest centroid axis; identical centroids (all
         // extents 0) land here too and are split in the middle by index.
         box_t b = box_empty();
-        for (int j = s; j < e; ++j) box_grow(&b, tri_box(tbox, idx[j]));
+        for (int j = s; j < e; ++j) box_grow(&b, ref_box(refs[j]));
         *node_box = b;
         int best = 0;
         if (ext[1] > ext[best]) best = 1;
@@ -164,24 +358,24 @@ inline int choose_sorted_split(int mode, int s, int e, int n_tris,
     double bcost = INFINITY;
     int bdist = INT_MAX, baxis = 3, bk = INT_MAX;
     for (int a = 0; a < 3; ++a) {
-        __global const int *ia = idx + a * n_tris;
+        __global const ref_t *ra = refs + a * n_tris;
         // forward: scratch[s + k - 1] = area of the first k boxes
         box_t l = box_empty();
         for (int j = s; j < e - 1; ++j) {
-            box_grow(&l, tri_box(tbox, ia[j]));
+            box_grow(&l, ref_box(ra[j]));
             scratch[j] = box_area(l);
         }
         if (a == 0) {
-            box_grow(&l, tri_box(tbox, ia[e - 1]));
+            box_grow(&l, ref_box(ra[e - 1]));
             *node_box = l;
         }
         // backward: right box of the last n - k, cost for every k
         box_t r = box_empty();
         for (int j = e - 1; j > s; --j) {
-            box_grow(&r, tri_box(tbox, ia[j]));
+            box_grow(&r, ref_box(ra[j]));
             int k = j - s;
             double cost = scratch[j - 1] * (double)k + box_area(r) * (double)(n - k);
-            int dist = abs(2 * k - n);
+            int dist = iabs(2 * k - n);
             if (better(cost, dist, a, k, bcost, bdist, baxis, bk)) {
                 bcost = cost; bdist = dist; baxis = a; bk = k;
             }
@@ -191,11 +385,8 @@ inline int choose_sorted_split(int mode, int s, int e, int n_tris,
     return bk;
 }
 
-__kernel void build_sorted(__global const float *tbox,     // n_tris * 6: lo xyz, hi xyz
-                           __global const double *cents,   // n_tris * 3
-                           __global int *idx,              // 3 * n_tris, presorted per axis
-                           __global int *tmp,              // n_tris
-                           __global uchar *flag,           // n_tris
+__kernel void build_sorted(__global ref_t *refs,           // 3 * n_tris, sorted per axis
+                           __global ref_t *tmp,            // n_tris
                            __global double *scratch,       // n_tris
                            __global rf_node *nodes,        // 2 n_tris - 1
                            __global int *tri_order,        // n_tris
@@ -204,39 +395,59 @@ __kernel void build_sorted(__global const float *tbox,     // n_tris * 6: lo xyz
                            __global volatile int *out_count,
                            int n_tris, int cutoff, int mode)
 {
-    int4 stack[RF_STACK];
+    entry_t stack[RF_STACK];
     int sp = 0;
     int4 first = tasks[get_global_id(0)];
     if (first.y - first.x == 1) {
-        write_leaf(nodes, tri_order, tbox, first.z, first.x, idx[first.x]);
+        write_leaf(nodes, tri_order, first.z, first.x, refs[first.x]);
         return;
     }
-    stack[sp++] = first;
+    stack[sp].task = first;
+    stack[sp++].known = 0;
     while (sp > 0) {
-        int4 task = stack[--sp];
+        int4 task = stack[--sp].task;
         int s = task.x, e = task.y, ni = task.z;
         int axis;
         box_t b;
-        int nl = choose_sorted_split(mode, s, e, n_tris, tbox, cents, idx, scratch, &axis, &b);
+        int nl = choose_sorted_split(mode, s, e, n_tris, refs, scratch, &axis, &b);
         write_inner(nodes, ni, e - s, b, axis);
-        __global int *ia = idx + axis * n_tris;
-        for (int j = s; j < e; ++j) flag[ia[j]] = (uchar)(j < s + nl);
+        ref_t p = refs[axis * n_tris + s + nl];
+        double pc = ref_cent(p, axis);
         for (int a = 0; a < 3; ++a)
-            if (a != axis) stable_partition(idx + a * n_tris, tmp, flag, s, e, nl);
+            if (a != axis) stable_partition(refs + a * n_tris, tmp, s, e, nl, pc, ref_tri(p), axis);
         // all three orders now hold the same sets; leaves read axis 0's
-        push_children(stack, &sp, s, e, nl, ni, task.w, cutoff, out_tasks, out_count,
-                      nodes, tri_order, tbox, idx);
+        entry_t kids[2];
+        child_tasks(kids, task, nl);
+        push_children(stack, &sp, kids, cutoff, mode == 1 ? RF_PAIR_MEDIAN : RF_PAIR_SWEEP,
+                      out_tasks, out_count, nodes, tri_order, refs);
     }
 }
 
 // ---------------------------------------------------------------------------
-// binned SAH (Wald 2007) over one index array, partitioned in place.
+// binned SAH (Wald 2007) over one reference array, partitioned in place.
 // ---------------------------------------------------------------------------
 
+// A bin's box is one float8, (lo xyz, -, -hi xyz, -), so that growing it is one
+// 8-wide min: min(-a, -b) takes the same operand as max(a, b) does, ties
+// included, and negation is exact both ways.
 typedef struct {
-    box_t box[3][RF_BINS];
+    float8 box[3][RF_BINS];
     int count[3][RF_BINS];
 } bins_t;
+
+inline float8 bin_empty(void) { return (float8)(INFINITY); }
+
+inline float8 bin_box(box_t b) { return (float8)(b.lo, 0.0f, -b.hi, 0.0f); }
+
+inline box_t box_of_bin(float8 v)
+{
+    box_t b;
+    b.lo = v.s012;
+    b.hi = -v.s456;
+    return b;
+}
+
+inline void bin_grow(float8 *v, float8 o) { *v = *v < o ? *v : o; }
 
 inline int bin_of(double c, double cmin, double scale)
 {
@@ -244,47 +455,53 @@ inline int bin_of(double c, double cmin, double scale)
     return b < RF_BINS - 1 ? b : RF_BINS - 1;
 }
 
-// Pass 1: the node box and, per axis, the centroid minimum and the bin scale
-// (0 where all centroids share one coordinate: that axis cannot be split).
-inline box_t binned_bounds(__global const float *tbox, __global const double *cents,
-                           __global const int *idx, int s, int e,
-                           double *cmin, double *scale)
+// Per axis, the bin scale (0 where all centroids share one coordinate: that axis
+// cannot be split).
+inline void bin_scales(double3 cmin, double3 cmax, double *scale)
 {
-    box_t b = box_empty();
-    double cmax[3] = {-INFINITY, -INFINITY, -INFINITY};
-    for (int a = 0; a < 3; ++a) cmin[a] = INFINITY;
-    for (int j = s; j < e; ++j) {
-        int t = idx[j];
-        box_grow(&b, tri_box(tbox, t));
-        for (int a = 0; a < 3; ++a) {
-            double c = cent(cents, t, a);
-            cmin[a] = fmin(cmin[a], c);
-            cmax[a] = fmax(cmax[a], c);
-        }
-    }
-    for (int a = 0; a < 3; ++a) {
-        double ext = cmax[a] - cmin[a];
-        scale[a] = ext > 0.0 ? (double)RF_BINS / ext : 0.0;
-    }
-    return b;
+    double3 ext = cmax - cmin;
+    scale[0] = ext.x > 0.0 ? (double)RF_BINS / ext.x : 0.0;
+    scale[1] = ext.y > 0.0 ? (double)RF_BINS / ext.y : 0.0;
+    scale[2] = ext.z > 0.0 ? (double)RF_BINS / ext.z : 0.0;
 }
 
-// Pass 2: bin every triangle's box on every splittable axis.
-inline void binned_fill(bins_t *bins, __global const float *tbox, __global const double *cents,
-                        __global const int *idx, int s, int e,
-                        const double *cmin, const double *scale)
+// The bounds pass, for a range whose parent did not leave them: the node box and
+// the centroid bounds per axis.
+inline void binned_bounds(__global const ref_t *refs, int s, int e, entry_t *en)
+{
+    box_t b = box_empty();
+    double3 cmin = (double3)(INFINITY), cmax = (double3)(-INFINITY);
+    for (int j = s; j < e; ++j) {
+        ref_t r = refs[j];
+        box_grow(&b, ref_box(r));
+        double3 c = ref_cent3(r);
+        cmin = dvmin3(cmin, c);
+        cmax = dvmax3(cmax, c);
+    }
+    en->box = b;
+    en->cmin = cmin;
+    en->cmax = cmax;
+    en->known = 1;
+}
+
+// Bin every reference's box on every splittable axis.
+inline void binned_fill(bins_t *bins, __global const ref_t *refs, int s, int e,
+                        double3 cmin3, const double *scale)
 {
     for (int a = 0; a < 3; ++a)
-        for (int k = 0; k < RF_BINS; ++k) { bins->box[a][k] = box_empty(); bins->count[a][k] = 0; }
+        for (int k = 0; k < RF_BINS; ++k) { bins->box[a][k] = bin_empty(); bins->count[a][k] = 0; }
+    double3 scale3 = (double3)(scale[0], scale[1], scale[2]);
     for (int j = s; j < e; ++j) {
-        int t = idx[j];
-        box_t tb = tri_box(tbox, t);
-        for (int a = 0; a < 3; ++a) {
-            if (scale[a] == 0.0) continue;
-            int k = bin_of(cent(cents, t, a), cmin[a], scale[a]);
-            box_grow(&bins->box[a][k], tb);
-            bins->count[a][k] += 1;
-        }
+        ref_t r = refs[j];
+        float8 tb = bin_box(ref_box(r));
+        // bin_of on all three axes at once: the same IEEE operations, in vectors
+        int3 k = convert_int3((ref_cent3(r) - cmin3) * scale3);
+        k = k < RF_BINS - 1 ? k : (int3)(RF_BINS - 1);
+        // an axis that cannot be split has scale 0: all its references land in
+        // bin 0, which binned_choose never reads, so no test here
+        bin_grow(&bins->box[0][k.x], tb); bins->count[0][k.x] += 1;
+        bin_grow(&bins->box[1][k.y], tb); bins->count[1][k.y] += 1;
+        bin_grow(&bins->box[2][k.z], tb); bins->count[2][k.z] += 1;
     }
 }
 
@@ -305,19 +522,19 @@ inline int binned_choose(const bins_t *bins, const double *scale, int n, int *ax
         int nl = 0;
         for (int p = 1; p < RF_BINS; ++p) {
             if (bins->count[a][p - 1] == 0) continue;
-            box_grow(&l, bins->box[a][p - 1]);
+            box_grow(&l, box_of_bin(bins->box[a][p - 1]));
             nl += bins->count[a][p - 1];
             left_area[p] = box_area(l);
             left_count[p] = nl;
         }
         box_t r = box_empty();
         for (int p = RF_BINS - 1; p >= 1; --p) {
-            if (bins->count[a][p] > 0) box_grow(&r, bins->box[a][p]);
+            if (bins->count[a][p] > 0) box_grow(&r, box_of_bin(bins->box[a][p]));
             if (bins->count[a][p - 1] == 0) continue;
             int nlp = left_count[p];
             if (nlp == n) continue;
             double cost = left_area[p] * (double)nlp + box_area(r) * (double)(n - nlp);
-            int dist = abs(2 * nlp - n);
+            int dist = iabs(2 * nlp - n);
             if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {
                 bcost = cost; bdist = dist; baxis = a; bp = p;
             }
@@ -327,27 +544,193 @@ inline int binned_choose(const bins_t *bins, const double *scale, int n, int *ax
     return baxis == 3 ? 0 : bp;
 }
 
-// Pass 3: in-place partition, left = centroids in bins below the plane. Returns nl.
-inline int binned_partition(__global const double *cents, __global int *idx, int s, int e,
-                            int axis, int plane, double cmin, double scale)
+// In-place partition, left = centroids in bins below the plane. Returns nl. It
+// also leaves each side's box and centroid bounds in kids (each reference is
+// classified exactly once), so the children need no bounds pass of their own.
+// A box is the fold of box_grow over the child's final order, as a bounds pass
+// would make it, bit for bit: where corners tie (-0.0 and 0.0) the last one in
+// that order wins. Left references are classified in their final order; right
+// ones in the reverse of it, so for them the earlier one wins (box_grow_first).
+inline int binned_partition(__global ref_t *refs, int s, int e, int axis, int plane,
+                            double cmin, double scale, entry_t *kids)
 {
+    double3 lmin = (double3)(INFINITY), lmax = (double3)(-INFINITY);
+    double3 rmin = lmin, rmax = lmax;
+    box_t lbox = box_empty(), rbox = box_empty();
     int i = s, j = e - 1;
     while (i <= j) {
-        int t = idx[i];
-        if (bin_of(cent(cents, t, axis), cmin, scale) < plane) {
+        ref_t r = refs[i];
+        double3 c = ref_cent3(r);
+        if (bin_of(comp3(c, axis), cmin, scale) < plane) {
+            box_grow(&lbox, ref_box(r));
+            lmin = dvmin3(lmin, c);
+            lmax = dvmax3(lmax, c);
             ++i;
         } else {
-            idx[i] = idx[j];
-            idx[j] = t;
+            box_grow_first(&rbox, ref_box(r));
+            rmin = dvmin3(rmin, c);
+            rmax = dvmax3(rmax, c);
+            refs[i] = refs[j];
+            refs[j] = r;
             --j;
         }
     }
+    kids[0].cmin = lmin; kids[0].cmax = lmax; kids[0].box = lbox;
+    kids[1].cmin = rmin; kids[1].cmax = rmax; kids[1].box = rbox;
     return i - s;
 }
 
-__kernel void build_binned(__global const float *tbox,     // n_tris * 6: lo xyz, hi xyz
-                           __global const double *cents,   // n_tris * 3
-                           __global int *idx,              // n_tris
+// A small range (2..RF_SMALL references) is built to the end in private memory,
+// by the same rules. bin_of never decreases as the centroid grows, so a list of
+// the node's references sorted by centroid on an axis is sorted by bin too: the
+// planes after the non-empty bins are where the bin changes along it, and their
+// prefix and suffix boxes and counts are the unions and counts binned_choose
+// sees, without filling 3 * RF_BINS bins per node. Each axis's list is sorted
+// once for the whole small subtree and stably partitioned with every split (as
+// the sweep builder's arrays are). The references themselves are partitioned by
+// binned_partition's swap sequence, so leaves come out in the same order.
+typedef struct {
+    ref_t r[RF_SMALL];          // by id: the range as loaded
+    double3 c[RF_SMALL];        // centroids, by id
+    double ca[3][RF_SMALL];     // the same, one array per axis
+    uchar pos[RF_SMALL];        // id at each position of the range, swapped as refs would be
+    uchar ord[3][RF_SMALL];     // ids sorted by centroid on each axis, node ranges contiguous
+    uchar left[RF_SMALL];       // by id: in the left child of the current split
+} small_t;
+
+// The best plane of node [s, e) (0 if none), its axis, the node box and the
+// chosen axis's bin parameters.
+inline int small_choose(const small_t *m, int s, int e, int *axis, box_t *node_box,
+                        double *cmin_out, double *scale_out)
+{
+    int n = e - s;
+    double3 cmin3 = (double3)(INFINITY), cmax3 = (double3)(-INFINITY);
+    double scale[3];
+    box_t b = box_empty();
+    for (int j = s; j < e; ++j) {
+        int id = m->pos[j];
+        box_grow(&b, ref_box(m->r[id]));  // in position order, as a bounds pass
+        cmin3 = dvmin3(cmin3, m->c[id]);
+        cmax3 = dvmax3(cmax3, m->c[id]);
+    }
+    *node_box = b;
+    bin_scales(cmin3, cmax3, scale);
+    double cmin[3] = {cmin3.x, cmin3.y, cmin3.z};
+    double bcost = INFINITY;
+    int bdist = INT_MAX, baxis = 3, bp = INT_MAX;
+    for (int a = 0; a < 3; ++a) {
+        if (scale[a] == 0.0) continue;
+        const uchar *ord = m->ord[a];
+        int bin[RF_SMALL];
+        const double *ca = m->ca[a];
+        for (int j = 0; j < n; ++j) bin[j] = bin_of(ca[ord[s + j]], cmin[a], scale[a]);
+        double left_area[RF_SMALL];
+        box_t l = box_empty();
+        for (int j = 0; j < n - 1; ++j) {
+            box_grow(&l, ref_box(m->r[ord[s + j]]));
+            if (bin[j + 1] != bin[j]) left_area[j] = box_area(l);
+        }
+        box_t r = box_empty();
+        for (int j = n - 1; j >= 1; --j) {
+            box_grow(&r, ref_box(m->r[ord[s + j]]));
+            if (bin[j] == bin[j - 1]) continue;  // not the plane after a bin
+            int p = bin[j - 1] + 1, nlp = j;
+            double cost = left_area[j - 1] * (double)nlp + box_area(r) * (double)(n - nlp);
+            int dist = iabs(2 * nlp - n);
+            if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {
+                bcost = cost; bdist = dist; baxis = a; bp = p;
+            }
+        }
+    }
+    *axis = baxis;
+    if (baxis == 3) return 0;
+    *cmin_out = cmin[baxis];
+    *scale_out = scale[baxis];
+    return bp;
+}
+
+// Stable partition of one axis's list over [s, e) by m->left.
+inline void small_partition(small_t *m, int a, int s, int e, int nl)
+{
+    uchar tmp[RF_SMALL];
+    int l = s, r = 0;
+    for (int j = s; j < e; ++j) {
+        uchar id = m->ord[a][j];
+        if (m->left[id]) m->ord[a][l++] = id; else tmp[r++] = id;
+    }
+    for (int j = 0; j < r; ++j) m->ord[a][s + nl + j] = tmp[j];
+}
+
+inline void build_small(__global const ref_t *refs, int4 task,
+                        __global rf_node *nodes, __global int *tri_order)
+{
+    small_t m;
+    int base = task.x, n0 = task.y - task.x;
+    for (int j = 0; j < n0; ++j) {
+        m.r[j] = refs[base + j];
+        m.c[j] = ref_cent3(m.r[j]);
+        m.ca[0][j] = m.c[j].x; m.ca[1][j] = m.c[j].y; m.ca[2][j] = m.c[j].z;
+        m.pos[j] = (uchar)j;
+    }
+    for (int a = 0; a < 3; ++a) {  // insertion sort by centroid (any order of ties will do)
+        const double *ca = m.ca[a];
+        uchar *ord = m.ord[a];
+        for (int j = 0; j < n0; ++j) {
+            double c = ca[j];
+            int q = j;
+            while (q > 0 && ca[ord[q - 1]] > c) { ord[q] = ord[q - 1]; --q; }
+            ord[q] = (uchar)j;
+        }
+    }
+    int4 stack[RF_SMALL];
+    int sp = 0;
+    stack[sp++] = (int4)(0, n0, task.z, 0);
+    while (sp > 0) {
+        int4 t = stack[--sp];
+        int s = t.x, e = t.y, n = e - s;
+        if (n == 1) {
+            write_leaf(nodes, tri_order, t.z, base + s, m.r[m.pos[s]]);
+            continue;
+        }
+        if (n == 2) {
+            write_pair(RF_PAIR_BINNED, nodes, tri_order, t.z, base + s, m.r[m.pos[s]], m.r[m.pos[s + 1]]);
+            continue;
+        }
+        int axis;
+        box_t b;
+        double cmin = 0.0, scale = 0.0;
+        int plane = small_choose(&m, s, e, &axis, &b, &cmin, &scale);
+        int nl;
+        if (plane == 0) {
+            axis = 0;  // identical centroids: split in the middle
+            nl = n / 2;
+            for (int j = s; j < e; ++j) m.left[m.pos[j]] = j < s + nl;
+        } else {
+            int i = s, j = e - 1;  // binned_partition's swaps
+            while (i <= j) {
+                uchar id = m.pos[i];
+                if (bin_of(m.ca[axis][id], cmin, scale) < plane) {
+                    m.left[id] = 1;
+                    ++i;
+                } else {
+                    m.left[id] = 0;
+                    m.pos[i] = m.pos[j];
+                    m.pos[j] = id;
+                    --j;
+                }
+            }
+            nl = i - s;
+        }
+        write_inner(nodes, t.z, n, b, axis);
+        for (int a = 0; a < 3; ++a)
+            if (plane == 0 || a != axis) small_partition(&m, a, s, e, nl);  // the split axis's list is split already
+        int4 lk = (int4)(s, s + nl, t.z + 1, 0), rk = (int4)(s + nl, e, t.z + 2 * nl, 0);
+        if (n - nl >= nl) { stack[sp++] = rk; stack[sp++] = lk; }
+        else { stack[sp++] = lk; stack[sp++] = rk; }
+    }
+}
+
+__kernel void build_binned(__global ref_t *refs,           // n_tris, partitioned in place
                            __global rf_node *nodes,        // 2 n_tris - 1
                            __global int *tri_order,        // n_tris
                            __global const int4 *tasks,
@@ -355,33 +738,43 @@ __kernel void build_binned(__global const float *tbox,     // n_tris * 6: lo xyz
                            __global volatile int *out_count,
                            int n_tris, int cutoff)
 {
-    int4 stack[RF_STACK];
+    entry_t stack[RF_STACK];
     int sp = 0;
     int4 first = tasks[get_global_id(0)];
     if (first.y - first.x == 1) {
-        write_leaf(nodes, tri_order, tbox, first.z, first.x, idx[first.x]);
+        write_leaf(nodes, tri_order, first.z, first.x, refs[first.x]);
         return;
     }
-    stack[sp++] = first;
+    stack[sp].task = first;
+    stack[sp++].known = 0;
     bins_t bins;
     while (sp > 0) {
-        int4 task = stack[--sp];
+        entry_t en = stack[--sp];
+        int4 task = en.task;
         int s = task.x, e = task.y, ni = task.z, n = e - s;
-        double cmin[3], scale[3];
-        box_t b = binned_bounds(tbox, cents, idx, s, e, cmin, scale);
-        binned_fill(&bins, tbox, cents, idx, s, e, cmin, scale);
+        if (n <= RF_SMALL) {
+            build_small(refs, task, nodes, tri_order);
+            continue;
+        }
+        if (!en.known) binned_bounds(refs, s, e, &en);
+        double scale[3];
+        bin_scales(en.cmin, en.cmax, scale);
+        binned_fill(&bins, refs, s, e, en.cmin, scale);
         int axis;
         int plane = binned_choose(&bins, scale, n, &axis);
+        entry_t kids[2];
         int nl;
         if (plane == 0) {
             // identical centroids (no plane separates them): split in the middle
             axis = 0;
             nl = n / 2;
+            child_tasks(kids, task, nl);
         } else {
-            nl = binned_partition(cents, idx, s, e, axis, plane, cmin[axis], scale[axis]);
+            nl = binned_partition(refs, s, e, axis, plane, comp3(en.cmin, axis), scale[axis], kids);
+            child_tasks(kids, task, nl);
+            kids[0].known = kids[1].known = 1;
         }
-        write_inner(nodes, ni, n, b, axis);
-        push_children(stack, &sp, s, e, nl, ni, task.w, cutoff, out_tasks, out_count,
-                      nodes, tri_order, tbox, idx);
+        write_inner(nodes, ni, n, en.box, axis);
+        push_children(stack, &sp, kids, cutoff, RF_PAIR_BINNED, out_tasks, out_count, nodes, tri_order, refs);
     }
 }

@@ -30,14 +30,28 @@ nodes, so each child's node index follows from the partition alone. A wave of
 tasks (disjoint ranges) runs as one kernel launch, one work-item per range; each
 work-item splits its range and builds every child smaller than ``cutoff`` to the
 end, emitting bigger children as the next wave. The first waves split the top of
-the tree, later ones fill both cores with independent subtrees. Ranges are
-disjoint, so the tree does not depend on the order work-items run in.
+the tree; once a wave's ranges share out evenly over the cores it builds them all
+to the end (:func:`_wave_cutoff`). Ranges are disjoint, so the tree does not
+depend on the order work-items run in, nor on the schedule.
 
-``sweep`` and ``median`` keep three index arrays, sorted once by centroid per axis
-(numpy, stable: ties by index); a split stably partitions the other two, so every
-range stays sorted on every axis (O(n) per level). ``binned`` partitions one index
-array in place. Node boxes are the exact float32 unions computed in each node's
-pass. ``reference.reference_build`` is the float64 numpy statement of the same rules.
+The kernels never reach a triangle through an index: each primitive is a 32-byte
+reference (float32 box and input index, :data:`REF_DTYPE`, made on the device by
+``make_refs``), and the reference arrays themselves are partitioned, so every pass
+over a node streams memory in order; centroids are recomputed from the boxes
+exactly as :func:`sah.box_centroids` computes them. ``sweep`` and ``median`` keep
+three reference arrays, sorted once per axis by (centroid, index) with a radix sort
+on the device (``sort_refs``: numpy's stable argsort order); a split stably
+partitions the other two, so every range stays sorted on every axis (O(n) per
+level). ``binned`` partitions one reference array in place, with the swap sequence
+of the seed's kernel (it decides the leaf order and the middle split of coincident
+centroids); the partition also yields each child's box and centroid bounds, so a
+child needs no bounds pass. Ranges of at most ``SMALL_RANGE`` triangles are built in
+private memory, and a node of two triangles is written by its rule at once.
+
+Node boxes are the exact float32 unions, folded in the order the seed's kernels
+used (it decides which of -0.0 and 0.0 a tied corner gets), so trees are bit for
+bit the seed's. ``reference.reference_build`` is the float64 numpy statement of the
+same rules.
 """
 
 import dataclasses
@@ -47,8 +61,8 @@ import time
 
 import numpy as np
 
-from rayfarm.bvh_cache.layout import NODE_DTYPE, empty_nodes, opencl_defines
-from rayfarm.bvh_cache.sah import box_centroids, sah_cost, tree_depth, triangle_boxes
+from rayfarm.bvh_cache.layout import NODE_DTYPE, opencl_defines
+from rayfarm.bvh_cache.sah import sah_cost, tree_depth
 from rayfarm.errors import DeviceError, SceneError
 
 DEFAULT_BINS = 32
@@ -60,6 +74,10 @@ STACK_ENTRIES = 64
 # task in the next wave instead of inside their parent's work-item.
 MIN_CUTOFF = 2048
 WAVE_SPLIT = 256
+# binned builds ranges of at most this many triangles to the end in private
+# memory, walking centroid-sorted lists instead of filling 3 * bins bins per node
+# (the same tree). Of 8..48, 12 and 16 ran the fewest instructions on Conference.
+SMALL_RANGE = 16
 
 _SOURCE = pathlib.Path(__file__).with_name("build.cl")
 # One build at a time per process: a build already uses every core, and the
@@ -138,8 +156,19 @@ def _build_device():
     return default_device(list_devices())
 
 
+_programs = {}
+
+
 def _program(bins: int):
-    """The build program for this bins value (built once per process per device)."""
+    """The build program for this bins value: (device, program), built once per
+    process (making the source and hashing it costs ~0.3 ms a build otherwise)."""
+    if bins not in _programs:
+        _programs[bins] = _make_program(bins)
+    return _programs[bins]
+
+
+def _make_program(bins: int):
+    """Compile (or fetch from the device module's cache) the build program for ``bins``."""
     from rayfarm.kernels.device import build_program
 
     device = _build_device()
@@ -147,7 +176,7 @@ def _program(bins: int):
         raise DeviceError(f"BVH build needs double precision (cl_khr_fp64), which {device.name} lacks")
     source = (
         opencl_defines()
-        + f"#define RF_BINS {bins}\n#define RF_STACK {STACK_ENTRIES}\n"
+        + f"#define RF_BINS {bins}\n#define RF_STACK {STACK_ENTRIES}\n#define RF_SMALL {SMALL_RANGE}\n"
         + _SOURCE.read_text()
     )
     return device, build_program(device, source)
@@ -164,13 +193,20 @@ def _kernel(program, name):
 
 
 def _run_waves(queue, kernel, fixed_args, n, cutoff):
-    """Launch waves of tasks until no range is left; returns the number of waves."""
+    """Launch waves of tasks until no range is left; returns the number of waves.
+
+    ``fixed_args`` is (buffers before the task buffers, scalars after them); the
+    first two scalars are n and the cutoff, which :func:`_wave_cutoff` may lower
+    to 0 (build to the end) for a wave whose tasks already share out evenly.
+    """
     import pyopencl as cl
 
     ctx = queue.context
     mf = cl.mem_flags
+    cores = queue.device.max_compute_units
     tasks = np.array([[0, n, 0, 0]], dtype=np.int32)
     count = np.zeros(1, dtype=np.int32)
+    zero = np.zeros(1, dtype=np.int32)
     count_buf = cl.Buffer(ctx, mf.READ_WRITE, 4)
     waves = 0
     while len(tasks):
@@ -178,10 +214,12 @@ def _run_waves(queue, kernel, fixed_args, n, cutoff):
         task_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tasks)
         out = np.empty((2 * len(tasks), 4), dtype=np.int32)
         out_buf = cl.Buffer(ctx, mf.READ_WRITE, out.nbytes)
-        cl.enqueue_copy(queue, count_buf, np.zeros(1, dtype=np.int32))
-        kernel(queue, (len(tasks),), (1,), *fixed_args[0], task_buf, out_buf, count_buf, *fixed_args[1])
-        cl.enqueue_copy(queue, count, count_buf)
-        cl.enqueue_copy(queue, out, out_buf)
+        cl.enqueue_copy(queue, count_buf, zero, is_blocking=False)  # zero outlives the wave
+        scalars = list(fixed_args[1])
+        scalars[1] = np.int32(_wave_cutoff(tasks, cutoff, cores))
+        kernel(queue, (len(tasks),), (1,), *fixed_args[0], task_buf, out_buf, count_buf, *scalars)
+        cl.enqueue_copy(queue, count, count_buf, is_blocking=False)
+        cl.enqueue_copy(queue, out, out_buf)  # in order: count is read once this returns
         # order of the next wave is irrelevant to the result (disjoint ranges); sort
         # anyway so big tasks start first and the launch is reproducible
         tasks = out[: int(count[0])]
@@ -189,30 +227,91 @@ def _run_waves(queue, kernel, fixed_args, n, cutoff):
     return waves
 
 
+def _wave_cutoff(tasks: np.ndarray, cutoff: int, cores: int) -> int:
+    """The cutoff for one wave: 0 (build every task to the end) once the biggest task
+    is at most 1 / (2 * cores) of the wave's triangles, since such a wave, biggest
+    first, already keeps every core busy to the end; else ``cutoff``.
+
+    Without it the last waves are a few big ranges that an unbalanced split left
+    over (on Sibenik, waves of 2 and 1 tasks: one core idle for ~10% of the build).
+    The tree does not depend on the schedule.
+    """
+    sizes = tasks[:, 1] - tasks[:, 0]
+    return 0 if int(sizes.max()) * 2 * cores <= int(sizes.sum()) else cutoff
+
+
 def _cutoff(n: int) -> int:
     return max(MIN_CUTOFF, n // WAVE_SPLIT)
 
 
+# One primitive reference as the kernels read it (``ref_t`` in build.cl): the
+# float32 box and the input index, 32 bytes, so that every pass streams in order.
+REF_DTYPE = np.dtype([("lo", "<f4", 3), ("tri", "<i4"), ("hi", "<f4", 3), ("pad", "<i4")])
+assert REF_DTYPE.itemsize == 32
+
+
 def _build_cl(tris: np.ndarray, builder: str, bins: int):
     """Run one builder's kernels over triangles: returns (nodes, tri_order, waves)."""
-    return _build_cl_from(lambda: triangle_boxes(tris), builder, bins)
+    return _build_cl_from(lambda ctx: _refs_from_triangles(ctx, tris), len(tris), builder, bins)
 
 
 def _build_cl_boxes(lo: np.ndarray, hi: np.ndarray, builder: str, bins: int):
     """Run one builder's kernels over (n, 3) float32 boxes: (nodes, order, waves)."""
-    return _build_cl_from(lambda: (lo, hi), builder, bins)
+    return _build_cl_from(lambda ctx: _refs_from_boxes(ctx, lo, hi), len(lo), builder, bins)
 
 
-def _build_cl_from(boxes, builder: str, bins: int):
-    """Run one builder's kernels over the boxes ``boxes()`` returns: (nodes, order, waves).
+def _refs_from_triangles(ctx, tris: np.ndarray):
+    """The reference buffer, made on the device (``make_refs``) from the triangles in place."""
+    import pyopencl as cl
 
-    ``boxes`` is called here so that the triangle boxes live only in this frame and
-    are dropped once packed.
+    queue, program, mf = ctx
+    n = len(tris)
+    tri_buf = cl.Buffer(queue.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=tris)
+    refs = cl.Buffer(queue.context, mf.READ_WRITE, n * REF_DTYPE.itemsize)
+    _kernel(program, "make_refs")(queue, (n,), None, tri_buf, refs)
+    queue.finish()  # tris is the caller's array: done with it before returning
+    tri_buf.release()
+    return refs
 
-    Memory: each host input is copied to its buffer and dropped at once, and the
-    inputs' buffers are released before the nodes come back, so the peak is the
-    device buffers (~140 B a triangle for ``sweep``) rather than those plus every
-    host array (~300 B: issue 15, "Memory"). PoCL's device memory is host memory.
+
+def _refs_from_boxes(ctx, lo: np.ndarray, hi: np.ndarray):
+    """The reference buffer, packed on the host from boxes (the top level: few of them)."""
+    import pyopencl as cl
+
+    queue, _, mf = ctx
+    refs = np.zeros(len(lo), dtype=REF_DTYPE)
+    refs["lo"], refs["hi"], refs["tri"] = lo, hi, np.arange(len(lo), dtype=np.int32)
+    return cl.Buffer(queue.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=refs)
+
+
+def _sorted_refs(ctx, refs, n: int):
+    """3 * n references, axis a's at a * n, sorted by (centroid on a, index): the
+    order of numpy's stable argsort of the centroids (``sort_refs``, one axis a work-item)."""
+    import pyopencl as cl
+
+    queue, program, mf = ctx
+    c = queue.context
+    out = cl.Buffer(c, mf.READ_WRITE, 3 * n * REF_DTYPE.itemsize)
+    keys = cl.Buffer(c, mf.READ_WRITE, 3 * 2 * n * 8)
+    vals = cl.Buffer(c, mf.READ_WRITE, 3 * 2 * n * 4)
+    _kernel(program, "sort_refs")(queue, (3,), (1,), refs, out, keys, vals, np.int32(n))
+    for b in (keys, vals, refs):  # freed once the sort is done (an in-order queue)
+        b.release()
+    return out
+
+
+def _build_cl_from(make_refs, n: int, builder: str, bins: int):
+    """Run one builder's kernels over the references ``make_refs`` puts on the device:
+    (nodes, tri_order, waves).
+
+    Memory: the device buffers are the references (32 B a primitive for ``binned``;
+    for ``sweep`` and ``median`` 3 x 32 B sorted, 32 B of partition space and 8 B of
+    sweep areas, and while sorting the unsorted 32 B and 72 B of keys and indices),
+    and the nodes and leaf order, which the kernels write straight into the returned
+    host arrays (PoCL's device memory is host memory), so nothing is copied back.
+    Peak above the input, nodes included, at 4M triangles: ``sweep`` ~185 B a
+    triangle (the index-array build took ~125 B: streaming costs memory), ``binned``
+    ~80 B (~120 B).
     """
     import pyopencl as cl
 
@@ -220,61 +319,47 @@ def _build_cl_from(boxes, builder: str, bins: int):
 
     device, program = _program(bins if builder == "binned" else DEFAULT_BINS)
     queue = get_queue(device)
-    ctx = queue.context
     mf = cl.mem_flags
-
-    def buf(array, flags=mf.READ_WRITE):
-        return cl.Buffer(ctx, flags | mf.COPY_HOST_PTR, hostbuf=array)
-
-    lo, hi = boxes()
-    n = len(lo)
-    cents = box_centroids(lo, hi)
-    tbox_buf = buf(_packed_boxes(lo, hi), mf.READ_ONLY)
-    del lo, hi
-    nodes_buf = cl.Buffer(ctx, mf.WRITE_ONLY, max(2 * n - 1, 0) * NODE_DTYPE.itemsize)
-    order_buf = cl.Buffer(ctx, mf.WRITE_ONLY, 4 * n)
+    ctx = (queue, program, mf)
+    refs = make_refs(ctx)
+    nodes = np.empty(max(2 * n - 1, 0), dtype=NODE_DTYPE)
+    tri_order = np.empty(n, dtype=np.int32)
+    nodes_buf = cl.Buffer(queue.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=nodes)
+    order_buf = cl.Buffer(queue.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=tri_order)
     if builder == "binned":
-        cent_buf = buf(cents, mf.READ_ONLY)
-        del cents
-        inputs = [tbox_buf, cent_buf, buf(np.arange(n, dtype=np.int32))]
+        inputs = [refs]
         kernel = _kernel(program, "build_binned")
-        fixed = ([*inputs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
+        fixed = ([refs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
     else:
-        idx_buf = buf(_axis_orders(cents))
-        cent_buf = buf(cents, mf.READ_ONLY)
-        del cents
-        inputs = [tbox_buf, cent_buf, idx_buf, cl.Buffer(ctx, mf.READ_WRITE, 4 * n),
-                  cl.Buffer(ctx, mf.READ_WRITE, n), cl.Buffer(ctx, mf.READ_WRITE, 8 * n)]
+        refs = _sorted_refs(ctx, refs, n)
+        inputs = [refs, cl.Buffer(queue.context, mf.READ_WRITE, n * REF_DTYPE.itemsize),
+                  cl.Buffer(queue.context, mf.READ_WRITE, 8 * n)]
         kernel = _kernel(program, "build_sorted")
         mode = 1 if builder == "median" else 0
         fixed = ([*inputs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n)), np.int32(mode)])
     waves = _run_waves(queue, kernel, fixed, n, _cutoff(n))
     queue.finish()
-    del fixed, tbox_buf, cent_buf
-    for b in inputs:  # the inputs' memory goes back before the nodes' host copy is made
+    del fixed, refs
+    for b in inputs:
         b.release()
-    nodes = empty_nodes(n)
-    tri_order = np.empty(n, dtype=np.int32)
-    cl.enqueue_copy(queue, nodes, nodes_buf)
-    cl.enqueue_copy(queue, tri_order, order_buf)
-    queue.finish()
+    _sync_to_host(queue, [(nodes_buf, nodes), (order_buf, tri_order)])
     return nodes, tri_order, waves
 
 
-def _packed_boxes(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """float32 (n, 6): each box's lo then hi, the layout the kernels read."""
-    tbox = np.empty((len(lo), 6), dtype=np.float32)
-    tbox[:, :3], tbox[:, 3:] = lo, hi
-    return tbox
+def _sync_to_host(queue, pairs) -> None:
+    """Map and unmap USE_HOST_PTR buffers, (buffer, array) pairs: the OpenCL way to make
+    each array current (on PoCL's CPU device the map is the array itself, so no bytes
+    move). One wait for all of them."""
+    import pyopencl as cl
 
-
-def _axis_orders(cents: np.ndarray) -> np.ndarray:
-    """int32 (3, n): the stable centroid order on each axis, written one axis at a
-    time so only one int64 argsort result is alive at once."""
-    idx = np.empty((3, len(cents)), dtype=np.int32)
-    for axis in range(3):
-        idx[axis] = np.argsort(cents[:, axis], kind="stable")
-    return idx
+    maps = [cl.enqueue_map_buffer(queue, buf, cl.map_flags.READ, 0, a.shape, a.dtype, is_blocking=False)
+            for buf, a in pairs]
+    queue.finish()
+    for mapped, _ in maps:
+        mapped.base.release(queue)
+    queue.finish()
+    for buf, _ in pairs:
+        buf.release()
 
 
 _warmed = set()
