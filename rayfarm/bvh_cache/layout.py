@@ -103,6 +103,26 @@ def pack_triangles(triangles: np.ndarray) -> np.ndarray:
     return packed.reshape(-1, TRIANGLE_FLOATS)
 
 
+def pack_leaf_triangles(triangles: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """:func:`pack_triangles` of ``triangles[order]`` (the leaf order), gathered
+    ``PACK_CHUNK`` triangles at a time straight into the padded rows: no (n, 3, 3)
+    leaf-ordered copy beside them (the wide collapse reads the padded rows themselves).
+
+    A triangle is gathered as one 36-byte item and a vertex written as one 12-byte item
+    (numpy's loops over a vertex's 3 floats cost more than the copy)."""
+    tris = np.ascontiguousarray(triangles, dtype=np.float32).reshape(-1, 9).view(_V_TRIANGLE)[:, 0]
+    packed = aligned_zeros((len(order), 3, 4), np.float32)
+    vertices = packed.reshape(-1, 4)[:, :3].view(_V_VERTEX)[:, 0]  # xyz of each padded vertex row
+    for s in range(0, len(order), PACK_CHUNK):
+        gathered = np.take(tris, order[s:s + PACK_CHUNK])
+        vertices[3 * s:3 * (s + len(gathered))] = gathered.view(_V_VERTEX)
+    return packed.reshape(-1, TRIANGLE_FLOATS)
+
+
+PACK_CHUNK = 1 << 14  # triangles a gather (~0.6 MB, in cache while it is padded)
+_V_TRIANGLE, _V_VERTEX = np.dtype("V36"), np.dtype("V12")  # a float32 triangle, a vertex, as raw bytes
+
+
 def leaves_in_subtree(node_count):
     """Triangles held by a subtree with ``node_count`` nodes: the seed's (n+1)/2."""
     return (node_count + 1) // 2

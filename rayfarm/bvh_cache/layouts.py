@@ -49,7 +49,8 @@ class DeviceTree:
 
 
 def device_tree(name: str, nodes: np.ndarray, depth: int, triangles_leaf_order: np.ndarray) -> DeviceTree:
-    """The device form of a checked binary tree (``depth`` its depth) in layout ``name``."""
+    """The device form of a checked binary tree (``depth`` its depth) in layout ``name``;
+    ``triangles_leaf_order`` is (n, 3, 3) or the padded (n, 3, 4) device triangles."""
     if name == "seed":
         return DeviceTree(nodes, len(nodes), depth)
     if name == "wide":

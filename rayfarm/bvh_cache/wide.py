@@ -48,6 +48,14 @@ ROW_LO_X, ROW_HI_X, ROW_LO_Y, ROW_HI_Y, ROW_LO_Z, ROW_HI_Z, ROW_CHILD = range(7)
 BLOCK_FLOAT4S = 10  # header + 9 coordinate rows
 LEAF_BIT = 0x80000000
 EMPTY = 0xFFFFFFFF
+# The collapse gathers whole binary nodes and whole triangles this many wide nodes or leaf
+# blocks at a time (~0.5 MB each, in cache while written out; measured fastest of 2**12..2**15).
+CHUNK_NODES = 1 << 12
+CHUNK_BLOCKS = 1 << 12
+CHUNK_FACTS = 1 << 15  # binary nodes (1 MB) whose counts and areas are read in one go
+# The seed node words of the box planes in row order (ROW_LO_X .. ROW_HI_Z).
+_PLANE_WORDS = [word + axis for axis in range(3) for word in (seed_layout.NODE_WORD_BMIN, seed_layout.NODE_WORD_BMAX)]
+_UNUSED_BOX = np.array([np.inf] * 4 + [-np.inf] * 4, dtype=np.float32)  # an empty slot's node words
 WIDE_VERSION = 1  # bump when the byte layout above changes (part of the cache key)
 
 
@@ -67,25 +75,38 @@ class WideBVH:
 
 
 def _binary_facts(nodes: np.ndarray):
-    """Per binary node: left, right child (-1 at leaves), its subtree's node count
-    (2 t - 1 for t triangles), area, and the (n, 8) float32 view of the nodes (bmin in
-    0:3, bmax in 4:7).
+    """Per binary node: its subtree's node count (2 t - 1 for t triangles), whether it is
+    openable (more than LEAF_TRIANGLES triangles), its opening key (its area if openable,
+    else -1), and the (n, 8) float32 view of the nodes (bmin in 0:3, bmax in 4:7). An inner
+    node ``i``'s children are ``i + 1`` and ``i + 1 + count[i + 1]`` (layout.py), found where
+    a node is opened (:func:`_children`), not stored for every node.
 
-    Indices are int32 (a tree has 2n - 1 < 2**31 nodes: MAX_SCENE_TRIANGLES) and the
+    ``openable`` and ``key`` have one entry more, at index -1: (False, -1), what an empty
+    slot (node id -1) reads, so the collapse looks slots up without masking them first.
+
+    Counts are int32 (a tree has 2n - 1 < 2**31 nodes: MAX_SCENE_TRIANGLES) and the
     area is summed axis by axis: these arrays are per binary node, two per triangle,
     and int64 with an (n, 3) extent array made the collapse the worker's peak
     (~250 B a triangle at 2M triangles; issue 15, "Memory").
     """
     words = nodes.view(np.float32).reshape(-1, 8)
-    count = words[:, 3].view(np.uint32).astype(np.int32)
-    n = len(count)
-    is_leaf = count == 1
-    left = np.arange(1, n + 1, dtype=np.int32)
-    left[is_leaf] = -1
-    right = np.full(n, -1, dtype=np.int32)
-    inner = np.flatnonzero(~is_leaf).astype(np.int32)
-    right[inner] = inner + 1 + count[inner + 1]
-    return left, right, count, _half_areas(words), words
+    n = len(words)
+    count = np.empty(n, dtype=np.int32)
+    openable = np.zeros(n + 1, dtype=bool)
+    key = np.full(n + 1, -1.0, dtype=np.float32)
+    for s in range(0, n, CHUNK_FACTS):  # one pass over the nodes, each block in cache for all columns
+        e = min(s + CHUNK_FACTS, n)
+        block = words[s:e]
+        count[s:e] = block[:, 3].view(np.uint32)
+        np.greater(count[s:e], LEAF_NODE_COUNT, out=openable[s:e])
+        np.copyto(key[s:e], _half_areas(block), where=openable[s:e])
+    return count, openable, key, words
+
+
+def _children(inner: np.ndarray, count: np.ndarray):
+    """(left, right) child ids of the inner binary nodes ``inner``."""
+    left = inner + 1
+    return left, left + count[left]
 
 
 def _half_areas(words: np.ndarray) -> np.ndarray:
@@ -101,22 +122,19 @@ def _half_areas(words: np.ndarray) -> np.ndarray:
     return area
 
 
-def _wide_children(candidates: np.ndarray, left, right, openable, area) -> np.ndarray:
+def _wide_children(candidates: np.ndarray, count, openable, key) -> np.ndarray:
     """(m, 4) binary node ids (-1 for none): each row's two children opened, largest area
-    first, while a row has an openable child and a free slot."""
+    first, while a row has an openable child and a free slot (``openable`` and ``key`` as
+    :func:`_binary_facts` gives them: index -1 reads as not openable)."""
     m = len(candidates)
     slots = np.full((m, WIDTH), -1, dtype=np.int32)
-    slots[:, 0], slots[:, 1] = left[candidates], right[candidates]
+    slots[:, 0], slots[:, 1] = _children(candidates, count)
+    every = np.arange(m)
     for filled in range(2, WIDTH):
-        ok = slots >= 0
-        can = np.zeros_like(ok)
-        can[ok] = openable[slots[ok]]
-        key = np.where(can, area[np.maximum(slots, 0)], -1.0)
-        pick = np.argmax(key, axis=1)
-        rows = np.flatnonzero(can[np.arange(m), pick])
-        node = slots[rows, pick[rows]]
-        slots[rows, pick[rows]] = left[node]
-        slots[rows, filled] = right[node]
+        pick = np.argmax(key[slots], axis=1)
+        best = slots[every, pick]
+        rows = np.flatnonzero(openable[best])
+        slots[rows, pick[rows]], slots[rows, filled] = _children(best[rows], count)
     return slots
 
 
@@ -127,17 +145,16 @@ LEAF_NODE_COUNT = 2 * LEAF_TRIANGLES - 1
 def _wide_levels(nodes: np.ndarray):
     """(levels, slots, words, count): the binary node of each wide node, level by level
     (breadth first from the root), their (m, 4) child slots, and the node words and
-    subtree node counts. The per-node child and area arrays live only in here, so they
-    are gone before the wide rows are made."""
-    left, right, count, area, words = _binary_facts(nodes)
-    openable = count > LEAF_NODE_COUNT
+    subtree node counts. The per-node keys live only in here, so they are gone before
+    the wide rows are made."""
+    count, openable, key, words = _binary_facts(nodes)
     if not openable[0]:  # a tiny mesh: one node holding one leaf
         return [np.array([0])], np.array([[0] + [-1] * (WIDTH - 1)], dtype=np.int32), words, count
     levels, slot_rows = [np.array([0], dtype=np.int32)], []
     while True:
-        slots = _wide_children(levels[-1], left, right, openable, area)
+        slots = _wide_children(levels[-1], count, openable, key)
         slot_rows.append(slots)
-        nxt = slots[(slots >= 0) & openable[np.maximum(slots, 0)]]
+        nxt = slots[openable[slots]]
         if nxt.size == 0:
             return levels, np.concatenate(slot_rows), words, count
         levels.append(nxt)
@@ -150,14 +167,15 @@ def _first_leaves(count: np.ndarray, subtrees: np.ndarray) -> np.ndarray:
 
 
 def collapse(nodes: np.ndarray, triangles_leaf_order: np.ndarray) -> WideBVH:
-    """The wide tree of a seed-layout binary tree and its leaf-ordered (n, 3, 3) triangles."""
-    tris = np.asarray(triangles_leaf_order, dtype=np.float32).reshape(-1, 9)
+    """The wide tree of a seed-layout binary tree and its leaf-ordered (n, 3, 3) triangles,
+    or their padded (n, 3, 4) device rows (layout.pack_leaf_triangles; w is not read)."""
+    tris = np.asarray(triangles_leaf_order, dtype=np.float32)
+    tris = np.ascontiguousarray(tris if tris.ndim == 3 and tris.shape[1:] == (3, 4) else tris.reshape(-1, 3, 3))
     root_triangles = (int(nodes.view(np.float32).reshape(-1, 8)[0, 3:4].view(np.uint32)[0]) + 1) // 2
     if len(tris) != root_triangles:
         raise CacheIntegrityError(f"wide collapse: {len(tris)} triangles for a tree of {root_triangles} leaves")
     levels, slots, words, count = _wide_levels(nodes)
-    wide_of = np.concatenate(levels)
-    n_nodes = len(wide_of)
+    n_nodes = sum(len(level) for level in levels)
     used = slots >= 0
     safe = np.maximum(slots, 0)
     leaf_slot = used & (count[safe] <= LEAF_NODE_COUNT)
@@ -166,40 +184,55 @@ def collapse(nodes: np.ndarray, triangles_leaf_order: np.ndarray) -> WideBVH:
 
     rows = seed_layout.aligned_zeros((n_nodes * NODE_FLOAT4S + n_blocks * BLOCK_FLOAT4S, 4), np.float32)
     node_rows = rows[: n_nodes * NODE_FLOAT4S].reshape(n_nodes, NODE_ROWS, WIDTH)
-    for axis in range(3):  # one plane at a time, not an (n_nodes, WIDTH, 8) gather of whole boxes
-        node_rows[:, 2 * axis] = np.where(used, words[:, axis][safe], np.inf)
-        node_rows[:, 2 * axis + 1] = np.where(used, words[:, 4 + axis][safe], -np.inf)
+    _fill_planes(node_rows, words, safe, used)
     del safe
-    node_rows.view(np.uint32)[:, ROW_CHILD] = _child_words(slots, used, leaf_slot, wide_of)
+    node_rows.view(np.uint32)[:, ROW_CHILD] = _child_words(slots, used, leaf_slot)
     _fill_blocks(rows[n_nodes * NODE_FLOAT4S:].reshape(n_blocks, BLOCK_FLOAT4S, 4), tris,
                  _first_leaves(count, leaf_nodes), (count[leaf_nodes] + 1) // 2)
     return WideBVH(rows=rows, n_nodes=n_nodes, n_blocks=n_blocks, depth=len(levels))
 
 
-def _child_words(slots, used, leaf_slot, wide_of) -> np.ndarray:
-    """(m, 4) uint32 child words: a wide node index (found by binary node id in the sorted
-    ``wide_of``, not through an index array over every binary node), ``LEAF_BIT | block``
-    for a leaf, ``EMPTY`` for an unused slot. Blocks are numbered in slot order."""
+def _fill_planes(node_rows, words, safe, used) -> None:
+    """Each wide node's six box-plane rows (lo x, hi x, lo y, hi y, lo z, hi z of its 4
+    slots), (+inf, -inf) in unused slots. The slots' binary nodes are gathered whole (one
+    32-byte row each, not six strided columns over every node), ``CHUNK_NODES`` wide nodes
+    at a time, so the gathered boxes stay in cache while their planes are written out."""
+    for s in range(0, len(node_rows), CHUNK_NODES):
+        boxes = np.take(words, safe[s:s + CHUNK_NODES], axis=0)  # (k, WIDTH, 8): bmin, count, bmax, extra
+        boxes[~used[s:s + CHUNK_NODES]] = _UNUSED_BOX
+        out = node_rows[s:s + CHUNK_NODES]
+        for row, word in enumerate(_PLANE_WORDS):
+            out[:, row] = boxes[:, :, word]
+
+
+def _child_words(slots, used, leaf_slot) -> np.ndarray:
+    """(m, 4) uint32 child words: a wide node index, ``LEAF_BIT | block`` for a leaf,
+    ``EMPTY`` for an unused slot. Blocks are numbered in slot order, and so are wide nodes:
+    :func:`_wide_levels` makes the inner slots of each level, in row-major order, the next
+    level's nodes, so the k-th inner slot (row-major, over all levels) is wide node k + 1."""
     child = np.full(slots.shape, EMPTY, dtype=np.uint32)
     inner_slot = used & ~leaf_slot
-    order = np.argsort(wide_of, kind="stable")
-    child[inner_slot] = order[np.searchsorted(wide_of[order], slots[inner_slot])]
-    child[leaf_slot] = LEAF_BIT | np.arange(int(leaf_slot.sum()), dtype=np.int64)
+    child[inner_slot] = np.arange(1, int(inner_slot.sum()) + 1, dtype=np.uint32)
+    child[leaf_slot] = LEAF_BIT | np.arange(int(leaf_slot.sum()), dtype=np.uint32)
     return child
 
 
 def _fill_blocks(blocks, tris, first, count) -> None:
     """Each leaf block's header (first leaf, count) and its 9 coordinate rows, one lane a
-    triangle, unused lanes zero."""
+    triangle, unused lanes zero (``tris``: (n, 3, 3) or padded (n, 3, 4), C-contiguous, or
+    np.take would copy it whole for every block). A block's triangles are gathered whole,
+    ``CHUNK_BLOCKS`` blocks at a time, and written out row by row from the cached gather
+    (no (n_blocks, 4, 9) copy, no strided column gathers over every triangle)."""
     header = blocks.view(np.uint32)[:, 0]
     header[:, 0], header[:, 1] = first, count
     lane = np.arange(LEAF_TRIANGLES, dtype=np.int32)
-    has = lane < count[:, None]
-    lanes = np.where(has, first[:, None] + lane, 0)
-    for c in range(9):  # coordinate rows v0.x .. v2.z, one at a time (no (n_blocks, 4, 9) copy)
-        row = tris[:, c][lanes]
-        row[~has] = 0.0
-        blocks[:, 1 + c] = row
+    for s in range(0, len(blocks), CHUNK_BLOCKS):
+        has = lane < count[s:s + CHUNK_BLOCKS, None]
+        lanes = np.take(tris, np.where(has, first[s:s + CHUNK_BLOCKS, None] + lane, 0), axis=0)  # (k, 4, 3, 3 or 4)
+        lanes[~has] = 0.0
+        out = blocks[s:s + CHUNK_BLOCKS]
+        for c in range(9):  # coordinate rows v0.x .. v2.z
+            out[:, 1 + c] = lanes[:, :, c // 3, c % 3]
 
 
 def opencl_defines() -> str:

@@ -154,14 +154,18 @@ def _check_bvh(nodes: np.ndarray, tri_order: np.ndarray, n_triangles: int, trian
 
 
 def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
-    """float32 (n, 4) Kd per leaf-ordered triangle; white without materials."""
+    """float32 (n, 4) Kd per leaf-ordered triangle (w 1); white without materials.
+
+    One gather of whole (Kd, 1) rows into an array on the host alignment, which
+    :func:`_device_copies` can then use in place instead of copying."""
     materials = getattr(mesh, "materials", None) or []
-    n = len(tri_order)
-    out = np.ones((n, 4), dtype=np.float32)
-    if materials:
-        kd = np.array([m.kd for m in materials], dtype=np.float32).reshape(-1, 3)
-        index = np.asarray(mesh.material_index, dtype=np.int64)[tri_order]
-        out[:, :3] = kd[index]
+    out = layout.aligned_zeros((len(tri_order), 4), np.float32)
+    if not materials:
+        out[...] = 1.0
+        return out
+    kd = np.ones((len(materials), 4), dtype=np.float32)
+    kd[:, :3] = np.array([m.kd for m in materials], dtype=np.float32).reshape(-1, 3)
+    np.take(kd, np.take(np.asarray(mesh.material_index), tri_order), axis=0, out=out)
     return out
 
 
@@ -199,13 +203,13 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
             raise SceneError("the scene has no triangles to render")
         bvh_depth = _check_bvh(nodes, tri_order, len(triangles))
         centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
-        leaf_order = triangles[tri_order]  # gathered once, dropped once packed
-        tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, leaf_order)
+        packed = layout.pack_leaf_triangles(triangles, tri_order)  # the leaf order, gathered once
+        tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, packed.reshape(-1, 3, 4))
         slots.append(MeshSlot(node_off, tree.n_nodes, tri_off, len(triangles), nodes["bmin"][0].copy(),
                               nodes["bmax"][0].copy(), centre))
         nodes_all.append(tree.rows)
-        tris_all.append(layout.pack_triangles(leaf_order))
-        del leaf_order
+        tris_all.append(packed)
+        del packed
         albedo_all.append(_leaf_albedo(mesh, tri_order))
         order_all.append(tri_order)
         node_off += len(tree.rows)
