@@ -88,6 +88,12 @@ SEED = 1  # our measured renders (the references use REF_SEEDS)
 MITSUBA_SEED = 7  # Mitsuba's measured renders (its references use 1000 + i)
 AGREE_RMSE, AGREE_MEAN = 0.01, 0.002
 FLOOR_SECONDS = 0.010  # the issue's "from 10 ms up"
+# Untimed pause before every timed render, both sides: Dr.Jit's worker threads keep spinning
+# for 10-30 ms after a render, and our next frame paid for it (Sibenik k=1 n=1 right after a
+# Mitsuba render: 19.4 ms best of 8, after 10 ms 17.8, after 30 ms 14.0, after 0.1-0.3 s
+# 13.7-14.4; Mitsuba's 1 spp after one of ours: 12.2 ms either way). With every
+# configuration of one renderer in a row, ours k=1 n=1 always came right after Mitsuba's.
+SETTLE_S = 0.05
 DIFF_GAIN = 8.0
 COLOURS = {"mitsuba": (0, 0, 0), 1: (220, 40, 40), 2: (40, 90, 230), 4: (30, 160, 60)}
 
@@ -292,7 +298,8 @@ def rounds_for(seconds: float, rounds: int) -> int:
 def timed_interleaved(cfgs, ours, mits, rounds=5, log=print) -> dict:
     """{config: (image, best seconds)}: every configuration once per round, ours and Mitsuba's in turn.
 
-    A burst of other load on the shared cores hits both renderers alike. Best of ``rounds``
+    A burst of other load on the shared cores hits both renderers alike; each render starts
+    after :data:`SETTLE_S` of quiet, so no renderer pays for the other's spinning threads. Best of ``rounds``
     for renders under 0.2 s, of 3 under a second, of 2 above (:func:`rounds_for`). Both
     renderers are deterministic for a seed, so the first round's image is the image.
     """
@@ -301,6 +308,7 @@ def timed_interleaved(cfgs, ours, mits, rounds=5, log=print) -> dict:
         for config in cfgs:
             if round_ and round_ >= rounds_for(best[config], rounds):
                 continue
+            time.sleep(SETTLE_S)  # not in the timing: the last render's threads go idle
             image, seconds = render_config(config, ours, mits)
             images.setdefault(config, image)
             best[config] = min(best.get(config, math.inf), seconds)
@@ -416,11 +424,13 @@ def launch_floor(ours, mits_small, repeats) -> dict:
     settings = ours.settings(1, 1)
     tile = Tile(0, 0, 1, 1)
     ours_times = []
+    time.sleep(SETTLE_S)
     for _ in range(repeats):
         start = time.perf_counter()
         ours.prepared.render(ours.layout, ours.view.camera, settings, tile, 0)
         ours_times.append(time.perf_counter() - start)
     mits_times = []
+    time.sleep(SETTLE_S)
     for _ in range(repeats):
         start = time.perf_counter()
         mits_small.render(1, MITSUBA_SEED)
