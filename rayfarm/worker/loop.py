@@ -52,6 +52,8 @@ JOBS_REFRESH_S = 0.5  # how often a busy worker re-reads the list of active jobs
 # A prefetched claim older than this is re-checked for cancellation before it starts;
 # a younger one is as fresh as a claim made now (about one round trip).
 PREFETCH_RECHECK_S = 0.005
+# How often a render loop waiting for the finisher's claim looks at the stop flag.
+PREFETCH_WAIT_S = 0.05
 # Tiles rendered faster than this are stored on the render thread (no hand-off).
 INLINE_FINISH_S = 0.002
 REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
@@ -140,6 +142,11 @@ class Worker:
         self._jobs = []
         self._jobs_at = -1e18
         self._lock = threading.Lock()  # counters and ``held`` are touched by three threads
+        # Set while the finisher's store also claims the next tile: the render loop waits
+        # for that claim instead of racing it (a race let a lower-priority tile, claimed by
+        # the render loop while the finisher's claim held the last higher one, go first).
+        self._prefetching = threading.Condition(self._lock)
+        self._prefetch_in_flight = False
         self._jobs_lock = threading.Lock()
         self._finish_q = queue.Queue(maxsize=1)  # rendered tiles waiting for the finisher
         self._finisher_busy = False
@@ -275,6 +282,8 @@ class Worker:
         Usually the finisher already claimed it, in the same round trip as its last store.
         """
         with self._lock:
+            while self._prefetch_in_flight and not self.stop.is_set():
+                self._prefetching.wait(timeout=PREFETCH_WAIT_S)
             ready, claimed_at = self.prefetched[0] if self.prefetched else (None, 0.0)
         if ready is not None:
             # Claimed while the last tile rendered: unless that was a moment ago, check
@@ -427,17 +436,24 @@ class Worker:
         t1 = time.perf_counter()
         rays = int(stats.get("rays", 0) or 0)
         blob = encode_tile(filtered, stats, names)
+        then = None
         with self._lock:
-            prefetch = not self.prefetched and not self.stop.is_set()
-        then = self.candidates() if prefetch else None
-        code = self.farm.store(claim, blob, int(meta["tiles_per_frame"]), rays, seconds, then_claim=then,
-                               consumer=self.id)
-        if then:  # the next tile, claimed in the same round trip, for the render loop
-            code, nxt = code
-            if nxt is not None:
-                with self._lock:
-                    self.held[nxt.entry_id] = nxt
-                    self.prefetched.append((nxt, time.perf_counter()))
+            if not self.prefetched and not self.stop.is_set():
+                self._prefetch_in_flight = True
+        try:
+            then = self.candidates() if self._prefetch_in_flight else None
+            code = self.farm.store(claim, blob, int(meta["tiles_per_frame"]), rays, seconds, then_claim=then,
+                                   consumer=self.id)
+            if then:  # the next tile, claimed in the same round trip, for the render loop
+                code, nxt = code
+                if nxt is not None:
+                    with self._lock:
+                        self.held[nxt.entry_id] = nxt
+                        self.prefetched.append((nxt, time.perf_counter()))
+        finally:
+            with self._lock:
+                self._prefetch_in_flight = False
+                self._prefetching.notify_all()
         self.count(tiles_done=1, rays=rays, render_seconds=seconds, filter_seconds=t1 - t0,
                    finish_seconds=time.perf_counter() - t1)
         return code
