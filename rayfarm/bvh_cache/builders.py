@@ -266,11 +266,9 @@ def _refs_from_triangles(ctx, tris: np.ndarray):
 
     queue, program, mf = ctx
     n = len(tris)
-    # in place only on the device's base address alignment: PoCL declares buffer arguments
-    # that aligned, and its vectorised loads crashed on unaligned arrays (kernels/render.py,
-    # _device_copies); a mesh decoded from a blob is a view at any 8-byte offset
-    align = queue.device.mem_base_addr_align // 8
-    in_place = tris.ctypes.data % align == 0
+    from rayfarm.kernels.device import host_ptr_usable
+
+    in_place = host_ptr_usable(queue.device, tris)  # a mesh decoded from a blob may be unaligned
     tri_buf = cl.Buffer(queue.context, mf.READ_ONLY | (mf.USE_HOST_PTR if in_place else mf.COPY_HOST_PTR), hostbuf=tris)
     refs = cl.Buffer(queue.context, mf.READ_WRITE, n * REF_DTYPE.itemsize)
     _kernel(program, "make_refs")(queue, (n,), None, tri_buf, refs)

@@ -64,6 +64,17 @@ def pocl_version(device) -> tuple:
     return (int(match.group(1)), int(match.group(2))) if match else ()
 
 
+def host_ptr_usable(device, array) -> bool:
+    """Whether a buffer may use ``array`` in place (USE_HOST_PTR) rather than a copy: only
+    on a CPU device (its memory is host memory) and only when the array starts on the
+    device's base address alignment. PoCL declares buffer arguments that aligned, and its
+    vector loads crashed on arrays that were not (a BVH entry's or a mesh's arrays inside
+    a blob's bytes sit at any 8-byte offset)."""
+    if not device.type & _cl().device_type.CPU:
+        return False
+    return array.ctypes.data % (device.mem_base_addr_align // 8) == 0
+
+
 # The oldest PoCL whose compiler builds and runs the 16-lane packet kernels (packets.cl)
 # correctly. pip's pocl-binary-distribution 3.0 (LLVM 14) targets AVX2 on AMD Zen 4
 # ("znver3") and there either aborts the whole process in code generation ("Do not know

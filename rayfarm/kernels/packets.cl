@@ -344,18 +344,17 @@ typedef struct {
     float tmax[RF_PACKET];
 } rf_packet_lanes;
 
-RF_INLINE void rf_lanes_set(rf_packet_lanes* lanes, uint l, float3 o, float3 d, float tmax)
-{
-    lanes->o[l] = o.x; lanes->o[RF_PACKET + l] = o.y; lanes->o[2 * RF_PACKET + l] = o.z;
-    lanes->d[l] = d.x; lanes->d[RF_PACKET + l] = d.y; lanes->d[2 * RF_PACKET + l] = d.z;
-    lanes->tmax[l] = tmax;
-}
-
 /* Lane l's origin and tmax, its direction to be stored by the caller. */
 RF_INLINE void rf_lanes_set_origin(rf_packet_lanes* lanes, uint l, float3 o, float tmax)
 {
     lanes->o[l] = o.x; lanes->o[RF_PACKET + l] = o.y; lanes->o[2 * RF_PACKET + l] = o.z;
     lanes->tmax[l] = tmax;
+}
+
+RF_INLINE void rf_lanes_set(rf_packet_lanes* lanes, uint l, float3 o, float3 d, float tmax)
+{
+    rf_lanes_set_origin(lanes, l, o, tmax);
+    lanes->d[l] = d.x; lanes->d[RF_PACKET + l] = d.y; lanes->d[2 * RF_PACKET + l] = d.z;
 }
 
 RF_INLINE rf_any_packet_rays rf_any_packet_of_lanes(const rf_packet_lanes* lanes)
@@ -417,9 +416,9 @@ RF_INLINE int16 rf_any_packet_triangle(__global const float4* blk, int lane, con
 }
 
 /* A box holding every lane's segment o + t d, 0 <= t <= tmax (x, y, z in lo/hi), grown by
- * a margin, or the whole space where a tmax is infinite. A node or triangle box that
- * does not meet it cannot hold a hit of any lane, so the walk skips it without the
- * 16-lane slab test. The margin keeps the skip exact: a triangle is hit at a computed
+ * a margin, or the whole space where a tmax is infinite. A child box that does not
+ * meet it cannot hold a hit of any lane, so the walk skips it without the 16-lane slab
+ * test (testing the leaf triangles' own boxes against it too gained nothing). The margin keeps the skip exact: a triangle is hit at a computed
  * t <= tmax (the slab tests let in boxes entered up to RF_CULL_SCALE past it), so the
  * segments run to 1.0001 tmax and the box grows by 1e-4 of its coordinates' size, far
  * more than the roundings of o + t d. */

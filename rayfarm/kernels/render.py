@@ -258,11 +258,10 @@ def _device_copies(cl, ctx, host: list, dev) -> list:
     crash there). Any other array is copied and freed once copied. Either way the
     scene is held once (issue 15, "Memory")."""
     mf = cl.mem_flags
-    align = dev.mem_base_addr_align // 8 if is_cpu(dev) else 0
     bufs = []
     while host:
         array = host.pop(0)
-        in_place = align and array.ctypes.data % align == 0
+        in_place = devmod.host_ptr_usable(dev, array)
         bufs.append(cl.Buffer(ctx, mf.READ_ONLY | (mf.USE_HOST_PTR if in_place else mf.COPY_HOST_PTR),
                               hostbuf=array))
         del array
@@ -358,11 +357,6 @@ def settings_features(settings) -> dict:
         passes=tuple(settings.passes),
         packets=bool(settings.packets),
     )
-
-
-def is_cpu(device) -> bool:
-    """Whether an OpenCL device is a CPU (where packets pay; see features.py)."""
-    return bool(device.type & _cl().device_type.CPU)
 
 
 def packets_supported(device) -> bool:

@@ -436,12 +436,10 @@ class Worker:
         t1 = time.perf_counter()
         rays = int(stats.get("rays", 0) or 0)
         blob = encode_tile(filtered, stats, names)
-        then = None
         with self._lock:
-            if not self.prefetched and not self.stop.is_set():
-                self._prefetch_in_flight = True
+            prefetch = self._prefetch_in_flight = not self.prefetched and not self.stop.is_set()
         try:
-            then = self.candidates() if self._prefetch_in_flight else None
+            then = self.candidates() if prefetch else None
             code = self.farm.store(claim, blob, int(meta["tiles_per_frame"]), rays, seconds, then_claim=then,
                                    consumer=self.id)
             if then:  # the next tile, claimed in the same round trip, for the render loop
