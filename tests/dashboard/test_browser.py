@@ -8,6 +8,7 @@ it saves its screenshot there (docs/dashboard.png was made so), else under tmp_p
 """
 
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -53,7 +54,7 @@ def _wait_until_up(url: str, proc) -> None:
 
 @pytest.fixture
 def farm(redis_url, tmp_path):
-    """A dashboard, a scheduler and a worker on ``redis_url``: (base url, log folder)."""
+    """A dashboard, a scheduler and a worker on ``redis_url``: (base url, log folder, worker process)."""
     env = dict(os.environ, RAYFARM_REDIS=redis_url, RAYFARM_DASHBOARD_TOKEN=TOKEN,
                POCL_MAX_PTHREAD_COUNT="2", POCL_CPU_MAX_CU_COUNT="2")
     port = _free_port()
@@ -67,9 +68,10 @@ def farm(redis_url, tmp_path):
                                        stdout=log, stderr=subprocess.STDOUT), log))
     try:
         _wait_until_up(f"http://127.0.0.1:{port}/api/jobs", procs[0][0])
-        yield f"http://127.0.0.1:{port}", tmp_path
+        yield f"http://127.0.0.1:{port}", tmp_path, procs[2][0]
     finally:
         for proc, _ in procs:
+            proc.send_signal(signal.SIGCONT)  # a stopped worker would hold SIGTERM pending
             proc.terminate()
         for proc, log in procs:
             try:
@@ -82,9 +84,10 @@ def farm(redis_url, tmp_path):
 
 def test_a_running_job_in_the_browser(farm, redis_url, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api", reason="pip install playwright (no browser download)")
-    base, out = farm
-    # 60 frames of 24 tiles: far longer than the test, which cancels it
-    job_id = submit_job(redis_url, tmp_path, "watched", frames="1-60", width=96, height=64, samples=256)
+    base, out, worker = farm
+    # 60 frames of 24 tiles, about 40 s of one worker: it is stopped once frame 1 is written
+    # and a tile is leased, so the cancel below always meets a running job
+    job_id = submit_job(redis_url, tmp_path, "watched", frames="1-60", width=96, height=64, samples=1024)
     queue = q.FarmQueue(connect(redis_url))
 
     with sync_api.sync_playwright() as pw:
@@ -107,6 +110,7 @@ def test_a_running_job_in_the_browser(farm, redis_url, tmp_path):
         png = (out / "out" / "watched" / "frame_0001.png").read_bytes()
         assert urllib.request.urlopen(base + href).read() == png
         page.wait_for_selector('.tile[data-state="leased"]', timeout=WAIT_MS)  # a worker is on one now
+        worker.send_signal(signal.SIGSTOP)  # the job can no longer finish before it is cancelled
         shot = Path(os.environ.get("RAYFARM_DASHBOARD_SCREENSHOT") or tmp_path / "dashboard.png")
         page.screenshot(path=str(shot), full_page=False)
 
