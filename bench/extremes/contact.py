@@ -113,9 +113,8 @@ def kernel_variant(replacements):
 # The offset before this suite, as measurement-only edits: Waechter & Binder's fixed 2^-16
 # step below |p| = 1/32, and no share of the triangle's extent in the error magnitudes.
 FIXED_NEAR_ORIGIN = [
-    ("    float near = 0x1.0p-20f * fmax(fmax(p_abs.x, p_abs.y), p_abs.z);\n", ""),
-    ("    return select(p_i, p + (int_scale * 0x1.0p-23f * near) * n, fabs(p) < near);",
-     "    return select(p_i, p + (1.0f / 65536.0f) * n, fabs(p) < 1.0f / 32.0f);"),
+    ("F near = 0x1.0p-20f * fmax(fmax(p_abs.x, p_abs.y), p_abs.z);", "F near = 1.0f / 32.0f;"),
+    ("(p) + (RF_INT_SCALE * 0x1.0p-23f * (near)) * (n)", "(p) + (1.0f / 65536.0f) * (n)"),
 ]
 NO_EXTENT = [("#define RF_EXTENT_SHARE 0.125f", "#define RF_EXTENT_SHARE 0.0f")]
 # The same extent share for two-level hits (rf_scene_surface in instances.cl, outside this
@@ -133,8 +132,8 @@ def instance_extent_applied() -> bool:
 
 def offset_variant(factor: float) -> list:
     """Source edits scaling rf_offset_ray's gamma(64) and 256-ulp step by ``factor``."""
-    return [("dot(fabs(n), RF_GAMMA(64) * p_abs)", f"dot(fabs(n), RF_GAMMA({64 * factor!r}) * p_abs)"),
-            ("const float int_scale = 256.0f;", f"const float int_scale = {256 * factor!r}f;")]
+    return [("(RF_GAMMA(64) * p_abs.", f"(RF_GAMMA({64 * factor!r}) * p_abs."),
+            ("#define RF_INT_SCALE 256.0f", f"#define RF_INT_SCALE {256 * factor!r}f")]
 
 
 # ------------------------------------------------------------------ scenes

@@ -491,19 +491,56 @@ inline uint rf_closest(__global const float4* nodes, __global const float4* tris
  * correct crease"). */
 #define RF_EXTENT_SHARE 0.125f
 
-/* Hit point from barycentrics (more exact than o + t d), the magnitudes that
- * bound its rounding error and the watertight t of rays leaving it (above), and
- * the unit geometric normal facing the ray. */
+/* A point or vector of 16 lanes, x of every lane in one float16 (packet shading). */
+#if RF_PACKETS
+typedef struct {
+    float16 x, y, z;
+} rf_vec16;
+#endif
+
+/* Hit point from barycentrics (more exact than o + t d) and the magnitudes that bound
+ * its rounding error and the watertight t of rays leaving it (above); the unit
+ * geometric normal facing a ray of direction d. Written once, component by component,
+ * over a lane type F and its vector V (float3, or rf_vec16 for 16 hits at once), so
+ * that the packet kernel's shading in lanes equals the single-ray kernel's bit for bit.
+ * The normal is divided by its length rather than left to the builtin normalize,
+ * whose float3 and float16 forms need not round alike. */
+#define RF_DEFINE_SURFACE(POINT, NORMAL, F, V, MAKE)                                                          \
+    RF_INLINE V POINT(F u, F v, F w, V a, V b, V c, V* p_abs)                                                 \
+    {                                                                                                         \
+        V p = MAKE(u * a.x + v * b.x + w * c.x, u * a.y + v * b.y + w * c.y, u * a.z + v * b.z + w * c.z);    \
+        F ex = fmax(fmax(fabs(a.x - p.x), fabs(b.x - p.x)), fabs(c.x - p.x));                                 \
+        F ey = fmax(fmax(fabs(a.y - p.y), fabs(b.y - p.y)), fabs(c.y - p.y));                                 \
+        F ez = fmax(fmax(fabs(a.z - p.z), fabs(b.z - p.z)), fabs(c.z - p.z));                                 \
+        F share = RF_EXTENT_SHARE * fmax(fmax(ex, ey), ez);                                                   \
+        *p_abs = MAKE(fabs(u * a.x) + fabs(v * b.x) + fabs(w * c.x) + share,                                  \
+                      fabs(u * a.y) + fabs(v * b.y) + fabs(w * c.y) + share,                                  \
+                      fabs(u * a.z) + fabs(v * b.z) + fabs(w * c.z) + share);                                 \
+        return p;                                                                                             \
+    }                                                                                                         \
+    RF_INLINE V NORMAL(V a, V b, V c, V d)                                                                    \
+    {                                                                                                         \
+        F e1x = b.x - a.x, e1y = b.y - a.y, e1z = b.z - a.z;                                                  \
+        F e2x = c.x - a.x, e2y = c.y - a.y, e2z = c.z - a.z;                                                  \
+        F nx = e1y * e2z - e1z * e2y, ny = e1z * e2x - e1x * e2z, nz = e1x * e2y - e1y * e2x;                 \
+        F len = sqrt(nx * nx + ny * ny + nz * nz);                                                            \
+        F facing = (nx * d.x + ny * d.y + nz * d.z > 0.0f) ? -len : len; /* the sign that faces the ray */    \
+        return MAKE(nx / facing, ny / facing, nz / facing);                                                   \
+    }
+#define RF_MAKE_FLOAT3(x, y, z) ((float3)((x), (y), (z)))
+RF_DEFINE_SURFACE(rf_surface_point, rf_facing_normal, float, float3, RF_MAKE_FLOAT3)
+#if RF_PACKETS
+#define RF_MAKE_VEC16(x, y, z) ((rf_vec16){(x), (y), (z)})
+RF_DEFINE_SURFACE(rf_surface_point16, rf_facing_normal16, float16, rf_vec16, RF_MAKE_VEC16)
+#endif
+
+/* rf_surface_point and rf_facing_normal of triangle `leaf` at barycentrics uvw. */
 inline void rf_surface(__global const float4* tris, uint leaf, float3 uvw, float3 d,
                        float3* p, float3* p_abs, float3* n)
 {
     float3 v0 = tris[3u * leaf].xyz, v1 = tris[3u * leaf + 1u].xyz, v2 = tris[3u * leaf + 2u].xyz;
-    *p = uvw.x * v0 + uvw.y * v1 + uvw.z * v2;
-    float3 extent = fmax(fmax(fabs(v0 - *p), fabs(v1 - *p)), fabs(v2 - *p));
-    *p_abs = fabs(uvw.x * v0) + fabs(uvw.y * v1) + fabs(uvw.z * v2) +
-             (float3)(RF_EXTENT_SHARE * fmax(fmax(extent.x, extent.y), extent.z));
-    float3 ng = normalize(cross(v1 - v0, v2 - v0));
-    *n = dot(ng, d) > 0.0f ? -ng : ng;
+    *p = rf_surface_point(uvw.x, uvw.y, uvw.z, v0, v1, v2, p_abs);
+    *n = rf_facing_normal(v0, v1, v2, d);
 }
 
 /* Barycentrics of the closest hit, recomputed once after traversal. */

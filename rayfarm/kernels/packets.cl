@@ -68,6 +68,99 @@ RF_INLINE float rf_phmax(float16 v)
 RF_INLINE float rf_smin(float a, float b) { return a < b ? a : b; }
 RF_INLINE float rf_smax(float a, float b) { return a > b ? a : b; }
 
+/* Rays as lanes, for both packet walks: rf_packet_lanes holds 16 rays' origins and
+ * directions as the caller writes them, rf_any_packet_of does rf_make_ray's per-ray
+ * precomputation for all 16 in float16 lanes. Built from 16 rf_ray structs instead
+ * (scalar rf_make_ray per ray, then a gather), the setup was about half of the AO cost
+ * of a k = 1 Sibenik frame; in lanes the frame took 7 % less CPU time at 1 and at 2
+ * fibonacci samples (320x180, interleaved medians, 31.1 vs 33.5 ms and 43.4 vs 46.8 ms
+ * on a loaded AMD Zen 4, PoCL 3.1), bit-identical. */
+
+/* a or b per lane: b where m is set */
+RF_INLINE float16 rf_pblend(float a, float b, int16 m)
+{
+    return as_float16((as_int16((float16)(a)) & ~m) | (as_int16((float16)(b)) & m));
+}
+
+/* x0 where k0, x1 where k1, else x2 (one of three per lane) */
+RF_INLINE float16 rf_ppick(float16 x0, float16 x1, float16 x2, int16 k0, int16 k1)
+{
+    return as_float16((as_int16(x0) & k0) | (as_int16(x1) & k1) | (as_int16(x2) & ~(k0 | k1)));
+}
+
+typedef struct {
+    float16 ox, oy, oz, ix, iy, iz; /* origin, 1 / d */
+    float16 okx, oky, okz;          /* origin on each lane's sheared axes */
+    float16 sx, sy, sz, tmax;
+    int16 nx, ny, nz;               /* sign masks */
+    int16 kx0, kx1, ky0, ky1, kz0, kz1; /* lane's kx == 0, kx == 1, ... */
+} rf_any_packet_rays;
+
+/* rf_make_ray for 16 rays at once, from their origins and directions as lanes: the same
+ * operations lane by lane (1 / d, the sign masks, the largest axis kz, the swap of kx
+ * and ky where d[kz] < 0, the shear), so every lane holds exactly the values rf_make_ray
+ * gives that ray. Built in registers instead of gathered from 16 rf_ray structs: the
+ * gather and the scalar divisions were half of an AO packet's setup. */
+RF_INLINE rf_any_packet_rays rf_any_packet_of(float16 ox, float16 oy, float16 oz, float16 dx, float16 dy,
+                                              float16 dz, float16 tmax)
+{
+    rf_any_packet_rays p;
+    p.ox = ox; p.oy = oy; p.oz = oz;
+    p.ix = (float16)(1.0f) / dx; p.iy = (float16)(1.0f) / dy; p.iz = (float16)(1.0f) / dz;
+    p.nx = as_int16(dx) >> 31; p.ny = as_int16(dy) >> 31; p.nz = as_int16(dz) >> 31; /* signbit */
+    float16 ax = as_float16(as_int16(dx) & 0x7fffffff), ay = as_float16(as_int16(dy) & 0x7fffffff),
+            az = as_float16(as_int16(dz) & 0x7fffffff);
+    int16 xy = ax >= ay, xz = ax >= az, yz = ay >= az;
+    int16 z0 = xy & xz, z1 = ~xy & yz, z2 = ~(z0 | z1); /* kz, as rf_make_ray's ternaries */
+    int16 flip = rf_ppick(dx, dy, dz, z0, z1) < 0.0f;   /* kx and ky swapped */
+    /* unswapped (kx, ky) = (1, 2), (2, 0), (0, 1) for kz = 0, 1, 2 */
+    p.kx0 = (z2 & ~flip) | (z1 & flip); p.kx1 = (z0 & ~flip) | (z2 & flip);
+    p.ky0 = (z1 & ~flip) | (z2 & flip); p.ky1 = (z2 & ~flip) | (z0 & flip);
+    p.kz0 = z0; p.kz1 = z1;
+    float16 dkz = rf_ppick(dx, dy, dz, z0, z1);
+    p.sx = rf_ppick(dx, dy, dz, p.kx0, p.kx1) / dkz;
+    p.sy = rf_ppick(dx, dy, dz, p.ky0, p.ky1) / dkz;
+    p.sz = (float16)(1.0f) / dkz;
+    p.okx = rf_ppick(ox, oy, oz, p.kx0, p.kx1);
+    p.oky = rf_ppick(ox, oy, oz, p.ky0, p.ky1);
+    p.okz = rf_ppick(ox, oy, oz, z0, z1);
+    p.tmax = tmax;
+    return p;
+}
+
+/* 16 rays' origins and directions, lane by lane: x of every lane, then y, then z. The
+ * packet walk builds a lane's rf_ray from it only where it finishes that ray alone. */
+typedef struct {
+    float o[3 * RF_PACKET];
+    float d[3 * RF_PACKET];
+    float tmax[RF_PACKET];
+} rf_packet_lanes;
+
+/* Lane l's origin and tmax, its direction to be stored by the caller. */
+RF_INLINE void rf_lanes_set_origin(rf_packet_lanes* lanes, uint l, float3 o, float tmax)
+{
+    lanes->o[l] = o.x; lanes->o[RF_PACKET + l] = o.y; lanes->o[2 * RF_PACKET + l] = o.z;
+    lanes->tmax[l] = tmax;
+}
+
+RF_INLINE void rf_lanes_set(rf_packet_lanes* lanes, uint l, float3 o, float3 d, float tmax)
+{
+    rf_lanes_set_origin(lanes, l, o, tmax);
+    lanes->d[l] = d.x; lanes->d[RF_PACKET + l] = d.y; lanes->d[2 * RF_PACKET + l] = d.z;
+}
+
+RF_INLINE rf_any_packet_rays rf_any_packet_of_lanes(const rf_packet_lanes* lanes)
+{
+    return rf_any_packet_of(vload16(0, lanes->o), vload16(1, lanes->o), vload16(2, lanes->o), vload16(0, lanes->d),
+                            vload16(1, lanes->d), vload16(2, lanes->d), vload16(0, lanes->tmax));
+}
+
+RF_INLINE rf_ray rf_lane_ray(const rf_packet_lanes* lanes, uint l)
+{
+    return rf_make_ray((float3)(lanes->o[l], lanes->o[RF_PACKET + l], lanes->o[2 * RF_PACKET + l]),
+                       (float3)(lanes->d[l], lanes->d[RF_PACKET + l], lanes->d[2 * RF_PACKET + l]));
+}
+
 /* A packet's rays as lanes; signs and permutation are shared by all lanes. */
 typedef struct {
     float16 ox, oy, oz, ix, iy, iz; /* origin, 1 / d */
@@ -80,30 +173,37 @@ typedef struct {
     (float16)(rays[0].f, rays[1].f, rays[2].f, rays[3].f, rays[4].f, rays[5].f, rays[6].f, rays[7].f, rays[8].f,    \
               rays[9].f, rays[10].f, rays[11].f, rays[12].f, rays[13].f, rays[14].f, rays[15].f)
 
-/* Whether the rays of `live` share direction signs and permutation with rays[first]
- * (the packet test's need). */
-RF_INLINE int rf_packet_uniform(const rf_ray* rays, uint live, uint first)
+/* The lane of bit `first` of a lane mask, as 0 or 1. */
+RF_INLINE int rf_mask_bit(int16 m, uint first)
 {
-    const rf_ray* a = &rays[first];
+    return (int)((rf_pbits(m) >> first) & 1u);
+}
+
+/* Whether the rays of `live` share direction signs and watertight permutation (the
+ * packet test's need): each mask is set on all of them or on none. */
+RF_INLINE int rf_packet_uniform(const rf_any_packet_rays* r, uint live)
+{
+    int16 masks[9] = {r->nx, r->ny, r->nz, r->kx0, r->kx1, r->ky0, r->ky1, r->kz0, r->kz1};
     int same = 1;
-    for (uint l = 0u; l < RF_PACKET; ++l)
-        if (live & (1u << l))
-            same &= (rays[l].perm == a->perm) & (rays[l].neg.x == a->neg.x) & (rays[l].neg.y == a->neg.y) &
-                    (rays[l].neg.z == a->neg.z);
+    for (uint i = 0u; i < 9u; ++i) {
+        uint bits = rf_pbits(masks[i]) & live;
+        same &= (bits == 0u) | (bits == live);
+    }
     return same;
 }
 
-RF_INLINE rf_packet rf_make_packet(const rf_ray* rays, uint first)
+/* The packet of uniform rays r (rf_packet_uniform), signs and axes those of lane `first`. */
+RF_INLINE rf_packet rf_make_packet(const rf_any_packet_rays* r, uint first)
 {
     rf_packet p;
-    p.ox = RF_PLANES(rays, o.x); p.oy = RF_PLANES(rays, o.y); p.oz = RF_PLANES(rays, o.z);
-    p.ix = RF_PLANES(rays, inv_d.x); p.iy = RF_PLANES(rays, inv_d.y); p.iz = RF_PLANES(rays, inv_d.z);
-    p.sx = RF_PLANES(rays, sx); p.sy = RF_PLANES(rays, sy); p.sz = RF_PLANES(rays, sz);
-    p.nx = rays[first].neg.x; p.ny = rays[first].neg.y; p.nz = rays[first].neg.z;
-    p.kx = rays[first].kx; p.ky = rays[first].ky; p.kz = rays[first].kz;
-    p.okx = p.kx == 0 ? p.ox : (p.kx == 1 ? p.oy : p.oz);
-    p.oky = p.ky == 0 ? p.ox : (p.ky == 1 ? p.oy : p.oz);
-    p.okz = p.kz == 0 ? p.ox : (p.kz == 1 ? p.oy : p.oz);
+    p.ox = r->ox; p.oy = r->oy; p.oz = r->oz;
+    p.ix = r->ix; p.iy = r->iy; p.iz = r->iz;
+    p.sx = r->sx; p.sy = r->sy; p.sz = r->sz;
+    p.okx = r->okx; p.oky = r->oky; p.okz = r->okz;
+    p.nx = rf_mask_bit(r->nx, first); p.ny = rf_mask_bit(r->ny, first); p.nz = rf_mask_bit(r->nz, first);
+    p.kx = rf_mask_bit(r->kx0, first) ? 0 : (rf_mask_bit(r->kx1, first) ? 1 : 2);
+    p.ky = rf_mask_bit(r->ky0, first) ? 0 : (rf_mask_bit(r->ky1, first) ? 1 : 2);
+    p.kz = rf_mask_bit(r->kz0, first) ? 0 : (rf_mask_bit(r->kz1, first) ? 1 : 2);
     return p;
 }
 
@@ -195,9 +295,10 @@ RF_INLINE void rf_packet_push(uint* stack, uint* stack_lanes, float* stack_t, ui
     *sp += 1u;
 }
 
-/* Closest hits of the rays of `live` (bit l: rays[l] is a ray): best_t[l] (keys,
- * INFINITY on a miss) and best_leaf[l] (RF_NO_HIT), as rf_closest_wide gives them. */
-inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const rf_ray* rays, uint live,
+/* Closest hits of the rays of `live` (bit l: lane l of `rays` is a ray; their tmax is
+ * not read): best_t[l] (keys, INFINITY on a miss) and best_leaf[l] (RF_NO_HIT), as
+ * rf_closest_wide gives them. */
+inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const rf_packet_lanes* rays, uint live,
                               float* best_t, uint* best_leaf)
 {
     for (uint l = 0u; l < RF_PACKET; ++l) {
@@ -207,13 +308,16 @@ inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const 
     if (live == 0u)
         return;
     uint first = 31u - clz(live & (0u - live)); /* the lowest live lane */
-    if (!rf_packet_uniform(rays, live, first)) {
+    rf_any_packet_rays r = rf_any_packet_of_lanes(rays);
+    if (!rf_packet_uniform(&r, live)) {
         for (uint l = 0u; l < RF_PACKET; ++l)
-            if (live & (1u << l))
-                rf_closest_wide_from(nodes, n_nodes, &rays[l], 0u, &best_t[l], &best_leaf[l]);
+            if (live & (1u << l)) {
+                rf_ray ray = rf_lane_ray(rays, l);
+                rf_closest_wide_from(nodes, n_nodes, &ray, 0u, &best_t[l], &best_leaf[l]);
+            }
         return;
     }
-    rf_packet p = rf_make_packet(rays, first);
+    rf_packet p = rf_make_packet(&r, first);
     __global const float4* blocks = nodes + n_nodes * RF_WIDE_NODE_FLOAT4S;
     uint stack[RF_STACK_SIZE];
     uint stack_lanes[RF_STACK_SIZE];
@@ -227,8 +331,10 @@ inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const 
             vstore16(bt, 0, best_t);
             vstore16(bl, 0, best_leaf);
             for (uint l = 0u; l < RF_PACKET; ++l)
-                if (lanes & (1u << l))
-                    rf_closest_wide_from(nodes, n_nodes, &rays[l], cur, &best_t[l], &best_leaf[l]);
+                if (lanes & (1u << l)) {
+                    rf_ray ray = rf_lane_ray(rays, l);
+                    rf_closest_wide_from(nodes, n_nodes, &ray, cur, &best_t[l], &best_leaf[l]);
+                }
             bt = vload16(0, best_t);
             bl = vload16(0, best_leaf);
             worst = rf_phmax(bt);
@@ -276,98 +382,7 @@ inline void rf_closest_packet(__global const float4* nodes, uint n_nodes, const 
  * with bit blends instead of once per packet. A ray leaves the packet once occluded;
  * a node left with fewer than RF_PACKET_SINGLE_BELOW rays is finished ray by ray
  * (rf_any_hit_wide_from). Children in lane order, as the single-ray any hit.
- *
- * The caller hands the rays over as lanes (rf_packet_lanes: origins, directions, tmax),
- * and the per-ray precomputation is done in float16 lanes (rf_any_packet_of). Built
- * from 16 rf_ray structs instead (scalar rf_make_ray per ray, then a gather), the
- * setup was about half of the AO cost of a k = 1 Sibenik frame; in lanes the frame took
- * 7 % less CPU time at 1 and at 2 fibonacci samples (320x180, interleaved medians,
- * 31.1 vs 33.5 ms and 43.4 vs 46.8 ms on a loaded AMD Zen 4, PoCL 3.1), bit-identical. */
-
-/* a or b per lane: b where m is set */
-RF_INLINE float16 rf_pblend(float a, float b, int16 m)
-{
-    return as_float16((as_int16((float16)(a)) & ~m) | (as_int16((float16)(b)) & m));
-}
-
-/* x0 where k0, x1 where k1, else x2 (one of three per lane) */
-RF_INLINE float16 rf_ppick(float16 x0, float16 x1, float16 x2, int16 k0, int16 k1)
-{
-    return as_float16((as_int16(x0) & k0) | (as_int16(x1) & k1) | (as_int16(x2) & ~(k0 | k1)));
-}
-
-typedef struct {
-    float16 ox, oy, oz, ix, iy, iz; /* origin, 1 / d */
-    float16 okx, oky, okz;          /* origin on each lane's sheared axes */
-    float16 sx, sy, sz, tmax;
-    int16 nx, ny, nz;               /* sign masks */
-    int16 kx0, kx1, ky0, ky1, kz0, kz1; /* lane's kx == 0, kx == 1, ... */
-} rf_any_packet_rays;
-
-/* rf_make_ray for 16 rays at once, from their origins and directions as lanes: the same
- * operations lane by lane (1 / d, the sign masks, the largest axis kz, the swap of kx
- * and ky where d[kz] < 0, the shear), so every lane holds exactly the values rf_make_ray
- * gives that ray. Built in registers instead of gathered from 16 rf_ray structs: the
- * gather and the scalar divisions were half of an AO packet's setup. */
-RF_INLINE rf_any_packet_rays rf_any_packet_of(float16 ox, float16 oy, float16 oz, float16 dx, float16 dy,
-                                              float16 dz, float16 tmax)
-{
-    rf_any_packet_rays p;
-    p.ox = ox; p.oy = oy; p.oz = oz;
-    p.ix = (float16)(1.0f) / dx; p.iy = (float16)(1.0f) / dy; p.iz = (float16)(1.0f) / dz;
-    p.nx = as_int16(dx) >> 31; p.ny = as_int16(dy) >> 31; p.nz = as_int16(dz) >> 31; /* signbit */
-    float16 ax = as_float16(as_int16(dx) & 0x7fffffff), ay = as_float16(as_int16(dy) & 0x7fffffff),
-            az = as_float16(as_int16(dz) & 0x7fffffff);
-    int16 xy = ax >= ay, xz = ax >= az, yz = ay >= az;
-    int16 z0 = xy & xz, z1 = ~xy & yz, z2 = ~(z0 | z1); /* kz, as rf_make_ray's ternaries */
-    int16 flip = rf_ppick(dx, dy, dz, z0, z1) < 0.0f;   /* kx and ky swapped */
-    /* unswapped (kx, ky) = (1, 2), (2, 0), (0, 1) for kz = 0, 1, 2 */
-    p.kx0 = (z2 & ~flip) | (z1 & flip); p.kx1 = (z0 & ~flip) | (z2 & flip);
-    p.ky0 = (z1 & ~flip) | (z2 & flip); p.ky1 = (z2 & ~flip) | (z0 & flip);
-    p.kz0 = z0; p.kz1 = z1;
-    float16 dkz = rf_ppick(dx, dy, dz, z0, z1);
-    p.sx = rf_ppick(dx, dy, dz, p.kx0, p.kx1) / dkz;
-    p.sy = rf_ppick(dx, dy, dz, p.ky0, p.ky1) / dkz;
-    p.sz = (float16)(1.0f) / dkz;
-    p.okx = rf_ppick(ox, oy, oz, p.kx0, p.kx1);
-    p.oky = rf_ppick(ox, oy, oz, p.ky0, p.ky1);
-    p.okz = rf_ppick(ox, oy, oz, z0, z1);
-    p.tmax = tmax;
-    return p;
-}
-
-/* 16 rays' origins and directions, lane by lane: x of every lane, then y, then z. The
- * packet walk builds a lane's rf_ray from it only where it finishes that ray alone. */
-typedef struct {
-    float o[3 * RF_PACKET];
-    float d[3 * RF_PACKET];
-    float tmax[RF_PACKET];
-} rf_packet_lanes;
-
-/* Lane l's origin and tmax, its direction to be stored by the caller. */
-RF_INLINE void rf_lanes_set_origin(rf_packet_lanes* lanes, uint l, float3 o, float tmax)
-{
-    lanes->o[l] = o.x; lanes->o[RF_PACKET + l] = o.y; lanes->o[2 * RF_PACKET + l] = o.z;
-    lanes->tmax[l] = tmax;
-}
-
-RF_INLINE void rf_lanes_set(rf_packet_lanes* lanes, uint l, float3 o, float3 d, float tmax)
-{
-    rf_lanes_set_origin(lanes, l, o, tmax);
-    lanes->d[l] = d.x; lanes->d[RF_PACKET + l] = d.y; lanes->d[2 * RF_PACKET + l] = d.z;
-}
-
-RF_INLINE rf_any_packet_rays rf_any_packet_of_lanes(const rf_packet_lanes* lanes)
-{
-    return rf_any_packet_of(vload16(0, lanes->o), vload16(1, lanes->o), vload16(2, lanes->o), vload16(0, lanes->d),
-                            vload16(1, lanes->d), vload16(2, lanes->d), vload16(0, lanes->tmax));
-}
-
-RF_INLINE rf_ray rf_lane_ray(const rf_packet_lanes* lanes, uint l)
-{
-    return rf_make_ray((float3)(lanes->o[l], lanes->o[RF_PACKET + l], lanes->o[2 * RF_PACKET + l]),
-                       (float3)(lanes->d[l], lanes->d[RF_PACKET + l], lanes->d[2 * RF_PACKET + l]));
-}
+ * The caller hands the rays over as lanes (rf_packet_lanes: origins, directions, tmax). */
 
 /* One box (lo, hi per axis) against every lane within its tmax: rf_slab_t per lane. */
 RF_INLINE int16 rf_any_packet_slab(float lx, float hx, float ly, float hy, float lz, float hz,

@@ -33,14 +33,29 @@ inline float2 rf_subpixel_offset(uint key)
 #endif
 }
 
-/* Primary ray through point `at` of subpixel (X, Y) of a (WS x HS) subpixel frame. */
+/* Primary ray direction through point (ax, ay) of subpixel (X, Y) of a (WS x HS)
+ * subpixel frame; over a lane type, as RF_DEFINE_SURFACE, so that the packet kernel's
+ * rays in lanes are the single-ray kernel's (divided by the length, not normalize). */
+#define RF_DEFINE_CAMERA_DIR(NAME, F, V, MAKE)                                                               \
+    RF_INLINE V NAME(float4 cam_f, float4 cam_r, float4 cam_u, F X, F Y, uint WS, uint HS, F ax, F ay)       \
+    {                                                                                                        \
+        F s = (X + ax) / (float)WS;                                                                          \
+        F t = (Y + ay) / (float)HS;                                                                          \
+        F a = 2.0f * s - 1.0f, b = 1.0f - 2.0f * t;                                                          \
+        F x = cam_f.x + a * cam_r.x + b * cam_u.x, y = cam_f.y + a * cam_r.y + b * cam_u.y,                  \
+          z = cam_f.z + a * cam_r.z + b * cam_u.z;                                                           \
+        F len = sqrt(x * x + y * y + z * z);                                                                 \
+        return MAKE(x / len, y / len, z / len);                                                              \
+    }
+RF_DEFINE_CAMERA_DIR(rf_camera_dir_of, float, float3, RF_MAKE_FLOAT3)
+#if RF_PACKETS
+RF_DEFINE_CAMERA_DIR(rf_camera_dir16, float16, rf_vec16, RF_MAKE_VEC16)
+#endif
+
 inline float3 rf_camera_dir(float4 cam_f, float4 cam_r, float4 cam_u, uint X, uint Y, uint WS, uint HS,
                             float2 at)
 {
-    float s = ((float)X + at.x) / (float)WS;
-    float t = ((float)Y + at.y) / (float)HS;
-    float3 d = cam_f.xyz + (2.0f * s - 1.0f) * cam_r.xyz + (1.0f - 2.0f * t) * cam_u.xyz;
-    return normalize(d);
+    return rf_camera_dir_of(cam_f, cam_r, cam_u, (float)X, (float)Y, WS, HS, at.x, at.y);
 }
 
 /* The key of subpixel (X, Y) at supersampling k. */
@@ -86,18 +101,27 @@ inline uint rf_subpixel_key(uint seed, uint frame, uint X, uint Y, uint k)
  *    not with p_abs: p_abs carries gamma(8) of the triangle's extent, and on the analytic
  *    ceiling (a 2000-wide floor under a plane at h = R/2) that step biased AO by 0.0045
  *    (10 standard errors). */
-inline float3 rf_offset_ray(float3 p, float3 p_abs, float3 n, float3 d)
-{
-    float dist = dot(fabs(n), RF_GAMMA(64) * p_abs);
-    float3 p_mag = fabs(p);
-    float back = RF_GAMMA(64) * fmax(fmax(p_mag.x, p_mag.y), p_mag.z);
-    p = p + dist * n - back * d;
-    const float int_scale = 256.0f;
-    float near = 0x1.0p-20f * fmax(fmax(p_abs.x, p_abs.y), p_abs.z);
-    int3 of_i = convert_int3(int_scale * n);
-    float3 p_i = as_float3(as_int3(p) + select(of_i, -of_i, p < 0.0f));
-    return select(p_i, p + (int_scale * 0x1.0p-23f * near) * n, fabs(p) < near);
-}
+/* Written once over a lane type (rf_offset_ray, and rf_offset_ray16 for the packet
+ * kernel's shading in lanes), component by component, as RF_DEFINE_SURFACE. */
+#define RF_INT_SCALE 256.0f
+#define RF_OFFSET_AXIS(F, AS_I, AS_F, TO_I, p, n, near)                                                      \
+    (fabs(p) < (near) ? (p) + (RF_INT_SCALE * 0x1.0p-23f * (near)) * (n)                                     \
+                      : AS_F(AS_I(p) + ((p) < 0.0f ? -TO_I(RF_INT_SCALE * (n)) : TO_I(RF_INT_SCALE * (n)))))
+#define RF_DEFINE_OFFSET_RAY(NAME, F, V, MAKE, AS_I, AS_F, TO_I)                                             \
+    RF_INLINE V NAME(V p, V p_abs, V n, V d)                                                                 \
+    {                                                                                                        \
+        F dist = fabs(n.x) * (RF_GAMMA(64) * p_abs.x) + fabs(n.y) * (RF_GAMMA(64) * p_abs.y) +               \
+                 fabs(n.z) * (RF_GAMMA(64) * p_abs.z);                                                       \
+        F back = RF_GAMMA(64) * fmax(fmax(fabs(p.x), fabs(p.y)), fabs(p.z));                                 \
+        F x = p.x + dist * n.x - back * d.x, y = p.y + dist * n.y - back * d.y, z = p.z + dist * n.z - back * d.z; \
+        F near = 0x1.0p-20f * fmax(fmax(p_abs.x, p_abs.y), p_abs.z);                                         \
+        return MAKE(RF_OFFSET_AXIS(F, AS_I, AS_F, TO_I, x, n.x, near), RF_OFFSET_AXIS(F, AS_I, AS_F, TO_I, y, n.y, near), \
+                    RF_OFFSET_AXIS(F, AS_I, AS_F, TO_I, z, n.z, near));                                      \
+    }
+RF_DEFINE_OFFSET_RAY(rf_offset_ray, float, float3, RF_MAKE_FLOAT3, as_int, as_float, convert_int)
+#if RF_PACKETS
+RF_DEFINE_OFFSET_RAY(rf_offset_ray16, float16, rf_vec16, RF_MAKE_VEC16, as_int16, as_float16, convert_int16)
+#endif
 
 inline float rf_ao_tmax(float radius)
 {
@@ -348,48 +372,142 @@ RF_INLINE uint rf_block_subpixel(uint i0, uint j0, uint ws, uint l)
     return (j0 + (l >> 2u)) * ws + i0 + (l & 3u);
 }
 
+/* A packet's primary hits shaded in lanes, x of every lane first: the hit point p, the AO
+ * origin, the unit normal facing the ray and its tangent frame (b1, b2). */
+typedef struct {
+    float p[3 * RF_PACKET], origin[3 * RF_PACKET], n[3 * RF_PACKET], b1[3 * RF_PACKET], b2[3 * RF_PACKET];
+} rf_hit_lanes;
+
+RF_INLINE rf_vec16 rf_vec16_load(const float* x) { return (rf_vec16){vload16(0, x), vload16(1, x), vload16(2, x)}; }
+
+RF_INLINE void rf_vec16_store(rf_vec16 v, float* x)
+{
+    vstore16(v.x, 0, x);
+    vstore16(v.y, 1, x);
+    vstore16(v.z, 2, x);
+}
+
+/* rf_primary_shade's geometry for the hit lanes `hits` of a packet (leaf[l] the closest
+ * hit of rays[l]) at once: rf_hit_uvw's barycentrics (rf_triangle's arithmetic on each
+ * lane's own triangle and watertight permutation), then rf_surface_point,
+ * rf_facing_normal, rf_offset_ray and rf_tangent_frame in their 16-lane forms. Lanes
+ * outside `hits` compute a hit lane's values and are not read. Scalar, this was a
+ * quarter of a one-sample Cornell box frame. */
+RF_INLINE void rf_shade_lanes(__global const float4* tris, const rf_packet_lanes* rays, const uint* leaf, uint hits,
+                              rf_hit_lanes* out)
+{
+    uint any = 31u - clz(hits & (0u - hits));
+    float v[9 * RF_PACKET];
+    for (uint l = 0u; l < RF_PACKET; ++l) {
+        __global const float4* t = tris + 3u * leaf[(hits & (1u << l)) ? l : any];
+        for (uint c = 0u; c < 3u; ++c) {
+            float4 corner = t[c];
+            v[(3u * c) * RF_PACKET + l] = corner.x;
+            v[(3u * c + 1u) * RF_PACKET + l] = corner.y;
+            v[(3u * c + 2u) * RF_PACKET + l] = corner.z;
+        }
+    }
+    rf_vec16 a = rf_vec16_load(v), b = rf_vec16_load(v + 3 * RF_PACKET), c = rf_vec16_load(v + 6 * RF_PACKET);
+    rf_vec16 d = rf_vec16_load(rays->d);
+    rf_any_packet_rays r = rf_any_packet_of(vload16(0, rays->o), vload16(1, rays->o), vload16(2, rays->o), d.x, d.y,
+                                            d.z, (float16)(INFINITY));
+    /* rf_triangle: sheared corners relative to the origin, edge functions, t */
+    float16 Az = rf_ppick(a.x, a.y, a.z, r.kz0, r.kz1) - r.okz;
+    float16 Bz = rf_ppick(b.x, b.y, b.z, r.kz0, r.kz1) - r.okz;
+    float16 Cz = rf_ppick(c.x, c.y, c.z, r.kz0, r.kz1) - r.okz;
+    float16 Xa = (rf_ppick(a.x, a.y, a.z, r.kx0, r.kx1) - r.okx) - r.sx * Az;
+    float16 Ya = (rf_ppick(a.x, a.y, a.z, r.ky0, r.ky1) - r.oky) - r.sy * Az;
+    float16 Xb = (rf_ppick(b.x, b.y, b.z, r.kx0, r.kx1) - r.okx) - r.sx * Bz;
+    float16 Yb = (rf_ppick(b.x, b.y, b.z, r.ky0, r.ky1) - r.oky) - r.sy * Bz;
+    float16 Xc = (rf_ppick(c.x, c.y, c.z, r.kx0, r.kx1) - r.okx) - r.sx * Cz;
+    float16 Yc = (rf_ppick(c.x, c.y, c.z, r.ky0, r.ky1) - r.oky) - r.sy * Cz;
+    float16 t;
+    int16 ok = rf_packet_sheared(Az, Bz, Cz, Xa, Ya, Xb, Yb, Xc, Yc, r.sz, r.tmax, &t);
+    float16 U = Xc * Yb - Yc * Xb, V = Xa * Yc - Ya * Xc, W = Xb * Ya - Yb * Xa;
+    float16 det = U + V + W;
+    float16 third = (float16)(1.0f / 3.0f); /* rf_hit_uvw's value where rf_triangle misses */
+    float16 u = ok ? U / det : third, vv = ok ? V / det : third, w = ok ? W / det : third;
+    rf_vec16 p_abs;
+    rf_vec16 p = rf_surface_point16(u, vv, w, a, b, c, &p_abs);
+    rf_vec16 n = rf_facing_normal16(a, b, c, d);
+    rf_vec16 b1, b2;
+    rf_tangent_frame16(n, &b1, &b2);
+    rf_vec16_store(p, out->p);
+    rf_vec16_store(rf_offset_ray16(p, p_abs, n, d), out->origin);
+    rf_vec16_store(n, out->n);
+    rf_vec16_store(b1, out->b1);
+    rf_vec16_store(b2, out->b2);
+}
+
+RF_INLINE float3 rf_lane3(const float* x, uint l) { return (float3)(x[l], x[RF_PACKET + l], x[2 * RF_PACKET + l]); }
+
 /* One 4 x 4 block of subpixels per work-item (global size ceil(ws / 4), ceil(hs / 4)):
- * the 16 primary rays as one packet (packets.cl), each subpixel's shading, then the AO
- * rays of the block's hits 16 at a time. The same values as one subpixel per
- * work-item, bit for bit: every ray is the one rf_ambient_occlusion traces, its answer
- * is exact, and each sum adds its samples in the same order. */
+ * the 16 primary rays as one packet (packets.cl), their shading, then the AO rays of the
+ * block's hits 16 at a time. The same values as one subpixel per work-item, bit for
+ * bit: every ray is the one rf_ambient_occlusion traces, its answer is exact, and each
+ * sum adds its samples in the same order. The primary rays and the shading are made in
+ * float16 lanes from the single-ray kernel's own macros (rf_camera_dir16,
+ * rf_shade_lanes): made per subpixel, they were a third of a one-sample Cornell box
+ * frame's CPU time and a fifth of Sibenik's (in lanes: -32 % and -18 %, 320x240 and
+ * 320x180, k = 1, interleaved medians on a loaded AMD Zen 4, PoCL 3.1). */
 __kernel void render_tile(RF_RENDER_TILE_PARAMS)
 {
     uint i0 = get_global_id(0) * 4u, j0 = get_global_id(1) * 4u;
     if (i0 >= ws || j0 >= hs)
         return;
-    rf_ray rays[RF_PACKET];
-    uint keys[RF_PACKET];
+    /* the 16 primary rays in lanes (rf_primary_ray's arithmetic) */
+    uint keys[RF_PACKET], xs[RF_PACKET], ys[RF_PACKET];
     uint live = 0u;
     for (uint l = 0u; l < RF_PACKET; ++l) {
         uint i = min(i0 + (l & 3u), ws - 1u), j = min(j0 + (l >> 2u), hs - 1u);
         if (i0 + (l & 3u) < ws && j0 + (l >> 2u) < hs)
             live |= 1u << l;
-        keys[l] = rf_subpixel_key(seed, frame, x0s + i, y0s + j, k);
-        rays[l] = rf_primary_ray(cam_o, cam_f, cam_r, cam_u, x0s + i, y0s + j, WS, HS, keys[l]);
+        xs[l] = x0s + i;
+        ys[l] = y0s + j;
+        keys[l] = rf_subpixel_key(seed, frame, xs[l], ys[l], k);
     }
+#if RF_PIXEL_JITTER
+    uint16 key16 = vload16(0, keys);
+    float16 ax = rf_uniform16(key16, (uint16)(RF_JITTER_SAMPLE), 0u), ay = rf_uniform16(key16, (uint16)(RF_JITTER_SAMPLE), 1u);
+#else
+    float16 ax = (float16)(0.5f), ay = (float16)(0.5f);
+#endif
+    rf_packet_lanes rays;
+    rf_vec16_store(rf_camera_dir16(cam_f, cam_r, cam_u, convert_float16(vload16(0, xs)), convert_float16(vload16(0, ys)),
+                                   WS, HS, ax, ay), rays.d);
+    rf_vec16_store((rf_vec16){(float16)(cam_o.x), (float16)(cam_o.y), (float16)(cam_o.z)}, rays.o);
     float best_t[RF_PACKET];
     uint best_leaf[RF_PACKET];
-    rf_closest_packet(nodes, n_nodes, rays, live, best_t, best_leaf);
-    /* shade; the subpixels that hit are listed for their AO */
+    rf_closest_packet(nodes, n_nodes, &rays, live, best_t, best_leaf);
+    /* shade, the hits in lanes; the subpixels that hit are listed for their AO */
+    uint hits = 0u;
+    for (uint l = 0u; l < RF_PACKET; ++l)
+        if ((live & (1u << l)) && best_leaf[l] != RF_NO_HIT)
+            hits |= 1u << l;
+    rf_hit_lanes shaded;
+    if (hits)
+        rf_shade_lanes(tris, &rays, best_leaf, hits, &shaded);
     uint hit_lane[RF_PACKET];
-    float3 hit_o[RF_PACKET], hit_n[RF_PACKET], hit_b1[RF_PACKET], hit_b2[RF_PACKET];
     float4 hit_colour[RF_PACKET];
     uint n_hit = 0u;
     for (uint l = 0u; l < RF_PACKET; ++l) {
         if (!(live & (1u << l)))
             continue;
         uint idx = rf_block_subpixel(i0, j0, ws, l);
-        float4 origin, normal, colour;
-        if (!rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &rays[l], best_leaf[l], 0u, grey,
-                              background, &origin, &normal, &colour RF_AOV_TO(idx, 1))) {
+        rf_ray ray = rf_lane_ray(&rays, l); /* read by textures only: dropped by the compiler elsewhere */
+        if (!(hits & (1u << l))) {
+            float4 origin, normal, colour;
+            rf_primary_shade(RF_SCENE_ARGS, RF_SURFACE_ARGS, cam_o, cam_f, &ray, RF_NO_HIT, 0u, grey, background,
+                             &origin, &normal, &colour RF_AOV_TO(idx, 1));
             rf_store_subpixel(idx, 0, colour, 0.0f, background, out, hit RF_AOV_FORWARD);
             continue;
         }
+        float4 colour = (float4)(rf_surface_albedo(RF_SCENE_ARGS, RF_SURFACE_ARGS, 0u, best_leaf[l], &ray, grey), 1.0f);
+#if RF_AOV_FLOATS > 0
+        rf_store_hit_aovs(RF_SCENE_ARGS, aov + idx * RF_AOV_FLOATS, cam_o, cam_f, aov_origin, rf_lane3(shaded.p, l),
+                          rf_lane3(shaded.n, l), colour.xyz, 0u);
+#endif
         hit_lane[n_hit] = l;
-        hit_o[n_hit] = origin.xyz;
-        hit_n[n_hit] = normal.xyz;
-        rf_tangent_frame(normal.xyz, &hit_b1[n_hit], &hit_b2[n_hit]);
         hit_colour[n_hit] = colour;
         ++n_hit;
     }
@@ -409,15 +527,16 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
         for (uint l = 0u; l < RF_PACKET; ++l) {
             /* lanes past the last pair repeat it, outside in_packet */
             sample[l] = i;
-            key[l] = keys[hit_lane[h]];
+            uint lane = hit_lane[h];
+            key[l] = keys[lane];
             owner[l] = h;
-            float3 axes[3] = {hit_b1[h], hit_b2[h], hit_n[h]};
+            const float* axes[3] = {shaded.b1, shaded.b2, shaded.n};
             for (uint a = 0u; a < 3u; ++a) {
-                frame[(3u * a) * RF_PACKET + l] = axes[a].x;
-                frame[(3u * a + 1u) * RF_PACKET + l] = axes[a].y;
-                frame[(3u * a + 2u) * RF_PACKET + l] = axes[a].z;
+                frame[(3u * a) * RF_PACKET + l] = axes[a][lane];
+                frame[(3u * a + 1u) * RF_PACKET + l] = axes[a][RF_PACKET + lane];
+                frame[(3u * a + 2u) * RF_PACKET + l] = axes[a][2 * RF_PACKET + lane];
             }
-            rf_lanes_set_origin(&lanes, l, hit_o[h], tmax);
+            rf_lanes_set_origin(&lanes, l, rf_lane3(shaded.origin, lane), tmax);
             if (c + l < total) {
                 in_packet |= 1u << l;
                 if (c + l + 1u < total && ++i == n_samples) {
@@ -551,17 +670,17 @@ __kernel void closest_hit_packets(RF_SCENE_PARAMS, __global const float4* origin
     uint base = get_global_id(0) * RF_PACKET;
     if (base >= n_rays)
         return;
-    rf_ray rays[RF_PACKET];
+    rf_packet_lanes rays;
     uint live = 0u;
     for (uint l = 0u; l < RF_PACKET; ++l) {
         uint g = min(base + l, n_rays - 1u);
-        rays[l] = rf_make_ray(origins[g].xyz, dirs[g].xyz);
+        rf_lanes_set(&rays, l, origins[g].xyz, dirs[g].xyz, INFINITY);
         if (base + l < n_rays)
             live |= 1u << l;
     }
     float best_t[RF_PACKET];
     uint best_leaf[RF_PACKET];
-    rf_closest_packet(nodes, n_nodes, rays, live, best_t, best_leaf);
+    rf_closest_packet(nodes, n_nodes, &rays, live, best_t, best_leaf);
     for (uint l = 0u; l < RF_PACKET; ++l) {
         if (live & (1u << l)) {
             t_out[base + l] = best_t[l];

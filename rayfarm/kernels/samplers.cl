@@ -97,17 +97,23 @@ inline uint rf_sobol1(uint i)
     return x;
 }
 
-/* Orthonormal basis around unit n, robust for every n (Duff et al., JCGT 2017). */
-inline void rf_tangent_frame(float3 n, float3* b1, float3* b2)
-{
-    /* n.z + 0 turns -0 into +0: the frame depends on the normal's value, not on
-     * the sign of a zero from the cross product */
-    float sign = copysign(1.0f, n.z + 0.0f);
-    float a = -1.0f / (sign + n.z);
-    float b = n.x * n.y * a;
-    *b1 = (float3)(1.0f + sign * n.x * n.x * a, sign * b, -sign * n.x);
-    *b2 = (float3)(b, sign + n.y * n.y * a, -n.y);
-}
+/* Orthonormal basis around unit n, robust for every n (Duff et al., JCGT 2017); over a
+ * lane type, as RF_DEFINE_SURFACE, for the packet kernel's frames in lanes. */
+#define RF_DEFINE_TANGENT_FRAME(NAME, F, V, MAKE)                                             \
+    RF_INLINE void NAME(V n, V* b1, V* b2)                                                    \
+    {                                                                                         \
+        /* n.z + 0 turns -0 into +0: the frame depends on the normal's value, not on        \
+         * the sign of a zero from the cross product */                                     \
+        F sign = copysign((F)(1.0f), n.z + 0.0f);                                             \
+        F a = -1.0f / (sign + n.z);                                                           \
+        F b = n.x * n.y * a;                                                                  \
+        *b1 = MAKE(1.0f + sign * n.x * n.x * a, sign * b, -sign * n.x);                       \
+        *b2 = MAKE(b, sign + n.y * n.y * a, -n.y);                                            \
+    }
+RF_DEFINE_TANGENT_FRAME(rf_tangent_frame, float, float3, RF_MAKE_FLOAT3)
+#if RF_PACKETS
+RF_DEFINE_TANGENT_FRAME(rf_tangent_frame16, float16, rf_vec16, RF_MAKE_VEC16)
+#endif
 
 /* (cos phi, sin phi) for 0 <= phi < 2^12, the samplers' azimuths: Cody-Waite reduction
  * by pi/2 in three parts, then Cephes' minimax polynomials on [-pi/4, pi/4] (about 1e-7

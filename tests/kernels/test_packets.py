@@ -253,6 +253,28 @@ def test_render_tile_with_packets_is_bit_identical():
 
 @requires_packets
 @requires_shared
+def test_render_tile_with_packets_on_sibenik_is_bit_identical():
+    """Sibenik's standard view through render_tile, packets on and off: the shading in
+    lanes (barycentrics, hit point, AO origin, normal, frame) and the primary rays in lanes
+    meet every orientation of a real scene's triangles; with AOV passes and pixel jitter."""
+    from rayfarm.scene.mesh import load_mesh
+
+    entry = tomllib.loads((SCENES / "cameras.toml").read_text())["sibenik"]
+    scene = _wide(load_mesh(SCENES.parent / entry["mesh"]))
+    camera = Camera(tuple(entry["position"]), tuple(entry["look_at"]), tuple(entry["up"]), entry["fov"])
+    for settings in (RenderSettings(width=96, height=54, supersampling=2, samples=2, sampler="fibonacci",
+                                    ao_radius=float(entry["ao_radius"]), passes=("depth", "normal", "position", "ao")),
+                     RenderSettings(width=90, height=50, supersampling=1, samples=1, sampler="fibonacci",
+                                    pixel_jitter=True)):
+        tile = Tile(0, 0, settings.width, settings.height)
+        on, _ = render.render_tile(scene, camera, settings, tile)
+        off, _ = render.render_tile(scene, camera, dataclasses.replace(settings, packets=False), tile)
+        assert on.tobytes() == off.tobytes()
+        assert np.count_nonzero(on[..., 3] == 1.0) > on[..., 3].size // 2
+
+
+@requires_packets
+@requires_shared
 @pytest.mark.parametrize("name", ["sibenik", "conference"])
 def test_standard_views_in_packets(name):
     """Every camera ray of the standard view, in 4 x 4 blocks, packets against single rays."""
