@@ -180,14 +180,19 @@ class OurView:
                               seed=seed, tile=max(self.view.width, self.view.height), **extra)
 
     def render(self, settings):
-        """(float64 (H, W, 3) colour, wall seconds of render_tiles + box_downsample)."""
+        """(float64 (H, W, 3) colour, wall seconds of render_tiles + box_downsample).
+
+        The clock stops at the float32 frame in host memory, as Mitsuba's stops at its
+        float32 film (render_config): the float64 copy for the error is not render time.
+        """
         from rayfarm.downsample import box_downsample
         from rayfarm.kernels.pipeline import render_tiles
 
         start = time.perf_counter()
         image, _ = render_tiles(self.prepared, self.layout, self.view.camera, settings, 0)
         out = box_downsample(image, settings.supersampling)
-        return out[..., :3].astype(np.float64), time.perf_counter() - start
+        seconds = time.perf_counter() - start
+        return out[..., :3].astype(np.float64), seconds
 
     def coverage(self, k) -> np.ndarray:
         """Fraction of each pixel's k×k subpixels whose primary ray hits: background 1 minus background 0."""
@@ -284,8 +289,9 @@ def render_config(config, ours, mits):
     """(value image float64 (H, W), seconds) of one configuration; ``mits``: {integrator: MitsubaView}."""
     if config.who == "mitsuba":
         start = time.perf_counter()
-        image = mits[config.integrator].render(config.spp, MITSUBA_SEED)
-        return image[..., 0], time.perf_counter() - start
+        image = mits[config.integrator].render_float32(config.spp, MITSUBA_SEED)
+        seconds = time.perf_counter() - start
+        return image[..., 0].astype(np.float64), seconds
     image, seconds = ours.render(ours.settings(config.k, config.samples, jitter=config.jitter))
     return image[..., 0], seconds
 
@@ -823,8 +829,9 @@ def section(results, materials, costs, args, info, total) -> str:
             "", "Ours: `prepare_scene` + `render_tiles` (the whole frame as one tile) + `box_downsample`, "
             f"sampler `{SAMPLER}`, {jitter}. Seconds: warm (after each side's first render: "
             "program build, JIT), best of 5 under 0.2 s, of 3 under 1 s, of 2 above, every configuration of both "
-            "renderers in turn in each round; Mitsuba's include `mi.render` and the copy to numpy, ours the kernel, "
-            "readback and downsample. Errors: over the pixels all references cover fully (hit by every subpixel "
+            "renderers in turn in each round; Mitsuba's include `mi.render` and the copy to a float32 numpy array, ours "
+            "the kernel, readback and downsample to a float32 frame (each side's float64 copy for the error is "
+            "outside the clock). Errors: over the pixels all references cover fully (hit by every subpixel "
             "and every Mitsuba sample).",
             "", "### Agreement of the converged renders", "",
             f"Our reference: fibonacci at k={K_REF}"

@@ -272,8 +272,11 @@ class MitsubaView:
 
     def render(self, spp: int, seed: int) -> np.ndarray:
         """float64 (H, W, C + 1): value channel(s) then alpha (the pixel's hit fraction)."""
-        image = self.mi.render(self.scene, spp=int(spp), seed=int(seed))
-        return np.array(image, dtype=np.float64)
+        return self.render_float32(spp, seed).astype(np.float64)
+
+    def render_float32(self, spp: int, seed: int) -> np.ndarray:
+        """The film as Mitsuba leaves it, float32 in host memory (what an equal-time render is timed to)."""
+        return np.array(self.mi.render(self.scene, spp=int(spp), seed=int(seed)))
 
     def camera_rays(self, s, t):
         """(origins, unit directions) float64 of Mitsuba's primary rays at film points (s, t) ∈ [0, 1]²."""
