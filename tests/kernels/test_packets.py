@@ -227,7 +227,7 @@ def test_any_hit_packets_inside_a_closed_sphere():
 def test_render_tile_with_packets_is_bit_identical():
     """The Cornell box through render_tile, packets on and off: every channel of every
     subpixel, AOV passes included, on whole frames and on ragged tiles (edges that cut
-    4 x 4 blocks), at k = 1 and 2, with and without pixel jitter."""
+    4 x 4 blocks), at k = 1 and 2, with and without pixel jitter, at one AO sample and more."""
     from rayfarm.scene.mesh import load_mesh
 
     scene = _wide(load_mesh(REPO / "examples/cornell-box/CornellBox-Original.obj"))
@@ -242,6 +242,8 @@ def test_render_tile_with_packets_is_bit_identical():
                         background_alpha=1.0), Tile(0, 0, 30, 22)),
         (RenderSettings(width=30, height=22, supersampling=2, samples=16, sampler="ring-jittered"),
          Tile(3, 2, 9, 7)),
+        (RenderSettings(width=50, height=37, supersampling=1, samples=1, sampler="cosine", ao_radius=0.5,
+                        passes=("ao", "albedo")), Tile(3, 4, 41, 29)),  # one AO ray: the lanes as they stand
     ]
     for settings, tile in cases:
         on, stats_on = render.render_tile(scene, camera, settings, tile)
