@@ -33,9 +33,12 @@ Then, on every format alike:
   quirk). Sibenik has 153, CornellBox-Original 4.
 
 These passes, and the finiteness check and the float32 conversion before them, are
-linear and go through the triangles a chunk at a time (:data:`CHUNK_TRIANGLES`): no
-float64 temporary the size of the mesh, and the duplicate count hashes and sorts 64-bit
-keys instead of sorting 36-byte rows (:func:`count_duplicates`).
+linear and work from the readers' positions and corner indices
+(:class:`~rayfarm.scene.parts.MeshPart`): the box and the float32 conversion per
+position, the zero-area rule a chunk of triangles at a time (:data:`CHUNK_TRIANGLES`),
+so no float64 copy of the corners is made, and the duplicate count sums one hash per
+position over each triangle's corners and sorts the 64-bit sums instead of sorting
+36-byte rows (:func:`count_duplicates`).
 
 Any problem with the input (missing, garbled or truncated file, NaN/Inf, bad index,
 no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file. A missing
@@ -377,17 +380,53 @@ def zero_area_mask(source: np.ndarray, triangles32: np.ndarray) -> np.ndarray:
     A chunk of triangles at a time (:data:`CHUNK_TRIANGLES`), each turned to coordinate
     rows (:func:`_rows`) so that every operation runs over contiguous arrays; the same
     operations in the same order as :func:`decimal_noise` and ``np.cross``, so the same
-    bits (tests/scene/test_mesh_checks.py compares them)."""
+    bits (tests/scene/test_mesh_checks.py compares them). The noise itself is computed only
+    for the triangles whose cross product is below a bound on it (:func:`_noise_bound`)."""
+    lo, hi = corner_box(source)
+    largest = max(np.abs(lo).max(), np.abs(hi).max())
     mask = np.empty(len(source), dtype=bool)
     for part in _chunks(len(source)):
-        v0, v1, v2 = _rows(source[part])
-        e1, e2 = v1 - v0, v2 - v0
-        a0, a1, a2 = np.abs(v0), np.abs(v1), np.abs(v2)
-        noise = 2.0**-53 * (_abs_cross_rows(a0 + a1, np.abs(e2)) + _abs_cross_rows(np.abs(e1), a0 + a2))
-        collinear = (np.abs(_cross_rows(e1, e2)) <= DECIMAL_NOISE_FACTOR * noise).all(axis=0)
-        w0, w1, w2 = _rows(triangles32[part])
-        mask[part] = collinear | ~_cross_rows(w1 - w0, w2 - w0).any(axis=0)
+        mask[part] = _zero_area_rows(_rows(source[part]), _rows(triangles32[part]), largest)
     return mask
+
+
+def _zero_area_rows(source: np.ndarray, local: np.ndarray, largest: float) -> np.ndarray:
+    """:func:`zero_area_mask` of one chunk, from the float64 rows (:func:`_rows`) of its
+    source corners and of its float32 local corners; no source coordinate is larger than
+    ``largest`` in magnitude."""
+    v0, v1, v2 = source
+    bound = _noise_bound(largest)
+    x, y, z = _cross_components(v1 - v0, v2 - v0)
+    collinear = (np.abs(x) <= bound) & (np.abs(y) <= bound) & (np.abs(z) <= bound)  # may be: the rule decides
+    maybe = np.flatnonzero(collinear)
+    if len(maybe):
+        collinear[maybe] = _decimal_collinear(source[:, :, maybe])
+    w0, w1, w2 = local
+    x, y, z = _cross_components(w1 - w0, w2 - w0)
+    return collinear | ((x == 0) & (y == 0) & (z == 0))
+
+
+def _decimal_collinear(source: np.ndarray) -> np.ndarray:
+    """Every component of |(v1 - v0) x (v2 - v0)| of the ``source`` rows within
+    DECIMAL_NOISE_FACTOR times :func:`decimal_noise`, computed as it computes it."""
+    v0, v1, v2 = source
+    e1, e2 = v1 - v0, v2 - v0
+    a0, a1, a2 = np.abs(v0), np.abs(v1), np.abs(v2)
+    noise = 2.0**-53 * (_abs_cross_rows(a0 + a1, np.abs(e2)) + _abs_cross_rows(np.abs(e1), a0 + a2))
+    return (np.abs(_cross_rows(e1, e2)) <= DECIMAL_NOISE_FACTOR * noise).all(axis=0)
+
+
+def _noise_bound(largest: float) -> float:
+    """An upper bound on DECIMAL_NOISE_FACTOR x :func:`decimal_noise` (as computed) of any
+    component, for coordinates up to ``largest`` in magnitude: each of its four products is
+    at most (2 largest)^2, so the noise is at most 2^-53 16 largest^2 = 2^-49 largest^2;
+    the factor 1 + 2^-40 covers the roundings (a few of 2^-53 each). A triangle with a
+    component of its cross product above it is not collinear, and the noise (most of the
+    rule's arithmetic) is computed only for the others. Where the bound would be near
+    float64's underflow (roundings there are not relative), it is infinite: every
+    triangle goes through the rule."""
+    bound = DECIMAL_NOISE_FACTOR * 2.0**-49 * largest * largest * (1.0 + 2.0**-40)
+    return bound if bound > 2.0**-900 else math.inf
 
 
 def _rows(triangles: np.ndarray) -> np.ndarray:
@@ -401,7 +440,13 @@ def _cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a0 b1 - a1 b0), each product rounded, then the difference. The float32 corners' one is
     zero or at least ~1e-106 in each component (products of nonzero differences of
     float32 values are at least 2^-298), so "any component nonzero" is "area > 0"."""
-    return np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+    return np.stack(_cross_components(a, b))
+
+
+def _cross_components(a: np.ndarray, b: np.ndarray) -> tuple:
+    """The three rows of :func:`_cross_rows`, not stacked (a copy the callers that test
+    each component need not make)."""
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
 def _abs_cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -409,24 +454,25 @@ def _abs_cross_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.stack([a[1] * b[2] + a[2] * b[1], a[2] * b[0] + a[0] * b[2], a[0] * b[1] + a[1] * b[0]])
 
 
-def count_duplicates(triangles: np.ndarray) -> int:
+def count_duplicates(triangles: np.ndarray, hashes: np.ndarray | None = None) -> int:
     """Triangles whose three corners (in any order) equal an earlier triangle's.
 
-    Each triangle's corners are put in one order (:func:`_canonical`) and hashed to 64
-    bits; after one sort of the hashes, triangles whose hash no other has are distinct,
-    and only those sharing a hash (the duplicates, and any hash collision) are compared
-    byte for byte. Linear passes and one sort of integers: 0.25 s for 4M triangles, where
-    ``np.unique`` of the 36-byte rows took 2 s."""
+    Each triangle is hashed to 64 bits as the sum of its corners' hashes, which no corner
+    order changes (:func:`_triangle_hashes`); after one sort of the hashes, triangles whose
+    hash no other has are distinct, and only those sharing a hash (the duplicates, and any
+    hash collision) are put in one corner order (:func:`_canonical`) and compared byte for
+    byte. Linear passes and one sort of integers, where ``np.unique`` of the 36-byte rows
+    took 2 s for 4M triangles. ``hashes``: the triangles' :func:`_triangle_hashes` when the
+    caller has them (:func:`_indexed_hashes`); they are sorted in place."""
     n = len(triangles)
     if n < 2:
         return 0
-    hashes = np.empty(n, np.uint64)
-    for part in _chunks(n):
-        hashes[part] = _hashes(_canonical(triangles[part]))
-    ordered = np.sort(hashes)
+    ordered = _all_triangle_hashes(triangles) if hashes is None else hashes
+    ordered.sort()  # in place: a sorted copy would be 8 bytes a triangle more
     repeat = ordered[1:] == ordered[:-1]
     if not repeat.any():
         return 0
+    hashes = _all_triangle_hashes(triangles)  # unsorted again: some hash repeats (a duplicate, or a collision)
     shared = np.unique(ordered[1:][repeat])
     rows = np.flatnonzero(shared[np.minimum(np.searchsorted(shared, hashes), len(shared) - 1)] == hashes)
     exact = np.ascontiguousarray(_canonical(np.asarray(triangles)[rows]).reshape(9, -1).T)
@@ -445,19 +491,46 @@ def _canonical(triangles: np.ndarray) -> np.ndarray:
     return t + np.float32(0.0)
 
 
-# splitmix64's multipliers: each 64-bit word is mixed before it is folded in, so triangles
+# splitmix64's multipliers: each 64-bit word is mixed before it is folded in, so corners
 # that differ only in a few high bits (float exponents) still hash apart.
 _MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
-_SEEDS = np.arange(1, 6, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)  # one per word (wraps: an array op)
+_SEEDS = np.arange(1, 3, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)  # one per word (wraps: an array op)
 
 
-def _hashes(canon: np.ndarray) -> np.ndarray:
-    """uint64 hash of each triangle's 9 canonical float32 coordinates (the bits), from
-    :func:`_canonical`'s rows: paired into 5 64-bit words."""
-    bits = canon.reshape(9, -1).view(np.uint32).astype(np.uint64)
-    words = [bits[k] | (bits[k + 1] << np.uint64(32)) for k in range(0, 8, 2)] + [bits[8]]
-    h = np.zeros(bits.shape[1], np.uint64)
-    for seed, w in zip(_SEEDS, words):
+def _all_triangle_hashes(triangles: np.ndarray) -> np.ndarray:
+    """:func:`_triangle_hashes` of every triangle, a chunk at a time."""
+    hashes = np.empty(len(triangles), np.uint64)
+    for part in _chunks(len(triangles)):
+        hashes[part] = _triangle_hashes(triangles[part])
+    return hashes
+
+
+def _triangle_hashes(triangles: np.ndarray) -> np.ndarray:
+    """uint64 hash of each float32 ``(n, 3, 3)`` triangle: the sum (wrapping) of its three
+    corners' :func:`_corner_hashes`, so the same corners in any order hash the same."""
+    h = _corner_hashes(np.asarray(triangles, dtype=np.float32).reshape(-1, 3))
+    return h[0::3] + h[1::3] + h[2::3]  # three strided adds: sum(axis=1) of (n, 3) is 15 times slower
+
+
+def _indexed_hashes(positions32: np.ndarray, corners: np.ndarray) -> np.ndarray:
+    """:func:`_triangle_hashes` of ``positions32[corners]``, from one hash per position
+    (a mesh has about half as many positions as triangles, a sixth of its corners)."""
+    per_position = np.empty(len(positions32), np.uint64)
+    for chunk in _chunks(len(positions32)):
+        per_position[chunk] = _corner_hashes(positions32[chunk])
+    hashes = np.empty(len(corners), np.uint64)
+    for chunk in _chunks(len(corners)):
+        h = np.take(per_position, corners[chunk])
+        hashes[chunk] = h[:, 0] + h[:, 1] + h[:, 2]
+    return hashes
+
+
+def _corner_hashes(corners: np.ndarray) -> np.ndarray:
+    """uint64 hash of each float32 ``(m, 3)`` corner's bits, -0.0 taken as 0.0 (the same
+    corner): x and y paired into one 64-bit word, z the other."""
+    bits = np.ascontiguousarray((corners + np.float32(0.0)).T).view(np.uint32).astype(np.uint64)
+    h = np.zeros(len(corners), np.uint64)
+    for seed, w in zip(_SEEDS, (bits[0] | (bits[1] << np.uint64(32)), bits[2])):
         x = (w + seed) * _MIX1
         x ^= x >> np.uint64(31)
         h = (h ^ x) * _MIX2
@@ -584,7 +657,7 @@ def _read_with_trimesh(path: pathlib.Path, strict: bool = False) -> parts.MeshPa
             uv, colour = gltf.geometry_attributes(geometry, faces)
         else:
             material = _trimesh_material(geometry, i)
-        out.append(parts.MeshPart(vertices[faces], np.zeros(len(faces), np.int32), [material], uv, colour,
+        out.append(parts.MeshPart(vertices, faces, np.zeros(len(faces), np.int32), [material], uv, colour,
                                   list(textures)))
     if not out:
         raise SceneError(f"{path}: no triangles: empty mesh")
@@ -625,18 +698,47 @@ def _read_ply(path: pathlib.Path, strict: bool):
     return ply.read_binary(path, header, strict)
 
 
-def _check_finite(path, triangles) -> tuple:
-    """The corner box ``(lo, hi)`` of one file's triangles; NaN or Inf anywhere is a
-    SceneError (trimesh readers do not check), and so is a coordinate past float32. The
-    box says both: min and max propagate NaN and are +-Inf where any coordinate is."""
-    lo, hi = corner_box(triangles)
+def _check_finite(path, part: parts.MeshPart) -> tuple:
+    """The corner box ``(lo, hi)`` of one file's triangles (of the positions they use);
+    NaN or Inf in a triangle is a SceneError (trimesh readers do not check), and so is a
+    coordinate past float32. The box says both: min and max propagate NaN and are +-Inf
+    where any coordinate is."""
+    lo, hi = corner_box(_used_positions(part))
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-        bad = ~np.isfinite(triangles).all(axis=(1, 2))
+        bad = ~np.isfinite(part.positions).all(axis=1)[part.corners].any(axis=1)
         raise SceneError(f"{path}: {int(bad.sum())} triangles have NaN or Inf vertex coordinates")
     big = max(np.abs(lo).max(), np.abs(hi).max())
     if big > np.finfo(np.float32).max:
         raise SceneError(f"{path}: coordinate {big:g} overflows float32")
     return lo, hi
+
+
+def _used_positions(part: parts.MeshPart) -> np.ndarray:
+    """The positions some triangle uses (all of them, not copied, in the common case): the
+    triangles' box is theirs, a third as many rows as the corners."""
+    used = np.zeros(len(part.positions), dtype=bool)
+    used[part.corners] = True
+    return part.positions if used.all() else part.positions[used]
+
+
+def _local_positions(part: parts.MeshPart, centre: tuple) -> np.ndarray:
+    """float32 ``positions - centre``, rounded once: gathered by the corners, the same bits
+    as :func:`_local32` of the float64 corners, from a third as many rows."""
+    local = np.empty(part.positions.shape, np.float32)
+    np.subtract(part.positions, np.asarray(centre, dtype=np.float64), out=local, casting="same_kind")
+    return local
+
+
+def _zero_area_of_part(part: parts.MeshPart, local: np.ndarray, largest: float) -> np.ndarray:
+    """:func:`zero_area_mask` of a part's triangles, whose float32 local corners are
+    ``local`` and coordinates at most ``largest`` in magnitude: a chunk at a time, each
+    chunk's float64 rows gathered from the positions (no float64 corners the size of the
+    mesh)."""
+    mask = np.empty(len(local), dtype=bool)
+    for chunk in _chunks(len(local)):
+        source = np.take(part.positions, part.corners[chunk], axis=0)
+        mask[chunk] = _zero_area_rows(_rows(source), _rows(local[chunk]), largest)
+    return mask
 
 
 def _local32(triangles64: np.ndarray, centre: tuple) -> np.ndarray:
@@ -668,22 +770,23 @@ def load_mesh(paths, strict: bool = False) -> Mesh:
     read, boxes = [], []
     for path in paths:
         read.append(_read_one(path, strict))
-        boxes.append(_check_finite(path, read[-1].triangles))
+        boxes.append(_check_finite(path, read[-1]))
     part = parts.concatenate(read)
     limits.check_scene_triangles(len(part), ", ".join(map(str, paths)))
-    triangles64 = part.triangles
-    # The box of all files from each file's: min and max are exact, so this is box_centre(triangles64).
-    centre = _centre(np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0))
-    local = _local32(triangles64, centre)
-    zero = zero_area_mask(triangles64, local)
+    # The box of all files from each file's: min and max are exact, so this is box_centre(part.triangles).
+    lo, hi = np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0)
+    centre = _centre(lo, hi)
+    local_positions = _local_positions(part, centre)
+    local = np.take(local_positions, part.corners, axis=0)
+    zero = _zero_area_of_part(part, local, max(np.abs(lo).max(), np.abs(hi).max()))
     dropped = int(zero.sum())
     keep = ~zero if dropped else None  # nothing dropped: keep the arrays as they are, no copies
-    local, material_index = _kept(local, keep), _kept(part.material_index, keep)
+    local, material_index, corners = _kept(local, keep), _kept(part.material_index, keep), _kept(part.corners, keep)
     if len(local) == 0:
         raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
     if dropped:
         log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
-    stats = MeshStats(len(triangles64), dropped, count_duplicates(local))
+    stats = MeshStats(len(part), dropped, count_duplicates(local, _indexed_hashes(local_positions, corners)))
     return Mesh(local, material_index.astype(np.int32, copy=False), part.materials, stats,
                 tuple(str(p) for p in paths), centre, _kept(part.uv, keep), _kept(part.vertex_colour, keep),
                 tuple(part.textures))

@@ -22,14 +22,16 @@ file, so OBJ behaviour never depends on the library.
 
 Two readers, one meaning:
 
-* **The bulk reader** (:func:`_read_bulk`) reads the file as bytes and never loops over
+* **The bulk reader** (:func:`_read_bulk`) reads the file once and never loops over
   lines in Python: numpy finds the line starts and classifies each line by its first
-  bytes; all ``v`` lines are parsed in one ``np.fromstring`` call (fixed-point decimals
-  such as ``%.6f`` as integers, then one exact division: :func:`_fixed_point`), all
-  ``f`` lines in another, with the keyword turned into a 0 that marks where each face
-  begins. Only the rare other statements (``usemtl``, ``mtllib``, ...) are read one by
-  one. 110-150 MB/s on one core (a 160 MB, 4M-triangle file in 1.3 s); about two thirds
-  of that time is ``np.fromstring`` itself.
+  bytes. The two layouts of big files, ``v`` lines of fixed-point decimals such as
+  ``%.6f`` and ``f a b c`` triangles, are read a piece of lines at a time, each number
+  from the 8-byte word its digits end in (:func:`_short_fixed_point`,
+  :func:`_short_triangles`: about 0.2 s each for a 160 MB, 4M-triangle file). Other
+  layouts go through ``np.fromstring``: all ``v`` lines in one call (fixed-point
+  decimals as integers, then one exact division: :func:`_fixed_point`), all ``f`` lines
+  in another, with the keyword turned into a 0 that marks where each face begins. Only
+  the rare other statements (``usemtl``, ``mtllib``, ...) are read one by one.
 * **The reference reader** (:func:`_read_reference`) tokenises line by line in Python
   (10-20 MB/s): the reader this module always had.
 
@@ -79,17 +81,24 @@ EXCERPT_CHARS = 32
 
 
 def read_obj(path, strict: bool = False) -> MeshPart:
-    """Parse an OBJ file into a :class:`~rayfarm.scene.parts.MeshPart`: float64 triangles,
+    """Parse an OBJ file into a :class:`~rayfarm.scene.parts.MeshPart`: float64 positions and corners,
     int32 material indices, materials, per-corner UVs when the file has ``vt`` lines, and
     the textures of the used materials (``strict``: a missing MTL or texture is an error)."""
     path = pathlib.Path(path)
-    data = path.read_bytes()
+    data = _file_bytes(path)
     try:
         faces = _read_bulk(path, data)
     except _NotBulk as why:
         log.debug("%s: read line by line (%s)", path, why)
         faces = _read_reference(path, data)
     return _mesh_part(path, faces, strict)
+
+
+def _file_bytes(path: pathlib.Path) -> bytes:
+    """The file's bytes. Read, not memory-mapped: a map would save a copy (0.1 s of a
+    160 MB file), but a file truncated while it is read would kill the process with
+    SIGBUS instead of raising a clear error."""
+    return pathlib.Path(path).read_bytes()
 
 
 @dataclasses.dataclass
@@ -117,9 +126,8 @@ def _mesh_part(path, faces: _Faces, strict: bool) -> MeshPart:
         slots, face_of_tri = _fan_triangulate(faces.sizes, np.cumsum(faces.sizes) - faces.sizes)
         material_index, corners = per_face[face_of_tri], faces.index[slots]
         uv = None if faces.uv is None else faces.uv[slots]
-    # np.take, not positions[...]: the same gather, 2-3 times as fast (numpy 2.4)
-    triangles = np.take(faces.positions, corners, axis=0)
-    return MeshPart(triangles, material_index.astype(np.int32, copy=False), materials, uv, None, textures)
+    return MeshPart(faces.positions, corners, material_index.astype(np.int32, copy=False), materials, uv, None,
+                    textures)
 
 
 def _check_size(path, sizes) -> None:
@@ -167,18 +175,19 @@ _VERTEX_KEYWORD = bytes.maketrans(b"v", b" ")
 class _Lines:
     """Where each line of the file is and what it is."""
 
-    data: bytes
+    data: bytes  # the whole file
     starts: np.ndarray  # int64: first byte of each line
     ends: np.ndarray  # int64: its "\n" (or the end of the file)
     kind: np.ndarray  # uint8: _OTHER, _SKIP, _V, _VT or _F
 
 
-def _read_bulk(path, data: bytes) -> _Faces:
+def _read_bulk(path, data) -> _Faces:
     """The file read with whole-file numpy passes (module doc); :class:`_NotBulk` when it
-    cannot promise the reference's result."""
+    cannot promise the reference's result. ``data``: the file's bytes."""
     encoding = _encoding(data)
-    if b"\r" in data and data.count(b"\r") != data.count(b"\r\n"):
-        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")  # old Mac line ends, as splitlines
+    if b"\r" in data:
+        if data.count(b"\r") != data.count(b"\r\n"):
+            data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")  # old Mac line ends, as splitlines
     lines = _lines(data)
     face_lines = np.flatnonzero(lines.kind == _F)
     if not len(face_lines):
@@ -186,7 +195,7 @@ def _read_bulk(path, data: bytes) -> _Faces:
     limits.check_scene_triangles(len(face_lines), str(path))  # at least one triangle a face
     names, used_at, slots, mtllibs = _statements(lines, encoding)
     positions = _vertex_lines(lines)
-    sizes, corner_v, corner_vt = _face_lines(_block(lines, _F)[0], len(face_lines))
+    sizes, corner_v, corner_vt = _face_lines(lines, len(face_lines))
     _check_size(path, sizes)
     before = _defined_before(lines, _V, face_lines, sizes) if (corner_v < 0).any() else 0
     index = _resolved(corner_v, before, len(positions), "position")
@@ -194,20 +203,20 @@ def _read_bulk(path, data: bytes) -> _Faces:
     return _Faces(positions, index, sizes, _face_slots(used_at, slots, face_lines), names, mtllibs, uv)
 
 
-def _encoding(data: bytes) -> str:
+def _encoding(data) -> str:
     """The text encoding the reference would decode the file with; :class:`_NotBulk` for
     NUL bytes (the reference's error) and line breaks other than CR and LF."""
     if b"\0" in data:
         raise _NotBulk("NUL bytes")
     for control in _ODD_CONTROLS:
-        if control in data:
+        if data.find(control) >= 0:
             raise _NotBulk(f"control character {control!r}")
-    if data.isascii():
+    if _is_ascii(data):
         return "ascii"
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError:
-        if b"\x85" in data:  # NEL in Latin-1: a line break to str.splitlines
+        if data.find(b"\x85") >= 0:  # NEL in Latin-1: a line break to str.splitlines
             raise _NotBulk("Latin-1 NEL") from None
         return "latin-1"
     if any(c in text for c in _UNICODE_BREAKS):
@@ -215,17 +224,50 @@ def _encoding(data: bytes) -> str:
     return "utf-8"
 
 
-def _lines(data: bytes) -> _Lines:
+# Whole-file passes go this many bytes (or lines) at a time: their temporaries stay in the
+# cache and none is the size of the file (a 160 MB file's first pass made a 160 MB mask).
+PASS_STEP = 1 << 20
+LINE_STEP = 1 << 16
+
+
+def _is_ascii(data) -> bool:
+    """``bytes.isascii`` of a bytes-like object, PASS_STEP bytes at a time."""
+    buf = np.frombuffer(data, np.uint8)
+    return all(buf[i:i + PASS_STEP].max() < 128 for i in range(0, len(buf), PASS_STEP))
+
+
+def _lines(data) -> _Lines:
     """Line starts, ends and kinds, from the bytes at each line's start."""
     buf = np.frombuffer(data, np.uint8)
-    ends = np.flatnonzero(buf == ord("\n"))
+    ends = [np.flatnonzero(buf[i:i + PASS_STEP] == ord("\n")) + i for i in range(0, len(buf), PASS_STEP)]
     if data and data[-1:] != b"\n":
-        ends = np.append(ends, len(data))
+        ends.append(np.array([len(data)]))
+    ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)
     starts = np.empty_like(ends)
     starts[:1] = 0
     starts[1:] = ends[:-1] + 1
+    kind = np.empty(len(starts), np.uint8)
+    for i in range(0, len(starts), LINE_STEP):
+        kind[i:i + LINE_STEP] = _kinds(buf, starts[i:i + LINE_STEP])
+    return _Lines(data, starts, ends, kind)
+
+
+def _kinds(buf: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """The kind of each line starting at ``starts``, from its first bytes: "v " and "f "
+    lines (nearly every line of a big file) in three passes, the others by
+    :func:`_other_kinds`."""
     last = max(len(buf) - 1, 0)
     first, second = buf[starts], buf[np.minimum(starts + 1, last)]
+    kind = np.where(first == ord("f"), np.uint8(_F), np.uint8(_V))
+    other = np.flatnonzero((second != ord(" ")) | ((first != ord("f")) & (first != ord("v"))))
+    if len(other):
+        kind[other] = _other_kinds(buf, starts[other], first[other], second[other])
+    return kind
+
+
+def _other_kinds(buf: np.ndarray, starts: np.ndarray, first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """The kind of each line starting at ``starts`` with bytes ``first``, ``second``."""
+    last = max(len(buf) - 1, 0)
     space = _is_space(second)
     kind = np.zeros(len(starts), np.uint8)
     kind[(first == ord("f")) & space] = _F
@@ -236,7 +278,7 @@ def _lines(data: bytes) -> _Lines:
     kind[v[_is_space(second)]] = _V
     kind[v[(second == ord("t")) & _is_space(third)]] = _VT
     kind[v[((second == ord("n")) | (second == ord("p"))) & _is_space(third)]] = _SKIP
-    return _Lines(data, starts, ends, kind)
+    return kind
 
 
 def _is_space(b: np.ndarray) -> np.ndarray:
@@ -272,7 +314,7 @@ def _face_slots(used_at: np.ndarray, slots: list, face_lines: np.ndarray) -> np.
     """Per face, the material slot in force: that of the last usemtl line before it, -1
     before any."""
     if not slots:
-        return np.full(len(face_lines), -1, dtype=np.int64)
+        return np.broadcast_to(np.int64(-1), len(face_lines))  # read-only, no 8 bytes a face
     slot = np.append(np.asarray(slots, dtype=np.int64), -1)  # [-1]: before the first usemtl
     return slot[np.searchsorted(used_at, face_lines) - 1]
 
@@ -289,6 +331,15 @@ def _block(lines: _Lines, kind: int) -> tuple:
     return b"".join([view[a:b] for a, b in zip(lines.starts[first].tolist(), (lines.ends[last] + 1).tolist())]), which
 
 
+def _check_keywords(block: bytes, keyword: bytes, n: int) -> None:
+    """:class:`_NotBulk` unless the keyword letter of the block's ``n`` lines is in it only
+    as their keyword: the parsers below turn every one into a separator or a mark, so
+    "f 1 2 3f" read as the face 1 2 30 and "v 1.0 2.0 v3.0" as 1 2 3, where the
+    reference reports a bad index or coordinate."""
+    if block.count(keyword) != n:
+        raise _NotBulk(f"a stray {keyword.decode()!r} in the {keyword.decode()} lines")
+
+
 def _numbers(text: bytes, dtype) -> np.ndarray:
     """Every whitespace-separated number of ``text``, parsed in C; :class:`_NotBulk` at
     anything else (older numpy warns there, newer raises)."""
@@ -302,9 +353,13 @@ def _numbers(text: bytes, dtype) -> np.ndarray:
 
 def _vertex_lines(lines: _Lines) -> np.ndarray:
     """(n, 3) float64 positions of the ``v`` lines, finite."""
+    positions = _short_fixed_point(lines)
+    if positions is not None:
+        return positions
     block, which = _block(lines, _V)
     if not len(which):
         return np.zeros((0, 3))
+    _check_keywords(block, b"v", len(which))
     length = lines.ends[which] - lines.starts[which]
     start = np.cumsum(length + 1) - (length + 1)  # each line's start in the block
     positions = _fixed_point(block, start, start + length)
@@ -340,12 +395,22 @@ def _fixed_point(block: bytes, line_start, line_end):
         return None
     if not ((u[dots + places + 1] <= 32).all() and (np.diff(dots) > places + 1).all()):
         return None
+    if not _digits_follow(u, dots, places):
+        return None
     mantissa = _numbers(block.translate(_VERTEX_KEYWORD, b"."), np.int64)
     if len(mantissa) != 3 * n or not ((mantissa < _EXACT_MANTISSA) & (mantissa > -_EXACT_MANTISSA)).all():
         return None
     values = mantissa / 10.0**places
     _negative_zeros(u, dots, mantissa, values)
     return values.reshape(n, 3)
+
+
+def _digits_follow(u: np.ndarray, dots: np.ndarray, places: int) -> bool:
+    """Whether the ``places`` bytes after every dot are digits. Without it "6.00" at the end
+    of a line, before the next "v", passed the layout checks of a file of 4 places (the
+    byte 5 after its dot is the space after that "v") and was read as 0.06."""
+    after = dots[:, None] + np.arange(1, places + 1)
+    return bool(((u[after] - np.uint8(ord("0"))) < 10).all())
 
 
 def _digits_after(u: np.ndarray, dot: int) -> int:
@@ -384,10 +449,15 @@ def _leading_numbers(text: bytes, n: int, want: int) -> np.ndarray:
     return values[marks[:, None] + np.arange(1, want + 1)]
 
 
-def _face_lines(block: bytes, n: int) -> tuple:
-    """``(sizes, position field, vt field)`` of the ``n`` ``f`` lines in ``block``: corners
-    per face and, per corner, the raw (1-based or negative) indices; vt 0 for none, or
-    None when no corner names one (no "/" at all)."""
+def _face_lines(lines: _Lines, n: int) -> tuple:
+    """``(sizes, position field, vt field)`` of the ``n`` ``f`` lines: corners per face and,
+    per corner, the raw (1-based or negative) indices; vt 0 for none, or None when no
+    corner names one (no "/" at all)."""
+    corners = _short_triangles(lines, n)
+    if corners is not None:
+        return np.broadcast_to(np.int64(3), n), corners, None  # read-only, no 8 bytes a face
+    block = _block(lines, _F)[0]
+    _check_keywords(block, b"f", n)
     if b"/" in block:
         return _slashed_faces(block, n)
     values = _numbers(block.replace(b"f", b"0"), np.int64)
@@ -438,6 +508,194 @@ def _slashed_faces(block: bytes, n: int) -> tuple:
     return sizes, values[corner], np.where(has_vt, values[following], 0)
 
 
+# ------------------------------------------------------------- short numbers, a word each
+
+# The two layouts of big files, ``v`` lines of three fixed-point decimals (``%.6f``: up to 7
+# digits before the dot and 8 after) and ``f a b c`` lines of indices of up to 8 digits,
+# are read without np.fromstring, 2-3 times as fast: each number is the 8 bytes that end
+# at its last digit, read as one little-endian 64-bit word, and its digits are combined by
+# three multiplications of that word (SWAR: "Fast integer parsing", Lemire 2018; simdjson).
+# The lines go PIECE_LINES at a time through a scratch buffer that stays in cache. A
+# piece in any other layout (signs in faces, slashes, exponents, more digits, a stray
+# token or control byte) returns None, and the whole block goes the np.fromstring way.
+PIECE_LINES = 1 << 15
+_PAD = 8  # spaces before and after a piece: every word a number ends in lies inside
+_LOW_NIBBLES = np.uint64(0x0F0F0F0F0F0F0F0F)
+
+
+def _short_triangles(lines: _Lines, n: int):
+    """int64 ``(n, 3)`` raw indices of the ``f`` lines when every one is ``f a b c`` of
+    unsigned indices of 1 to 8 digits, else None."""
+    out = np.empty((n, 3), dtype=np.int64)
+    row = 0
+    for u, keywords in _pieces(lines, _F):
+        values = _piece_triangles(u, keywords)
+        if values is None:
+            return None
+        out[row:row + len(keywords)] = values.reshape(-1, 3)
+        row += len(keywords)
+    return out
+
+
+def _piece_triangles(u: np.ndarray, keywords: np.ndarray):
+    """:func:`_short_triangles` of one piece, whose lines start at ``keywords``, or None.
+    Each line starts with its "f"; with no other "f" in the piece, the other tokens must
+    be three a line, digits only (as many digits as token bytes)."""
+    word = _word_bytes(u, "f", keywords)
+    if word is None:
+        return None
+    starts, ends = _tokens(word)
+    if not _three_a_line(starts, ends, keywords):
+        return None
+    length = ends - starts + 1
+    if length.max() > 8 or _digit_count(u) != length.sum():
+        return None
+    return _word_digits(u, ends, length).view(np.int64)  # below 10**8: the same bits
+
+
+def _short_fixed_point(lines: _Lines):
+    """float64 ``(n, 3)`` of the ``v`` lines when every one is three fixed-point decimals
+    of at most 7 digits before the dot and 1 to 8 after it, the same number of places in a
+    piece, else None. ``m / 10**p`` with ``m`` < 10**15 and ``p`` <= 8 is the nearest
+    double to the decimal, what ``float()`` gives (see :func:`_fixed_point`)."""
+    n = int(np.count_nonzero(lines.kind == _V))
+    if not n:
+        return None
+    out = np.empty((n, 3), dtype=np.float64)
+    row = 0
+    for u, keywords in _pieces(lines, _V):
+        values = _piece_fixed_point(u, keywords)
+        if values is None:
+            return None
+        out[row:row + len(keywords)] = values.reshape(-1, 3)
+        row += len(keywords)
+    return out
+
+
+def _piece_fixed_point(u: np.ndarray, keywords: np.ndarray):
+    """:func:`_short_fixed_point` of one piece, whose lines start at ``keywords``, or None.
+
+    Besides the "v" of each line (no other "v" in the piece), every line must hold three
+    tokens ``[sign] digits . p digits``: a dot in each token (as many dots as
+    tokens, each token's dot in it, ``p`` bytes before its end), a sign only in front, and
+    every other byte a digit (as many digits as the tokens' bytes less dots and signs).
+    The digits before the dot and the ``p`` after it are then read as one integer: from
+    the word that ends at the token's last digit with the dot squeezed out (the digits
+    before it moved up a byte) when every token fits in 8 bytes, else from two words."""
+    word = _word_bytes(u, "v", keywords)
+    if word is None:
+        return None
+    starts, ends = _tokens(word)
+    dots = np.flatnonzero(u == ord("."))
+    if not _three_a_line(starts, ends, keywords) or len(dots) != len(ends):
+        return None
+    places = int(ends[0] - dots[0])
+    first = u[starts]
+    negative = first == ord("-")
+    signed = negative | (first == ord("+"))
+    whole = dots - starts - signed  # digits before the dot
+    if not (1 <= places <= 8 and (ends - dots == places).all() and whole.min() >= 0):
+        return None
+    if whole.max() > 7 or _digit_count(u) != whole.sum() + places * len(ends):
+        return None
+    last = _words_at(u, ends - 7)
+    if whole.max() + 1 + places <= 8:
+        fraction = np.uint64(2**64 - 2 ** (64 - 8 * places))  # the top ``places`` bytes
+        mantissa = _word_digits_of((last & fraction) | ((last << np.uint64(8)) & ~fraction), whole + places)
+    else:  # no digit before the dot: a shift by 64 bits, which numpy makes 0
+        before = _word_digits_of(_words_at(u, dots - 8), whole)
+        mantissa = before * np.uint64(10**places) + _word_digits_of(last, places)
+    # a negative divisor, not a negated quotient: the same bits, -0.000 is -0.0 as float() reads it
+    return mantissa / np.where(negative, -(10.0**places), 10.0**places)
+
+
+def _pieces(lines: _Lines, kind: int):
+    """``(u, keywords)`` for every PIECE_LINES consecutive lines of ``kind``: ``u`` their
+    bytes between _PAD spaces on each side, in one scratch buffer reused from piece to
+    piece, ``keywords`` where in ``u`` each line starts."""
+    scratch = np.empty(0, np.uint8)
+    for run_start, run_end in _runs(lines.kind == kind):
+        for first in range(run_start, run_end, PIECE_LINES):
+            last = min(first + PIECE_LINES, run_end) - 1
+            begin, end = int(lines.starts[first]), min(int(lines.ends[last]) + 1, len(lines.data))
+            size = end - begin
+            if len(scratch) < size + 2 * _PAD:
+                scratch = np.empty(size + 2 * _PAD + (size >> 3), np.uint8)
+            u = scratch[:size + 2 * _PAD]
+            u[:_PAD] = u[_PAD + size:] = ord(" ")
+            u[_PAD:_PAD + size] = np.frombuffer(lines.data, np.uint8, size, begin)
+            yield u, lines.starts[first:last + 1] - (begin - _PAD)
+
+
+def _runs(mask: np.ndarray) -> list:
+    """``[(start, end)]`` of the runs of True in ``mask``."""
+    change = np.flatnonzero(mask[1:] != mask[:-1]) + 1
+    bounds = [0, *change.tolist(), len(mask)]
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if mask[a]]
+
+
+def _word_bytes(u: np.ndarray, keyword: str, keywords: np.ndarray):
+    """The bytes of the tokens after the keywords, as a mask (above 32, not the keyword),
+    when the piece, whose lines start with ``keyword`` at ``keywords``, holds that letter
+    nowhere else and no control bytes but line ends, CRs and tabs; else None."""
+    is_keyword = u == ord(keyword)
+    if np.count_nonzero(is_keyword) != len(keywords) or not _plain_whitespace(u):
+        return None
+    return (u > 32) & ~is_keyword
+
+
+def _three_a_line(starts: np.ndarray, ends: np.ndarray, keywords: np.ndarray) -> bool:
+    """Whether the tokens from ``starts`` to ``ends`` are three to each line starting at
+    ``keywords``: three a line in all, and the first of every three after its line's
+    keyword, the last before the next line's."""
+    return (len(starts) == 3 * len(keywords) and (starts[0::3] > keywords).all()
+            and (ends[2::3][:-1] < keywords[1:]).all())
+
+
+def _plain_whitespace(u: np.ndarray) -> bool:
+    """Whether the bytes below 32 are only line ends, CRs and tabs: the bytes
+    :func:`_word_bytes` takes as whitespace (32 and below) are then those the reference
+    splits at."""
+    controls, line_ends = np.count_nonzero(u < 32), np.count_nonzero(u == ord("\n"))
+    return controls == line_ends or controls == line_ends + np.count_nonzero((u == ord("\r")) | (u == ord("\t")))
+
+
+def _tokens(word: np.ndarray) -> tuple:
+    """``(first, last)`` byte of every run of True in ``word`` (False at both ends: the
+    piece's padding)."""
+    edges = np.flatnonzero(np.diff(word))
+    return edges[0::2] + 1, edges[1::2]
+
+
+def _digit_count(u: np.ndarray) -> int:
+    """How many bytes of ``u`` are ASCII digits."""
+    return int(np.count_nonzero((u - np.uint8(ord("0"))) < 10))
+
+
+def _words_at(u: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The little-endian uint64 of bytes ``u[i:i + 8]`` for each ``i`` in ``at``: a gather
+    from an overlapping, unaligned view of ``u`` (no copy)."""
+    return np.ndarray((len(u) - 7,), dtype="<u8", buffer=u, strides=(1,))[at]
+
+
+def _word_digits(u: np.ndarray, ends: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """uint64 value of each run of ``length`` (1 to 8) digits ending at ``ends``."""
+    return _word_digits_of(_words_at(u, ends - 7), length)
+
+
+def _word_digits_of(words: np.ndarray, length) -> np.ndarray:
+    """uint64 value of the top ``length`` (0 to 8) bytes of each word, digits (byte 7, the
+    last one in the file, is the units). The bytes below are zeroed (numpy shifts by 64
+    bits or more give 0), so they read as leading zeros; then pairs, quads and the eight
+    digits are combined (Lemire 2018)."""
+    shift = np.asarray(8 * (8 - length)).astype(np.uint64)
+    d = (words >> shift << shift) & _LOW_NIBBLES
+    d = d * np.uint64(10) + (d >> np.uint64(8))  # byte 2k: digits 2k, 2k+1 as a number
+    return (((d & np.uint64(0x000000FF000000FF)) * np.uint64(100 + (1000000 << 32))
+             + ((d >> np.uint64(16)) & np.uint64(0x000000FF000000FF)) * np.uint64(1 + (10000 << 32)))
+            >> np.uint64(32))
+
+
 def _defined_before(lines: _Lines, kind: int, face_lines: np.ndarray, sizes: np.ndarray) -> np.ndarray:
     """Per corner: how many lines of ``kind`` come before its face (what a negative index
     counts back from)."""
@@ -448,8 +706,13 @@ def _defined_before(lines: _Lines, kind: int, face_lines: np.ndarray, sizes: np.
 def _resolved(raw: np.ndarray, before, count: int, what: str) -> np.ndarray:
     """Zero-based indices, flat: ``i > 0`` from the start, ``i < 0`` back from ``before``
     (0: no negative index); :class:`_NotBulk` when one is out of range (the reference
-    names its line). ``raw`` may be a strided view: the arithmetic makes it contiguous."""
-    if np.isscalar(before):
+    names its line). ``raw`` may be a strided view (the arithmetic makes it contiguous);
+    it is not used again, so a contiguous one becomes the indices in place (8 bytes a
+    corner not allocated again)."""
+    if np.isscalar(before) and raw.flags.c_contiguous:
+        index = raw.reshape(-1)
+        index -= 1
+    elif np.isscalar(before):
         index = (raw - 1).reshape(-1)
     else:
         flat = raw.reshape(-1)

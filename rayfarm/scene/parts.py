@@ -1,8 +1,11 @@
 """What a mesh reader returns for one file or one glTF primitive, and how parts join.
 
-A :class:`MeshPart` is the float64 triangles of one source with their materials and,
-when the source has them, per-corner texture coordinates and vertex colours, and the
-textures its materials index. :func:`concatenate` joins the parts of a scene graph or
+A :class:`MeshPart` is the float64 vertex positions of one source and its triangles as
+corner indices into them, with their materials and, when the source has them, per-corner
+texture coordinates and vertex colours, and the textures its materials index. The
+triangles stay an index (``triangles`` gathers them): ``load_mesh`` makes its float32
+corners from the positions, and a float64 copy of every corner (72 B a triangle) is
+never made. :func:`concatenate` joins the parts of a scene graph or
 of several files into one: material indices are offset, texture indices point into one
 table holding each distinct image once, and a part without UVs (or colours) next to one
 with them gets zeros (or white, which tints nothing).
@@ -16,12 +19,14 @@ import numpy as np
 
 @dataclass
 class MeshPart:
-    """One source's triangles (float64 ``(t, 3, 3)``), int32 ``(t,)`` material indices into
-    ``materials``, optional float32 ``uv`` ``(t, 3, 2)`` (v up, see
-    :mod:`rayfarm.scene.textures`) and linear ``vertex_colour`` ``(t, 3, 3)``, and the
-    :class:`~rayfarm.scene.textures.Texture` list the materials' ``texture_index`` names."""
+    """One source's float64 ``(v, 3)`` ``positions`` and ``(t, 3)`` integer ``corners`` into
+    them (checked), int32 ``(t,)`` material indices into ``materials``, optional float32
+    ``uv`` ``(t, 3, 2)`` (v up, see :mod:`rayfarm.scene.textures`) and linear
+    ``vertex_colour`` ``(t, 3, 3)``, and the :class:`~rayfarm.scene.textures.Texture` list
+    the materials' ``texture_index`` names."""
 
-    triangles: np.ndarray
+    positions: np.ndarray
+    corners: np.ndarray
     material_index: np.ndarray
     materials: list
     uv: np.ndarray | None = None
@@ -29,7 +34,13 @@ class MeshPart:
     textures: list = field(default_factory=list)
 
     def __len__(self) -> int:
-        return len(self.triangles)
+        return len(self.corners)
+
+    @property
+    def triangles(self) -> np.ndarray:
+        """float64 ``(t, 3, 3)`` corners (a new array: the whole mesh in float64)."""
+        # np.take, not positions[...]: the same gather, 2-3 times as fast (numpy 2.4)
+        return np.take(self.positions, self.corners, axis=0)
 
 
 def _joined(parts, name: str, width: int, fill: float):
@@ -65,9 +76,11 @@ def concatenate(parts) -> MeshPart:
         return parts[0]
     offsets = np.cumsum([0] + [len(p.materials) for p in parts[:-1]])
     material_index = np.concatenate([p.material_index + np.int32(o) for p, o in zip(parts, offsets)])
+    first_vertex = np.cumsum([0] + [len(p.positions) for p in parts[:-1]])
     textures, materials = _merge_textures(parts)
     return MeshPart(
-        np.concatenate([p.triangles for p in parts]),
+        np.concatenate([p.positions for p in parts]),
+        np.concatenate([p.corners.astype(np.int64) + v for p, v in zip(parts, first_vertex)]),
         material_index.astype(np.int32),
         materials,
         _joined(parts, "uv", 2, 0.0),

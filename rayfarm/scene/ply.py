@@ -349,8 +349,7 @@ def _mesh_part(path, vertices: np.ndarray, faces: dict, face_element: Element, s
             "data": {name: _native(v if isinstance(v, np.ndarray) else v.uniform()) for name, v in faces.items()}}
     uv, colour = corner_attributes(path, {"vertex": vertex, "face": face}, len(positions), triangles)
     material, textures = ply_material(path, strict)
-    return MeshPart(np.take(positions, triangles, axis=0), np.zeros(len(triangles), np.int32), [material], uv, colour,
-                    list(textures))
+    return MeshPart(positions, triangles, np.zeros(len(triangles), np.int32), [material], uv, colour, list(textures))
 
 
 def _native(values):

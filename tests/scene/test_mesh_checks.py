@@ -11,6 +11,7 @@ import trimesh
 from rayfarm import limits
 from rayfarm.errors import SceneError
 from rayfarm.scene import mesh as mesh_module
+from rayfarm.scene import parts
 from rayfarm.scene.mesh import (DECIMAL_NOISE_FACTOR, box_centre, count_duplicates, decimal_noise, load_mesh,
                                 triangle_areas_x2, zero_area_mask)
 
@@ -78,7 +79,7 @@ def test_count_duplicates_is_the_sorted_row_count(seed):
 
 def test_count_duplicates_survives_hash_collisions(monkeypatch):
     """Every hash equal: each row is then compared exactly, and the count still holds."""
-    monkeypatch.setattr(mesh_module, "_hashes", lambda canon: np.zeros(canon.shape[-1], np.uint64))
+    monkeypatch.setattr(mesh_module, "_triangle_hashes", lambda t: np.zeros(len(t), np.uint64))
     t = local32(adversarial(3_000))
     assert count_duplicates(t) == reference_duplicates(t)
     distinct = np.random.default_rng(0).normal(size=(100, 3, 3)).astype(np.float32)
@@ -145,3 +146,89 @@ def test_gltf_accessor_counts_are_checked_before_trimesh_reads_the_file(tmp_path
     monkeypatch.setattr(trimesh, "load", lambda *a, **k: pytest.fail("the buffers were read"))
     with pytest.raises(SceneError, match="12 triangles is over the 11"):
         load_mesh(path)
+
+
+# --------------------------------------------------------------------------- from positions and corners
+# load_mesh works from a reader's positions and corner indices (rayfarm.scene.parts.MeshPart):
+# the box of the used positions, float32 per position, the zero-area rule from gathered
+# rows with a bound that skips the noise, one hash per position.
+
+
+def near_the_bound(n, seed=7):
+    """Positions in a unit box, and triangles whose cross product is around the noise
+    bound of the rule (slivers 1e-20..1e-10 thin), decimal-collinear ones, exactly
+    collinear ones, normal ones; every third triangle shares its corners with others."""
+    rng = np.random.default_rng(seed)
+    v0 = rng.uniform(-1, 1, size=(n, 3))
+    d = rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-6, 0, size=(n, 1))
+    v2 = v0 + rng.uniform(0, 1, size=(n, 1)) * d + rng.normal(size=(n, 3)) * 10.0 ** rng.integers(-20, -9, size=(n, 1))
+    v1 = v0 + d
+    v1[::5] = np.round(v0[::5] + np.round(d[::5], 3), 3)
+    v0[::5], v2[::5] = np.round(v0[::5], 3), np.round(0.5 * (v0[::5] + v1[::5]), 4)  # decimal-collinear
+    v2[::7] = v0[::7] + 0.25 * (v1[::7] - v0[::7])
+    v2[::11] = rng.uniform(-1, 1, size=v2[::11].shape)  # a real triangle
+    positions = np.concatenate([v0, v1, v2, [[50.0, 50.0, 50.0]]])  # the last one no triangle uses
+    corners = np.arange(3 * n).reshape(3, n).T.copy()
+    corners[::3] = corners[rng.integers(0, n, len(corners[::3]))][:, rng.permutation(3)]
+    return parts.MeshPart(positions, corners, np.zeros(n, np.int32), [])
+
+
+def test_the_box_is_that_of_the_used_positions():
+    part = near_the_bound(1000)
+    lo, hi = mesh_module._check_finite("p", part)
+    flat = part.triangles.reshape(-1, 3)
+    assert lo.tolist() == flat.min(axis=0).tolist() and hi.tolist() == flat.max(axis=0).tolist()
+    assert hi.max() < 50  # the unused position is not in it
+
+
+def test_zero_area_from_positions_is_the_formula_bit_for_bit(monkeypatch):
+    monkeypatch.setattr(mesh_module, "CHUNK_TRIANGLES", 1000)
+    part = near_the_bound(20_345)
+    lo, hi = mesh_module._check_finite("p", part)
+    local = np.take(mesh_module._local_positions(part, mesh_module._centre(lo, hi)), part.corners, axis=0)
+    assert local.tobytes() == local32(part.triangles).tobytes()  # per position, the same bits
+    mask = mesh_module._zero_area_of_part(part, local, max(np.abs(lo).max(), np.abs(hi).max()))
+    expected = reference_zero_area(part.triangles, local)
+    np.testing.assert_array_equal(mask, expected)
+    assert 100 < expected.sum() < len(expected) - 100
+
+
+@pytest.mark.parametrize("largest", [1e-150, 1e-30, 1.0, 7.5, 1e7, 3.4e38])
+def test_the_noise_bound_bounds_the_noise(largest):
+    """No triangle with coordinates up to ``largest`` has more noise than the bound,
+    corners at +-largest included (where the bound is reached)."""
+    rng = np.random.default_rng(1)
+    t = rng.uniform(-largest, largest, size=(20_000, 3, 3))
+    t[::2] = largest * rng.choice([-1.0, 1.0], size=t[::2].shape)
+    noise = DECIMAL_NOISE_FACTOR * decimal_noise(t)
+    assert noise.max() <= mesh_module._noise_bound(largest)
+    assert noise.max() > 0.99 * mesh_module._noise_bound(largest) or largest < 1e-140  # and it is tight
+
+
+def test_position_hashes_summed_are_the_triangle_hashes():
+    part = near_the_bound(5000)
+    positions32 = part.positions.astype(np.float32)
+    positions32[::4] = -0.0  # one corner, either sign
+    positions32[1::4] = 0.0
+    hashes = mesh_module._indexed_hashes(positions32, part.corners)
+    np.testing.assert_array_equal(hashes, mesh_module._all_triangle_hashes(np.take(positions32, part.corners, axis=0)))
+    triangles = np.take(positions32, part.corners, axis=0)
+    assert count_duplicates(triangles, hashes) == reference_duplicates(triangles) > 1000
+
+
+def test_load_mesh_is_the_float64_numpy_reference(tmp_path):
+    """An OBJ of near-bound slivers, decimal-collinear and repeated triangles and an unused
+    position, against plain numpy: float64 corners, their box, float32 local corners."""
+    part = near_the_bound(3000)
+    text = "".join(f"v {x!r} {y!r} {z!r}\n" for x, y, z in part.positions.tolist())
+    text += "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in part.corners.tolist())
+    (tmp_path / "m.obj").write_text(text)
+    mesh = load_mesh(tmp_path / "m.obj")
+    t = part.triangles
+    local = local32(t)
+    zero = reference_zero_area(t, local)
+    assert mesh.centre == box_centre(t)
+    assert mesh.local.tobytes() == local[~zero].tobytes()
+    assert mesh.stats.to_json() == {"source_triangles": len(t), "zero_area_dropped": int(zero.sum()),
+                                    "duplicates": reference_duplicates(local[~zero])}
+    assert mesh.stats.zero_area_dropped > 100 and mesh.stats.duplicates > 100

@@ -262,7 +262,8 @@ def test_random_files_read_or_fail_as_the_reference_does(tmp_path, lines, newlin
 
 @pytest.mark.parametrize("line", ["v 1.2.3 7 8.000", "v 1.23 4.5 6.78", "v 1. 5 6.0 7.0", "v 1.0-2 3.0 4.0",
                                   "v 1.00 2.00 3.00 4.00", "v 1.0e5 2.0 3.0", "v 1.0 2.0\nv 3.0 4.0 5.0 6.0",
-                                  "v +-1.0 2.0 3.0", "v 1.000 2.000 .3000"])
+                                  "v +-1.0 2.0 3.0", "v 1.000 2.000 .3000",
+                                  "v 4.000 5.000 6.0"])  # "6.0" was 0.06: the byte 4 after its dot is "v"'s space
 def test_near_fixed_point_layouts_are_not_misread(tmp_path, line):
     """Dots in the wrong places: read as the reference reads them, or an error, never a
     fixed-point misreading ("1.2.3" is not 0.123)."""
@@ -275,3 +276,143 @@ def test_near_fixed_point_layouts_are_not_misread(tmp_path, line):
         assert str(got.value) == str(error)
         return
     assert_same_faces(obj._read_bulk(path, path.read_bytes()), reference)
+
+
+# --------------------------------------------------------------------------- short layouts
+
+def _short_paths_taken(path) -> tuple:
+    """Whether the word-at-a-time readers took the ``v`` and the ``f`` lines."""
+    lines = obj._lines(pathlib.Path(path).read_bytes())
+    faces = int(np.count_nonzero(lines.kind == obj._F))
+    return obj._short_fixed_point(lines) is not None, obj._short_triangles(lines, faces) is not None
+
+
+def _fixed(rng, places: int, whole: int) -> str:
+    """A fixed-point decimal: ``whole`` digits before the dot (0: none, ".5"), a sign or not."""
+    sign = rng.choice(["", "", "-", "+"])
+    digits = "".join(rng.choice(list("0123456789"), size=whole + places))
+    return f"{sign}{digits[:whole]}.{digits[whole:]}"
+
+
+def _short_file(rng, places: int, whole: int, separator=" ", newline="\n", faces=40) -> str:
+    lines = [separator.join(["v"] + [_fixed(rng, places, whole) for _ in range(3)]) for _ in range(30)]
+    zero = "0" * whole + "." + "0" * places
+    lines.append(separator.join(["v", "-" + zero, zero, "+" + zero]))  # -0.0, 0.0, 0.0
+    for k in range(faces):
+        corners = [str(i) for i in rng.integers(1, 32, 3)]
+        if k % 5 == 0:
+            corners[0] = corners[0].zfill(8)  # leading zeros, 8 digits
+        lines.append(separator.join(["f"] + corners))
+        if k == faces // 2:
+            lines.append("# a comment between two runs of faces")
+    return newline.join(lines) + newline
+
+
+@pytest.mark.parametrize("places, whole", [(1, 0), (1, 1), (3, 7), (6, 1), (6, 2), (6, 7), (7, 1), (8, 0), (8, 7)])
+@pytest.mark.parametrize("separator, newline", [(" ", "\n"), ("\t", "\r\n"), ("  ", "\n")])
+def test_short_layouts_are_read_word_at_a_time_as_the_reference(tmp_path, monkeypatch, places, whole, separator,
+                                                                  newline):
+    """Fixed-point positions of 1 to 8 places and 0 to 7 digits before the dot, signed
+    or not, -0.0; indices of 1 to 8 digits; many pieces, the last one short, two runs."""
+    monkeypatch.setattr(obj, "PIECE_LINES", 7)
+    path = write(tmp_path, _short_file(np.random.default_rng(places * 10 + whole), places, whole, separator, newline))
+    assert _short_paths_taken(path) == (True, True)
+    assert_same_faces(*read_both(path))
+
+
+@pytest.mark.parametrize("text", [
+    "v 12345678.5 0.0 0.0\n",  # 8 digits before the dot
+    "v 0.123456789 0.0 0.0\n",  # 9 places
+    "v 0.5 0.25 0.0\n",  # places differ in a piece
+    "v 1.0e5 2.0 3.0\n", "v 1.0 2.0 3.0 1.0\n", "v -+1.0 2.0 3.0\n", "v 1.0 -2.-0 3.0\n",
+    "v 1.0\x012.0 3.0 4.0\n",  # a control byte the reference does not split at
+])
+def test_other_vertex_layouts_go_the_fromstring_way(tmp_path, monkeypatch, text):
+    monkeypatch.setattr(obj, "PIECE_LINES", 2)
+    body = "v 0.0 0.0 1.0\nv 1.0 0.0 0.0\n" + text + "v 0.0 1.0 0.0\nf 1 2 4\n"
+    path = write(tmp_path, body)
+    assert not _short_paths_taken(path)[0]
+    _read_or_fail_as_the_reference(path)
+
+
+@pytest.mark.parametrize("line", ["f 000000001 2 3", "f -1 -2 -3", "f +1 2 3", "f 1/1 2/1 3/1", "f 1 2 3 4",
+                                  "f 1 2", "f 1 2 x", "f 1 2 3\x01"])
+def test_other_face_layouts_go_the_fromstring_way(tmp_path, line):
+    path = write(tmp_path, "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nf 1 2 3\n" + line + "\n")
+    assert not _short_paths_taken(path)[1]
+    _read_or_fail_as_the_reference(path)
+
+
+@pytest.mark.parametrize("text, kind", [("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2\nf 3 4 1 2\n", 1),
+                                        ("v 1.0 2.0\nv 3.0 4.0 5.0 6.0\nv 1.0 1.0 1.0\nf 1 2 3\n", 0)])
+def test_two_and_four_tokens_are_not_three_and_three(tmp_path, text, kind):
+    """Six tokens in two lines of one piece are two faces (positions) only three a line."""
+    path = write(tmp_path, text)
+    assert not _short_paths_taken(path)[kind]
+    _read_or_fail_as_the_reference(path)
+
+
+def _read_or_fail_as_the_reference(path):
+    """read_obj gives the reference's faces, or its error message."""
+    data = path.read_bytes()
+    try:
+        reference = obj._read_reference(path, data)
+    except SceneError as error:
+        with pytest.raises(SceneError) as got:
+            obj.read_obj(path)
+        assert str(got.value) == str(error)
+        return
+    try:
+        assert_same_faces(obj._read_bulk(path, data), reference)
+    except obj._NotBulk:
+        pass  # the reference reads it
+
+
+@pytest.mark.parametrize("line, error", [("f 1 2 3f", "bad face index '3f'"), ("f 1f 2 3", "bad face index '1f'"),
+                                         ("v 1.0 2.0 v3.0", "bad vertex coordinate 'v3.0'")])
+def test_a_keyword_letter_inside_a_number_is_the_reference_error(tmp_path, line, error):
+    """The fromstring parsers turn every "f" (every "v") of their lines into a mark or a
+    space: "f 1 2 3f" was the face 1 2 30, "v 1.0 2.0 v3.0" the position 1 2 3."""
+    path = write(tmp_path, "".join(f"v {i}.0 {i % 7}.0 {i % 3}.0\n" for i in range(40)) + "f 1 2 3\n" + line + "\n")
+    with pytest.raises(obj._NotBulk):
+        obj._read_bulk(path, path.read_bytes())
+    with pytest.raises(SceneError, match=error):
+        obj.read_obj(path)
+
+
+@st.composite
+def _short_layout_file(draw):
+    """``v`` lines of fixed-point decimals with one number of places, ``f`` lines of three
+    indices; now and then a token just past the short layouts' limits (8 digits before
+    the dot, other places, a doubled sign, index 0, -1 or past the end, 9 digits), or a
+    line of two or four."""
+    places = draw(st.integers(1, 9))
+    digits = "0123456789"
+    good = st.builds(lambda sign, whole, frac: f"{sign}{whole}.{frac}", st.sampled_from(["", "-", "+"]),
+                     st.text(digits, max_size=7), st.text(digits, min_size=places, max_size=places))
+    odd = st.one_of(st.text(digits, min_size=8, max_size=8).map(lambda w: w + ".5"),
+                    st.text(digits, min_size=1, max_size=9).map(lambda f: "1." + f), st.just("+-1." + "0" * places))
+    good_index = st.integers(1, 12).map(str) | st.integers(1, 12).map(lambda i: str(i).zfill(8))
+    odd_index = st.sampled_from(["0", "-1", "+2", "13", "000000001", "1f"])
+
+    def mostly(usual, rare):
+        return st.integers(0, 60).flatmap(lambda k: rare if k == 0 else usual)
+
+    def three(token):  # now and then two or four
+        return mostly(st.lists(token, min_size=3, max_size=3), st.lists(token, min_size=2, max_size=4))
+
+    vertices = draw(st.lists(three(mostly(good, odd)), min_size=3, max_size=12))
+    faces = draw(st.lists(three(mostly(good_index, odd_index)), min_size=1, max_size=12))
+    return ["v " + " ".join(v) for v in vertices] + ["f " + " ".join(f) for f in faces]
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=_short_layout_file(), newline=_SEPARATOR)
+def test_random_short_layouts_read_or_fail_as_the_reference_does(tmp_path, lines, newline):
+    """The word-at-a-time readers, or the fromstring ones after them, or the reference:
+    the same faces or the same error."""
+    obj.PIECE_LINES, saved = 4, obj.PIECE_LINES  # several pieces (monkeypatch is per test, not per example)
+    try:
+        _read_or_fail_as_the_reference(write(tmp_path, newline.join(lines) + newline))
+    finally:
+        obj.PIECE_LINES = saved
