@@ -8,6 +8,13 @@
 // therefore built by different work-items without any coordination, and the tree
 // does not depend on which work-item ran first.
 //
+// A wave's work-items take its tasks one at a time, in the host's order (biggest
+// first), from the counter `next`, until none is left; the host launches a few
+// work-items a core, not one a task. PoCL's pthread device deals work-groups to
+// its threads in chunks of 1 + (groups left) / threads, so with one task a
+// work-item the first thread took the biggest half of a wave's tasks and more
+// (5 of 8 equal ones), and the other core idled for the last of them.
+//
 // A task builds its range with an explicit stack (OpenCL C has no recursion). It
 // always continues with the smaller child and pushes the larger, so the stack
 // never holds more than log2(n) + 1 entries. Children with at least `cutoff`
@@ -385,19 +392,14 @@ inline int choose_sorted_split(int mode, int s, int e, int n_tris,
     return bk;
 }
 
-__kernel void build_sorted(__global ref_t *refs,           // 3 * n_tris, sorted per axis
-                           __global ref_t *tmp,            // n_tris
-                           __global double *scratch,       // n_tris
-                           __global rf_node *nodes,        // 2 n_tris - 1
-                           __global int *tri_order,        // n_tris
-                           __global const int4 *tasks,
-                           __global int4 *out_tasks,
-                           __global volatile int *out_count,
-                           int n_tris, int cutoff, int mode)
+// One task of build_sorted: the range `first`, built with its children below cutoff.
+inline void sorted_task(__global ref_t *refs, __global ref_t *tmp, __global double *scratch,
+                        __global rf_node *nodes, __global int *tri_order, int4 first,
+                        __global int4 *out_tasks, __global volatile int *out_count,
+                        int n_tris, int cutoff, int mode)
 {
     entry_t stack[RF_STACK];
     int sp = 0;
-    int4 first = tasks[get_global_id(0)];
     if (first.y - first.x == 1) {
         write_leaf(nodes, tri_order, first.z, first.x, refs[first.x]);
         return;
@@ -421,6 +423,21 @@ __kernel void build_sorted(__global ref_t *refs,           // 3 * n_tris, sorted
         push_children(stack, &sp, kids, cutoff, mode == 1 ? RF_PAIR_MEDIAN : RF_PAIR_SWEEP,
                       out_tasks, out_count, nodes, tri_order, refs);
     }
+}
+
+__kernel void build_sorted(__global ref_t *refs,           // 3 * n_tris, sorted per axis
+                           __global ref_t *tmp,            // n_tris
+                           __global double *scratch,       // n_tris
+                           __global rf_node *nodes,        // 2 n_tris - 1
+                           __global int *tri_order,        // n_tris
+                           __global const int4 *tasks,
+                           __global int4 *out_tasks,
+                           __global volatile int *out_count,
+                           int n_tris, int cutoff, int mode,
+                           __global volatile int *next, int n_tasks)
+{
+    for (int t = atomic_inc(next); t < n_tasks; t = atomic_inc(next))
+        sorted_task(refs, tmp, scratch, nodes, tri_order, tasks[t], out_tasks, out_count, n_tris, cutoff, mode);
 }
 
 // ---------------------------------------------------------------------------
@@ -730,17 +747,13 @@ inline void build_small(__global const ref_t *refs, int4 task,
     }
 }
 
-__kernel void build_binned(__global ref_t *refs,           // n_tris, partitioned in place
-                           __global rf_node *nodes,        // 2 n_tris - 1
-                           __global int *tri_order,        // n_tris
-                           __global const int4 *tasks,
-                           __global int4 *out_tasks,
-                           __global volatile int *out_count,
-                           int n_tris, int cutoff)
+// One task of build_binned: the range `first`, built with its children below cutoff.
+inline void binned_task(__global ref_t *refs, __global rf_node *nodes, __global int *tri_order,
+                        int4 first, __global int4 *out_tasks, __global volatile int *out_count,
+                        int cutoff)
 {
     entry_t stack[RF_STACK];
     int sp = 0;
-    int4 first = tasks[get_global_id(0)];
     if (first.y - first.x == 1) {
         write_leaf(nodes, tri_order, first.z, first.x, refs[first.x]);
         return;
@@ -777,4 +790,332 @@ __kernel void build_binned(__global ref_t *refs,           // n_tris, partitione
         write_inner(nodes, ni, n, en.box, axis);
         push_children(stack, &sp, kids, cutoff, RF_PAIR_BINNED, out_tasks, out_count, nodes, tri_order, refs);
     }
+}
+
+__kernel void build_binned(__global ref_t *refs,           // n_tris, partitioned in place
+                           __global rf_node *nodes,        // 2 n_tris - 1
+                           __global int *tri_order,        // n_tris
+                           __global const int4 *tasks,
+                           __global int4 *out_tasks,
+                           __global volatile int *out_count,
+                           int n_tris, int cutoff,
+                           __global volatile int *next, int n_tasks)
+{
+    for (int t = atomic_inc(next); t < n_tasks; t = atomic_inc(next))
+        binned_task(refs, nodes, tri_order, tasks[t], out_tasks, out_count, cutoff);
+}
+
+// ---------------------------------------------------------------------------
+// binned, the top of the tree: one range split by many work-items.
+//
+// A range too big for one core (builders.py decides which) is cut into chunks
+// of contiguous references (which work-items take one at a time, like a wave's
+// tasks) and split in four launches:
+// top_bin (each chunk's bins), top_choose (one work-item per range: the bins
+// merged in chunk order, the plane, the node), top_save (each chunk saves what
+// other chunks will need of it) and top_place (each chunk writes its slots of
+// the partitioned range in place, and the bounds of what it wrote). The result
+// is binned_partition's, bit for bit:
+//  * bins: a bin's box is a fold of bin_grow (the later operand wins a tie),
+//    which is associative, so chunk folds merged in chunk order give the serial
+//    fold's bits; counts are sums.
+//  * the partition: binned_partition's swaps end in a closed form. With
+//    M = s + nl, let R be the right references in [s, M] in ascending position
+//    and L the left ones in [M, e) in descending position (|R| = |L| or
+//    |L| + 1). Then slot p < M keeps a left reference and gets L[k] for the k-th
+//    right one; slot e - 1 gets R[0]; slot p in [M, e - 1) gets x[p + 1] when it
+//    is right, and R[k + 1] when x[p + 1] is L[k]. (The swaps read the range from
+//    both ends: a left reference is followed by the next from the front, a right
+//    one by the next from the back, and each lands at the next free slot of its
+//    side.) Each chunk finds the ranks it needs from the other chunks' counts.
+//  * bounds: each chunk folds the slots it wrote in slot order, per side of M,
+//    and a child's bounds are these folds merged in chunk order: the fold over
+//    the child's order, as a bounds pass would make it. (binned_partition folds
+//    the right centroids back to front, so a centroid bound may differ from its
+//    in the sign of a zero; c - cmin, and so every bin, is the same either way.)
+// ---------------------------------------------------------------------------
+
+// Bounds of one chunk's slots on each side of the split (side 0: slots < M).
+typedef struct {
+    float4 lo[2], hi[2];
+    double4 cmin[2], cmax[2];
+} part_t;
+typedef char rf_check_part_bytes[(sizeof(part_t) == RF_PART_BYTES) ? 1 : -1];
+typedef char rf_check_bins_bytes[(sizeof(bins_t) == RF_BINS_BYTES) ? 1 : -1];
+
+// One range's split, as top_choose leaves it (builders.SPLIT_DTYPE).
+typedef struct {
+    int nl, axis, plane, pad;  // plane 0: the middle split, no partition
+    double cmin, scale;        // the split axis's bin parameters
+} split_t;
+typedef char rf_check_split_bytes[(sizeof(split_t) == RF_SPLIT_BYTES) ? 1 : -1];
+
+// A range of the top (builders.TOP_TASK_FIELDS, in this order): its references,
+// its node, its chunks, and where its bounds are: the parts of the chunks that
+// made it, on one side of their split.
+typedef struct {
+    int s, e, ni, chunk_first, chunk_count, part_first, part_count, side;
+} top_task_t;
+typedef char rf_check_top_task_bytes[(sizeof(top_task_t) == RF_TOP_TASK_BYTES) ? 1 : -1];
+
+// A chunk: its slots [c0, c1) and its range's index (builders.TOP_CHUNK_FIELDS).
+typedef struct { int c0, c1, task, pad; } top_chunk_t;
+typedef char rf_check_top_chunk_bytes[(sizeof(top_chunk_t) == RF_TOP_CHUNK_BYTES) ? 1 : -1];
+
+inline void part_empty(part_t *p)
+{
+    for (int side = 0; side < 2; ++side) {
+        p->lo[side] = (float4)(INFINITY);
+        p->hi[side] = (float4)(-INFINITY);
+        p->cmin[side] = (double4)(INFINITY);
+        p->cmax[side] = (double4)(-INFINITY);
+    }
+}
+
+// Grow one side of a part by a reference, as binned_bounds grows a node.
+inline void part_grow(part_t *p, int side, ref_t r)
+{
+    p->lo[side].xyz = vmin3(p->lo[side].xyz, r.lo.xyz);
+    p->hi[side].xyz = vmax3(p->hi[side].xyz, r.hi.xyz);
+    double3 c = ref_cent3(r);
+    p->cmin[side].xyz = dvmin3(p->cmin[side].xyz, c);
+    p->cmax[side].xyz = dvmax3(p->cmax[side].xyz, c);
+}
+
+// A range's box and centroid bounds: its parts merged in chunk order.
+inline void top_bounds_of(__global const part_t *parts, top_task_t t, entry_t *en)
+{
+    box_t b = box_empty();
+    double3 cmin = (double3)(INFINITY), cmax = (double3)(-INFINITY);
+    for (int i = 0; i < t.part_count; ++i) {
+        __global const part_t *p = parts + t.part_first + i;
+        box_t pb;
+        pb.lo = p->lo[t.side].xyz;
+        pb.hi = p->hi[t.side].xyz;
+        box_grow(&b, pb);
+        cmin = dvmin3(cmin, p->cmin[t.side].xyz);
+        cmax = dvmax3(cmax, p->cmax[t.side].xyz);
+    }
+    en->box = b;
+    en->cmin = cmin;
+    en->cmax = cmax;
+    en->known = 1;
+}
+
+inline bool split_left(ref_t r, split_t sp)
+{
+    return bin_of(ref_cent(r, sp.axis), sp.cmin, sp.scale) < sp.plane;
+}
+
+// The bounds of each chunk of the root, side 0 (the root has no split yet).
+inline void top_bounds_chunk(int c, __global const ref_t *refs, __global const top_chunk_t *chunks,
+                             __global part_t *parts_out)
+{
+    top_chunk_t ch = chunks[c];
+    part_t p;
+    part_empty(&p);
+    for (int j = ch.c0; j < ch.c1; ++j) part_grow(&p, 0, refs[j]);
+    parts_out[c] = p;
+}
+
+__kernel void top_bounds(__global const ref_t *refs, __global const top_chunk_t *chunks,
+                         __global part_t *parts_out,
+                         __global volatile int *next, int n_chunks)
+{
+    for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
+        top_bounds_chunk(c, refs, chunks, parts_out);
+}
+
+// Each chunk's bins, with its range's bin scales.
+inline void top_bin_chunk(int c, __global const ref_t *refs, __global const top_task_t *tasks,
+                          __global const top_chunk_t *chunks, __global const part_t *parts_in,
+                          __global bins_t *bins_out)
+{
+    top_chunk_t ch = chunks[c];
+    entry_t en;
+    top_bounds_of(parts_in, tasks[ch.task], &en);
+    double scale[3];
+    bin_scales(en.cmin, en.cmax, scale);
+    bins_t bins;
+    binned_fill(&bins, refs, ch.c0, ch.c1, en.cmin, scale);
+    bins_out[c] = bins;
+}
+
+__kernel void top_bin(__global const ref_t *refs, __global const top_task_t *tasks,
+                      __global const top_chunk_t *chunks, __global const part_t *parts_in,
+                      __global bins_t *bins_out,
+                      __global volatile int *next, int n_chunks)
+{
+    for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
+        top_bin_chunk(c, refs, tasks, chunks, parts_in, bins_out);
+}
+
+// One work-item per range: its bins merged in chunk order, its plane and its node.
+__kernel void top_choose(__global const top_task_t *tasks, __global const part_t *parts_in,
+                         __global const bins_t *bins_in, __global split_t *splits,
+                         __global rf_node *nodes)
+{
+    int ti = get_global_id(0);
+    top_task_t t = tasks[ti];
+    int n = t.e - t.s;
+    entry_t en;
+    top_bounds_of(parts_in, t, &en);
+    double scale[3];
+    bin_scales(en.cmin, en.cmax, scale);
+    bins_t bins;
+    for (int a = 0; a < 3; ++a)
+        for (int k = 0; k < RF_BINS; ++k) { bins.box[a][k] = bin_empty(); bins.count[a][k] = 0; }
+    for (int i = 0; i < t.chunk_count; ++i) {
+        __global const bins_t *g = bins_in + t.chunk_first + i;
+        for (int a = 0; a < 3; ++a)
+            for (int k = 0; k < RF_BINS; ++k) {
+                bin_grow(&bins.box[a][k], g->box[a][k]);
+                bins.count[a][k] += g->count[a][k];
+            }
+    }
+    int axis;
+    int plane = binned_choose(&bins, scale, n, &axis);
+    split_t sp;
+    sp.plane = plane;
+    sp.pad = 0;
+    if (plane == 0) {
+        // identical centroids (no plane separates them): split in the middle
+        sp.axis = 0;
+        sp.nl = n / 2;
+        sp.cmin = 0.0;
+        sp.scale = 0.0;
+    } else {
+        int nl = 0;
+        for (int k = 0; k < plane; ++k) nl += bins.count[axis][k];
+        sp.axis = axis;
+        sp.nl = nl;
+        sp.cmin = comp3(en.cmin, axis);
+        sp.scale = scale[axis];
+    }
+    write_inner(nodes, t.ni, n, en.box, sp.axis);
+    splits[ti] = sp;
+}
+
+// Each chunk saves the references that change sides, in its own slots of
+// `saved`: its part of R from c0 up, its part of L from c1 - 1 down (both in
+// ascending position), counts[c] = (|R|, |L|) of the chunk; and the first
+// reference after it (edges[c]), which its last slot may take.
+inline void top_save_chunk(int c, __global const ref_t *refs, __global ref_t *saved, __global int *lists,
+                           __global const top_task_t *tasks, __global const top_chunk_t *chunks,
+                           __global const split_t *splits, __global int2 *counts, __global ref_t *edges)
+{
+    top_chunk_t ch = chunks[c];
+    split_t sp = splits[ch.task];
+    if (sp.plane == 0) return;  // the middle split moves nothing
+    top_task_t t = tasks[ch.task];
+    int m = t.s + sp.nl;
+    // First their positions, with no branch on the data: p goes to both next
+    // free slots of `lists` (the same slot when only one is left) and the
+    // counts say which of them it holds. Then the references themselves.
+    int nr = 0, nlc = 0;
+    for (int p = ch.c0; p < ch.c1; ++p) {
+        int left = split_left(refs[p], sp);
+        lists[ch.c0 + nr] = p;
+        lists[ch.c1 - 1 - nlc] = p;
+        nr += !left & (p <= m);
+        nlc += left & (p >= m);
+    }
+    for (int i = 0; i < nr; ++i) saved[ch.c0 + i] = refs[lists[ch.c0 + i]];
+    for (int i = ch.c1 - nlc; i < ch.c1; ++i) saved[i] = refs[lists[i]];
+    counts[c] = (int2)(nr, nlc);
+    if (ch.c1 < t.e) edges[c] = refs[ch.c1];
+}
+
+__kernel void top_save(__global const ref_t *refs, __global ref_t *saved, __global int *lists,
+                       __global const top_task_t *tasks, __global const top_chunk_t *chunks,
+                       __global const split_t *splits, __global int2 *counts, __global ref_t *edges,
+                       __global volatile int *next, int n_chunks)
+{
+    for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
+        top_save_chunk(c, refs, saved, lists, tasks, chunks, splits, counts, edges);
+}
+
+// Each chunk writes its slots of the partitioned range in place (the closed
+// form above; a slot is read only by its own chunk, before it is written, and
+// what other chunks need was saved), and the bounds of each side of them.
+inline void top_place_chunk(int c, __global ref_t *refs, __global const ref_t *saved,
+                            __global const top_task_t *tasks, __global const top_chunk_t *chunks,
+                            __global const split_t *splits, __global const int2 *counts,
+                            __global const ref_t *edges, __global part_t *parts_out, int limit)
+{
+    top_chunk_t ch = chunks[c];
+    top_task_t t = tasks[ch.task];
+    split_t sp = splits[ch.task];
+    int m = t.s + sp.nl;
+    // only a child split here again needs its bounds (the waves find their own)
+    bool bounds0 = sp.nl >= limit, bounds1 = t.e - m >= limit;
+    part_t part;
+    part_empty(&part);
+    if (sp.plane == 0) {
+        for (int p = ch.c0; p < ch.c1; ++p)
+            if (p < m ? bounds0 : bounds1) part_grow(&part, p >= m, refs[p]);
+        parts_out[c] = part;
+        return;
+    }
+    // Ranks: rb[i] = |R| in the range's chunks before chunk i, lb[i] = |L| in
+    // the chunks after it; R's k-th entry is in the chunk whose [rb, rb + nr)
+    // holds k, L's likewise.
+    int nr[RF_TOP_CHUNKS], nlc[RF_TOP_CHUNKS], c0[RF_TOP_CHUNKS], c1[RF_TOP_CHUNKS];
+    int rb[RF_TOP_CHUNKS], lb[RF_TOP_CHUNKS];
+    int me = c - t.chunk_first, count = t.chunk_count;
+    int total_r = 0, total_l = 0;
+    for (int i = 0; i < count; ++i) {
+        int2 k = counts[t.chunk_first + i];
+        top_chunk_t o = chunks[t.chunk_first + i];
+        nr[i] = k.x; nlc[i] = k.y; c0[i] = o.c0; c1[i] = o.c1;
+        rb[i] = total_r;
+        total_r += k.x;
+    }
+    for (int i = count - 1; i >= 0; --i) { lb[i] = total_l; total_l += nlc[i]; }
+    // slots left of the split: the k-th right reference gives way to L[k]
+    int k = rb[me], li = count - 1;
+    int end = min(ch.c1, m);
+    for (int p = ch.c0; p < end; ++p) {
+        ref_t x = refs[p];
+        if (!split_left(x, sp)) {
+            while (k >= lb[li] + nlc[li]) --li;
+            x = saved[c1[li] - nlc[li] + (k - lb[li])];  // chunk li's L, k - lb[li] from the top
+            refs[p] = x;
+            ++k;
+        }
+        if (bounds0) part_grow(&part, 0, x);
+    }
+    // slots right of it: p takes x[p + 1] when that is right; when x[p + 1] is
+    // L[r], r = |L| in (p + 1, e), it takes R[r + 1]; slot e - 1 takes R[0]
+    int start = max(ch.c0, m);
+    if (start < ch.c1) {
+        // |L| in [m, start + 1): the chunks before this one, and x[start] itself
+        int seen = total_l - lb[me] - nlc[me] + (split_left(refs[start], sp) ? 1 : 0);
+        int ri = count - 1;
+        for (int p = start; p < ch.c1; ++p) {
+            int want = 0;  // an index into R, or -1 for x[p + 1] itself
+            ref_t x;
+            if (p < t.e - 1) {
+                x = p + 1 < ch.c1 ? refs[p + 1] : edges[c];
+                want = split_left(x, sp) ? total_l - seen++ : -1;
+            }
+            if (want >= 0) {
+                while (want < rb[ri]) --ri;  // want only decreases along the chunk
+                x = saved[c0[ri] + (want - rb[ri])];
+            }
+            refs[p] = x;
+            if (bounds1) part_grow(&part, 1, x);
+        }
+    }
+    parts_out[c] = part;
+}
+
+__kernel void top_place(__global ref_t *refs, __global const ref_t *saved,
+                        __global const top_task_t *tasks, __global const top_chunk_t *chunks,
+                        __global const split_t *splits, __global const int2 *counts,
+                        __global const ref_t *edges, __global part_t *parts_out, int limit,
+                        __global volatile int *next, int n_chunks)
+{
+    for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
+        top_place_chunk(c, refs, saved, tasks, chunks, splits, counts, edges, parts_out, limit);
 }

@@ -27,12 +27,19 @@ How the build runs
 ------------------
 With one triangle per leaf a range of n triangles is exactly a subtree of 2n - 1
 nodes, so each child's node index follows from the partition alone. A wave of
-tasks (disjoint ranges) runs as one kernel launch, one work-item per range; each
-work-item splits its range and builds every child smaller than ``cutoff`` to the
-end, emitting bigger children as the next wave. The first waves split the top of
+tasks (disjoint ranges) runs as one kernel launch whose work-items take the tasks
+one at a time, biggest first (:func:`_pull`); a task splits its range and builds
+every child smaller than ``cutoff`` to the end, emitting bigger children as the
+next wave. The first waves split the top of
 the tree; once a wave's ranges share out evenly over the cores it builds them all
 to the end (:func:`_wave_cutoff`). Ranges are disjoint, so the tree does not
 depend on the order work-items run in, nor on the schedule.
+
+``binned`` splits the top of the tree before the waves, in rounds: a range of
+more than n / (TOP_SPLIT * cores) triangles (and at least TOP_MIN) is cut into
+chunks and split by one work-item per chunk (binning, then the partition, in
+``build.cl``'s top_* kernels), so that no core waits while one splits the root;
+the ranges left are the first wave.
 
 The kernels never reach a triangle through an index: each primitive is a 32-byte
 reference (float32 box and input index, :data:`REF_DTYPE`, made on the device by
@@ -74,10 +81,28 @@ STACK_ENTRIES = 64
 # task in the next wave instead of inside their parent's work-item.
 MIN_CUTOFF = 2048
 WAVE_SPLIT = 256
+# A wave builds its ranges to the end once none has more than 1 / (balance * cores)
+# of its triangles (:func:`_wave_cutoff`). binned's waves start from the ranges its
+# top rounds leave (at most 1 / (TOP_SPLIT * cores) each) and split them once more
+# in parallel, one range a work-item, for finer tasks in the last wave.
+WAVE_BALANCE = 2
+BINNED_WAVE_BALANCE = 4
 # binned builds ranges of at most this many triangles to the end in private
 # memory, walking centroid-sorted lists instead of filling 3 * bins bins per node
 # (the same tree). Of 8..48, 12 and 16 ran the fewest instructions on Conference.
 SMALL_RANGE = 16
+# binned splits the ranges too big for one core with many work-items each (the
+# top_* kernels in build.cl): a range of more than n / (TOP_SPLIT * cores) and at
+# least TOP_MIN triangles; what is left goes to the waves. A range is cut into
+# chunks of at least TOP_CHUNK references, at most TOP_CHUNKS of them.
+TOP_MIN = 16384
+TOP_SPLIT = 2
+TOP_CHUNK = 4096
+TOP_CHUNKS = 64
+
+# Work-items a core for a launch whose work-items take its tasks (or chunks) one at
+# a time (:func:`_pull`).
+PULL_ITEMS = 4
 
 _SOURCE = pathlib.Path(__file__).with_name("build.cl")
 # One build at a time per process: a build already uses every core, and the
@@ -177,6 +202,10 @@ def _make_program(bins: int):
     source = (
         opencl_defines()
         + f"#define RF_BINS {bins}\n#define RF_STACK {STACK_ENTRIES}\n#define RF_SMALL {SMALL_RANGE}\n"
+        + f"#define RF_TOP_CHUNKS {TOP_CHUNKS}\n#define RF_PART_BYTES {PART_BYTES}\n"
+        + f"#define RF_BINS_BYTES {_bins_bytes(bins)}\n#define RF_SPLIT_BYTES {SPLIT_DTYPE.itemsize}\n"
+        + f"#define RF_TOP_TASK_BYTES {4 * len(TOP_TASK_FIELDS)}\n"
+        + f"#define RF_TOP_CHUNK_BYTES {4 * len(TOP_CHUNK_FIELDS)}\n"
         + _SOURCE.read_text()
     )
     return device, build_program(device, source)
@@ -192,8 +221,26 @@ def _kernel(program, name):
     return _kernels[key][1]
 
 
-def _run_waves(queue, kernel, fixed_args, n, cutoff):
-    """Launch waves of tasks until no range is left; returns the number of waves.
+def _pull(queue, kernel, count: int, *args):
+    """Launch ``kernel`` over ``count`` tasks (or chunks) that its work-items take one
+    at a time from a counter, the last two arguments: PULL_ITEMS work-items a core.
+
+    One work-item a task would leave the balance to PoCL's pthread device, which
+    deals work-groups to its threads in chunks of 1 + (groups left) / threads: with
+    a wave's tasks biggest first, the first thread took the biggest half of them and
+    more (5 of 8 equal ones), and the other core idled at the end.
+    """
+    import pyopencl as cl
+
+    mf = cl.mem_flags
+    counter = cl.Buffer(queue.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(1, dtype=np.int32))
+    items = PULL_ITEMS * queue.device.max_compute_units
+    return kernel(queue, (items,), (1,), *args, counter, np.int32(count))
+
+
+def _run_waves(queue, kernel, fixed_args, tasks, cutoff, balance=WAVE_BALANCE):
+    """Launch waves of tasks, from ``tasks`` (int32 (k, 4): s, e, node, 0), until no
+    range is left; returns the number of waves.
 
     ``fixed_args`` is (buffers before the task buffers, scalars after them); the
     first two scalars are n and the cutoff, which :func:`_wave_cutoff` may lower
@@ -204,7 +251,6 @@ def _run_waves(queue, kernel, fixed_args, n, cutoff):
     ctx = queue.context
     mf = cl.mem_flags
     cores = queue.device.max_compute_units
-    tasks = np.array([[0, n, 0, 0]], dtype=np.int32)
     count = np.zeros(1, dtype=np.int32)
     zero = np.zeros(1, dtype=np.int32)
     count_buf = cl.Buffer(ctx, mf.READ_WRITE, 4)
@@ -216,38 +262,57 @@ def _run_waves(queue, kernel, fixed_args, n, cutoff):
         out_buf = cl.Buffer(ctx, mf.READ_WRITE, out.nbytes)
         cl.enqueue_copy(queue, count_buf, zero, is_blocking=False)  # zero outlives the wave
         scalars = list(fixed_args[1])
-        scalars[1] = np.int32(_wave_cutoff(tasks, cutoff, cores))
-        kernel(queue, (len(tasks),), (1,), *fixed_args[0], task_buf, out_buf, count_buf, *scalars)
+        scalars[1] = np.int32(_wave_cutoff(tasks, cutoff, cores, balance))
+        _pull(queue, kernel, len(tasks), *fixed_args[0], task_buf, out_buf, count_buf, *scalars)
         cl.enqueue_copy(queue, count, count_buf, is_blocking=False)
         cl.enqueue_copy(queue, out, out_buf)  # in order: count is read once this returns
         # order of the next wave is irrelevant to the result (disjoint ranges); sort
         # anyway so big tasks start first and the launch is reproducible
-        tasks = out[: int(count[0])]
-        tasks = tasks[np.lexsort((tasks[:, 0], tasks[:, 0] - tasks[:, 1]))]
+        tasks = _by_size(out[: int(count[0])])
     return waves
 
 
-def _wave_cutoff(tasks: np.ndarray, cutoff: int, cores: int) -> int:
+def _wave_cutoff(tasks: np.ndarray, cutoff: int, cores: int, balance: int = WAVE_BALANCE) -> int:
     """The cutoff for one wave: 0 (build every task to the end) once the biggest task
-    is at most 1 / (2 * cores) of the wave's triangles, since such a wave, biggest
-    first, already keeps every core busy to the end; else ``cutoff``.
+    is at most 1 / (balance * cores) of the wave's triangles, since such a wave,
+    biggest first, already keeps every core busy to the end; else ``cutoff``.
 
     Without it the last waves are a few big ranges that an unbalanced split left
     over (on Sibenik, waves of 2 and 1 tasks: one core idle for ~10% of the build).
     The tree does not depend on the schedule.
     """
     sizes = tasks[:, 1] - tasks[:, 0]
-    return 0 if int(sizes.max()) * 2 * cores <= int(sizes.sum()) else cutoff
+    return 0 if int(sizes.max()) * balance * cores <= int(sizes.sum()) else cutoff
 
 
 def _cutoff(n: int) -> int:
     return max(MIN_CUTOFF, n // WAVE_SPLIT)
 
 
+def _by_size(tasks: np.ndarray) -> np.ndarray:
+    """Tasks biggest first (then by start): the order of a wave's work-items."""
+    return tasks[np.lexsort((tasks[:, 0], tasks[:, 0] - tasks[:, 1]))]
+
+
 # One primitive reference as the kernels read it (``ref_t`` in build.cl): the
 # float32 box and the input index, 32 bytes, so that every pass streams in order.
 REF_DTYPE = np.dtype([("lo", "<f4", 3), ("tri", "<i4"), ("hi", "<f4", 3), ("pad", "<i4")])
 assert REF_DTYPE.itemsize == 32
+
+# What the top_* kernels share (build.cl checks each size): a range's split as
+# top_choose leaves it (``split_t``); a chunk's bounds (``part_t``, never read
+# here); a range and a chunk as the host hands them over (``top_task_t``,
+# ``top_chunk_t``).
+SPLIT_DTYPE = np.dtype([("nl", "<i4"), ("axis", "<i4"), ("plane", "<i4"), ("pad", "<i4"),
+                        ("cmin", "<f8"), ("scale", "<f8")])
+PART_BYTES = 192
+TOP_TASK_FIELDS = ("s", "e", "ni", "chunk_first", "chunk_count", "part_first", "part_count", "side")
+TOP_CHUNK_FIELDS = ("c0", "c1", "task", "pad")
+
+
+def _bins_bytes(bins: int) -> int:
+    """sizeof(bins_t): a float8 box and an int count per bin and axis, 32-byte aligned."""
+    return -(-3 * bins * (32 + 4) // 32) * 32
 
 
 def _build_cl(tris: np.ndarray, builder: str, bins: int):
@@ -314,7 +379,8 @@ def _build_cl_from(make_refs, n: int, builder: str, bins: int):
     host arrays (PoCL's device memory is host memory), so nothing is copied back.
     Peak above the input, nodes included, at 4M triangles: ``sweep`` ~185 B a
     triangle (the index-array build took ~125 B: streaming costs memory), ``binned``
-    ~80 B (~120 B).
+    ~80 B (~120 B), plus 36 B for its top rounds (room to save a reference and its
+    position for every triangle) from ``TOP_MIN`` triangles up.
     """
     import pyopencl as cl
 
@@ -329,10 +395,12 @@ def _build_cl_from(make_refs, n: int, builder: str, bins: int):
     tri_order = np.empty(n, dtype=np.int32)
     nodes_buf = cl.Buffer(queue.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=nodes)
     order_buf = cl.Buffer(queue.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=tri_order)
+    first, balance = np.array([[0, n, 0, 0]], dtype=np.int32), WAVE_BALANCE
     if builder == "binned":
         inputs = [refs]
         kernel = _kernel(program, "build_binned")
         fixed = ([refs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
+        first, balance = _split_top(ctx, refs, nodes_buf, n, bins), BINNED_WAVE_BALANCE
     else:
         refs = _sorted_refs(ctx, refs, n)
         inputs = [refs, cl.Buffer(queue.context, mf.READ_WRITE, n * REF_DTYPE.itemsize),
@@ -340,13 +408,121 @@ def _build_cl_from(make_refs, n: int, builder: str, bins: int):
         kernel = _kernel(program, "build_sorted")
         mode = 1 if builder == "median" else 0
         fixed = ([*inputs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n)), np.int32(mode)])
-    waves = _run_waves(queue, kernel, fixed, n, _cutoff(n))
+    waves = _run_waves(queue, kernel, fixed, first, _cutoff(n), balance)
     queue.finish()
     del fixed, refs
     for b in inputs:
         b.release()
     _sync_to_host(queue, [(nodes_buf, nodes), (order_buf, tri_order)])
     return nodes, tri_order, waves
+
+
+def _top_limit(n: int, cores: int) -> int:
+    """The fewest triangles of a range that binned splits with the top_* kernels."""
+    return max(TOP_MIN, n // (TOP_SPLIT * cores) + 1)
+
+
+def _top_tables(ranges, cores: int):
+    """The task and chunk tables (int32 rows of TOP_TASK_FIELDS and TOP_CHUNK_FIELDS)
+    of one top round: ``ranges`` are (s, e, ni, part_first, part_count, side), cut
+    into about 4 chunks a core in all, each of at least TOP_CHUNK references."""
+    total = sum(e - s for s, e, *_ in ranges)
+    size = max(TOP_CHUNK, -(-total // (4 * cores)))
+    tasks, chunks = [], []
+    for t, (s, e, ni, part_first, part_count, side) in enumerate(ranges):
+        k = min(TOP_CHUNKS, max(1, -(-(e - s) // size)))
+        tasks.append((s, e, ni, len(chunks), k, part_first, part_count, side))
+        chunks.extend((s + (e - s) * i // k, s + (e - s) * (i + 1) // k, t, 0) for i in range(k))
+    return np.array(tasks, dtype=np.int32), np.array(chunks, dtype=np.int32)
+
+
+def _top_children(tasks: np.ndarray, nl, limit: int):
+    """The children of one top round's ranges split at ``nl``: (ranges to split in
+    the next round, as :func:`_top_tables` takes them, with their bounds in this
+    round's chunk parts; the rest as wave tasks (s, e, ni, 0))."""
+    again, rest = [], []
+    for (s, e, ni, first, k, *_), n_left in zip(tasks.tolist(), nl):
+        for child in ((s, s + n_left, ni + 1, first, k, 0), (s + n_left, e, ni + 2 * n_left, first, k, 1)):
+            if child[1] - child[0] >= limit:
+                again.append(child)
+            else:
+                rest.append(child[:3] + (0,))
+    return again, rest
+
+
+class _TopRounds:
+    """The device side of binned's top rounds: the kernels and the buffers every
+    round shares (``saved`` and ``lists``: a reference and a position for every
+    triangle, room for whatever changes sides)."""
+
+    KERNELS = ("top_bounds", "top_bin", "top_choose", "top_save", "top_place")
+
+    def __init__(self, ctx, refs, nodes_buf, n: int, bins: int):
+        import pyopencl as cl
+
+        self.queue, program, self.mf = ctx
+        self.cl, self.refs, self.nodes_buf, self.bins = cl, refs, nodes_buf, bins
+        self.k = {name: _kernel(program, name) for name in self.KERNELS}
+        self.saved = self._scratch(n * REF_DTYPE.itemsize)
+        self.lists = self._scratch(n * 4)
+
+    def _scratch(self, nbytes: int):
+        return self.cl.Buffer(self.queue.context, self.mf.READ_WRITE, nbytes)
+
+    def _upload(self, array: np.ndarray):
+        return self.cl.Buffer(self.queue.context, self.mf.READ_ONLY | self.mf.COPY_HOST_PTR, hostbuf=array)
+
+    def root_parts(self, chunks: np.ndarray):
+        """The root's bounds, by chunk (side 0), for the first round."""
+        parts = self._scratch(len(chunks) * PART_BYTES)
+        _pull(self.queue, self.k["top_bounds"], len(chunks), self.refs, self._upload(chunks), parts)
+        return parts
+
+    def split(self, tasks: np.ndarray, chunks: np.ndarray, parts, limit: int):
+        """Split every range of the tables once, its bounds in ``parts``; returns
+        (each range's left size, the parts of this round's chunks). Only the split
+        sizes come back to the host, and they come while the partition still runs."""
+        nt, nc, q = len(tasks), len(chunks), self.queue
+        task_buf, chunk_buf = self._upload(tasks), self._upload(chunks)
+        bins = self._scratch(nc * _bins_bytes(self.bins))
+        splits = np.empty(nt, dtype=SPLIT_DTYPE)
+        split_buf = self._scratch(splits.nbytes)
+        counts, edges = self._scratch(nc * 8), self._scratch(nc * REF_DTYPE.itemsize)
+        parts_out = self._scratch(nc * PART_BYTES)
+        _pull(q, self.k["top_bin"], nc, self.refs, task_buf, chunk_buf, parts, bins)
+        self.k["top_choose"](q, (nt,), (1,), task_buf, parts, bins, split_buf, self.nodes_buf)
+        read = self.cl.enqueue_copy(q, splits, split_buf, is_blocking=False)
+        _pull(q, self.k["top_save"], nc, self.refs, self.saved, self.lists, task_buf, chunk_buf, split_buf,
+              counts, edges)
+        _pull(q, self.k["top_place"], nc, self.refs, self.saved, task_buf, chunk_buf, split_buf, counts, edges,
+              parts_out, np.int32(limit))
+        read.wait()
+        return splits["nl"].tolist(), parts_out
+
+
+def _split_top(ctx, refs, nodes_buf, n: int, bins: int) -> np.ndarray:
+    """Split binned's ranges that are too big for one core, each by many work-items
+    (the top_* kernels), writing their nodes; returns the ranges left as the first
+    wave's tasks (int32 (k, 4), biggest first).
+
+    Each round splits every range of at least :func:`_top_limit` triangles once. A
+    child's bounds stay on the device, as the parts of its parent's chunks.
+    """
+    cores = ctx[0].device.max_compute_units
+    limit = _top_limit(n, cores)
+    if n < limit:
+        return np.array([[0, n, 0, 0]], dtype=np.int32)
+    rounds = _TopRounds(ctx, refs, nodes_buf, n, bins)
+    ranges, rest, parts = [(0, n, 0, 0, 0, 0)], [], None
+    while ranges:
+        tasks, chunks = _top_tables(ranges, cores)
+        if parts is None:
+            tasks[0, TOP_TASK_FIELDS.index("part_count")] = len(chunks)
+            parts = rounds.root_parts(chunks)
+        nl, parts = rounds.split(tasks, chunks, parts, limit)
+        ranges, done = _top_children(tasks, nl, limit)
+        rest.extend(done)
+    return _by_size(np.array(rest, dtype=np.int32))
 
 
 def _sync_to_host(queue, pairs) -> None:

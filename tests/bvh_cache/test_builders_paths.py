@@ -7,7 +7,10 @@
   centroids, on every axis);
 * node boxes with signed zeros: a corner where -0.0 and 0.0 tie gets the bits the
   fold over the node's order gives, as before the fast paths existed;
-* the wave schedule's cutoff.
+* the wave schedule's cutoff;
+* binned's top rounds (a range split by one work-item per chunk of it), against the
+  reference and against the same build with no top rounds, on ranges cut into many
+  chunks, with ties, signed zeros and coincident centroids.
 """
 
 import numpy as np
@@ -17,7 +20,7 @@ from rayfarm.bvh_cache import builders
 from rayfarm.bvh_cache.builders import SMALL_RANGE, build_bvh
 from rayfarm.bvh_cache.reference import reference_build
 from rayfarm.bvh_cache.sah import box_centroids, triangle_boxes
-from tests.bvh_cache.bvh_checks import check_structure, random_soup
+from tests.bvh_cache.bvh_checks import check_structure, identical_centroid_triangles, random_soup
 
 SIZES = sorted({2, 3, 4, 5, SMALL_RANGE - 1, SMALL_RANGE, SMALL_RANGE + 1, 2 * SMALL_RANGE + 1, 100})
 
@@ -153,3 +156,124 @@ def test_wave_cutoff_builds_to_the_end_only_when_balanced():
     lopsided = np.array([[0, 1000, 0, 0], [1000, 1100, 0, 0]], np.int32)
     assert builders._wave_cutoff(lopsided, 2048, cores=2) == 2048
     assert builders._wave_cutoff(tasks[:1], 2048, cores=2) == 2048  # one task: keep splitting
+
+
+# ------------------------------------------------------------- binned's top rounds
+
+
+@pytest.fixture
+def top_everywhere(monkeypatch):
+    """binned splits every range of 8 or more triangles in top rounds, in chunks of
+    16 or more: on a few thousand triangles that is many rounds, ranges of up to 64
+    chunks, chunks with nothing to move and chunks that hold the split."""
+    monkeypatch.setattr(builders, "TOP_MIN", 8)
+    monkeypatch.setattr(builders, "TOP_SPLIT", 1 << 20)
+    monkeypatch.setattr(builders, "TOP_CHUNK", 16)
+
+
+@pytest.fixture
+def top_rounds(monkeypatch):
+    """The number of top rounds each build ran, in a list (one entry a build)."""
+    counts = []
+    split, top = builders._TopRounds.split, builders._split_top
+
+    def counting_split(self, *args):
+        counts[-1] += 1
+        return split(self, *args)
+
+    def counting_top(*args):
+        counts.append(0)
+        return top(*args)
+
+    monkeypatch.setattr(builders._TopRounds, "split", counting_split)
+    monkeypatch.setattr(builders, "_split_top", counting_top)
+    return counts
+
+
+def _no_top_rounds(tris, bins=builders.DEFAULT_BINS):
+    """The binned tree built by the waves alone, as before the top rounds."""
+    saved = builders.TOP_MIN
+    builders.TOP_MIN = 1 << 30
+    try:
+        return build_bvh(tris, "binned", bins=bins)
+    finally:
+        builders.TOP_MIN = saved
+
+
+def _grid_mesh(n_side, seed):
+    """A jittered height field (2 n_side^2 triangles) in row order: coherent, with
+    many equal coordinates, like a scanned or modelled mesh."""
+    rng = np.random.default_rng(seed)
+    x, z = np.meshgrid(np.arange(n_side + 1, dtype=np.float32), np.arange(n_side + 1, dtype=np.float32))
+    y = np.round(rng.random(x.shape) * 4).astype(np.float32)
+    v = np.stack([x, y, z], axis=-1).reshape(-1, 3)
+    i = (np.arange(n_side)[:, None] * (n_side + 1) + np.arange(n_side)[None, :]).ravel()
+    faces = np.concatenate([np.stack([i, i + 1, i + n_side + 2], 1), np.stack([i, i + n_side + 2, i + n_side + 1], 1)])
+    return v[faces]
+
+
+@pytest.mark.parametrize("bins", [2, 7, 32, 256])
+def test_top_rounds_build_the_reference_tree(top_everywhere, top_rounds, bins):
+    for name, tris in {"soup": random_soup(2500, bins), "signed zeros": signed_zero_soup(2500, bins + 1)}.items():
+        bvh = build_bvh(tris, "binned", bins=bins)
+        assert top_rounds[-1] >= 8, name  # split by top rounds down to ranges of 8
+        nodes, order = reference_build(tris, "binned", bins=bins)
+        assert np.array_equal(bvh.tri_order, order), name
+        assert np.array_equal(bvh.nodes, nodes), name
+
+
+@pytest.mark.parametrize("bins", [2, 32])
+def test_top_rounds_build_the_waves_tree_on_ties(top_everywhere, top_rounds, bins):
+    """Meshes with coincident centroids, whose leaf order the reference does not
+    model (binned keeps its swap order): the same tree as the waves alone build."""
+    cases = {
+        "grid": _grid_mesh(30, bins),
+        "half coincident": np.concatenate([identical_centroid_triangles(1200, bins), random_soup(1300, bins)]),
+    }
+    for name, tris in cases.items():
+        bvh = build_bvh(tris, "binned", bins=bins)
+        assert top_rounds[-1] >= 8, name
+        serial = _no_top_rounds(tris, bins)
+        assert np.array_equal(bvh.tri_order, serial.tri_order), name
+        assert bvh.nodes.tobytes() == serial.nodes.tobytes(), name
+        check_structure(bvh.nodes, bvh.tri_order, tris)
+
+
+def test_top_rounds_split_coincident_centroids_in_the_middle(top_everywhere, top_rounds):
+    """No plane separates them: each top round splits in the middle and moves nothing."""
+    tris = identical_centroid_triangles(5000)
+    bvh = build_bvh(tris, "binned")
+    assert top_rounds[-1] >= 8
+    assert bvh.nodes.tobytes() == _no_top_rounds(tris).nodes.tobytes()
+    check_structure(bvh.nodes, bvh.tri_order, tris)
+
+
+def test_top_rounds_at_their_own_sizes_match_the_waves_alone(top_rounds):
+    """With the shipped parameters, on meshes big enough for several rounds."""
+    for tris in (random_soup(120_000, 8, spread=0.01), _grid_mesh(200, 3), signed_zero_soup(60_000, 9)):
+        bvh = build_bvh(tris, "binned")
+        assert top_rounds[-1] >= 2
+        serial = _no_top_rounds(tris)
+        assert np.array_equal(bvh.tri_order, serial.tri_order)
+        assert bvh.nodes.tobytes() == serial.nodes.tobytes()
+
+
+def test_top_tables_cut_each_range_into_its_chunks():
+    ranges = [(0, 50_000, 0, 0, 3, 0), (50_000, 50_010, 99_999, 0, 3, 1), (60_000, 900_000, 5, 2, 1, 1)]
+    tasks, chunks = builders._top_tables(ranges, cores=2)
+    assert tasks.shape[1] == len(builders.TOP_TASK_FIELDS) and chunks.shape[1] == len(builders.TOP_CHUNK_FIELDS)
+    for t, (s, e, ni, first, k, part_first, part_count, side) in enumerate(tasks.tolist()):
+        assert (s, e, ni, part_first, part_count, side) == ranges[t]
+        assert 1 <= k <= builders.TOP_CHUNKS
+        mine = chunks[first : first + k]
+        assert (mine[:, 2] == t).all()
+        assert mine[0, 0] == s and mine[-1, 1] == e and (mine[1:, 0] == mine[:-1, 1]).all()
+        assert (mine[:, 1] > mine[:, 0]).all()
+
+
+def test_top_children_go_on_or_to_the_waves():
+    tasks = np.array([[0, 100, 0, 0, 2, 0, 0, 0], [100, 130, 199, 2, 1, 0, 0, 0]], np.int32)
+    again, rest = builders._top_children(tasks, [60, 10], limit=40)
+    # their bounds: the sides of this round's chunks 0..1
+    assert again == [(0, 60, 1, 0, 2, 0), (60, 100, 120, 0, 2, 1)]
+    assert rest == [(100, 110, 200, 0), (110, 130, 219, 0)]
