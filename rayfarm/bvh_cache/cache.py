@@ -33,6 +33,18 @@ with :func:`rayfarm.bvh_cache.disk_tier.check_cache_dir`.
 The key (:func:`bvh_key`) is the sha256 of the triangle bytes, the builder name,
 its parameters as canonical JSON, and the layout version: change any of them and
 the key changes; two jobs with the same scene and settings share one.
+
+**Early fetch** (:meth:`BVHCache.prefetch`, issue 15 "Time to first tile"). A worker
+that knows an entry's key before it has the triangles (the farm learns which key each
+scene and build setting gave) starts that entry's read on a thread while the scene
+blob is decoded: the disk or Redis read and everything :func:`open_entry` checks
+(digest, header, arrays). ``get(..., early=...)`` then takes the bytes and
+does the rest as always: the key from the triangles (an early entry under any other
+key is not used), the header against the mesh, the tree and each leaf against its
+triangle. A damaged entry is logged, discarded and counted exactly as without it; an
+error of the transfer itself (Redis unreachable) is raised by ``get``, where the same
+read would have raised it. ``close`` stops a transfer nobody took (between Redis
+chunks) and waits for its thread.
 """
 
 import dataclasses
@@ -41,16 +53,15 @@ import json
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from rayfarm.bvh_cache.disk_tier import DiskTier
-from rayfarm.bvh_cache.entry import decode_entry, encode_entry
+from rayfarm.bvh_cache.disk_tier import DiskTier, background_writer
+from rayfarm.bvh_cache.entry import encode_entry, finish_entry, open_entry
 from rayfarm.bvh_cache.layout import LAYOUT_VERSION, TRIANGLE_BYTES
 from rayfarm.bvh_cache.memory_tier import MemoryTier
-from rayfarm.bvh_cache.redis_tier import DEFAULT_LOCK_TTL_S, RedisTier
+from rayfarm.bvh_cache.redis_tier import DEFAULT_LOCK_TTL_S, RedisTier, Stopped
 from rayfarm.errors import CacheIntegrityError
 
 log = logging.getLogger(__name__)
@@ -128,19 +139,6 @@ def should_build_locally(waited_s: float, local_estimate_s: float, poll_s: float
     return waited_s >= wait_factor * max(local_estimate_s, poll_s) + grace_s
 
 
-_writer = None
-_writer_lock = threading.Lock()
-
-
-def _disk_writer() -> ThreadPoolExecutor:
-    """The process's one background disk writer (started once: a thread start is not free)."""
-    global _writer
-    with _writer_lock:
-        if _writer is None:
-            _writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bvh-disk")
-        return _writer
-
-
 def _default_make_bvh(**fields):
     from rayfarm.bvh_cache.builders import FlatBVH
 
@@ -165,6 +163,66 @@ def _sharing(bvh, data: bytes):
         return bvh
     _, arrays = blob.unpack(data, BLOB_KIND, what="BVH entry just encoded")
     return dataclasses.replace(bvh, nodes=arrays["nodes"], tri_order=arrays["tri_order"])
+
+
+@dataclass(frozen=True)
+class OpenedEntry:
+    """Entry bytes read from ``tier`` whose digest and arrays checked out (:func:`open_entry`)."""
+
+    tier: str  # "disk" or "redis"
+    data: object  # the entry's bytes: the arrays are views of them
+    opened: tuple  # open_entry's (meta, nodes, tri_order)
+
+
+class EarlyFetch:
+    """One entry's disk or Redis read, on its own thread, started before its triangles are
+    here (see the module docstring). A context manager: leaving it calls :meth:`close`."""
+
+    def __init__(self, cache, key: str):
+        self.key = key
+        self.seconds = 0.0  # the read's wall time on its thread (it overlaps the scene fetch)
+        self._cache, self._clock = cache, cache.clock
+        self._stop = threading.Event()
+        self._found, self._error, self._discarded, self._taken = None, None, [], False
+        self._thread = threading.Thread(target=self._run, name=f"bvh-early-{key[:8]}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        start = self._clock()
+        try:
+            self._found = self._cache._read_opened(self.key, self._discarded, self._stop)
+        except Stopped:
+            pass
+        except BaseException as exc:  # raised again by take, on the thread that needs the entry
+            self._error = exc
+        self.seconds = self._clock() - start
+
+    def take(self, key: str):
+        """``(OpenedEntry or None, tiers where a damaged entry was dropped)`` for ``key``, once:
+        waits for the read and raises its error. Another key, or a second take, gets
+        ``(None, ())``: that get looks in the tiers itself."""
+        if key != self.key or self._taken:
+            return None, ()
+        self._taken = True
+        self._thread.join()
+        error, self._error = self._error, None
+        if error is not None:
+            raise error
+        found, self._found = self._found, None
+        return found, tuple(self._discarded)
+
+    def close(self) -> None:
+        """Stop a read nobody took, wait for the thread, drop what it read."""
+        self._stop.set()
+        self._thread.join()
+        self._found = self._error = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        self.close()
+        return False
 
 
 @dataclass
@@ -214,7 +272,7 @@ class BVHCache:
 
     # public -------------------------------------------------------------------
 
-    def get(self, triangles, builder="sweep", bins=32, upload=None, key=None, upload_key=None):
+    def get(self, triangles, builder="sweep", bins=32, upload=None, key=None, upload_key=None, early=None):
         """``(value, CacheEvent)``: the BVH for these triangles and settings, ready to trace.
 
         ``value`` is ``upload(bvh)`` when ``upload`` is given (what the memory tier
@@ -222,7 +280,10 @@ class BVHCache:
         saves hashing the triangles again). ``upload_key`` names whatever else the
         uploaded value depends on: device buffers that hold per-triangle colours
         depend on the materials, which the BVH key does not cover, so pass e.g. the
-        mesh's ``content_hash()``; the memory tier then keys on both.
+        mesh's ``content_hash()``; the memory tier then keys on both. ``early`` is a
+        :meth:`prefetch` of this key: what it read is checked and used first; when it
+        read nothing usable the tiers are read as without it (under another key it is
+        not used).
         """
         start = self.clock()
         tris = np.ascontiguousarray(triangles, dtype=np.float32)
@@ -232,15 +293,28 @@ class BVHCache:
         if value is not None:
             return value, self._record(CacheEvent("memory", key, self.clock() - start))
         discarded = []
-        bvh = self._from_disk(key, tris, discarded)
-        tier, build_s, wait_s = "disk", 0.0, 0.0
+        bvh, data, tier = self._from_early(key, tris, discarded, early)
+        build_s = wait_s = 0.0
+        if bvh is None:
+            tier, bvh = "disk", self._from_disk(key, tris, discarded)
         if bvh is None:
             bvh, data, tier, build_s, wait_s = self._from_farm(key, tris, builder, bins, discarded)
+        if tier != "disk":
             self._store_disk(key, bvh, data)
         value = upload(bvh) if upload is not None else bvh
         self.memory.put(memory_key, value, self._resident_bytes(bvh, len(tris)))
         event = CacheEvent(tier, key, self.clock() - start, build_s, wait_s, tuple(discarded))
         return value, self._record(event)
+
+    def prefetch(self, key: str):
+        """An :class:`EarlyFetch` of ``key``'s entry (a context manager; pass it to
+        :meth:`get` as ``early``), or None when memory holds that key or its disk copy is
+        being written here (``get`` finds it without a read)."""
+        with self._writes_lock:
+            pending = key in self._pending
+        if pending or any(held == key for held, _ in self.memory.keys()):
+            return None
+        return EarlyFetch(self, key)
 
     def held_keys(self) -> list:
         """Every key this worker holds in memory or on disk (for tile affinity)."""
@@ -276,16 +350,47 @@ class BVHCache:
 
     def _decode(self, data, key, tris, tier, discarded):
         """Decode and check an entry from ``tier``; a bad one is logged, dropped and reported as None."""
+        opened = self._open(data, key, tier, discarded)
+        return None if opened is None else self._finish(OpenedEntry(tier, data, opened), key, tris, discarded)
+
+    def _open(self, data, key, tier, discarded):
+        """:func:`open_entry` of bytes from ``tier``, or None for a damaged entry (dropped)."""
         try:
-            return decode_entry(data, key, len(tris), self._make_bvh, triangles=tris)
+            return open_entry(data, key)
         except CacheIntegrityError as exc:
-            log.warning("BVH cache: discarding corrupt %s entry %s: %s", tier, key, exc)
-            discarded.append(tier)
-            if tier == "disk":
-                self._disk("discard", self.disk.discard, key)
-            else:
-                self.redis.discard(key)
+            self._reject(key, tier, exc, discarded)
             return None
+
+    def _finish(self, found: OpenedEntry, key, tris, discarded):
+        """The BVH of an opened entry checked against the mesh, or None (dropped)."""
+        try:
+            return finish_entry(found.opened, key, len(tris), self._make_bvh, triangles=tris)
+        except CacheIntegrityError as exc:
+            self._reject(key, found.tier, exc, discarded)
+            return None
+
+    def _reject(self, key, tier, exc, discarded) -> None:
+        """A corrupt, truncated or unsound entry: one warning, dropped from ``tier``, counted."""
+        log.warning("BVH cache: discarding corrupt %s entry %s: %s", tier, key, exc)
+        discarded.append(tier)
+        if tier == "disk":
+            self._disk("discard", self.disk.discard, key)
+        else:
+            self.redis.discard(key)
+
+    def _read_opened(self, key, discarded, stop):
+        """The early read (:class:`EarlyFetch`'s thread): the entry from disk, else Redis,
+        opened, as an :class:`OpenedEntry`, or None; a damaged one is dropped on the way.
+        ``stop`` ends it between tiers and between Redis chunks (:class:`Stopped`)."""
+        data = self._disk("read", self.disk.load, key)
+        opened = None if data is None else self._open(data, key, "disk", discarded)
+        if opened is not None:
+            return OpenedEntry("disk", data, opened)
+        if self.redis is None or stop.is_set():
+            return None
+        data = self._load_redis(key, discarded, stop)
+        opened = None if data is None else self._open(data, key, "redis", discarded)
+        return None if opened is None else OpenedEntry("redis", data, opened)
 
     def _disk(self, what, operation, *args):
         """``operation(*args)`` on the disk tier, or None once the tier is off.
@@ -303,6 +408,15 @@ class BVHCache:
                 log.warning("BVH cache: disk tier %s failed to %s (%s); carrying on without it "
                             "(memory and Redis still work)", self.disk.dir, what, exc)
             return None
+
+    def _from_early(self, key, tris, discarded, early):
+        """``(bvh, entry bytes, tier)`` from what an :class:`EarlyFetch` read, checked against
+        the mesh, else ``(None, None, None)``. Its bytes are dropped on the way out when
+        they are not used: a rebuild after a bad entry does not hold them."""
+        found, dropped = early.take(key) if early is not None else (None, ())
+        discarded.extend(dropped)
+        bvh = None if found is None else self._finish(found, key, tris, discarded)
+        return (bvh, found.data, found.tier) if bvh is not None else (None, None, None)
 
     def _from_disk(self, key, tris, discarded):
         with self._writes_lock:
@@ -323,7 +437,7 @@ class BVHCache:
         item = (bvh, data)
         with self._writes_lock:
             self._pending[key] = item  # used by _from_disk until the file exists
-            self._futures.append(_disk_writer().submit(self._write_disk, key, item))
+            self._futures.append(background_writer().submit(self._write_disk, key, item))
 
     def _write_disk(self, key, item) -> None:
         """A full or read-only disk costs speed, not correctness (see :meth:`_disk`)."""
@@ -342,18 +456,18 @@ class BVHCache:
         for future in futures:
             future.result()
 
+    def _load_redis(self, key, discarded, stop=None):
+        """The shared tier's entry bytes, or None (absent, or a missing or short chunk: dropped)."""
+        try:
+            return self.redis.load(key, stop=stop)
+        except CacheIntegrityError as exc:
+            self._reject(key, "redis", exc, discarded)
+            return None
+
     def _from_redis(self, key, tris, discarded):
         """``(bvh, entry bytes)`` from the shared tier, or ``(None, None)``."""
-        try:
-            data = self.redis.load(key)
-        except CacheIntegrityError as exc:
-            log.warning("BVH cache: discarding corrupt redis entry %s: %s", key, exc)
-            discarded.append("redis")
-            self.redis.discard(key)
-            return None, None
-        if data is None:
-            return None, None
-        bvh = self._decode(data, key, tris, "redis", discarded)
+        data = self._load_redis(key, discarded)
+        bvh = None if data is None else self._decode(data, key, tris, "redis", discarded)
         return (bvh, data) if bvh is not None else (None, None)
 
     def _build_timed(self, key, tris, builder, bins):

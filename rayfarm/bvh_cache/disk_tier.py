@@ -27,7 +27,9 @@ import os
 import pathlib
 import re
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 from rayfarm.errors import SetupError
 
@@ -199,6 +201,20 @@ class DiskTier:
         for key in keys:
             _unlink(self.path(key))
         return len(keys)
+
+
+_writer = None
+_writer_lock = threading.Lock()
+
+
+def background_writer() -> ThreadPoolExecutor:
+    """The process's one background disk writer, for BVH entries and scene copies alike
+    (started once: a thread start is not free; one at a time: they share the disk)."""
+    global _writer
+    with _writer_lock:
+        if _writer is None:
+            _writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="rayfarm-disk")
+        return _writer
 
 
 def _unlink(path: pathlib.Path) -> None:

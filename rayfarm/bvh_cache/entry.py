@@ -63,8 +63,16 @@ def decode_entry(data, key: str, n_triangles: int, make_bvh, triangles=None):
     Raises :class:`CacheIntegrityError` when the hash, the header or the tree is
     wrong (:class:`~rayfarm.bvh_cache.validate.BVHStructureError` for the tree);
     ``triangles`` (the mesh's, float32 ``(n, 3, 3)``) adds the leaf-box check. The
-    arrays are read-only views of ``data`` (no copy).
+    arrays are read-only views of ``data`` (no copy). The same as :func:`open_entry`
+    then :func:`finish_entry`.
     """
+    return finish_entry(open_entry(data, key), key, n_triangles, make_bvh, triangles)
+
+
+def open_entry(data, key: str):
+    """``(meta, nodes, tri_order)`` of ``data`` once its digest and arrays check out: what can
+    be checked before the mesh is known (a worker's early read does it while the scene blob
+    is decoded). :class:`CacheIntegrityError` when the bytes are damaged or an array is missing."""
     what = f"BVH entry {key[:16]}"
     try:
         meta, arrays = blob.unpack(data, BLOB_KIND, what=what)
@@ -73,6 +81,15 @@ def decode_entry(data, key: str, n_triangles: int, make_bvh, triangles=None):
     nodes, tri_order = arrays.get("nodes"), arrays.get("tri_order")
     if nodes is None or tri_order is None:
         raise CacheIntegrityError(f"{what}: missing nodes or tri_order")
+    return meta, nodes, tri_order
+
+
+def finish_entry(opened, key: str, n_triangles: int, make_bvh, triangles=None):
+    """The BVH of an :func:`open_entry` result once its header names this key and mesh size
+    and its tree is sound (against ``triangles`` when given); :class:`CacheIntegrityError`
+    otherwise."""
+    what = f"BVH entry {key[:16]}"
+    meta, nodes, tri_order = opened
     problems = _check_meta(key, meta, n_triangles)
     if problems:
         raise CacheIntegrityError(f"{what}: " + "; ".join(problems))

@@ -51,6 +51,10 @@ return 0
 """
 
 
+class Stopped(Exception):
+    """A :meth:`RedisTier.load` given up between chunks because its ``stop`` event was set."""
+
+
 class RedisTier:
     """Chunked, verified BVH entries and the build lock in one Redis database."""
 
@@ -83,9 +87,10 @@ class RedisTier:
         pipe.execute()
         return True
 
-    def load(self, key: str):
+    def load(self, key: str, stop=None):
         """The entry's bytes (one bytearray), or None if absent; CacheIntegrityError naming
-        the bad chunk."""
+        the bad chunk. ``stop`` (a threading.Event) set while the chunks come raises
+        :class:`Stopped` before the next one (an early read nobody wants any more)."""
         name = queue.bvh_entry_key(key)
         raw_meta = self.r.hget(name, chunks.META_FIELD)
         if raw_meta is None:
@@ -95,7 +100,8 @@ class RedisTier:
             n, nbytes = int(meta["chunks"]), int(meta["nbytes"])
         except (ValueError, KeyError, TypeError):
             raise CacheIntegrityError(f"Redis BVH entry {key[:16]}: unreadable meta") from None
-        return chunks.read_into(self.bulk, name, nbytes, n, f"Redis BVH entry {key[:16]}")
+        check = None if stop is None else lambda index, chunk: _raise_if_set(stop)
+        return chunks.read_into(self.bulk, name, nbytes, n, f"Redis BVH entry {key[:16]}", check=check)
 
     def discard(self, key: str) -> None:
         """Delete an entry (a corrupt one, or on ``cache clear``)."""
@@ -153,6 +159,11 @@ class RedisTier:
     def keep_alive(self, key: str, token: str) -> "LockRefresher":
         """A context manager refreshing the lock every ``ttl / 3`` while the body runs."""
         return LockRefresher(self, key, token)
+
+
+def _raise_if_set(stop) -> None:
+    if stop.is_set():
+        raise Stopped()
 
 
 class LockRefresher:

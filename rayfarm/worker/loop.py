@@ -8,6 +8,9 @@ queue protocol is tested on its own. A renderer has three methods:
   :func:`rayfarm.queue.scene_hashes` order, verified, from this worker's disk copies
   or Redis after the memory check: :mod:`rayfarm.worker.scenes`) and their BVHs once
   per scene and build setting (the worker keeps the result);
+* optionally ``prefetch_bvh(key) -> context manager or None``: start reading a BVH entry
+  whose key the farm learned for this scene before, while ``prepare`` decodes the blobs;
+  its value goes to ``prepare(..., early=...)`` (:meth:`Worker._early_bvh`);
 * ``render(handle, meta, frame, tile) -> (rgba, stats)``: ``rgba`` is float32
   ``(h*k, w*k, 4)``, the supersampled tile (5 channels with an error target: the
   last is each pixel's error estimate); ``stats`` a dict with ``rays``;
@@ -24,6 +27,7 @@ stays off the render's critical path. Every tile in hand (rendering, prefetched,
 being stored) has its lease extended by the heartbeat until it is released.
 """
 
+import contextlib
 import logging
 import os
 import queue
@@ -58,6 +62,13 @@ PREFETCH_WAIT_S = 0.05
 INLINE_FINISH_S = 0.002
 REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 STOPPED_TTL_S = 300.0  # a stopped worker's last record stays in `status` this long
+# Read a scene's BVH entry on a thread while its blobs are decoded (Worker._early_bvh).
+# Off by default: on the 2-core dev machine, shared with other work, it made a 4M-triangle
+# Redis hit slower (fetch to BVH ready, median of 8 interleaved runs 2.3 -> 2.7 s), a disk
+# hit no faster (1.0 s both) and a 16M one the same (11.4-11.9 s both ways): every thread
+# there competes for the same two cores. It can only pay where a core is idle; measure
+# there before turning it on.
+EARLY_BVH = False
 
 
 def job_bvh_layout(meta: dict) -> str:
@@ -123,7 +134,7 @@ class Worker:
 
     def __init__(self, client, renderer, clock=time.time, sleep=time.sleep, worker_id=None,
                  lease_s=q.DEFAULT_LEASE_S, poll_s=0.05, stop=None, downsample=None, scene_cache_dir=None,
-                 available_memory=available_memory_bytes):
+                 available_memory=available_memory_bytes, early_bvh=EARLY_BVH):
         self.farm = q.FarmQueue(client, clock)
         self.renderer = renderer
         self.scenes = SceneSource(self.farm, scene_cache_dir, available_memory, count=self.count)
@@ -160,6 +171,7 @@ class Worker:
                          "tlas_builds": 0, "scene_fetches_redis": 0, "scene_hits_disk": 0}
         self.state = "starting"
         self._downsample = downsample
+        self.early_bvh = early_bvh
 
     # the loop -----------------------------------------------------------------
 
@@ -522,7 +534,9 @@ class Worker:
         t0 = time.perf_counter()
         blobs = self.scenes.fetch(q.scene_hashes(meta, mesh_ids))
         fetch_s = time.perf_counter() - t0
-        prepared = self.renderer.prepare(meta, blobs, mesh_ids)
+        with self._early_bvh(field_) as early:  # the BVH entry comes while the blobs are decoded
+            extra = {} if early is None else {"early": early}
+            prepared = self.renderer.prepare(meta, blobs, mesh_ids, **extra)
         del blobs  # the device holds the scene now; the blobs go with the renderer's meshes
         self._record_stages(meta["id"], prepared, fetch_s)
         with self._lock:
@@ -540,6 +554,22 @@ class Worker:
             self.farm.learn_bvh_key(field_, prepared.bvh_key, prepared.build_seconds)
         self.beat_now()  # publish the new key at once, for affinity
         return prepared
+
+    def _early_bvh(self, field_: str):
+        """The renderer's early read of the BVH entry that ``field_`` (scene and build setting)
+        gave before, by the key the farm learned for it (``prefetch_bvh``: issue 15, "Time
+        to first tile"); a null context when ``early_bvh`` is off (:data:`EARLY_BVH`), no
+        key is known, the renderer has no early read, or it needs none (memory holds it).
+
+        It starts once the blobs are here, not with the manifests: redis-py reads a reply
+        in Python, copying it three times with the GIL held, so a BVH entry read beside
+        the scene's own read slowed both (4M triangles: fetch to BVH 1.6-1.8 s -> 2.0-2.2
+        s). After the fetch it overlaps the blob's decode and check and the triangles'
+        key hash, which release the GIL."""
+        start = getattr(self.renderer, "prefetch_bvh", None) if self.early_bvh else None
+        key = self.farm.known_bvh_key(field_)[0] if start is not None else None
+        early = start(key) if key else None
+        return early if early is not None else contextlib.nullcontext()
 
     def _record_stages(self, job_id: str, prepared: Prepared, fetch_s: float) -> None:
         """One "prepared" event with the seconds of each stage of getting the scene onto the

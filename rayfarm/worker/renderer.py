@@ -32,12 +32,20 @@ class OpenCLRenderer:
         self.cache = BVHCache(cache_dir=cache_dir, redis_client=redis_client, shared_tier=shared_tier)
         self._layouts = {}
 
-    def prepare(self, meta: dict, blobs: list, mesh_ids=None) -> Prepared:
+    def prefetch_bvh(self, key: str):
+        """Start reading BVH entry ``key`` from disk or Redis before :meth:`prepare` has the
+        triangles: an :class:`~rayfarm.bvh_cache.cache.EarlyFetch` to pass to :meth:`prepare`
+        as ``early``, or None when this worker's memory holds the key."""
+        return self.cache.prefetch(key)
+
+    def prepare(self, meta: dict, blobs: list, mesh_ids=None, early=None) -> Prepared:
         """Meshes from their verified blobs, each bottom level from the cache (or one build),
         uploaded once. The counters add up over the meshes; the affinity key is the
         largest mesh's (the build that matters). ``stages`` times the blob decode and
         check (verify), the BVH lookups (bvh: a build or a hit, ``bvh_source`` says which
-        tier) and the upload."""
+        tier) and the upload; with an ``early`` read (:meth:`prefetch_bvh`) also that
+        read's own seconds (``bvh_early``, on its thread, beside the decode: ``bvh`` is
+        then what was left of the lookup)."""
         from rayfarm.kernels.pipeline import prepare_scene
         from rayfarm.scene.mesh import Mesh
 
@@ -48,7 +56,7 @@ class OpenCLRenderer:
         counters, keys, tiers = {}, [], []
 
         def bvh_for(mesh):
-            bvh, event = self.cache.get(mesh.local, builder, bins)
+            bvh, event = self.cache.get(mesh.local, builder, bins, early=early)
             stages["bvh"] += event.seconds
             tiers.append(event.tier)
             for name, value in event.counters().items():
@@ -56,9 +64,15 @@ class OpenCLRenderer:
             keys.append((len(mesh), event.key))
             return bvh
 
+        bvhs = {id(mesh): bvh_for(mesh) for mesh in meshes}  # every lookup, then the upload
+        if early is not None:
+            early.close()  # before the upload: an entry nobody took is not held through it
+            stages["bvh_early"] = early.seconds
         t1 = time.perf_counter()
-        prepared = prepare_scene(self.queue, meshes, bvh_for, builder, bins, mesh_ids, job_bvh_layout(meta))
-        stages["upload"] = time.perf_counter() - t1 - stages["bvh"]
+        prepared = prepare_scene(self.queue, meshes, lambda mesh: bvhs[id(mesh)], builder, bins, mesh_ids,
+                                 job_bvh_layout(meta))
+        del bvhs
+        stages["upload"] = time.perf_counter() - t1
         key = max(keys)[1] if keys else None
         return Prepared(prepared, key, counters, counters.get("build_seconds") or None, stages=stages,
                         bvh_source=",".join(sorted(set(tiers))) or None)

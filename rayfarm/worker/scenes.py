@@ -18,7 +18,8 @@
    chunk by chunk against the manifest before use. A copy that does not match is
    logged, deleted and fetched again. Hits are counted (``scene_hits_disk``).
 4. **Redis**, chunk by chunk into one buffer (``scene_fetches_redis``), then kept on
-   disk for the next job that uses the scene.
+   disk for the next job that uses the scene: written by the process's disk writer
+   while the prepare goes on (:meth:`SceneSource.flush` waits for it).
 
 Like the BVH cache's disk tier, the scene copies are a speed-up and never fail a tile:
 the first OS error (a full or read-only disk) is logged once and the worker carries
@@ -27,7 +28,9 @@ on fetching from Redis. Without a ``cache_dir`` (the queue tests) nothing is kep
 
 import logging
 import pathlib
+import threading
 
+from rayfarm.bvh_cache.disk_tier import background_writer
 from rayfarm.errors import CacheIntegrityError, TooSmallError
 from rayfarm.limits import WORKER_BYTES_PER_TRIANGLE
 
@@ -133,6 +136,7 @@ class SceneSource:
                                                             suffix=SCENE_SUFFIX)
         self.available_memory = available_memory
         self.count = count
+        self._writes, self._writes_lock = [], threading.Lock()  # disk copies on their way (flush)
 
     def fetch(self, scene_hashes) -> list:
         """The blobs ``scene_hashes`` (read-only memoryviews), after the memory check."""
@@ -148,8 +152,26 @@ class SceneSource:
             return data
         data = self.farm.read_scene(manifest)
         self.count(scene_fetches_redis=1)
-        self._disk_op("store", manifest.scene, data)
+        self._keep(manifest.scene, data)
         return data
+
+    def _keep(self, scene: str, data) -> None:
+        """Write the disk copy on the process's disk writer: the prepare goes on meanwhile
+        (a 4M-triangle scene's 160 MB took 0.6-1.5 s to write here; issue 15, "Time to
+        first tile"). The copy holds the blob until written, as the mesh decoded from it
+        does until it is on the device."""
+        if self.disk is None:
+            return
+        with self._writes_lock:
+            self._writes = [w for w in self._writes if not w.done()]
+            self._writes.append(background_writer().submit(self._disk_op, "store", scene, data))
+
+    def flush(self) -> None:
+        """Wait until every disk copy started so far is written (or given up)."""
+        with self._writes_lock:
+            writes, self._writes = self._writes, []
+        for write in writes:
+            write.result()
 
     def _from_disk(self, manifest):
         """The disk copy if there is one and it matches the manifest; a bad one is deleted."""
@@ -166,13 +188,15 @@ class SceneSource:
         return memoryview(data)
 
     def _disk_op(self, name: str, *args):
-        """``self.disk.<name>(*args)``, or None without a disk or once it failed (logged once)."""
-        if self.disk is None:
+        """``self.disk.<name>(*args)``, or None without a disk or once it failed (logged once).
+        Called from the disk writer too: it reads ``self.disk`` once."""
+        disk = self.disk
+        if disk is None:
             return None
         try:
-            return getattr(self.disk, name)(*args)
+            return getattr(disk, name)(*args)
         except OSError as exc:
             log.warning("scene cache: %s in %s failed (%s); carrying on without it (scenes come from Redis)",
-                        name, self.disk.dir, exc)
+                        name, disk.dir, exc)
             self.disk = None
             return None

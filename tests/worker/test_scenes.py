@@ -38,6 +38,7 @@ def test_a_second_worker_with_the_scene_on_disk_reads_no_chunk_from_redis(redis_
     first = _worker(redis_url, tmp_path / "cache")
     handle = first.prepare(meta, 1).handle
     assert (first.counters["scene_fetches_redis"], first.counters["scene_hits_disk"]) == (1, 0)
+    first.scenes.flush()  # the copy is written in the background
     assert (tmp_path / "cache" / "scenes" / f"{meta['scene']}.rfscene").exists()
     _drop_chunks(farm, meta["scene"])
     second = _worker(redis_url, tmp_path / "cache")  # a fresh worker: nothing in memory
@@ -50,7 +51,9 @@ def test_a_second_worker_with_the_scene_on_disk_reads_no_chunk_from_redis(redis_
 
 def test_a_corrupt_disk_copy_is_discarded_with_a_log_line_and_fetched_again(redis_url, tmp_path, caplog):
     farm, meta = _job(redis_url, tmp_path)
-    _worker(redis_url, tmp_path / "cache").prepare(meta, 1)
+    first = _worker(redis_url, tmp_path / "cache")
+    first.prepare(meta, 1)
+    first.scenes.flush()
     path = tmp_path / "cache" / "scenes" / f"{meta['scene']}.rfscene"
     good = path.read_bytes()
     damaged = bytearray(good)
@@ -62,6 +65,7 @@ def test_a_corrupt_disk_copy_is_discarded_with_a_log_line_and_fetched_again(redi
     assert f"scene {meta['scene'][:12]} on disk: chunk 0 of 1 does not match" in caplog.text
     assert "fetching the scene from Redis again" in caplog.text
     assert worker.counters["scene_fetches_redis"] == 1 and worker.counters["scene_disk_discarded"] == 1
+    worker.scenes.flush()
     assert path.read_bytes() == good  # the fresh copy replaced it
 
 
