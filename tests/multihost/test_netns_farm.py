@@ -8,7 +8,7 @@ real Redis, real processes and real files:
   mid-job loses nothing, and the job completes;
 * either way the frames equal a single-process render bit for bit.
 
-The tiles are slow on purpose (k = 2, 4096 samples: up to ~0.4 s on one core) so that a
+The tiles are slow on purpose (k = 3, 4096 samples: 9.4 M AO rays a tile) so that a
 cut lands while a worker renders. Every wait polls Redis with a deadline.
 """
 
@@ -58,7 +58,7 @@ mesh = "scene.obj"
 [render]
 width = 48
 height = 32
-supersampling = 2
+supersampling = 3
 tile = 16
 samples = 4096
 sampler = "cosine"
