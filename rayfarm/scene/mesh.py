@@ -723,7 +723,7 @@ def _used_positions(part: parts.MeshPart) -> np.ndarray:
 
 def _local_positions(part: parts.MeshPart, centre: tuple) -> np.ndarray:
     """float32 ``positions - centre``, rounded once: gathered by the corners, the same bits
-    as :func:`_local32` of the float64 corners, from a third as many rows."""
+    as the float64 corners less the centre rounded to float32, from a third as many rows."""
     local = np.empty(part.positions.shape, np.float32)
     np.subtract(part.positions, np.asarray(centre, dtype=np.float64), out=local, casting="same_kind")
     return local
@@ -739,16 +739,6 @@ def _zero_area_of_part(part: parts.MeshPart, local: np.ndarray, largest: float) 
         source = np.take(part.positions, part.corners[chunk], axis=0)
         mask[chunk] = _zero_area_rows(_rows(source), _rows(local[chunk]), largest)
     return mask
-
-
-def _local32(triangles64: np.ndarray, centre: tuple) -> np.ndarray:
-    """float32 ``triangles64 - centre``, rounded once, a chunk at a time (no float64
-    temporary the size of the mesh)."""
-    local = np.empty(triangles64.shape, np.float32)
-    c = np.asarray(centre, dtype=np.float64)
-    for part in _chunks(len(local)):
-        np.subtract(triangles64[part], c, out=local[part], casting="same_kind")
-    return local
 
 
 def _kept(array, keep):

@@ -523,18 +523,24 @@ _PAD = 8  # spaces before and after a piece: every word a number ends in lies in
 _LOW_NIBBLES = np.uint64(0x0F0F0F0F0F0F0F0F)
 
 
-def _short_triangles(lines: _Lines, n: int):
-    """int64 ``(n, 3)`` raw indices of the ``f`` lines when every one is ``f a b c`` of
-    unsigned indices of 1 to 8 digits, else None."""
-    out = np.empty((n, 3), dtype=np.int64)
+def _by_pieces(lines: _Lines, kind: int, n: int, dtype, read_piece):
+    """``(n, 3)`` values of the ``kind`` lines, ``read_piece(u, keywords)`` of each piece
+    (:func:`_pieces`) in order, or None as soon as a piece is not in its layout."""
+    out = np.empty((n, 3), dtype=dtype)
     row = 0
-    for u, keywords in _pieces(lines, _F):
-        values = _piece_triangles(u, keywords)
+    for u, keywords in _pieces(lines, kind):
+        values = read_piece(u, keywords)
         if values is None:
             return None
         out[row:row + len(keywords)] = values.reshape(-1, 3)
         row += len(keywords)
     return out
+
+
+def _short_triangles(lines: _Lines, n: int):
+    """int64 ``(n, 3)`` raw indices of the ``f`` lines when every one is ``f a b c`` of
+    unsigned indices of 1 to 8 digits, else None."""
+    return _by_pieces(lines, _F, n, np.int64, _piece_triangles)
 
 
 def _piece_triangles(u: np.ndarray, keywords: np.ndarray):
@@ -561,15 +567,7 @@ def _short_fixed_point(lines: _Lines):
     n = int(np.count_nonzero(lines.kind == _V))
     if not n:
         return None
-    out = np.empty((n, 3), dtype=np.float64)
-    row = 0
-    for u, keywords in _pieces(lines, _V):
-        values = _piece_fixed_point(u, keywords)
-        if values is None:
-            return None
-        out[row:row + len(keywords)] = values.reshape(-1, 3)
-        row += len(keywords)
-    return out
+    return _by_pieces(lines, _V, n, np.float64, _piece_fixed_point)
 
 
 def _piece_fixed_point(u: np.ndarray, keywords: np.ndarray):

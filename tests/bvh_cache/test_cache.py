@@ -12,7 +12,6 @@ import time
 
 import numpy as np
 import pytest
-import redis
 
 from rayfarm import blob, queue
 from rayfarm.bvh_cache import cache as cache_mod
@@ -31,13 +30,6 @@ class CountingBuild:
     def __call__(self, triangles, builder, bins):
         self.calls.append(builder)
         return build_bvh(triangles, builder, bins)
-
-
-@pytest.fixture
-def client(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    yield c
-    c.close()
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ import errno
 import logging
 
 import pytest
-import redis
 
 from rayfarm.bvh_cache.disk_tier import DiskTier, check_cache_dir
 from rayfarm.errors import SetupError
@@ -20,13 +19,6 @@ from tests.bvh_cache.test_cache import make_cache
 from tests.scheduler.mounts import _mount, small_tmpfs
 
 LOGGER = "rayfarm.bvh_cache.cache"
-
-
-@pytest.fixture
-def client(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    yield c
-    c.close()
 
 
 def disk_warnings(caplog):

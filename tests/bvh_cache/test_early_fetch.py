@@ -20,13 +20,6 @@ from tests.bvh_cache.test_cache import assert_same_tree, make_cache
 LOGGER = "rayfarm.bvh_cache.cache"
 
 
-@pytest.fixture
-def client(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    yield c
-    c.close()
-
-
 @pytest.fixture(scope="module")
 def mesh():
     return random_mesh(600, seed=15)

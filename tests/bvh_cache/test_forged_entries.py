@@ -10,7 +10,6 @@ import logging
 
 import numpy as np
 import pytest
-import redis
 
 from rayfarm.bvh_cache import validate
 from rayfarm.bvh_cache.builders import FlatBVH, build_bvh
@@ -24,13 +23,6 @@ from tests.bvh_cache.forgeries import CACHE_FORGERIES, forged_bvh
 from tests.bvh_cache.test_cache import assert_same_tree, make_cache
 
 LOGGER = "rayfarm.bvh_cache.cache"
-
-
-@pytest.fixture
-def client(redis_url):
-    c = redis.Redis.from_url(redis_url)
-    yield c
-    c.close()
 
 
 @pytest.fixture(scope="module")

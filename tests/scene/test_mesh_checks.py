@@ -63,7 +63,8 @@ def test_local_corners_and_centre_are_as_before():
     t = adversarial(5_000)
     flat = t.reshape(-1, 3)
     assert box_centre(t) == tuple(float(c) for c in (flat.min(axis=0) + flat.max(axis=0)) * 0.5)
-    assert mesh_module._local32(t, box_centre(t)).tobytes() == local32(t).tobytes()
+    part = parts.MeshPart(flat, np.arange(len(flat)).reshape(-1, 3), np.zeros(len(t), np.int32), [])
+    assert mesh_module._local_positions(part, box_centre(t))[part.corners].tobytes() == local32(t).tobytes()
 
 
 @pytest.mark.parametrize("seed", [1, 2])

@@ -245,19 +245,7 @@ _SEPARATOR = st.sampled_from(["\n", "\r\n"])
 @given(lines=st.lists(_LINE, min_size=1, max_size=14), newline=_SEPARATOR)
 def test_random_files_read_or_fail_as_the_reference_does(tmp_path, lines, newline):
     path = write(tmp_path, newline.join(["v 0 0 0", "v 1 0 0", "v 0 1 0"] + lines) + newline)
-    data = path.read_bytes()
-    try:
-        reference = obj._read_reference(path, data)
-    except SceneError as error:
-        with pytest.raises(SceneError) as got:
-            obj.read_obj(path)
-        assert str(got.value) == str(error)
-        return
-    try:
-        bulk = obj._read_bulk(path, data)
-    except obj._NotBulk:
-        return
-    assert_same_faces(bulk, reference)
+    _read_or_fail_as_the_reference(path)
 
 
 @pytest.mark.parametrize("line", ["v 1.2.3 7 8.000", "v 1.23 4.5 6.78", "v 1. 5 6.0 7.0", "v 1.0-2 3.0 4.0",
