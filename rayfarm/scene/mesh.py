@@ -37,8 +37,8 @@ linear and work from the readers' positions and corner indices
 (:class:`~rayfarm.scene.parts.MeshPart`): the box and the float32 conversion per
 position, the zero-area rule a chunk of triangles at a time (:data:`CHUNK_TRIANGLES`),
 so no float64 copy of the corners is made, and the duplicate count sums one hash per
-position over each triangle's corners and sorts the 64-bit sums instead of sorting
-36-byte rows (:func:`count_duplicates`).
+position over each triangle's corners and finds the sums that repeat in linear bucket
+passes instead of sorting 36-byte rows (:func:`count_duplicates`).
 
 Any problem with the input (missing, garbled or truncated file, NaN/Inf, bad index,
 no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file. A missing
@@ -458,25 +458,52 @@ def count_duplicates(triangles: np.ndarray, hashes: np.ndarray | None = None) ->
     """Triangles whose three corners (in any order) equal an earlier triangle's.
 
     Each triangle is hashed to 64 bits as the sum of its corners' hashes, which no corner
-    order changes (:func:`_triangle_hashes`); after one sort of the hashes, triangles whose
-    hash no other has are distinct, and only those sharing a hash (the duplicates, and any
-    hash collision) are put in one corner order (:func:`_canonical`) and compared byte for
-    byte. Linear passes and one sort of integers, where ``np.unique`` of the 36-byte rows
-    took 2 s for 4M triangles. ``hashes``: the triangles' :func:`_triangle_hashes` when the
-    caller has them (:func:`_indexed_hashes`); they are sorted in place."""
+    order changes (:func:`_triangle_hashes`). Triangles whose hash no other has are
+    distinct; :func:`_shared_hashes` finds the hash values that repeat in linear passes,
+    and only the triangles with one of those (the duplicates, and any hash collision) are
+    put in one corner order (:func:`_canonical`) and compared byte for byte. ``np.unique``
+    of the 36-byte rows took 2 s for 4M triangles, one sort of the hashes 0.3 s.
+    ``hashes``: the triangles' :func:`_triangle_hashes` when the caller has them
+    (:func:`_indexed_hashes`)."""
     n = len(triangles)
     if n < 2:
         return 0
-    ordered = _all_triangle_hashes(triangles) if hashes is None else hashes
-    ordered.sort()  # in place: a sorted copy would be 8 bytes a triangle more
-    repeat = ordered[1:] == ordered[:-1]
-    if not repeat.any():
+    hashes = _all_triangle_hashes(triangles) if hashes is None else hashes
+    shared = _shared_hashes(hashes)
+    if not len(shared):
         return 0
-    hashes = _all_triangle_hashes(triangles)  # unsorted again: some hash repeats (a duplicate, or a collision)
-    shared = np.unique(ordered[1:][repeat])
     rows = np.flatnonzero(shared[np.minimum(np.searchsorted(shared, hashes), len(shared) - 1)] == hashes)
     exact = np.ascontiguousarray(_canonical(np.asarray(triangles)[rows]).reshape(9, -1).T)
     return len(rows) - len(np.unique(exact.view(np.dtype((np.void, 36))).ravel()))
+
+
+# Below this many hashes one sort of them is cheaper than another bucket round.
+SORT_HASHES_BELOW = 1 << 16
+
+
+def _shared_hashes(hashes: np.ndarray) -> np.ndarray:
+    """The sorted hash values that more than one entry of ``hashes`` (uint64) has.
+
+    Linear, where a sort of every hash is not: each round buckets the hashes left by the
+    next slice of their bits, about as many buckets as hashes (``np.bincount``), and keeps
+    only those whose bucket holds another: a hash alone in its bucket is had by no other
+    row. A round keeps 40-63 % of the hashes (a bucket holding others), so after two or
+    three rounds few are left, and one sort of those finds the values that repeat. The
+    bits of successive rounds do not overlap, so equal hashes always share a bucket.
+    """
+    left, shift = hashes, 64
+    while len(left) > SORT_HASHES_BELOW:
+        bits = int(len(left) - 1).bit_length()  # 2**bits buckets: between 1 and 2 per hash
+        if bits > shift:
+            break
+        shift -= bits
+        bucket = np.right_shift(left, np.uint64(shift))
+        np.bitwise_and(bucket, np.uint64((1 << bits) - 1), out=bucket)
+        crowded = np.bincount(bucket.view(np.int64), minlength=1 << bits) > 1
+        left = left[np.take(crowded, bucket.view(np.int64))]
+        del bucket, crowded
+    left = np.sort(left)
+    return np.unique(left[1:][left[1:] == left[:-1]])
 
 
 def _canonical(triangles: np.ndarray) -> np.ndarray:
@@ -776,7 +803,12 @@ def load_mesh(paths, strict: bool = False) -> Mesh:
         raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
     if dropped:
         log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
-    stats = MeshStats(len(part), dropped, count_duplicates(local, _indexed_hashes(local_positions, corners)))
-    return Mesh(local, material_index.astype(np.int32, copy=False), part.materials, stats,
-                tuple(str(p) for p in paths), centre, _kept(part.uv, keep), _kept(part.vertex_colour, keep),
-                tuple(part.textures))
+    hashes = _indexed_hashes(local_positions, corners)
+    source, materials, textures = len(part), part.materials, tuple(part.textures)
+    uv, colour = _kept(part.uv, keep), _kept(part.vertex_colour, keep)
+    # The positions (float64 and float32, ~18 B a triangle) are done with: freed before
+    # the duplicate count's buckets, so that they do not raise the load's peak.
+    del read, part, local_positions, corners
+    stats = MeshStats(source, dropped, count_duplicates(local, hashes))
+    return Mesh(local, material_index.astype(np.int32, copy=False), materials, stats,
+                tuple(str(p) for p in paths), centre, uv, colour, textures)

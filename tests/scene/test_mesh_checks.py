@@ -87,6 +87,21 @@ def test_count_duplicates_survives_hash_collisions(monkeypatch):
     assert count_duplicates(distinct) == 0
 
 
+def test_shared_hashes_are_the_values_that_repeat():
+    """The bucket rounds against np.unique's counts: planted repeats, and near misses that
+    agree in every bit but the lowest (they share a bucket in every round, then the sort
+    tells them apart)."""
+    rng = np.random.default_rng(11)
+    hashes = rng.integers(0, 2**64 - 1, 300_000, dtype=np.uint64, endpoint=True)
+    hashes[rng.integers(0, len(hashes), 400)] = hashes[rng.integers(0, len(hashes), 400)]
+    hashes[:300:3] = hashes[1:301:3] ^ np.uint64(1)
+    hashes[-3:] = hashes[-4]  # one value four times
+    values, counts = np.unique(hashes, return_counts=True)
+    assert len(hashes) > 4 * mesh_module.SORT_HASHES_BELOW  # more than one round
+    np.testing.assert_array_equal(mesh_module._shared_hashes(hashes), values[counts > 1])
+    assert (counts > 1).sum() > 300
+
+
 def test_count_duplicates_of_distinct_triangles_is_zero():
     t = np.random.default_rng(3).normal(size=(200_000, 3, 3)).astype(np.float32)
     assert count_duplicates(t) == 0 and count_duplicates(t[:1]) == 0
