@@ -119,13 +119,31 @@ inline double box_area(box_t b)
 }
 
 // Is candidate (cost, dist, axis, pos) better than the best so far? Lexicographic.
+// Written with & and | so that callers can take it as a select, not a branch.
 inline bool better(double cost, int dist, int axis, int pos,
                    double bcost, int bdist, int baxis, int bpos)
 {
-    if (cost != bcost) return cost < bcost;
-    if (dist != bdist) return dist < bdist;
-    if (axis != baxis) return axis < baxis;
-    return pos < bpos;
+    return (cost < bcost)
+           | ((cost == bcost) & ((dist < bdist) | ((dist == bdist) & ((axis < baxis) | ((axis == baxis) & (pos < bpos))))));
+}
+
+// The best candidate so far, as `better` orders them (axis 3: none yet).
+typedef struct { double cost; int dist, axis, pos; } cand_t;
+
+inline cand_t cand_none(void)
+{
+    cand_t c = {INFINITY, INT_MAX, 3, INT_MAX};
+    return c;
+}
+
+// Take (cost, dist, axis, pos) if it is valid and better, with selects.
+inline void cand_take(cand_t *b, bool valid, double cost, int dist, int axis, int pos)
+{
+    bool take = valid & better(cost, dist, axis, pos, b->cost, b->dist, b->axis, b->pos);
+    b->cost = take ? cost : b->cost;
+    b->dist = take ? dist : b->dist;
+    b->axis = take ? axis : b->axis;
+    b->pos = take ? pos : b->pos;
 }
 
 inline void write_leaf(__global rf_node *nodes, __global int *tri_order, int ni, int s, ref_t r)
@@ -454,7 +472,14 @@ typedef struct {
 
 inline float8 bin_empty(void) { return (float8)(INFINITY); }
 
-inline float8 bin_box(box_t b) { return (float8)(b.lo, 0.0f, -b.hi, 0.0f); }
+// A reference's box as a bin box: its 32 bytes as one float8 with the hi lanes'
+// sign flipped (exact, as negation is). Lanes 3 and 7 (the index bits, the pad)
+// are never read from a bin, so they are left as they come: no blend.
+inline float8 bin_box(ref_t r)
+{
+    const uint8 hi_sign = (uint8)(0u, 0u, 0u, 0u, 0x80000000u, 0x80000000u, 0x80000000u, 0x80000000u);
+    return as_float8(as_uint8((float8)(r.lo, r.hi)) ^ hi_sign);
+}
 
 inline box_t box_of_bin(float8 v)
 {
@@ -465,6 +490,15 @@ inline box_t box_of_bin(float8 v)
 }
 
 inline void bin_grow(float8 *v, float8 o) { *v = *v < o ? *v : o; }
+
+// Empty bins: the boxes and the counts as two loops, each a run of wide stores.
+inline void bins_clear(bins_t *bins)
+{
+    for (int a = 0; a < 3; ++a)
+        for (int k = 0; k < RF_BINS; ++k) bins->box[a][k] = bin_empty();
+    for (int a = 0; a < 3; ++a)
+        for (int k = 0; k < RF_BINS; ++k) bins->count[a][k] = 0;
+}
 
 inline int bin_of(double c, double cmin, double scale)
 {
@@ -505,12 +539,11 @@ inline void binned_bounds(__global const ref_t *refs, int s, int e, entry_t *en)
 inline void binned_fill(bins_t *bins, __global const ref_t *refs, int s, int e,
                         double3 cmin3, const double *scale)
 {
-    for (int a = 0; a < 3; ++a)
-        for (int k = 0; k < RF_BINS; ++k) { bins->box[a][k] = bin_empty(); bins->count[a][k] = 0; }
+    bins_clear(bins);
     double3 scale3 = (double3)(scale[0], scale[1], scale[2]);
     for (int j = s; j < e; ++j) {
         ref_t r = refs[j];
-        float8 tb = bin_box(ref_box(r));
+        float8 tb = bin_box(r);
         // bin_of on all three axes at once: the same IEEE operations, in vectors
         int3 k = convert_int3((ref_cent3(r) - cmin3) * scale3);
         k = k < RF_BINS - 1 ? k : (int3)(RF_BINS - 1);
@@ -526,39 +559,44 @@ inline void binned_fill(bins_t *bins, __global const ref_t *refs, int s, int e,
 // plane and sets *axis, or returns 0 when no plane has triangles on both sides.
 // Only planes right after a non-empty bin are costed: the planes across a run of
 // empty bins all have the same boxes and counts, so the same cost, and the
-// tie-break (smallest p) picks the first of them anyway.
+// tie-break (smallest p) picks the first of them anyway. So each axis first
+// lists its non-empty bins (with no branch: every bin is written, only a
+// non-empty one advances), and the sweeps walk that list: no branch on a count,
+// which the sweeps mispredicted. Each axis keeps its own best (`better` is a
+// total order on (axis, plane), so they merge to the same winner).
 inline int binned_choose(const bins_t *bins, const double *scale, int n, int *axis)
 {
-    double left_area[RF_BINS];
-    int left_count[RF_BINS];
-    double bcost = INFINITY;
-    int bdist = INT_MAX, baxis = 3, bp = INT_MAX;
+    cand_t best[3] = {cand_none(), cand_none(), cand_none()};
     for (int a = 0; a < 3; ++a) {
         if (scale[a] == 0.0) continue;
-        box_t l = box_empty();
-        int nl = 0;
-        for (int p = 1; p < RF_BINS; ++p) {
-            if (bins->count[a][p - 1] == 0) continue;
-            box_grow(&l, box_of_bin(bins->box[a][p - 1]));
-            nl += bins->count[a][p - 1];
-            left_area[p] = box_area(l);
-            left_count[p] = nl;
+        int full[RF_BINS], m = 0;
+        for (int k = 0; k < RF_BINS; ++k) {
+            full[m] = k;
+            m += bins->count[a][k] != 0;
         }
-        box_t r = box_empty();
-        for (int p = RF_BINS - 1; p >= 1; --p) {
-            if (bins->count[a][p] > 0) box_grow(&r, box_of_bin(bins->box[a][p]));
-            if (bins->count[a][p - 1] == 0) continue;
-            int nlp = left_count[p];
-            if (nlp == n) continue;
-            double cost = left_area[p] * (double)nlp + box_area(r) * (double)(n - nlp);
-            int dist = iabs(2 * nlp - n);
-            if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {
-                bcost = cost; bdist = dist; baxis = a; bp = p;
-            }
+        // plane full[q] + 1 for q < m - 1: bins full[0..q] left, the rest right
+        double left_area[RF_BINS];
+        int left_count[RF_BINS];
+        float8 l = bin_empty();
+        int nl = 0;
+        for (int q = 0; q < m - 1; ++q) {
+            bin_grow(&l, bins->box[a][full[q]]);
+            nl += bins->count[a][full[q]];
+            left_area[q] = box_area(box_of_bin(l));
+            left_count[q] = nl;
+        }
+        float8 r = bin_empty();
+        for (int q = m - 2; q >= 0; --q) {
+            bin_grow(&r, bins->box[a][full[q + 1]]);
+            int nlp = left_count[q];
+            double cost = left_area[q] * (double)nlp + box_area(box_of_bin(r)) * (double)(n - nlp);
+            cand_take(&best[a], true, cost, iabs(2 * nlp - n), a, full[q] + 1);
         }
     }
-    *axis = baxis;
-    return baxis == 3 ? 0 : bp;
+    cand_take(&best[0], true, best[1].cost, best[1].dist, best[1].axis, best[1].pos);
+    cand_take(&best[0], true, best[2].cost, best[2].dist, best[2].axis, best[2].pos);
+    *axis = best[0].axis;
+    return best[0].axis == 3 ? 0 : best[0].pos;
 }
 
 // In-place partition, left = centroids in bins below the plane. Returns nl. It
@@ -578,7 +616,11 @@ inline int binned_partition(__global ref_t *refs, int s, int e, int axis, int pl
     while (i <= j) {
         ref_t r = refs[i];
         double3 c = ref_cent3(r);
-        if (bin_of(comp3(c, axis), cmin, scale) < plane) {
+        // the side from the split axis's floats alone (the same value as
+        // comp3(c, axis)): a shorter path to the branch, resolved sooner
+        __global const float *f = (__global const float *)(refs + i);
+        double ca = 0.5 * ((double)f[axis] + (double)f[4 + axis]);
+        if (bin_of(ca, cmin, scale) < plane) {
             box_grow(&lbox, ref_box(r));
             lmin = dvmin3(lmin, c);
             lmax = dvmax3(lmax, c);
@@ -606,18 +648,28 @@ inline int binned_partition(__global ref_t *refs, int s, int e, int axis, int pl
 // once for the whole small subtree and stably partitioned with every split (as
 // the sweep builder's arrays are). The references themselves are partitioned by
 // binned_partition's swap sequence, so leaves come out in the same order.
+// Every loop here runs a count fixed by the node's size, with selects instead
+// of branches on the data: at these sizes the branches on centroids, bins and
+// sides were mispredicted often enough to cost more than the work they skipped.
 typedef struct {
     ref_t r[RF_SMALL];          // by id: the range as loaded
     double3 c[RF_SMALL];        // centroids, by id
-    double ca[3][RF_SMALL];     // the same, one array per axis
+    double ca[3][RF_SMALL];     // the same, one array per axis, +inf past the range
+    int4 bin[RF_SMALL];         // by id: its bins on the three axes in the current node
     uchar pos[RF_SMALL];        // id at each position of the range, swapped as refs would be
     uchar ord[3][RF_SMALL];     // ids sorted by centroid on each axis, node ranges contiguous
-    uchar left[RF_SMALL];       // by id: in the left child of the current split
 } small_t;
+// the sides of a split are a bit mask by id
+typedef char rf_check_small[(RF_SMALL <= 32) ? 1 : -1];
+
+inline int comp4(int4 v, int axis)
+{
+    return axis == 0 ? v.x : (axis == 1 ? v.y : v.z);
+}
 
 // The best plane of node [s, e) (0 if none), its axis, the node box and the
-// chosen axis's bin parameters.
-inline int small_choose(const small_t *m, int s, int e, int *axis, box_t *node_box,
+// chosen axis's bin parameters; leaves every reference's bins in m->bin.
+inline int small_choose(small_t *m, int s, int e, int *axis, box_t *node_box,
                         double *cmin_out, double *scale_out)
 {
     int n = e - s;
@@ -632,50 +684,78 @@ inline int small_choose(const small_t *m, int s, int e, int *axis, box_t *node_b
     }
     *node_box = b;
     bin_scales(cmin3, cmax3, scale);
-    double cmin[3] = {cmin3.x, cmin3.y, cmin3.z};
-    double bcost = INFINITY;
-    int bdist = INT_MAX, baxis = 3, bp = INT_MAX;
-    for (int a = 0; a < 3; ++a) {
-        if (scale[a] == 0.0) continue;
-        const uchar *ord = m->ord[a];
-        int bin[RF_SMALL];
-        const double *ca = m->ca[a];
-        for (int j = 0; j < n; ++j) bin[j] = bin_of(ca[ord[s + j]], cmin[a], scale[a]);
-        double left_area[RF_SMALL];
-        box_t l = box_empty();
-        for (int j = 0; j < n - 1; ++j) {
-            box_grow(&l, ref_box(m->r[ord[s + j]]));
-            if (bin[j + 1] != bin[j]) left_area[j] = box_area(l);
+    double3 scale3 = (double3)(scale[0], scale[1], scale[2]);
+    for (int j = s; j < e; ++j) {  // bin_of on all three axes at once, as binned_fill
+        int id = m->pos[j];
+        int3 k = convert_int3((m->c[id] - cmin3) * scale3);
+        m->bin[id] = (int4)(k < RF_BINS - 1 ? k : (int3)(RF_BINS - 1), 0);
+    }
+    // An axis that cannot be split has all its references in bin 0, so no bin
+    // changes along it and it has no candidate plane: no test of its scale.
+    // The candidates are distinct (axis, plane) pairs and `better` is a total
+    // order on them, so visiting the axes together picks the same plane.
+    double left_area[3][RF_SMALL];
+    box_t l[3] = {box_empty(), box_empty(), box_empty()};
+    for (int j = 0; j < n - 1; ++j)
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+            box_grow(&l[a], ref_box(m->r[m->ord[a][s + j]]));
+            left_area[a][j] = box_area(l[a]);
         }
-        box_t r = box_empty();
-        for (int j = n - 1; j >= 1; --j) {
-            box_grow(&r, ref_box(m->r[ord[s + j]]));
-            if (bin[j] == bin[j - 1]) continue;  // not the plane after a bin
-            int p = bin[j - 1] + 1, nlp = j;
-            double cost = left_area[j - 1] * (double)nlp + box_area(r) * (double)(n - nlp);
-            int dist = iabs(2 * nlp - n);
-            if (better(cost, dist, a, p, bcost, bdist, baxis, bp)) {
-                bcost = cost; bdist = dist; baxis = a; bp = p;
-            }
+    cand_t best[3] = {cand_none(), cand_none(), cand_none()};  // one chain of selects per axis
+    box_t r[3] = {box_empty(), box_empty(), box_empty()};
+    for (int j = n - 1; j >= 1; --j) {
+        int dist = iabs(2 * j - n);
+#pragma unroll
+        for (int a = 0; a < 3; ++a) {
+            box_grow(&r[a], ref_box(m->r[m->ord[a][s + j]]));
+            // a candidate where the bin changes: the plane after bin `prev`
+            int bin = comp4(m->bin[m->ord[a][s + j]], a), prev = comp4(m->bin[m->ord[a][s + j - 1]], a);
+            double cost = left_area[a][j - 1] * (double)j + box_area(r[a]) * (double)(n - j);
+            cand_take(&best[a], bin != prev, cost, dist, a, prev + 1);
         }
     }
-    *axis = baxis;
-    if (baxis == 3) return 0;
-    *cmin_out = cmin[baxis];
-    *scale_out = scale[baxis];
-    return bp;
+    cand_take(&best[0], true, best[1].cost, best[1].dist, best[1].axis, best[1].pos);
+    cand_take(&best[0], true, best[2].cost, best[2].dist, best[2].axis, best[2].pos);
+    *axis = best[0].axis;
+    if (best[0].axis == 3) return 0;
+    *cmin_out = comp3(cmin3, best[0].axis);
+    *scale_out = scale[best[0].axis];
+    return best[0].pos;
 }
 
-// Stable partition of one axis's list over [s, e) by m->left.
-inline void small_partition(small_t *m, int a, int s, int e, int nl)
+// Stable partition of one axis's list over [s, e) by the side mask `left`:
+// every id is written to both sides' next slot, and only its own side advances.
+inline void small_partition(small_t *m, int a, int s, int e, int nl, uint left)
 {
     uchar tmp[RF_SMALL];
+    uchar *ord = m->ord[a];
     int l = s, r = 0;
-    for (int j = s; j < e; ++j) {
-        uchar id = m->ord[a][j];
-        if (m->left[id]) m->ord[a][l++] = id; else tmp[r++] = id;
+    for (int j = s; j < e; ++j) {  // l <= j: a slot is written after it is read
+        uchar id = ord[j];
+        int side = (left >> id) & 1u;
+        ord[l] = id;
+        tmp[r] = id;
+        l += side;
+        r += 1 - side;
     }
-    for (int j = 0; j < r; ++j) m->ord[a][s + nl + j] = tmp[j];
+    for (int j = 0; j < r; ++j) ord[s + nl + j] = tmp[j];
+}
+
+// binned_partition's swaps on m->pos, by the side mask: each step either keeps
+// the id at i (left) or swaps it with the one at j (right), written as selects,
+// so the loop runs exactly n steps.
+inline void small_swaps(small_t *m, int s, int e, uint left)
+{
+    int i = s, j = e - 1;
+    for (int step = s; step < e; ++step) {
+        uchar id = m->pos[i], o = m->pos[j];
+        int side = (left >> id) & 1u;
+        m->pos[i] = side ? id : o;
+        m->pos[j] = side ? o : id;
+        i += side;
+        j -= 1 - side;
+    }
 }
 
 inline void build_small(__global const ref_t *refs, int4 task,
@@ -683,20 +763,24 @@ inline void build_small(__global const ref_t *refs, int4 task,
 {
     small_t m;
     int base = task.x, n0 = task.y - task.x;
+    for (int j = 0; j < RF_SMALL; ++j) {
+        m.ca[0][j] = m.ca[1][j] = m.ca[2][j] = INFINITY;
+        m.pos[j] = (uchar)j;
+    }
     for (int j = 0; j < n0; ++j) {
         m.r[j] = refs[base + j];
         m.c[j] = ref_cent3(m.r[j]);
         m.ca[0][j] = m.c[j].x; m.ca[1][j] = m.c[j].y; m.ca[2][j] = m.c[j].z;
-        m.pos[j] = (uchar)j;
     }
-    for (int a = 0; a < 3; ++a) {  // insertion sort by centroid (any order of ties will do)
+    // Sort by centroid, ties by id, as ranks: an id's slot is the number of ids
+    // before it in that order (the +inf padding is after every centroid).
+    for (int a = 0; a < 3; ++a) {
         const double *ca = m.ca[a];
-        uchar *ord = m.ord[a];
         for (int j = 0; j < n0; ++j) {
             double c = ca[j];
-            int q = j;
-            while (q > 0 && ca[ord[q - 1]] > c) { ord[q] = ord[q - 1]; --q; }
-            ord[q] = (uchar)j;
+            int rank = 0;
+            for (int q = 0; q < RF_SMALL; ++q) rank += (ca[q] < c) | ((ca[q] == c) & (q < j));
+            m.ord[a][rank] = (uchar)j;
         }
     }
     int4 stack[RF_SMALL];
@@ -717,30 +801,25 @@ inline void build_small(__global const ref_t *refs, int4 task,
         box_t b;
         double cmin = 0.0, scale = 0.0;
         int plane = small_choose(&m, s, e, &axis, &b, &cmin, &scale);
+        uint left = 0;  // by id: in the left child
         int nl;
         if (plane == 0) {
             axis = 0;  // identical centroids: split in the middle
             nl = n / 2;
-            for (int j = s; j < e; ++j) m.left[m.pos[j]] = j < s + nl;
+            for (int j = s; j < s + nl; ++j) left |= 1u << m.pos[j];
         } else {
-            int i = s, j = e - 1;  // binned_partition's swaps
-            while (i <= j) {
-                uchar id = m.pos[i];
-                if (bin_of(m.ca[axis][id], cmin, scale) < plane) {
-                    m.left[id] = 1;
-                    ++i;
-                } else {
-                    m.left[id] = 0;
-                    m.pos[i] = m.pos[j];
-                    m.pos[j] = id;
-                    --j;
-                }
+            nl = 0;  // m.bin holds this node's bins: bin_of(c, cmin, scale) on the axis
+            for (int j = s; j < e; ++j) {
+                int id = m.pos[j];
+                int side = comp4(m.bin[id], axis) < plane;
+                left |= (uint)side << id;
+                nl += side;
             }
-            nl = i - s;
+            small_swaps(&m, s, e, left);
         }
         write_inner(nodes, t.z, n, b, axis);
         for (int a = 0; a < 3; ++a)
-            if (plane == 0 || a != axis) small_partition(&m, a, s, e, nl);  // the split axis's list is split already
+            if (plane == 0 || a != axis) small_partition(&m, a, s, e, nl, left);  // the split axis's list is split already
         int4 lk = (int4)(s, s + nl, t.z + 1, 0), rk = (int4)(s + nl, e, t.z + 2 * nl, 0);
         if (n - nl >= nl) { stack[sp++] = rk; stack[sp++] = lk; }
         else { stack[sp++] = lk; stack[sp++] = rk; }
@@ -963,8 +1042,7 @@ __kernel void top_choose(__global const top_task_t *tasks, __global const part_t
     double scale[3];
     bin_scales(en.cmin, en.cmax, scale);
     bins_t bins;
-    for (int a = 0; a < 3; ++a)
-        for (int k = 0; k < RF_BINS; ++k) { bins.box[a][k] = bin_empty(); bins.count[a][k] = 0; }
+    bins_clear(&bins);
     for (int i = 0; i < t.chunk_count; ++i) {
         __global const bins_t *g = bins_in + t.chunk_first + i;
         for (int a = 0; a < 3; ++a)

@@ -90,6 +90,7 @@ BINNED_WAVE_BALANCE = 4
 # binned builds ranges of at most this many triangles to the end in private
 # memory, walking centroid-sorted lists instead of filling 3 * bins bins per node
 # (the same tree). Of 8..48, 12 and 16 ran the fewest instructions on Conference.
+# At most 32: build.cl keeps the sides of a small split as a 32-bit mask by id.
 SMALL_RANGE = 16
 # binned splits the ranges too big for one core with many work-items each (the
 # top_* kernels in build.cl): a range of more than n / (TOP_SPLIT * cores) and at
