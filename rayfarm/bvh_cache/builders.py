@@ -125,6 +125,11 @@ class FlatBVH:
     builder: str
     params: dict
     build_seconds: float
+    # The validate.CheckedTree of a cache hit's check (its arrays made read-only): the
+    # upload takes it instead of checking the same tree again. None for a fresh build. A
+    # record covers only the arrays it was made for, so a copy with other arrays (e.g.
+    # dataclasses.replace) is checked again.
+    checked: object = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def triangle_count(self) -> int:

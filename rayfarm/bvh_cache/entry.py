@@ -10,7 +10,9 @@ So the header is checked field by field and the whole tree by
 triangle when the triangles are given): an entry for the wrong mesh, from a buggy
 writer or forged is refused with a :class:`CacheIntegrityError`, never traced. An
 entry in a retired blob format (written by an older rayfarm) is refused the same
-way and rebuilt. Loading is one ``np.frombuffer`` per array.
+way and rebuilt. Loading is one ``np.frombuffer`` per array. The BVH it gives carries
+the check's :class:`~rayfarm.bvh_cache.validate.CheckedTree` record (its arrays made
+read-only), so the upload does not check the same tree a second time.
 """
 
 import math
@@ -19,7 +21,7 @@ import numpy as np
 
 from rayfarm import blob
 from rayfarm.bvh_cache.layout import LAYOUT_VERSION
-from rayfarm.bvh_cache.validate import check_bvh
+from rayfarm.bvh_cache.validate import check_and_record
 from rayfarm.errors import CacheIntegrityError
 
 BLOB_KIND = "rayfarm-bvh"
@@ -93,11 +95,14 @@ def finish_entry(opened, key: str, n_triangles: int, make_bvh, triangles=None):
     problems = _check_meta(key, meta, n_triangles)
     if problems:
         raise CacheIntegrityError(f"{what}: " + "; ".join(problems))
-    check_bvh(nodes, tri_order, n_triangles, triangles, what=what)
-    return make_bvh(
+    record = check_and_record(nodes, tri_order, n_triangles, triangles, what=what)
+    bvh = make_bvh(
         nodes=nodes,
         tri_order=tri_order,
         builder=meta["builder"],
         params=meta["params"],
         build_seconds=float(meta["build_seconds"]),
     )
+    if hasattr(bvh, "checked"):  # a FlatBVH (the tests' fakes keep no record)
+        bvh.checked = record
+    return bvh

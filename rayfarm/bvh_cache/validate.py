@@ -55,6 +55,7 @@ runs the reference for the message. Either raises :class:`BVHStructureError`, a
 """
 
 import ctypes
+import dataclasses
 import logging
 import pathlib
 import threading
@@ -128,6 +129,48 @@ def check_bvh(nodes, tri_order, n_triangles: int, triangles=None, what: str = "B
             check_bvh_reference(nodes, tri_order, n_triangles, triangles, what)  # names the node
             raise BVHStructureError(what, failed[0], f"the device check failed rule {failed[0]!r}")
     return check_bvh_reference(nodes, tri_order, n_triangles, triangles, what)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CheckedTree:
+    """A record that :func:`check_bvh` passed on these very arrays, made read-only for it.
+
+    A cache hit is checked when it is read (with its triangles); the upload then needs
+    the same proof again, nodes only. The record lets it skip that second pass (1-4 ms
+    a hit on Sibenik and Conference) without trusting anything in the data: it covers
+    only the array objects it was made for, which nothing can write through any more.
+    """
+
+    nodes: np.ndarray
+    tri_order: np.ndarray
+    n_triangles: int
+    depth: int
+
+    def depth_of(self, nodes, tri_order, n_triangles: int):
+        """The checked depth if ``nodes`` and ``tri_order`` are the arrays this record
+        is for, still read-only, and the mesh size is the same; else None."""
+        same = nodes is self.nodes and tri_order is self.tri_order and n_triangles == self.n_triangles
+        return self.depth if same and not (nodes.flags.writeable or tri_order.flags.writeable) else None
+
+
+def check_and_record(nodes, tri_order, n_triangles: int, triangles=None, what: str = "BVH") -> CheckedTree:
+    """:func:`check_bvh`, then a :class:`CheckedTree` for the arrays, which are made
+    read-only (they must be numpy arrays: a record of a copy would prove nothing)."""
+    depth = check_bvh(nodes, tri_order, n_triangles, triangles, what)
+    for array in (nodes, tri_order):
+        array.flags.writeable = False
+    return CheckedTree(nodes, tri_order, int(n_triangles), depth)
+
+
+def checked_depth(bvh, n_triangles: int, what: str = "BVH") -> int:
+    """The depth of ``bvh`` (a FlatBVH) once it is known sound: from its
+    :class:`CheckedTree` record when that covers its arrays, else by :func:`check_bvh`
+    (nodes only)."""
+    record = getattr(bvh, "checked", None)
+    depth = None if record is None else record.depth_of(bvh.nodes, bvh.tri_order, n_triangles)
+    if depth is not None:
+        return depth
+    return check_bvh(np.ascontiguousarray(bvh.nodes), np.asarray(bvh.tri_order), n_triangles, what=what)
 
 
 # ------------------------------------------------------------------ numpy reference

@@ -140,17 +140,19 @@ def _resolve_queue(device_or_queue):
     return dev, devmod.get_context(dev), devmod.get_queue(dev)
 
 
-def _check_bvh(nodes: np.ndarray, tri_order: np.ndarray, n_triangles: int, triangles=None) -> int:
+def _check_bvh(bvh, n_triangles: int) -> int:
     """Refuse a BVH that does not match the mesh or is not a sound flat tree; its depth.
 
-    Every node is checked (:func:`rayfarm.bvh_cache.validate.check_bvh`; with
-    ``triangles``, each leaf box against its triangle too), so nothing unchecked
-    reaches the device: a wrong tree raises ``BVHStructureError`` (a
-    :class:`~rayfarm.errors.CacheIntegrityError`) instead of reading out of bounds.
+    Every node is checked (:func:`rayfarm.bvh_cache.validate.check_bvh`), so nothing
+    unchecked reaches the device: a wrong tree raises ``BVHStructureError`` (a
+    :class:`~rayfarm.errors.CacheIntegrityError`) instead of reading out of bounds. A
+    cache hit was checked when it was read, with its triangles: its record
+    (:class:`~rayfarm.bvh_cache.validate.CheckedTree`) stands for that check when it
+    covers the very arrays given here.
     """
-    from rayfarm.bvh_cache.validate import check_bvh
+    from rayfarm.bvh_cache.validate import checked_depth
 
-    return check_bvh(nodes, tri_order, n_triangles, triangles, what="BVH to upload")
+    return checked_depth(bvh, n_triangles, what="BVH to upload")
 
 
 def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
@@ -197,11 +199,11 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
     for mesh, bvh in zip(meshes, bvhs):
         coords = mesh.triangles if world else mesh.local
         triangles = np.asarray(coords, dtype=np.float32).reshape(-1, 3, 3)
-        nodes = np.ascontiguousarray(bvh.nodes)
-        tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
         if len(triangles) == 0:
             raise SceneError("the scene has no triangles to render")
-        bvh_depth = _check_bvh(nodes, tri_order, len(triangles))
+        bvh_depth = _check_bvh(bvh, len(triangles))
+        nodes = np.ascontiguousarray(bvh.nodes)
+        tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
         centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
         packed = layout.pack_leaf_triangles(triangles, tri_order)  # the leaf order, gathered once
         tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, packed.reshape(-1, 3, 4))

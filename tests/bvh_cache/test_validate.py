@@ -198,3 +198,57 @@ def test_without_opencl_the_check_runs_in_numpy(tree, tris, monkeypatch, caplog)
             assert (caught.value.rule, caught.value.node) == (rule, node)
         assert validate.check_bvh(tree.nodes, tree.tri_order, len(tris), tris) == tree_depth(tree.nodes)
     assert calls == [1] and len([r for r in caplog.records if "numpy from now on" in r.getMessage()]) == 1
+
+
+# ------------------------------------------------------------- the record of a check
+
+
+def _counting_checks(monkeypatch):
+    """Count validate.check_bvh calls (the record's fallback and every caller's path)."""
+    calls = []
+    real = validate.check_bvh
+
+    def counted(*args, **kwargs):
+        calls.append(args[2])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(validate, "check_bvh", counted)
+    return calls
+
+
+def test_a_cache_hit_is_uploaded_without_a_second_check(tmp_path, monkeypatch):
+    """The hit's check (with its triangles) stands for the upload's: one check, not two;
+    the arrays it covers are read-only."""
+    from rayfarm.bvh_cache.cache import BVHCache
+    from rayfarm.kernels.render import _check_bvh
+
+    tris = random_mesh(500, seed=8)
+    first = BVHCache(cache_dir=tmp_path)
+    first.get(tris, "sweep")
+    first.flush()  # the disk copy is written in the background
+    hit, event = BVHCache(cache_dir=tmp_path).get(tris, "sweep")
+    assert event.tier == "disk"
+    calls = _counting_checks(monkeypatch)
+    assert _check_bvh(hit, len(tris)) == tree_depth(hit.nodes)
+    assert calls == []
+    with pytest.raises(ValueError):
+        hit.nodes["bmin"][0] = 0.0  # read-only: nothing can change what was checked
+
+
+def test_a_record_covers_only_its_own_arrays(tree, tris, monkeypatch):
+    """Anything else (another array, a writable copy, another mesh size, no record) is checked."""
+    from dataclasses import replace
+
+    record = validate.check_and_record(tree.nodes.copy(), tree.tri_order.copy(), len(tris), tris)
+    bvh = replace(tree, nodes=record.nodes, tri_order=record.tri_order)
+    bvh.checked = record
+    calls = _counting_checks(monkeypatch)
+    assert validate.checked_depth(bvh, len(tris)) == record.depth and calls == []
+    forged, _, _, _ = forge(tree, "inner node_count")
+    swapped = replace(bvh, nodes=forged)
+    swapped.checked = record  # a record carried over to arrays it was not made for
+    with pytest.raises(BVHStructureError):
+        validate.checked_depth(swapped, len(tris))
+    assert record.depth_of(record.nodes, record.tri_order, len(tris) + 1) is None
+    assert validate.checked_depth(tree, len(tris)) == record.depth  # no record: checked
+    assert len(calls) == 2
