@@ -63,12 +63,12 @@ INLINE_FINISH_S = 0.002
 REDIS_RETRY_S = 2.0  # wait between attempts while Redis is unreachable
 STOPPED_TTL_S = 300.0  # a stopped worker's last record stays in `status` this long
 # Read a scene's BVH entry on a thread while its blobs are decoded (Worker._early_bvh).
-# Off by default: on the 2-core dev machine, shared with other work, it made a 4M-triangle
-# Redis hit slower (fetch to BVH ready, median of 8 interleaved runs 2.3 -> 2.7 s), a disk
-# hit no faster (1.0 s both) and a 16M one the same (11.4-11.9 s both ways): every thread
-# there competes for the same two cores. It can only pay where a core is idle; measure
-# there before turning it on.
-EARLY_BVH = False
+# When redis-py parsed the entry's chunks in Python (GIL held) it made a 4M-triangle Redis
+# hit slower on the 2-core dev machine (fetch to BVH ready 2.3 -> 2.7 s). Since the chunks
+# are received straight into the buffer (queue.chunks, recv_into without the GIL) it pays
+# there: scene blob fetched, then decode + BVH from Redis, interleaved, quiet, medians of
+# 12 / 15 rounds: 4M 0.785 -> 0.733 s (best 0.740 -> 0.625), 1M 0.217 -> 0.206 s.
+EARLY_BVH = True
 
 
 def job_bvh_layout(meta: dict) -> str:
@@ -561,11 +561,11 @@ class Worker:
         to first tile"); a null context when ``early_bvh`` is off (:data:`EARLY_BVH`), no
         key is known, the renderer has no early read, or it needs none (memory holds it).
 
-        It starts once the blobs are here, not with the manifests: redis-py reads a reply
-        in Python, copying it three times with the GIL held, so a BVH entry read beside
-        the scene's own read slowed both (4M triangles: fetch to BVH 1.6-1.8 s -> 2.0-2.2
-        s). After the fetch it overlaps the blob's decode and check and the triangles'
-        key hash, which release the GIL."""
+        It starts once the blobs are here, not with the manifests: when redis-py parsed
+        replies in Python, with the GIL held, a BVH entry read beside the scene's own read
+        slowed both (4M triangles: fetch to BVH 1.6-1.8 s -> 2.0-2.2 s), and both reads
+        share one socket's bandwidth anyway. After the fetch it overlaps the blob's decode
+        and check and the triangles' key hash, which release the GIL."""
         start = getattr(self.renderer, "prefetch_bvh", None) if self.early_bvh else None
         key = self.farm.known_bvh_key(field_)[0] if start is not None else None
         early = start(key) if key else None
