@@ -22,7 +22,15 @@ truncation) and then every node of its tree and each leaf against its triangle
 corrupt, truncated or unsound entry is logged as a warning with its key, discarded
 from that tier and counted (``corrupt_discarded``), and the next tier (or a build)
 supplies the BVH; a bad entry is never traced. The memory tier holds only what was
-checked or built here.
+checked or built here. A fresh build gets the same check (with its triangles) before
+it is shared or written.
+
+**Seals** (:mod:`.seal`). The disk copy this cache writes of an entry it checked carries
+a seal after the blob: a MAC under a secret kept beside the entries, over the checks'
+version, the key, the mesh size, the checked depth and the blob's digest. A disk hit on a
+sealed file that only this user may write skips the tree check the seal stands for (it
+was most of a hit); the digest and the header are still checked. Every other entry is
+checked in full as above, and a private disk entry that passes is written back sealed.
 
 The disk tier is a speed-up, never a reason for a tile to fail: the first OS error
 it raises (``--cache-dir`` under a regular file, no permission, EIO, a full disk)
@@ -62,6 +70,8 @@ from rayfarm.bvh_cache.entry import encode_entry, finish_entry, open_entry
 from rayfarm.bvh_cache.layout import LAYOUT_VERSION, TRIANGLE_BYTES
 from rayfarm.bvh_cache.memory_tier import MemoryTier
 from rayfarm.bvh_cache.redis_tier import DEFAULT_LOCK_TTL_S, RedisTier, Stopped
+from rayfarm.bvh_cache.seal import Sealer, split as split_seal
+from rayfarm.bvh_cache.validate import check_and_record
 from rayfarm.errors import CacheIntegrityError
 
 log = logging.getLogger(__name__)
@@ -172,6 +182,8 @@ class OpenedEntry:
     tier: str  # "disk" or "redis"
     data: object  # the entry's bytes: the arrays are views of them
     opened: tuple  # open_entry's (meta, nodes, tri_order)
+    private: bool = False  # a disk file only this user may write (seal.is_private)
+    seal: object = None  # the seal found after a disk entry's blob, if any
 
 
 class EarlyFetch:
@@ -252,6 +264,7 @@ class BVHCache:
         redis_client = redis_client if redis_client is not None else redis  # ``redis=``: the worker's spelling
         self.memory = MemoryTier(memory_bytes)
         self.disk = DiskTier(cache_dir, disk_bytes)
+        self.sealer = Sealer(self.disk.dir)
         self.redis = None
         if redis_client is not None and shared_tier:
             kwargs = {"lock_ttl_s": lock_ttl_s}
@@ -362,12 +375,37 @@ class BVHCache:
             return None
 
     def _finish(self, found: OpenedEntry, key, tris, discarded):
-        """The BVH of an opened entry checked against the mesh, or None (dropped)."""
+        """The BVH of an opened entry checked against the mesh, or None (dropped).
+
+        A disk entry with a valid seal skips the tree check the seal stands for; a
+        private disk entry checked in full is written again with a seal, for the next hit.
+        """
+        depth = self._sealed_depth(found, key, len(tris))
         try:
-            return finish_entry(found.opened, key, len(tris), self._make_bvh, triangles=tris)
+            bvh = finish_entry(found.opened, key, len(tris), self._make_bvh, triangles=tris, sealed_depth=depth)
         except CacheIntegrityError as exc:
             self._reject(key, found.tier, exc, discarded)
             return None
+        if found.tier == "disk" and found.private and depth is None and self.sealer.usable():
+            self._store_disk(key, bvh, found.data)
+        return bvh
+
+    def _sealed_depth(self, found: OpenedEntry, key, n_triangles: int):
+        """The depth a disk entry's valid seal vouches for, else None (check it in full)."""
+        if found.tier != "disk" or not found.private:
+            return None
+        return self.sealer.sealed_depth(key, found.data, found.seal, n_triangles)
+
+    def _seal_of(self, key, bvh, data) -> bytes:
+        """The seal for an entry about to be written: only for a tree checked here with its
+        triangles (its CheckedTree record still covers its arrays), else none."""
+        record = getattr(bvh, "checked", None)
+        if record is None or not record.with_triangles:
+            return b""
+        depth = record.depth_of(bvh.nodes, bvh.tri_order, record.n_triangles)
+        if depth is None:
+            return b""
+        return self.sealer.seal(key, data, record.n_triangles, depth) or b""
 
     def _reject(self, key, tier, exc, discarded) -> None:
         """A corrupt, truncated or unsound entry: one warning, dropped from ``tier``, counted."""
@@ -382,10 +420,9 @@ class BVHCache:
         """The early read (:class:`EarlyFetch`'s thread): the entry from disk, else Redis,
         opened, as an :class:`OpenedEntry`, or None; a damaged one is dropped on the way.
         ``stop`` ends it between tiers and between Redis chunks (:class:`Stopped`)."""
-        data = self._disk("read", self.disk.load, key)
-        opened = None if data is None else self._open(data, key, "disk", discarded)
-        if opened is not None:
-            return OpenedEntry("disk", data, opened)
+        found = self._disk_entry(key, discarded)
+        if found is not None:
+            return found
         if self.redis is None or stop.is_set():
             return None
         data = self._load_redis(key, discarded, stop)
@@ -423,8 +460,19 @@ class BVHCache:
             pending = self._pending.get(key)  # written by us a moment ago, still on its way
         if pending is not None:
             return pending[0]  # checked or built here: no need to check it again
-        data = self._disk("read", self.disk.load, key)
-        return None if data is None else self._decode(data, key, tris, "disk", discarded)
+        found = self._disk_entry(key, discarded)
+        return None if found is None else self._finish(found, key, tris, discarded)
+
+    def _disk_entry(self, key, discarded):
+        """The disk entry, opened, as an :class:`OpenedEntry` (its seal split off), or None
+        (absent, the tier off, or damaged: dropped)."""
+        found = self._disk("read", self.disk.load_owned, key)
+        if found is None:
+            return None
+        raw, private = found
+        data, seal = split_seal(raw)
+        opened = self._open(data, key, "disk", discarded)
+        return None if opened is None else OpenedEntry("disk", data, opened, private, seal)
 
     def _store_disk(self, key, bvh, data: bytes) -> None:
         """Keep the entry bytes on disk, in the background (see :meth:`flush`).
@@ -442,7 +490,7 @@ class BVHCache:
     def _write_disk(self, key, item) -> None:
         """A full or read-only disk costs speed, not correctness (see :meth:`_disk`)."""
         try:
-            if self._disk("write", self.disk.store, key, item[1]) is False:
+            if self._disk("write", self.disk.store, key, item[1], self._seal_of(key, *item)) is False:
                 log.info("BVH cache: entry %s is larger than the disk bound; not kept on disk", key)
         finally:
             with self._writes_lock:
@@ -476,7 +524,10 @@ class BVHCache:
         if bvh.build_seconds > 0 and len(tris) >= 1000:  # tiny builds say nothing about the rate
             self._seconds_per_triangle[builder] = bvh.build_seconds / len(tris)
         data = encode_entry(key, bvh, len(tris))
-        return _sharing(bvh, data), data
+        bvh = _sharing(bvh, data)
+        if hasattr(bvh, "checked"):  # a FlatBVH: checked like a hit before it is shared or sealed
+            bvh.checked = check_and_record(bvh.nodes, bvh.tri_order, len(tris), tris, what=f"BVH built for {key[:16]}")
+        return bvh, data
 
     def _publish(self, key, data, only_if_absent=False) -> None:
         if not self.redis.store(key, data, only_if_absent=only_if_absent):

@@ -14,7 +14,9 @@ base-directory rule: an unset, empty or relative ``XDG_CACHE_HOME`` is ignored).
 * **LRU by a time we maintain**: each hit sets the file's mtime to now (atime is
   unreliable: most mounts are ``noatime``/``relatime``); eviction removes the
   oldest mtimes first until the directory is within ``max_bytes``.
-* **Fast load**: one ``read_bytes``; decoding is ``np.frombuffer`` (see entry.py).
+* **Fast load**: one read; decoding is ``np.frombuffer`` (see entry.py). The file's
+  owner and mode come with it (:meth:`DiskTier.load_owned`): a BVH entry's seal
+  (:mod:`rayfarm.bvh_cache.seal`) counts only in a file nobody else may write.
 * Several processes may share a directory: every file operation tolerates the
   file vanishing under it (another process evicted it).
 * **Other OS errors propagate** (a directory under a regular file, no permission,
@@ -31,6 +33,7 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 
+from rayfarm.bvh_cache.seal import is_private
 from rayfarm.errors import SetupError
 
 SUFFIX = ".rfbvh"
@@ -107,13 +110,25 @@ class DiskTier:
 
     def load(self, key: str):
         """The entry's bytes (and mark it used now), or None if absent."""
+        found = self.load_owned(key)
+        return None if found is None else found[0]
+
+    def load_owned(self, key: str):
+        """``(bytes, private)`` of the entry (and mark it used now), or None if absent.
+
+        ``private``: the file read is this user's and nobody else may write it
+        (:func:`rayfarm.bvh_cache.seal.is_private` of the very file read, by its
+        descriptor, so a file swapped in meanwhile cannot pass for it).
+        """
         path = self.path(key)
         try:
-            data = path.read_bytes()
+            with open(path, "rb") as f:
+                st = os.fstat(f.fileno())
+                data = f.read()
         except FileNotFoundError:
             return None
         self._touch(path)
-        return data
+        return data, is_private(st)
 
     def _touch(self, path) -> None:
         """Mark the entry used now: best effort (a read-only directory keeps its old order)."""
@@ -123,15 +138,17 @@ class DiskTier:
         except OSError:
             pass
 
-    def store(self, key: str, data: bytes) -> bool:
-        """Write the entry atomically, then evict to the bound. False if larger than the bound."""
-        if len(data) > self.max_bytes:
+    def store(self, key: str, data: bytes, trailer: bytes = b"") -> bool:
+        """Write the entry (``data`` then ``trailer``, e.g. a seal) atomically, then evict to
+        the bound. False if larger than the bound. The file is mode 0600 (``mkstemp``)."""
+        if len(data) + len(trailer) > self.max_bytes:
             return False
         self.dir.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=self.dir)
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
+                f.write(trailer)
             os.replace(tmp, self.path(key))
         except BaseException:
             _unlink(pathlib.Path(tmp))

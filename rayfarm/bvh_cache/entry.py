@@ -10,7 +10,9 @@ So the header is checked field by field and the whole tree by
 triangle when the triangles are given): an entry for the wrong mesh, from a buggy
 writer or forged is refused with a :class:`CacheIntegrityError`, never traced. An
 entry in a retired blob format (written by an older rayfarm) is refused the same
-way and rebuilt. Loading is one ``np.frombuffer`` per array. The BVH it gives carries
+way and rebuilt. A disk entry this machine checked itself carries a seal after the
+blob (:mod:`rayfarm.bvh_cache.seal`) that stands for the tree check. Loading is one
+``np.frombuffer`` per array. The BVH it gives carries
 the check's :class:`~rayfarm.bvh_cache.validate.CheckedTree` record (its arrays made
 read-only), so the upload does not check the same tree a second time.
 """
@@ -21,7 +23,7 @@ import numpy as np
 
 from rayfarm import blob
 from rayfarm.bvh_cache.layout import LAYOUT_VERSION
-from rayfarm.bvh_cache.validate import check_and_record
+from rayfarm.bvh_cache.validate import check_and_record, record_sealed
 from rayfarm.errors import CacheIntegrityError
 
 BLOB_KIND = "rayfarm-bvh"
@@ -86,16 +88,20 @@ def open_entry(data, key: str):
     return meta, nodes, tri_order
 
 
-def finish_entry(opened, key: str, n_triangles: int, make_bvh, triangles=None):
+def finish_entry(opened, key: str, n_triangles: int, make_bvh, triangles=None, sealed_depth=None):
     """The BVH of an :func:`open_entry` result once its header names this key and mesh size
     and its tree is sound (against ``triangles`` when given); :class:`CacheIntegrityError`
-    otherwise."""
+    otherwise. ``sealed_depth``: a valid seal's depth (:mod:`rayfarm.bvh_cache.seal`),
+    which stands for the tree check this machine ran when it wrote the entry."""
     what = f"BVH entry {key[:16]}"
     meta, nodes, tri_order = opened
     problems = _check_meta(key, meta, n_triangles)
     if problems:
         raise CacheIntegrityError(f"{what}: " + "; ".join(problems))
-    record = check_and_record(nodes, tri_order, n_triangles, triangles, what=what)
+    if sealed_depth is not None:
+        record = record_sealed(nodes, tri_order, n_triangles, sealed_depth, what=what)
+    else:
+        record = check_and_record(nodes, tri_order, n_triangles, triangles, what=what)
     bvh = make_bvh(
         nodes=nodes,
         tri_order=tri_order,

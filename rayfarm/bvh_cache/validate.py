@@ -145,6 +145,7 @@ class CheckedTree:
     tri_order: np.ndarray
     n_triangles: int
     depth: int
+    with_triangles: bool = False  # the leaf_triangle rule was checked too (what a seal needs)
 
     def depth_of(self, nodes, tri_order, n_triangles: int):
         """The checked depth if ``nodes`` and ``tri_order`` are the arrays this record
@@ -157,9 +158,23 @@ def check_and_record(nodes, tri_order, n_triangles: int, triangles=None, what: s
     """:func:`check_bvh`, then a :class:`CheckedTree` for the arrays, which are made
     read-only (they must be numpy arrays: a record of a copy would prove nothing)."""
     depth = check_bvh(nodes, tri_order, n_triangles, triangles, what)
+    return _record(nodes, tri_order, n_triangles, depth, triangles is not None)
+
+
+def record_sealed(nodes, tri_order, n_triangles: int, depth: int, what: str = "BVH") -> CheckedTree:
+    """The :class:`CheckedTree` of a disk entry whose seal vouches that :func:`check_bvh`
+    with its triangles passed on these bytes before (:mod:`rayfarm.bvh_cache.seal`): only
+    the sizes and the depth's bound are checked again."""
+    _check_sizes(nodes, tri_order, n_triangles, what)
+    if not 0 <= depth <= MAX_DEPTH:
+        _fail(what, "depth", f"the sealed depth {depth} is outside 0..{MAX_DEPTH}")
+    return _record(nodes, tri_order, n_triangles, depth, True)
+
+
+def _record(nodes, tri_order, n_triangles: int, depth: int, with_triangles: bool) -> CheckedTree:
     for array in (nodes, tri_order):
         array.flags.writeable = False
-    return CheckedTree(nodes, tri_order, int(n_triangles), depth)
+    return CheckedTree(nodes, tri_order, int(n_triangles), int(depth), with_triangles)
 
 
 def checked_depth(bvh, n_triangles: int, what: str = "BVH") -> int:

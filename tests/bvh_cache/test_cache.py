@@ -18,6 +18,7 @@ from rayfarm.bvh_cache import cache as cache_mod
 from rayfarm.bvh_cache.builders import build_bvh
 from rayfarm.bvh_cache.cache import BVHCache, bvh_key, key_params, should_build_locally
 from rayfarm.bvh_cache.entry import encode_entry
+from rayfarm.bvh_cache.seal import SEAL_BYTES
 from tests.bvh_cache.cache_worker import random_mesh
 
 
@@ -152,7 +153,7 @@ def test_corrupt_disk_entry_is_discarded_and_rebuilt(tmp_path, mesh, caplog, dam
         data = b""
     else:
         pos = {"flip-digest": len(blob.MAGIC) + 3, "flip-length": blob.PREFIX_BYTES - 8, "flip-header": 60,
-               "flip-middle": len(data) // 2, "flip-last": len(data) - 1}[damage]
+               "flip-middle": len(data) // 2, "flip-last": len(data) - SEAL_BYTES - 1}[damage]  # the blob's last
         data[pos] ^= 0x01
     path.write_bytes(bytes(data))
     restarted, build = make_cache(tmp_path)

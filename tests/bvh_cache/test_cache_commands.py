@@ -7,6 +7,7 @@ import redis
 
 from rayfarm import cli, queue
 from rayfarm.bvh_cache.cache import BVHCache
+from rayfarm.bvh_cache.seal import SEAL_BYTES
 from tests.bvh_cache.cache_worker import random_mesh
 
 
@@ -43,7 +44,8 @@ def test_stats_counts_bytes(populated, capsys):
     stats = json.loads(out)
     files = list((cache_dir / "bvh").glob("*.rfbvh"))
     assert code == 0 and stats["disk"] == {"entries": 2, "bytes": sum(f.stat().st_size for f in files)}
-    assert stats["redis"]["entries"] == 2 and stats["redis"]["bytes"] == stats["disk"]["bytes"]
+    # the same blobs; each disk copy also carries this machine's seal (rayfarm.bvh_cache.seal)
+    assert stats["redis"]["entries"] == 2 and stats["redis"]["bytes"] == stats["disk"]["bytes"] - 2 * SEAL_BYTES
 
 
 def test_clear_disk_only_then_all(populated, capsys):

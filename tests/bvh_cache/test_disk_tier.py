@@ -57,7 +57,7 @@ def test_an_io_error_on_load_turns_the_disk_tier_off(tmp_path, monkeypatch, capl
     def failing_load(key):
         raise OSError(code, "injected", str(cache.disk.path(key)))
 
-    monkeypatch.setattr(cache.disk, "load", failing_load)
+    monkeypatch.setattr(cache.disk, "load_owned", failing_load)  # what the cache reads with
     with caplog.at_level(logging.WARNING, logger=LOGGER):
         assert cache.get(mesh, "sweep")[1].tier == "built"
         assert cache.get(random_mesh(210, seed=4), "sweep")[1].tier == "built"
