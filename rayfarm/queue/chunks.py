@@ -176,13 +176,10 @@ def _recv_chunk(conn, name: str, index: int, landing: _Landing) -> memoryview:
 
 def _own_connection(bulk):
     """A connection checked out of ``bulk``'s pool whose socket this module may read, or None
-    where there is none (a cluster client, a one-connection client, another connection class)
-    or where ``bulk.hget`` was replaced on the client (a wrapper, an injected fault): then
-    the chunks go through it."""
+    where there is none (a cluster client, a one-connection client, another connection
+    class): then the chunks go through ``bulk.hget``."""
     pool = getattr(bulk, "connection_pool", None)
     if pool is None or getattr(bulk, "connection", None) is not None or not hasattr(pool, "get_connection"):
-        return None
-    if "hget" in getattr(bulk, "__dict__", {}):
         return None
     try:
         conn = pool.get_connection()  # connected, authenticated, nothing left unread

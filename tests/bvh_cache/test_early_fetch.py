@@ -139,6 +139,14 @@ def test_an_early_read_under_another_key_is_not_used(tmp_path, client, mesh, goo
     assert not early._thread.is_alive()
 
 
+class HgetClient:
+    """A chunk reader with HGET alone and no connection pool (read_into then reads each
+    chunk through ``hget``): the seam where these tests put a fault or a gate."""
+
+    def __init__(self, hget):
+        self.hget = hget
+
+
 def test_an_error_of_the_early_read_is_raised_by_get(tmp_path, client, mesh, monkeypatch):
     key = _published(tmp_path, client, mesh)
     cache, build = make_cache(tmp_path, "fresh", client=client)
@@ -146,7 +154,7 @@ def test_an_error_of_the_early_read_is_raised_by_get(tmp_path, client, mesh, mon
     def unreachable(name, field):
         raise redis.ConnectionError("Error 111 connecting to redis:6379. Connection refused.")
 
-    monkeypatch.setattr(cache.redis.bulk, "hget", unreachable)
+    monkeypatch.setattr(cache.redis, "bulk", HgetClient(unreachable))
     early = cache.prefetch(key)
     with pytest.raises(redis.ConnectionError, match="Connection refused"), early:
         cache.get(mesh, "sweep", early=early)
@@ -166,7 +174,7 @@ def test_closing_an_early_read_nobody_took_stops_it_between_chunks(tmp_path, cli
             assert go.wait(30), "the test never let the read go on"
         return real_hget(name, field)
 
-    monkeypatch.setattr(cache.redis.bulk, "hget", gated)
+    monkeypatch.setattr(cache.redis, "bulk", HgetClient(gated))
     early = cache.prefetch(key)
     assert reached.wait(30)
     early._stop.set()  # what close does first; the read is parked in chunk 1

@@ -83,15 +83,6 @@ def test_megabyte_chunks_arrive_in_many_receives_and_come_back_exactly(client, r
     still_works(client)
 
 
-def test_an_hget_replaced_on_the_client_is_what_reads_the_chunks(client, monkeypatch):
-    data = os.urandom(2 * CHUNK + 3)
-    n = store(client, data)
-    fields, real_hget = [], client.hget
-    monkeypatch.setattr(client, "hget", lambda name, field: fields.append(field) or real_hget(name, field))
-    assert chunks.read_into(client, NAME, len(data), n, "v") == data
-    assert fields == ["c0", "c1", "c2"]
-
-
 def test_the_check_sees_a_view_of_the_chunk_in_the_value(client):
     data = os.urandom(2 * CHUNK)
     n = store(client, data)
