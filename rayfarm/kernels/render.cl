@@ -441,6 +441,15 @@ RF_INLINE void rf_shade_lanes(__global const float4* tris, const rf_packet_lanes
 
 RF_INLINE float3 rf_lane3(const float* x, uint l) { return (float3)(x[l], x[RF_PACKET + l], x[2 * RF_PACKET + l]); }
 
+/* rf_to_world in lanes: the samples (sx, sy, sz) in each lane's frame (b1, b2, n), each
+ * axis stored as its x, y and z lanes in turn; the directions go to d the same way. */
+RF_INLINE void rf_to_world_lanes(float16 sx, float16 sy, float16 sz, const float* b1, const float* b2, const float* n,
+                                 float* d)
+{
+    for (uint a = 0u; a < 3u; ++a)
+        vstore16(sx * vload16(a, b1) + sy * vload16(a, b2) + sz * vload16(a, n), a, d);
+}
+
 /* One 4 x 4 block of subpixels per work-item (global size ceil(ws / 4), ceil(hs / 4)):
  * the 16 primary rays as one packet (packets.cl), their shading, then the AO rays of the
  * block's hits 16 at a time. The same values as one subpixel per work-item, bit for
@@ -521,8 +530,7 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
         vstore16((float16)(rf_ao_tmax(radius)), 0, ao.tmax);
         float16 sx, sy, sz, sw;
         rf_sample16((uint16)(0u), 1u, vload16(0, keys), cells, &sx, &sy, &sz, &sw);
-        for (uint a = 0u; a < 3u; ++a)
-            vstore16(sx * vload16(a, shaded.b1) + sy * vload16(a, shaded.b2) + sz * vload16(a, shaded.n), a, ao.d);
+        rf_to_world_lanes(sx, sy, sz, shaded.b1, shaded.b2, shaded.n, ao.d);
         float weight[RF_PACKET];
         vstore16(sw, 0, weight);
         uint occluded = rf_any_packet(nodes, n_nodes, &ao, hits);
@@ -569,13 +577,9 @@ __kernel void render_tile(RF_RENDER_TILE_PARAMS)
                 }
             }
         }
-        /* the samples in lanes, turned to world directions as rf_to_world does */
         float16 sx, sy, sz, sw;
         rf_sample16(vload16(0, sample), n_samples, vload16(0, key), cells, &sx, &sy, &sz, &sw);
-        for (uint a = 0u; a < 3u; ++a) {
-            float16 d = sx * vload16(a, frame) + sy * vload16(3u + a, frame) + sz * vload16(6u + a, frame);
-            vstore16(d, a, lanes.d);
-        }
+        rf_to_world_lanes(sx, sy, sz, frame, frame + 3 * RF_PACKET, frame + 6 * RF_PACKET, lanes.d);
         float weight[RF_PACKET];
         vstore16(sw, 0, weight);
         uint occluded = rf_any_packet(nodes, n_nodes, &lanes, in_packet);
