@@ -34,11 +34,20 @@ Then, on every format alike:
 
 These passes, and the finiteness check and the float32 conversion before them, are
 linear and work from the readers' positions and corner indices
-(:class:`~rayfarm.scene.parts.MeshPart`): the box and the float32 conversion per
-position, the zero-area rule a chunk of triangles at a time (:data:`CHUNK_TRIANGLES`),
-so no float64 copy of the corners is made, and the duplicate count sums one hash per
-position over each triangle's corners and finds the sums that repeat in linear bucket
-passes instead of sorting 36-byte rows (:func:`count_duplicates`).
+(:class:`~rayfarm.scene.parts.MeshPart`; a binary PLY's are views of the file): the box
+(:func:`_used_box`) and the float32 conversion per position, then one pass over the
+triangles a chunk at a time (:func:`_triangle_pass`, :data:`CHUNK_TRIANGLES`) that
+gathers the float32 corners, proves most triangles kept with a float32 test whose error
+bound is derived in :mod:`rayfarm.scene.area_bound` (the float64 rule runs only on the
+rest, so no float64 copy of the corners is made), and sums one hash per position over
+each triangle's corners; the duplicate count finds the sums that repeat in linear
+bucket rounds instead of sorting 36-byte rows (:func:`count_duplicates`). Each fast
+path has its plain numpy reference beside it (:func:`zero_area_mask`,
+:func:`_zero_area_of_part`, :func:`_indexed_hashes`, :func:`_used_positions`), which
+tests/scene compares it with bit for bit. Memory touched for the first time costs more
+than the arithmetic (page faults: 0.2-3 ms a MB on the 2-core test machine), so the
+passes reuse their chunk buffers and make no array the size of the mesh but their
+outputs.
 
 Any problem with the input (missing, garbled or truncated file, NaN/Inf, bad index,
 no triangles) is a :class:`~rayfarm.errors.SceneError` naming the file. A missing
@@ -66,7 +75,7 @@ import numpy as np
 from rayfarm import blob, limits
 from rayfarm.errors import CacheIntegrityError, SceneError
 from rayfarm.limits import MAX_MESH_FILE_BYTES
-from rayfarm.scene import gltf, parts, ply
+from rayfarm.scene import area_bound, gltf, parts, ply
 from rayfarm.scene.materials import WHITE, Material, default_material
 from rayfarm.scene.obj import read_obj
 from rayfarm.scene.textures import Texture, texture_hash
@@ -460,11 +469,11 @@ def count_duplicates(triangles: np.ndarray, hashes: np.ndarray | None = None) ->
     Each triangle is hashed to 64 bits as the sum of its corners' hashes, which no corner
     order changes (:func:`_triangle_hashes`). Triangles whose hash no other has are
     distinct; :func:`_shared_hashes` finds the hash values that repeat in linear passes,
-    and only the triangles with one of those (the duplicates, and any hash collision) are
-    put in one corner order (:func:`_canonical`) and compared byte for byte. ``np.unique``
-    of the 36-byte rows took 2 s for 4M triangles, one sort of the hashes 0.3 s.
-    ``hashes``: the triangles' :func:`_triangle_hashes` when the caller has them
-    (:func:`_indexed_hashes`)."""
+    and only the triangles with one of those (the duplicates, and any hash collision;
+    :func:`_rows_with`) are put in one corner order (:func:`_canonical`) and compared byte
+    for byte. ``np.unique`` of the 36-byte rows took 2 s for 4M triangles, one sort of the
+    hashes 0.3 s. ``hashes``: the triangles' :func:`_triangle_hashes` when the caller has
+    them (:func:`_indexed_hashes`)."""
     n = len(triangles)
     if n < 2:
         return 0
@@ -472,38 +481,87 @@ def count_duplicates(triangles: np.ndarray, hashes: np.ndarray | None = None) ->
     shared = _shared_hashes(hashes)
     if not len(shared):
         return 0
-    rows = np.flatnonzero(shared[np.minimum(np.searchsorted(shared, hashes), len(shared) - 1)] == hashes)
+    rows = _rows_with(hashes, shared)
     exact = np.ascontiguousarray(_canonical(np.asarray(triangles)[rows]).reshape(9, -1).T)
     return len(rows) - len(np.unique(exact.view(np.dtype((np.void, 36))).ravel()))
 
 
 # Below this many hashes one sort of them is cheaper than another bucket round.
 SORT_HASHES_BELOW = 1 << 16
+# Round r buckets the hashes by the top bits of hash * _ROUND_MIX[r % 4]: multiplying by an
+# odd number is a bijection of the 64-bit values, so equal hashes still share a bucket, while
+# those that shared one in an earlier round are spread afresh (rounds never run out of bits).
+_ROUND_MIX = (np.uint64(1), np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F),
+              np.uint64(0x165667B19E3779F9))
 
 
 def _shared_hashes(hashes: np.ndarray) -> np.ndarray:
     """The sorted hash values that more than one entry of ``hashes`` (uint64) has.
 
-    Linear, where a sort of every hash is not: each round buckets the hashes left by the
-    next slice of their bits, about as many buckets as hashes (``np.bincount``), and keeps
-    only those whose bucket holds another: a hash alone in its bucket is had by no other
-    row. A round keeps 40-63 % of the hashes (a bucket holding others), so after two or
-    three rounds few are left, and one sort of those finds the values that repeat. The
-    bits of successive rounds do not overlap, so equal hashes always share a bucket.
+    Linear, where a sort of every hash is not: each round buckets the hashes left, about
+    as many buckets as hashes, and keeps only those whose bucket holds another
+    (:func:`_crowded`): a hash alone in its bucket is had by no other row. A round keeps
+    about 63 % of the hashes, so after a few rounds few are left, and one sort of those
+    finds the values that repeat. (Sorting was the cost: ~70 ns a hash here.) Where a
+    round keeps nearly all (the hashes left are mostly repeated ones), they are sorted.
     """
-    left, shift = hashes, 64
+    left, round_ = hashes, 0
     while len(left) > SORT_HASHES_BELOW:
-        bits = int(len(left) - 1).bit_length()  # 2**bits buckets: between 1 and 2 per hash
-        if bits > shift:
+        before = len(left)
+        out = np.empty(before, np.uint64) if left is hashes else left  # later rounds compact in place
+        left = _crowded(left, round_, int(before - 1).bit_length(), out)
+        round_ += 1
+        if len(left) > before - before // 8:  # nearly all repeats (a mesh stored twice): rounds thin no more
             break
-        shift -= bits
-        bucket = np.right_shift(left, np.uint64(shift))
-        np.bitwise_and(bucket, np.uint64((1 << bits) - 1), out=bucket)
-        crowded = np.bincount(bucket.view(np.int64), minlength=1 << bits) > 1
-        left = left[np.take(crowded, bucket.view(np.int64))]
-        del bucket, crowded
     left = np.sort(left)
-    return np.unique(left[1:][left[1:] == left[:-1]])
+    repeats = left[1:][left[1:] == left[:-1]]  # sorted: each value once is a run's first
+    return repeats[np.r_[True, repeats[1:] != repeats[:-1]]] if len(repeats) else repeats
+
+
+def _crowded(left: np.ndarray, round_: int, bits: int, out: np.ndarray) -> np.ndarray:
+    """The entries of ``left`` whose round-``round_`` bucket (of ``2**bits``,
+    :func:`_buckets`) holds another entry, in order, written to the front of ``out``
+    (which may be ``left`` itself: an entry is written at or before where it was read).
+
+    Counts are uint8 (a 4 MB table for 4M hashes, where np.bincount's int64 one is 32 MB
+    and 2-3 times slower to fill); a bucket of 256 or more would wrap, which the total
+    shows (it is then short of ``len(left)``), and np.bincount counts instead. Buckets are
+    computed a chunk at a time, so no array of them the size of ``left`` is made."""
+    counts = np.zeros(1 << bits, np.uint8)
+    for chunk in _chunks(len(left)):
+        b = _buckets(left[chunk], round_, bits)
+        np.add.at(counts, b, np.broadcast_to(np.uint8(1), b.shape))  # increments without an array of them
+    if int(counts.sum(dtype=np.int64)) != len(left):
+        counts = np.bincount(_buckets(left, round_, bits), minlength=1 << bits)
+    crowded, kept = counts > 1, 0
+    for chunk in _chunks(len(left)):
+        mask = np.take(crowded, _buckets(left[chunk], round_, bits))
+        k = int(np.count_nonzero(mask))
+        np.compress(mask, left[chunk], out=out[kept:kept + k])
+        kept += k
+    return out[:kept]
+
+
+def _buckets(hashes: np.ndarray, round_: int, bits: int) -> np.ndarray:
+    """int64 bucket (0 .. 2**bits - 1) of each hash in round ``round_``: the top ``bits`` of
+    ``hash * _ROUND_MIX[round_ % 4]`` (module doc of :func:`_shared_hashes`)."""
+    mix = _ROUND_MIX[round_ % len(_ROUND_MIX)]
+    b = np.multiply(hashes, mix) if round_ % len(_ROUND_MIX) else hashes.copy()
+    np.right_shift(b, np.uint64(64 - bits), out=b)
+    return b.view(np.int64)
+
+
+def _rows_with(hashes: np.ndarray, shared: np.ndarray) -> np.ndarray:
+    """Indices of the entries of ``hashes`` whose value is in the sorted ``shared``: a
+    table of the shared values' top bits first (one cheap lookup a hash), then a binary
+    search for the few that pass (a search of every hash took 250 ms for 4M)."""
+    bits = max(int(len(hashes) - 1).bit_length(), 1)
+    table = np.zeros(1 << bits, dtype=bool)
+    table[_buckets(shared, 0, bits)] = True
+    maybe = np.concatenate([np.flatnonzero(np.take(table, _buckets(hashes[chunk], 0, bits))) + chunk.start
+                            for chunk in _chunks(len(hashes))])
+    h = hashes[maybe]
+    return maybe[shared[np.minimum(np.searchsorted(shared, h), len(shared) - 1)] == h]
 
 
 def _canonical(triangles: np.ndarray) -> np.ndarray:
@@ -518,10 +576,11 @@ def _canonical(triangles: np.ndarray) -> np.ndarray:
     return t + np.float32(0.0)
 
 
-# splitmix64's multipliers: each 64-bit word is mixed before it is folded in, so corners
-# that differ only in a few high bits (float exponents) still hash apart.
-_MIX1, _MIX2 = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB)
-_SEEDS = np.arange(1, 3, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15)  # one per word (wraps: an array op)
+# Odd 64-bit multipliers (golden ratio, xxHash's, splitmix64's): the x|y word and z are
+# multiplied apart and xored, then splitmix64's finaliser mixes every bit into the top ones,
+# which the duplicate count's buckets use; corners that differ only in a few high bits
+# (float exponents) still hash apart.
+_MIX_XY, _MIX_Z, _MIX_OUT = np.uint64(0x9E3779B97F4A7C15), np.uint64(0xC2B2AE3D27D4EB4F), np.uint64(0x94D049BB133111EB)
 
 
 def _all_triangle_hashes(triangles: np.ndarray) -> np.ndarray:
@@ -542,26 +601,45 @@ def _triangle_hashes(triangles: np.ndarray) -> np.ndarray:
 def _indexed_hashes(positions32: np.ndarray, corners: np.ndarray) -> np.ndarray:
     """:func:`_triangle_hashes` of ``positions32[corners]``, from one hash per position
     (a mesh has about half as many positions as triangles, a sixth of its corners)."""
+    per_position = _position_hashes(positions32)
+    hashes = np.empty(len(corners), np.uint64)
+    for chunk in _chunks(len(corners)):
+        _summed_hashes(per_position, parts.index_rows(corners, chunk), hashes[chunk])
+    return hashes
+
+
+def _position_hashes(positions32: np.ndarray) -> np.ndarray:
+    """:func:`_corner_hashes` of every float32 ``(m, 3)`` position, a chunk at a time."""
     per_position = np.empty(len(positions32), np.uint64)
     for chunk in _chunks(len(positions32)):
         per_position[chunk] = _corner_hashes(positions32[chunk])
-    hashes = np.empty(len(corners), np.uint64)
-    for chunk in _chunks(len(corners)):
-        h = np.take(per_position, corners[chunk])
-        hashes[chunk] = h[:, 0] + h[:, 1] + h[:, 2]
-    return hashes
+    return per_position
+
+
+def _summed_hashes(per_position: np.ndarray, index: np.ndarray, out: np.ndarray) -> None:
+    """``out`` = the (wrapping) sum of the three corners' ``per_position`` hashes of each
+    intp ``(n, 3)`` row of ``index``."""
+    h = np.take(per_position, index, mode="clip")
+    np.add(h[:, 0], h[:, 1], out=out)
+    np.add(out, h[:, 2], out=out)
 
 
 def _corner_hashes(corners: np.ndarray) -> np.ndarray:
     """uint64 hash of each float32 ``(m, 3)`` corner's bits, -0.0 taken as 0.0 (the same
-    corner): x and y paired into one 64-bit word, z the other."""
-    bits = np.ascontiguousarray((corners + np.float32(0.0)).T).view(np.uint32).astype(np.uint64)
-    h = np.zeros(len(corners), np.uint64)
-    for seed, w in zip(_SEEDS, (bits[0] | (bits[1] << np.uint64(32)), bits[2])):
-        x = (w + seed) * _MIX1
-        x ^= x >> np.uint64(31)
-        h = (h ^ x) * _MIX2
-        h ^= h >> np.uint64(29)
+    corner): x and y paired into one 64-bit word, z the other, each multiplied by an odd
+    constant, xored and finalised (splitmix64's xor-shift-multiply). In place on a few
+    (m,) arrays: ten operations a corner."""
+    bits = (np.asarray(corners, dtype=np.float32) + np.float32(0.0)).view(np.uint32).reshape(-1, 3)
+    h = bits[:, 1].astype(np.uint64)
+    h <<= np.uint64(32)
+    h |= bits[:, 0]
+    h *= _MIX_XY
+    z = bits[:, 2].astype(np.uint64)
+    z *= _MIX_Z
+    h ^= z
+    h ^= h >> np.uint64(31)
+    h *= _MIX_OUT
+    h ^= h >> np.uint64(29)
     return h
 
 
@@ -730,21 +808,71 @@ def _check_finite(path, part: parts.MeshPart) -> tuple:
     NaN or Inf in a triangle is a SceneError (trimesh readers do not check), and so is a
     coordinate past float32. The box says both: min and max propagate NaN and are +-Inf
     where any coordinate is."""
-    lo, hi = corner_box(_used_positions(part))
+    lo, hi = _used_box(part)
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
-        bad = ~np.isfinite(part.positions).all(axis=1)[part.corners].any(axis=1)
-        raise SceneError(f"{path}: {int(bad.sum())} triangles have NaN or Inf vertex coordinates")
+        bad = (~np.isfinite(part.positions).all(axis=1))[part.corners].any(axis=1)
+        raise SceneError(f"{path}: {int(bad.sum())} of {len(part)} triangles have a NaN or Inf vertex coordinate")
     big = max(np.abs(lo).max(), np.abs(hi).max())
     if big > np.finfo(np.float32).max:
         raise SceneError(f"{path}: coordinate {big:g} overflows float32")
     return lo, hi
 
 
+def _used_box(part: parts.MeshPart) -> tuple:
+    """``corner_box(_used_positions(part))``, the same bits, mostly without finding which
+    positions are used (a scatter of every corner, 11 ns a triangle): the box of all the
+    positions is the used ones' when, on each side, a position at the extreme is used
+    (:func:`_all_used`). Bit for bit because equal nonzero floats are the same bits; a
+    side at zero is the used ones' only when the column's zeros have one sign (min and
+    max may return either of 0.0 and -0.0). Otherwise, and where a coordinate is not
+    finite (an unused NaN is no error), the used positions are found."""
+    positions = part.positions
+    lo, hi, at = np.empty(3), np.empty(3), []
+    for k in range(3):
+        column = positions[:, k]
+        first_low, first_high = int(np.argmin(column)), int(np.argmax(column))  # NaN: the first NaN
+        lo[k], hi[k] = column[first_low], column[first_high]
+        at += [first_low, first_high]
+    if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
+        return corner_box(_used_positions(part))
+    if any((lo[k] == 0 or hi[k] == 0) and _mixed_zeros(positions[:, k]) for k in range(3)):
+        return corner_box(_used_positions(part))
+    if not _all_used(part.corners, set(at), len(positions)):
+        return corner_box(_used_positions(part))
+    return lo, hi
+
+
+def _mixed_zeros(column: np.ndarray) -> bool:
+    """Whether ``column`` holds both 0.0 and -0.0."""
+    signs = np.signbit(column[column == 0])
+    return bool(signs.any() and not signs.all())
+
+
+def _all_used(corners: np.ndarray, indices: set, n_positions: int) -> bool:
+    """Whether every position index in ``indices`` (a few) is some triangle's corner.
+    Each is looked for first in the chunk of triangles where it would be if triangles
+    came in the order of their positions (most meshes' files are close to it: found
+    there, a chunk decides), then every chunk is compared with those not found yet."""
+    chunks = _chunks(len(corners))
+    left = set(indices)
+    for i in sorted(left):
+        expected = chunks[min(i * len(chunks) // max(n_positions, 1), len(chunks) - 1)]
+        if (parts.index_rows(corners, expected) == i).any():
+            left.discard(i)
+    for chunk in chunks if left else ():
+        block = parts.index_rows(corners, chunk)
+        left = {i for i in left if not (block == i).any()}
+        if not left:
+            break
+    return not left
+
+
 def _used_positions(part: parts.MeshPart) -> np.ndarray:
     """The positions some triangle uses (all of them, not copied, in the common case): the
     triangles' box is theirs, a third as many rows as the corners."""
     used = np.zeros(len(part.positions), dtype=bool)
-    used[part.corners] = True
+    for chunk in _chunks(len(part.corners)):  # a chunk of intp indices at a time (parts.index_rows)
+        used[parts.index_rows(part.corners, chunk)] = True
     return part.positions if used.all() else part.positions[used]
 
 
@@ -752,7 +880,17 @@ def _local_positions(part: parts.MeshPart, centre: tuple) -> np.ndarray:
     """float32 ``positions - centre``, rounded once: gathered by the corners, the same bits
     as the float64 corners less the centre rounded to float32, from a third as many rows."""
     local = np.empty(part.positions.shape, np.float32)
-    np.subtract(part.positions, np.asarray(centre, dtype=np.float64), out=local, casting="same_kind")
+    source, out = np.ascontiguousarray(part.positions).reshape(-1), local.reshape(-1)
+    # flat rows with the centre tiled: (v, 3) - (3,) has an inner loop of 3 (3-4 times slower)
+    step = 3 * CHUNK_TRIANGLES
+    tiled = np.tile(np.asarray(centre, dtype=np.float64), CHUNK_TRIANGLES)
+    wide = np.empty(step, np.float64)
+    for i in range(0, len(source), step):
+        x = source[i:i + step]
+        w = wide[:len(x)]
+        w[...] = x  # float64, exactly
+        np.subtract(w, tiled[:len(x)], out=w)
+        out[i:i + step] = w  # the float64 difference rounded to float32
     return local
 
 
@@ -760,12 +898,47 @@ def _zero_area_of_part(part: parts.MeshPart, local: np.ndarray, largest: float) 
     """:func:`zero_area_mask` of a part's triangles, whose float32 local corners are
     ``local`` and coordinates at most ``largest`` in magnitude: a chunk at a time, each
     chunk's float64 rows gathered from the positions (no float64 corners the size of the
-    mesh)."""
+    mesh). The reference for :func:`_triangle_pass`'s zero-area mask."""
     mask = np.empty(len(local), dtype=bool)
     for chunk in _chunks(len(local)):
-        source = np.take(part.positions, part.corners[chunk], axis=0)
+        source = np.take(part.positions, parts.index_rows(part.corners, chunk), axis=0)
         mask[chunk] = _zero_area_rows(_rows(source), _rows(local[chunk]), largest)
     return mask
+
+
+def _triangle_pass(part: parts.MeshPart, local_positions: np.ndarray, lo, hi, centre) -> tuple:
+    """``(local, zero, hashes)`` of a part's triangles in one pass, a chunk at a time: the
+    float32 local corners gathered from ``local_positions`` (:func:`_local_positions`),
+    the :func:`zero_area_mask` of each triangle and its :func:`_triangle_hashes`. Each
+    chunk's corner indices are read once and its temporaries stay in the cache.
+
+    The zero-area rule's float64 work runs only on the triangles that the float32 test
+    of :mod:`~rayfarm.scene.area_bound` does not prove kept (none, on most meshes); the
+    hashes come from one hash per position (:func:`_position_hashes`). ``lo``, ``hi``:
+    the used positions' box, ``centre`` its centre. The same arrays as
+    :func:`_zero_area_of_part` and :func:`_indexed_hashes` (tests/scene/test_mesh_checks.py)."""
+    n = len(part)
+    local = np.empty((n, 3, 3), np.float32)
+    zero = np.zeros(n, dtype=bool)
+    hashes = np.empty(n, np.uint64)
+    per_position = _position_hashes(local_positions)
+    largest = max(np.abs(lo).max(), np.abs(hi).max())
+    abc = area_bound.bounds(lo, hi, centre)
+    scratch = area_bound.Scratch(min(n, CHUNK_TRIANGLES))
+    for chunk in _chunks(n):
+        index = parts.index_rows(part.corners, chunk)
+        # mode="clip": an unbuffered take (the default "raise" buffers ``out``); the
+        # indices were checked by the reader, so clipping changes none of them
+        np.take(local_positions, index, axis=0, out=local[chunk], mode="clip")
+        if abc is None:
+            maybe = np.arange(len(index))
+        else:
+            maybe = np.flatnonzero(~area_bound.surely_kept(local[chunk], abc, scratch))
+        if len(maybe):
+            source = np.take(part.positions, index[maybe], axis=0)
+            zero[chunk][maybe] = _zero_area_rows(_rows(source), _rows(local[chunk][maybe]), largest)
+        _summed_hashes(per_position, index, hashes[chunk])
+    return local, zero, hashes
 
 
 def _kept(array, keep):
@@ -794,21 +967,19 @@ def load_mesh(paths, strict: bool = False) -> Mesh:
     lo, hi = np.min([lo for lo, _ in boxes], axis=0), np.max([hi for _, hi in boxes], axis=0)
     centre = _centre(lo, hi)
     local_positions = _local_positions(part, centre)
-    local = np.take(local_positions, part.corners, axis=0)
-    zero = _zero_area_of_part(part, local, max(np.abs(lo).max(), np.abs(hi).max()))
-    dropped = int(zero.sum())
+    local, zero, hashes = _triangle_pass(part, local_positions, lo, hi, centre)
+    dropped = int(np.count_nonzero(zero))
     keep = ~zero if dropped else None  # nothing dropped: keep the arrays as they are, no copies
-    local, material_index, corners = _kept(local, keep), _kept(part.material_index, keep), _kept(part.corners, keep)
+    local, material_index, hashes = _kept(local, keep), _kept(part.material_index, keep), _kept(hashes, keep)
     if len(local) == 0:
         raise SceneError(f"{', '.join(map(str, paths))}: all {dropped} triangles have zero area: empty mesh")
     if dropped:
         log.info("%s: dropped %d zero-area triangles", paths[0], dropped)
-    hashes = _indexed_hashes(local_positions, corners)
     source, materials, textures = len(part), part.materials, tuple(part.textures)
     uv, colour = _kept(part.uv, keep), _kept(part.vertex_colour, keep)
-    # The positions (float64 and float32, ~18 B a triangle) are done with: freed before
+    # The positions and corner indices (~18-30 B a triangle) are done with: freed before
     # the duplicate count's buckets, so that they do not raise the load's peak.
-    del read, part, local_positions, corners
+    del read, part, local_positions, zero
     stats = MeshStats(source, dropped, count_duplicates(local, hashes))
     return Mesh(local, material_index.astype(np.int32, copy=False), materials, stats,
                 tuple(str(p) for p in paths), centre, uv, colour, textures)

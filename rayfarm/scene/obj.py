@@ -117,7 +117,10 @@ class _Faces:
 def _mesh_part(path, faces: _Faces, strict: bool) -> MeshPart:
     """Triangles, materials and textures of a read file."""
     materials, per_face, material_lib = _materials(path, faces, faces.face_material, strict)
-    used = np.flatnonzero(np.bincount(per_face, minlength=len(materials)))
+    if _one_slot(faces.face_material):
+        used = per_face[:1]
+    else:
+        used = np.flatnonzero(np.bincount(per_face, minlength=len(materials)))
     materials, textures = _textures(materials, material_lib, used, strict)
     if (faces.sizes == 3).all():  # no polygons: the corners are the triangles already
         material_index, corners = per_face, faces.index.reshape(-1, 3)
@@ -206,12 +209,14 @@ def _read_bulk(path, data) -> _Faces:
 def _encoding(data) -> str:
     """The text encoding the reference would decode the file with; :class:`_NotBulk` for
     NUL bytes (the reference's error) and line breaks other than CR and LF."""
-    if b"\0" in data:
-        raise _NotBulk("NUL bytes")
-    for control in _ODD_CONTROLS:
-        if data.find(control) >= 0:
-            raise _NotBulk(f"control character {control!r}")
-    if _is_ascii(data):
+    ascii_only, plain = _byte_classes(data)
+    if not plain:  # some control byte besides "\n": which, if any, is one of those
+        if b"\0" in data:
+            raise _NotBulk("NUL bytes")
+        for control in _ODD_CONTROLS:
+            if data.find(control) >= 0:
+                raise _NotBulk(f"control character {control!r}")
+    if ascii_only:
         return "ascii"
     try:
         text = data.decode("utf-8")
@@ -230,19 +235,34 @@ PASS_STEP = 1 << 20
 LINE_STEP = 1 << 16
 
 
-def _is_ascii(data) -> bool:
-    """``bytes.isascii`` of a bytes-like object, PASS_STEP bytes at a time."""
+def _byte_classes(data) -> tuple:
+    """``(every byte below 128, every byte below 32 a "\n")`` of a bytes-like object,
+    PASS_STEP bytes at a time: one numpy pass where the seven searches for NUL and the
+    odd controls took twice as long (they run only when the second is False)."""
     buf = np.frombuffer(data, np.uint8)
-    return all(buf[i:i + PASS_STEP].max() < 128 for i in range(0, len(buf), PASS_STEP))
+    ascii_only = plain = True
+    for i in range(0, len(buf), PASS_STEP):
+        chunk = buf[i:i + PASS_STEP]
+        ascii_only = ascii_only and bool(chunk.max() < 128)
+        plain = plain and np.count_nonzero(chunk < 32) == np.count_nonzero(chunk == ord("\n"))
+    return ascii_only, plain
 
 
 def _lines(data) -> _Lines:
     """Line starts, ends and kinds, from the bytes at each line's start."""
     buf = np.frombuffer(data, np.uint8)
-    ends = [np.flatnonzero(buf[i:i + PASS_STEP] == ord("\n")) + i for i in range(0, len(buf), PASS_STEP)]
-    if data and data[-1:] != b"\n":
-        ends.append(np.array([len(data)]))
-    ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)
+    steps = range(0, len(buf), PASS_STEP)
+    # counted first, so that the ends are written once into their array (a list of
+    # pieces and their concatenation were twice the memory, 8 bytes a line each)
+    counts = [int(np.count_nonzero(buf[i:i + PASS_STEP] == ord("\n"))) for i in steps]
+    unterminated = bool(data) and data[-1:] != b"\n"
+    ends = np.empty(sum(counts) + unterminated, np.int64)
+    at = 0
+    for i, count in zip(steps, counts):
+        ends[at:at + count] = np.flatnonzero(buf[i:i + PASS_STEP] == ord("\n")) + i
+        at += count
+    if unterminated:
+        ends[-1] = len(data)
     starts = np.empty_like(ends)
     starts[:1] = 0
     starts[1:] = ends[:-1] + 1
@@ -521,6 +541,7 @@ def _slashed_faces(block: bytes, n: int) -> tuple:
 PIECE_LINES = 1 << 15
 _PAD = 8  # spaces before and after a piece: every word a number ends in lies inside
 _LOW_NIBBLES = np.uint64(0x0F0F0F0F0F0F0F0F)
+_PAIRS = np.uint64(0x000000FF000000FF)  # the two-digit numbers that make the four-digit ones
 
 
 def _by_pieces(lines: _Lines, kind: int, n: int, dtype, read_piece):
@@ -673,7 +694,8 @@ def _digit_count(u: np.ndarray) -> int:
 def _words_at(u: np.ndarray, at: np.ndarray) -> np.ndarray:
     """The little-endian uint64 of bytes ``u[i:i + 8]`` for each ``i`` in ``at``: a gather
     from an overlapping, unaligned view of ``u`` (no copy)."""
-    return np.ndarray((len(u) - 7,), dtype="<u8", buffer=u, strides=(1,))[at]
+    # np.take, not [at]: the same gather, 1.5 times as fast on this unaligned view
+    return np.take(np.ndarray((len(u) - 7,), dtype="<u8", buffer=u, strides=(1,)), at)
 
 
 def _word_digits(u: np.ndarray, ends: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -687,11 +709,20 @@ def _word_digits_of(words: np.ndarray, length) -> np.ndarray:
     bits or more give 0), so they read as leading zeros; then pairs, quads and the eight
     digits are combined (Lemire 2018)."""
     shift = np.asarray(8 * (8 - length)).astype(np.uint64)
-    d = (words >> shift << shift) & _LOW_NIBBLES
-    d = d * np.uint64(10) + (d >> np.uint64(8))  # byte 2k: digits 2k, 2k+1 as a number
-    return (((d & np.uint64(0x000000FF000000FF)) * np.uint64(100 + (1000000 << 32))
-             + ((d >> np.uint64(16)) & np.uint64(0x000000FF000000FF)) * np.uint64(1 + (10000 << 32)))
-            >> np.uint64(32))
+    d = words >> shift  # a new array (callers use ``words`` again); the rest in place
+    d <<= shift
+    d &= _LOW_NIBBLES
+    t = d >> np.uint64(8)
+    d *= np.uint64(10)
+    d += t  # byte 2k: digits 2k, 2k+1 as a number
+    np.right_shift(d, np.uint64(16), out=t)
+    t &= _PAIRS
+    t *= np.uint64(1 + (10000 << 32))
+    d &= _PAIRS
+    d *= np.uint64(100 + (1000000 << 32))
+    d += t
+    d >>= np.uint64(32)
+    return d
 
 
 def _defined_before(lines: _Lines, kind: int, face_lines: np.ndarray, sizes: np.ndarray) -> np.ndarray:
@@ -989,10 +1020,27 @@ def _materials(path, faces: _Faces, face_material: np.ndarray, strict: bool = Fa
                 materials.append(Material(name))
             by_name[name] = len(materials) - 1
         slot_to_index[slot] = by_name[name]
-    if (face_material < 0).any() or not materials:
+    before_any = face_material[:1] < 0 if _one_slot(face_material) else face_material < 0
+    if before_any.any() or not materials:
         slot_to_index[-1] = len(materials)  # slot -1: faces before any usemtl
         materials.append(default_material())
-    return materials, slot_to_index[face_material], material_lib
+    return materials, _per_face(slot_to_index, face_material), material_lib
+
+
+def _one_slot(face_material: np.ndarray) -> bool:
+    """Whether every face is in the one material slot, as :func:`_face_slots` says it
+    for a file without ``usemtl`` (one value broadcast, read without a pass)."""
+    return len(face_material) > 0 and face_material.strides == (0,)
+
+
+def _per_face(slot_to_index: np.ndarray, face_material: np.ndarray) -> np.ndarray:
+    """int32 material index per face, ``slot_to_index[face_material]``. Faces all in one
+    slot are not gathered: material 0 (a file without usemtl) is ``np.zeros``, whose
+    pages are not touched until read (16 MB of a 4M-triangle file)."""
+    if not _one_slot(face_material):
+        return slot_to_index[face_material]
+    index = slot_to_index[face_material[0]]
+    return np.zeros(len(face_material), np.int32) if index == 0 else np.full(len(face_material), index, np.int32)
 
 
 def _textures(materials, material_lib, used, strict: bool):

@@ -1,14 +1,17 @@
 """What a mesh reader returns for one file or one glTF primitive, and how parts join.
 
-A :class:`MeshPart` is the float64 vertex positions of one source and its triangles as
-corner indices into them, with their materials and, when the source has them, per-corner
+A :class:`MeshPart` is the vertex positions of one source and its triangles as corner
+indices into them, with their materials and, when the source has them, per-corner
 texture coordinates and vertex colours, and the textures its materials index. The
 triangles stay an index (``triangles`` gathers them): ``load_mesh`` makes its float32
 corners from the positions, and a float64 copy of every corner (72 B a triangle) is
-never made. :func:`concatenate` joins the parts of a scene graph or
-of several files into one: material indices are offset, texture indices point into one
-table holding each distinct image once, and a part without UVs (or colours) next to one
-with them gets zeros (or white, which tints nothing).
+never made. Positions are float64, or float32 where the file stores float32 (a binary
+PLY's, possibly a view of the file itself): every use widens them to float64, which
+holds float32 values exactly, so either kind gives the same mesh. :func:`concatenate`
+joins the parts of a scene graph or of several files into one: material indices are
+offset, texture indices point into one table holding each distinct image once, and a
+part without UVs (or colours) next to one with them gets zeros (or white, which tints
+nothing).
 """
 
 import dataclasses
@@ -19,8 +22,10 @@ import numpy as np
 
 @dataclass
 class MeshPart:
-    """One source's float64 ``(v, 3)`` ``positions`` and ``(t, 3)`` integer ``corners`` into
-    them (checked), int32 ``(t,)`` material indices into ``materials``, optional float32
+    """One source's float64 (or float32, module doc) ``(v, 3)`` ``positions`` and
+    ``(t, 3)`` integer ``corners`` into them (checked; int64, or a binary PLY's int32 view
+    of its face records: :func:`index_rows` reads them a chunk at a time), int32 ``(t,)``
+    material indices into ``materials``, optional float32
     ``uv`` ``(t, 3, 2)`` (v up, see :mod:`rayfarm.scene.textures`) and linear
     ``vertex_colour`` ``(t, 3, 3)``, and the :class:`~rayfarm.scene.textures.Texture` list
     the materials' ``texture_index`` names."""
@@ -40,7 +45,7 @@ class MeshPart:
     def triangles(self) -> np.ndarray:
         """float64 ``(t, 3, 3)`` corners (a new array: the whole mesh in float64)."""
         # np.take, not positions[...]: the same gather, 2-3 times as fast (numpy 2.4)
-        return np.take(self.positions, self.corners, axis=0)
+        return np.take(self.positions, self.corners, axis=0).astype(np.float64, copy=False)
 
 
 def _joined(parts, name: str, width: int, fill: float):
@@ -87,6 +92,19 @@ def concatenate(parts) -> MeshPart:
         _joined(parts, "vertex_colour", 3, 1.0),
         textures,
     )
+
+
+def index_rows(corners: np.ndarray, rows: slice) -> np.ndarray:
+    """intp ``(n, 3)`` corner indices of the triangles ``rows`` of ``corners`` (not copied
+    when they are intp already). A binary PLY's corners are a view of its face records:
+    int32 13 bytes apart, unaligned, which numpy converts one value at a time, 5-6 times
+    slower than it copies each row as one 12-byte item and widens the packed rows."""
+    block = corners[rows]
+    if block.dtype == np.dtype("=i4") and block.strides[1] == 4 and not block.flags.c_contiguous:
+        packed = np.empty(block.shape, np.int32)
+        packed.view("V12")[...] = block.view("V12")
+        block = packed
+    return block.astype(np.intp, copy=False)
 
 
 def corner_values(per_vertex: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -3,7 +3,13 @@
 
 Binary PLY (little or big endian) is read here, without trimesh: :func:`read_header`
 parses the header, then each element is a numpy view of the memory-mapped file: the
-vertex element is one structured record per vertex, not copied. The face element is a
+vertex element is one structured record per vertex, not copied. The common layouts
+stay views into the :class:`~rayfarm.scene.parts.MeshPart`: positions that are float
+x, y, z alone in the machine's order (float32, :func:`_positions`), and triangles of
+machine-order int32 indices (:func:`triangulate`; read a chunk at a time by
+:func:`~rayfarm.scene.parts.index_rows`); ``load_mesh`` drops them before it returns.
+(So the file stays mapped for the whole load, not only its read: truncated meanwhile,
+its pages are gone and the process gets SIGBUS, as during the read before.) The face element is a
 fixed-size record too when every face has the same number of corners (a uchar count
 and three ints, for triangles), which :meth:`_Body.faces` finds by reading the counts of
 the first record and checking that every record repeats them, with no per-face loop
@@ -44,7 +50,7 @@ import numpy as np
 from rayfarm import limits
 from rayfarm.errors import SceneError
 from rayfarm.scene.materials import default_material, missing_asset
-from rayfarm.scene.parts import MeshPart, corner_values
+from rayfarm.scene.parts import MeshPart, corner_values, index_rows
 from rayfarm.scene.textures import TextureTable, srgb_to_linear
 
 log = logging.getLogger(__name__)
@@ -334,13 +340,13 @@ def _gathered(data: bytes, dtype: str, starts: list, counts):
 
 def _mesh_part(path, vertices: np.ndarray, faces: dict, face_element: Element, strict: bool) -> MeshPart:
     """Triangles, the one material and the attributes of a read binary file."""
-    positions = np.stack([vertices[c] for c in "xyz"], axis=1).astype(np.float64)
+    positions = _positions(vertices)
     corners = faces[_index_property(face_element).name]
     triangles = triangulate(corners)
     if len(triangles) == 0:
         raise SceneError(f"{path}: no triangles: empty mesh")
     limits.check_scene_triangles(len(triangles), str(path))
-    low, high = int(triangles.min()), int(triangles.max())
+    low, high = _index_range(triangles)
     if low < 0 or high >= len(positions):
         raise SceneError(f"{path}: face index out of range ({low}..{high} for {len(positions)} vertices)")
     native = {name: _native(vertices[name]) for name in vertices.dtype.names}
@@ -352,6 +358,35 @@ def _mesh_part(path, vertices: np.ndarray, faces: dict, face_element: Element, s
     return MeshPart(positions, triangles, np.zeros(len(triangles), np.int32), [material], uv, colour, list(textures))
 
 
+def _index_range(triangles: np.ndarray) -> tuple:
+    """``(min, max)`` corner index, a chunk of :func:`~rayfarm.scene.parts.index_rows` at a
+    time (the file's int32 are unaligned)."""
+    step = 1 << 16
+    lows, highs = [], []
+    for i in range(0, len(triangles), step):
+        block = index_rows(triangles, slice(i, i + step))
+        lows.append(int(block.min()))
+        highs.append(int(block.max()))
+    return min(lows), max(highs)
+
+
+def _positions(vertices: np.ndarray) -> np.ndarray:
+    """``(v, 3)`` positions of the vertex records: float32 when the file's x, y and z are
+    (float64 holds them exactly, and every use widens them so: see
+    :class:`~rayfarm.scene.parts.MeshPart`), and then the records themselves, not copied,
+    when they are nothing but x, y, z in the machine's order; float64 otherwise."""
+    columns = [vertices[c] for c in "xyz"]
+    if any(c.dtype.kind != "f" or c.dtype.itemsize != 4 for c in columns):
+        return np.stack(columns, axis=1).astype(np.float64)
+    native = np.dtype([(c, "=f4") for c in "xyz"])
+    if vertices.dtype == native:
+        return vertices.view(np.float32).reshape(-1, 3)
+    positions = np.empty((len(vertices), 3), np.float32)
+    for k, column in enumerate(columns):
+        positions[:, k] = column
+    return positions
+
+
 def _native(values):
     """``values`` in the machine's byte order (a big-endian ushort is still a ushort to
     :func:`_colours`); None stays None (a list of mixed lengths)."""
@@ -359,11 +394,14 @@ def _native(values):
 
 
 def triangulate(corners) -> np.ndarray:
-    """int64 (t, 3) triangles of a face list, in trimesh's order for PLY
+    """(t, 3) triangles of a face list (for triangles of machine-order int32 indices, the
+    common layout, ``corners`` itself; int64 otherwise), in trimesh's order for PLY
     (``trimesh.geometry.triangulate_quads``): triangles, then every quad's (0, 1, 2), then
     every quad's (2, 3, 0), then the fans (0, k, k+1) of larger polygons; faces of fewer
     than 3 corners are dropped. ``corners``: an (n, k) array or a :class:`Ragged`."""
     if isinstance(corners, np.ndarray):
+        if corners.shape[1] == 3 and corners.dtype == np.dtype("=i4"):
+            return corners  # the records' own int32, not copied (read by parts.index_rows)
         corners = corners.astype(np.int64, copy=False)
         if corners.shape[1] == 3:
             return corners

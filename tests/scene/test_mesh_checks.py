@@ -107,7 +107,10 @@ def test_count_duplicates_of_distinct_triangles_is_zero():
     assert count_duplicates(t) == 0 and count_duplicates(t[:1]) == 0
 
 
-@pytest.mark.parametrize("value, words", [(np.nan, "NaN or Inf"), (np.inf, "NaN or Inf"), (-np.inf, "NaN or Inf"),
+NON_FINITE = "1 of 2 triangles have a NaN or Inf"  # only the second triangle uses the bad vertex
+
+
+@pytest.mark.parametrize("value, words", [(np.nan, NON_FINITE), (np.inf, NON_FINITE), (-np.inf, NON_FINITE),
                                           (1e39, "overflows float32")])
 @pytest.mark.parametrize("encoding", ["ascii", "binary_little_endian"])
 def test_non_finite_and_float32_overflow(tmp_path, value, words, encoding):
