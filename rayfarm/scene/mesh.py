@@ -279,7 +279,7 @@ def _blob_mesh_problem(mesh: Mesh, meta: dict):
         return f"corners are {local.dtype} {local.shape}, not float32 (n >= 1, 3, 3)"
     if index.dtype != np.int32 or index.shape != (len(local),):
         return f"material indices are {index.dtype} {index.shape}, not int32 ({len(local)},)"
-    if not np.isfinite(local).all():
+    if not _all_finite(local):
         return "corners hold NaN or Inf"
     if not mesh.materials or int(index.min()) < 0 or int(index.max()) >= len(mesh.materials):
         return f"material indices {int(index.min())}..{int(index.max())} for {len(mesh.materials)} materials"
@@ -296,6 +296,22 @@ def _blob_mesh_problem(mesh: Mesh, meta: dict):
     return _attribute_problem(mesh)
 
 
+def _all_finite(array: np.ndarray) -> bool:
+    """Whether every value of the float ``array`` is finite, a chunk at a time into one
+    small reused buffer: ``np.isfinite(array).all()`` makes a bool array a quarter of the
+    mesh's corners, fresh memory whose first touch cost 0.23 s at 16M triangles in a new
+    worker (this is 0.05 s)."""
+    flat = array.reshape(-1)
+    step = 9 * CHUNK_TRIANGLES
+    buffer = np.empty(min(step, len(flat)), dtype=bool)
+    for i in range(0, len(flat), step):
+        part = buffer[: len(flat[i:i + step])]
+        np.isfinite(flat[i:i + step], out=part)
+        if not part.all():
+            return False
+    return True
+
+
 def _attribute_problem(mesh: Mesh):
     """Why a decoded blob's UVs, vertex colours or textures are unsound, or None: float32
     finite ``(n, 3, 2)`` / ``(n, 3, 3)``, textures float32 finite ``(h >= 1, w >= 1, 4)``
@@ -305,13 +321,13 @@ def _attribute_problem(mesh: Mesh):
         array = getattr(mesh, name)
         if array is not None and (array.dtype != np.float32 or array.shape != (n, 3, width)):
             return f"{name} is {array.dtype} {array.shape}, not float32 ({n}, 3, {width})"
-        if array is not None and not np.isfinite(array).all():
+        if array is not None and not _all_finite(array):
             return f"{name} holds NaN or Inf"
     for i, t in enumerate(mesh.textures):
         p = t.pixels
         if p.dtype != np.float32 or p.ndim != 3 or p.shape[2] != 4 or 0 in p.shape:
             return f"texture {i} is {p.dtype} {p.shape}, not float32 (h, w, 4)"
-        if not np.isfinite(p).all():
+        if not _all_finite(p):
             return f"texture {i} holds NaN or Inf"
         if texture_hash(p) != t.hash:
             return f"texture {i} ({t.name[:40]!r}): its pixels do not hash to {t.hash[:12]}"

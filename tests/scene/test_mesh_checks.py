@@ -251,3 +251,17 @@ def test_load_mesh_is_the_float64_numpy_reference(tmp_path):
     assert mesh.stats.to_json() == {"source_triangles": len(t), "zero_area_dropped": int(zero.sum()),
                                     "duplicates": reference_duplicates(local[~zero])}
     assert mesh.stats.zero_area_dropped > 100 and mesh.stats.duplicates > 100
+
+
+@pytest.mark.parametrize("where", [None, 0, "boundary", "last"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_the_chunked_finite_check_is_numpys(where, bad):
+    """mesh._all_finite (a blob's corners, UVs, colours, textures) against np.isfinite, with
+    the bad value first, at a chunk's edge, last or nowhere; over several chunks."""
+    a = np.random.default_rng(4).normal(size=(3 * mesh_module.CHUNK_TRIANGLES + 5, 3, 3)).astype(np.float32)
+    flat = a.reshape(-1)
+    at = {None: None, 0: 0, "boundary": 9 * mesh_module.CHUNK_TRIANGLES, "last": len(flat) - 1}[where]
+    if at is not None:
+        flat[at] = bad
+    assert mesh_module._all_finite(a) == bool(np.isfinite(a).all()) == (at is None)
+    assert mesh_module._all_finite(np.zeros((0, 3, 3), np.float32))
