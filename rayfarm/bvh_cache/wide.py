@@ -30,6 +30,7 @@ which check_bvh allows, still traverses correctly: the wide walk's keys then com
 the tight boxes, so ties may resolve differently from the seed walk on that tree.)
 """
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,15 +49,21 @@ ROW_LO_X, ROW_HI_X, ROW_LO_Y, ROW_HI_Y, ROW_LO_Z, ROW_HI_Z, ROW_CHILD = range(7)
 BLOCK_FLOAT4S = 10  # header + 9 coordinate rows
 LEAF_BIT = 0x80000000
 EMPTY = 0xFFFFFFFF
-# The collapse gathers whole binary nodes and whole triangles this many wide nodes or leaf
-# blocks at a time (~0.5 MB each, in cache while written out; measured fastest of 2**12..2**15).
+# The collapse writes the wide rows this many wide nodes or leaf blocks at a time: their
+# binary nodes or triangles are gathered whole into a buffer (0.5 / 0.75 MB, in cache) and
+# laid out into the rows by one np.take with a fixed index table (numpy's strided copies
+# loop over 4 lanes at a time and cost more than the copy). 2**11 to 2**13 measured alike
+# at 4M triangles.
 CHUNK_NODES = 1 << 12
 CHUNK_BLOCKS = 1 << 12
-CHUNK_FACTS = 1 << 15  # binary nodes (1 MB) whose counts and areas are read in one go
 # The seed node words of the box planes in row order (ROW_LO_X .. ROW_HI_Z).
 _PLANE_WORDS = [word + axis for axis in range(3) for word in (seed_layout.NODE_WORD_BMIN, seed_layout.NODE_WORD_BMAX)]
-_UNUSED_BOX = np.array([np.inf] * 4 + [-np.inf] * 4, dtype=np.float32)  # an empty slot's node words
+_V_NODE, _V_TRIANGLE = np.dtype("V32"), np.dtype("V48")  # a binary node, a padded triangle, as raw bytes
+# An empty slot's node words, as one item (assigning whole items is 3x faster than 8 floats).
+_UNUSED_BOX = np.array([np.inf] * 4 + [-np.inf] * 4, dtype=np.float32).view(_V_NODE)[0]
 WIDE_VERSION = 1  # bump when the byte layout above changes (part of the cache key)
+# A binary subtree of at most LEAF_TRIANGLES triangles (2 t - 1 nodes) is a wide leaf.
+LEAF_NODE_COUNT = 2 * LEAF_TRIANGLES - 1
 
 
 @dataclass
@@ -74,44 +81,26 @@ class WideBVH:
         return (WIDTH - 1) * self.depth + 2
 
 
-def _binary_facts(nodes: np.ndarray):
-    """Per binary node: its subtree's node count (2 t - 1 for t triangles), whether it is
-    openable (more than LEAF_TRIANGLES triangles), its opening key (its area if openable,
-    else -1), and the (n, 8) float32 view of the nodes (bmin in 0:3, bmax in 4:7). An inner
-    node ``i``'s children are ``i + 1`` and ``i + 1 + count[i + 1]`` (layout.py), found where
-    a node is opened (:func:`_children`), not stored for every node.
+@dataclass
+class _Slots:
+    """Each wide node's 4 slots (wide nodes breadth first, as :func:`_wide_slots` makes them):
+    the binary node in the slot (-1: unused), its subtree's node count (0: unused) and the
+    leaf index of its first leaf (leaves before it in depth-first order), int32 (n_nodes, 4)."""
 
-    ``openable`` and ``key`` have one entry more, at index -1: (False, -1), what an empty
-    slot (node id -1) reads, so the collapse looks slots up without masking them first.
+    node: np.ndarray
+    count: np.ndarray
+    first: np.ndarray
+    depth: int  # wide levels
 
-    Counts are int32 (a tree has 2n - 1 < 2**31 nodes: MAX_SCENE_TRIANGLES) and the
-    area is summed axis by axis: these arrays are per binary node, two per triangle,
-    and int64 with an (n, 3) extent array made the collapse the worker's peak
-    (~250 B a triangle at 2M triangles; issue 15, "Memory").
-    """
-    words = nodes.view(np.float32).reshape(-1, 8)
-    n = len(words)
-    count = np.empty(n, dtype=np.int32)
-    openable = np.zeros(n + 1, dtype=bool)
-    key = np.full(n + 1, -1.0, dtype=np.float32)
-    for s in range(0, n, CHUNK_FACTS):  # one pass over the nodes, each block in cache for all columns
-        e = min(s + CHUNK_FACTS, n)
-        block = words[s:e]
-        count[s:e] = block[:, 3].view(np.uint32)
-        np.greater(count[s:e], LEAF_NODE_COUNT, out=openable[s:e])
-        np.copyto(key[s:e], _half_areas(block), where=openable[s:e])
-    return count, openable, key, words
-
-
-def _children(inner: np.ndarray, count: np.ndarray):
-    """(left, right) child ids of the inner binary nodes ``inner``."""
-    left = inner + 1
-    return left, left + count[left]
+    @property
+    def leaf(self) -> np.ndarray:
+        """Slots holding a wide leaf: a subtree of 1 to LEAF_TRIANGLES triangles."""
+        return (self.count > 0) & (self.count <= LEAF_NODE_COUNT)
 
 
 def _half_areas(words: np.ndarray) -> np.ndarray:
-    """float32 xy + yz + zx of each node's box extent, the same sums in the same order
-    as over an (n, 3) extent array, one axis pair at a time."""
+    """float32 xy + yz + zx of each node's box extent (``words``: (m, 8) node rows, bmin
+    in 0:3, bmax in 4:7), the same sums in the same order as over an (m, 3) extent array."""
     ex = words[:, 4] - words[:, 0]
     ey = words[:, 5] - words[:, 1]
     area = ex * ey
@@ -122,117 +111,187 @@ def _half_areas(words: np.ndarray) -> np.ndarray:
     return area
 
 
-def _wide_children(candidates: np.ndarray, count, openable, key) -> np.ndarray:
-    """(m, 4) binary node ids (-1 for none): each row's two children opened, largest area
-    first, while a row has an openable child and a free slot (``openable`` and ``key`` as
-    :func:`_binary_facts` gives them: index -1 reads as not openable)."""
-    m = len(candidates)
-    slots = np.full((m, WIDTH), -1, dtype=np.int32)
-    slots[:, 0], slots[:, 1] = _children(candidates, count)
-    every = np.arange(m)
+def _opened(words: np.ndarray, parents: np.ndarray, first: np.ndarray):
+    """The two children of the inner binary nodes ``parents`` (first leaves ``first``):
+    (left, right) pairs of their ids, subtree node counts, first leaves and opening keys
+    (the box's area if the child can be opened, more than LEAF_TRIANGLES triangles, else -1).
+
+    A child's node row is gathered whole (its count and box are one 32-byte row) only
+    here, where the collapse meets it. The collapse used to make arrays over every binary
+    node first (counts, keys, a leaf count prefix sum): a pass over all nodes and ~27 B a
+    triangle of fresh memory, which costs more than these gathers at 4M triangles."""
+    left = parents + 1  # layout.py: the left child follows its parent ...
+    rows_left = np.take(words, left, axis=0)
+    count_left = _node_counts(rows_left)
+    right = left + count_left  # ... and the right child its left subtree
+    rows_right = np.take(words, right, axis=0)
+    count_right = _node_counts(rows_right)
+    return ((left, right), (count_left, count_right), (first, first + (count_left + 1) // 2),
+            (_opening_key(rows_left, count_left), _opening_key(rows_right, count_right)))
+
+
+def _node_counts(rows: np.ndarray) -> np.ndarray:
+    """The subtree node counts of (m, 8) node rows, as int32 (2 t - 1 < 2**31: MAX_SCENE_TRIANGLES)."""
+    return rows[:, seed_layout.NODE_WORD_COUNT].view(np.int32)
+
+
+def _opening_key(rows: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """float32 area of each node row's box where the node can be opened, else -1."""
+    return np.where(count > LEAF_NODE_COUNT, _half_areas(rows), np.float32(-1.0))
+
+
+def _wide_children(words: np.ndarray, parents: np.ndarray, first: np.ndarray):
+    """(ids, counts, first leaves), each (m, 4), of the wide nodes made from the inner binary
+    nodes ``parents``: each row's two children opened, largest area first (the first of
+    equal keys, as np.argmax picks), while a row has an openable child and a free slot.
+
+    Kept slot-major, (4, m), while they are filled: each slot's column is one contiguous
+    array, so the updates are 1-D takes and stores (2-D fancy indexing over (m, 4) rows
+    made this pass ~10 % slower at 4M triangles); returned as (m, 4) views."""
+    m = len(parents)
+    ids, count = np.full((WIDTH, m), -1, np.int32), np.zeros((WIDTH, m), np.int32)
+    leaves_first, key = np.zeros((WIDTH, m), np.int32), np.full((WIDTH, m), -1.0, np.float32)
+    columns = (ids, count, leaves_first, key)
+    for array, (left, right) in zip(columns, _opened(words, parents, first)):
+        array[0], array[1] = left, right
+    flat = [array.reshape(-1) for array in columns]  # slot s of row r is flat index s * m + r
+    every = np.arange(m, dtype=np.intp)
     for filled in range(2, WIDTH):
-        pick = np.argmax(key[slots], axis=1)
-        best = slots[every, pick]
-        rows = np.flatnonzero(openable[best])
-        slots[rows, pick[rows]], slots[rows, filled] = _children(best[rows], count)
-    return slots
+        at = np.argmax(key, axis=0) * m + every
+        rows = np.flatnonzero(np.take(flat[1], at) > LEAF_NODE_COUNT)
+        at = at[rows]
+        children = _opened(words, np.take(flat[0], at), np.take(flat[2], at))
+        for whole, array, (left, right) in zip(flat, columns, children):
+            whole[at] = left  # the opened node's slot takes its left child, the free slot its right
+            array[filled, rows] = right
+    return ids.T, count.T, leaves_first.T
 
 
-# A binary subtree of at most LEAF_TRIANGLES triangles (2 t - 1 nodes) is a wide leaf.
-LEAF_NODE_COUNT = 2 * LEAF_TRIANGLES - 1
-
-
-def _wide_levels(nodes: np.ndarray):
-    """(levels, slots, words, count): the binary node of each wide node, level by level
-    (breadth first from the root), their (m, 4) child slots, and the node words and
-    subtree node counts. The per-node keys live only in here, so they are gone before
-    the wide rows are made."""
-    count, openable, key, words = _binary_facts(nodes)
-    if not openable[0]:  # a tiny mesh: one node holding one leaf
-        return [np.array([0])], np.array([[0] + [-1] * (WIDTH - 1)], dtype=np.int32), words, count
-    levels, slot_rows = [np.array([0], dtype=np.int32)], []
-    while True:
-        slots = _wide_children(levels[-1], count, openable, key)
-        slot_rows.append(slots)
-        nxt = slots[openable[slots]]
-        if nxt.size == 0:
-            return levels, np.concatenate(slot_rows), words, count
-        levels.append(nxt)
-
-
-def _first_leaves(count: np.ndarray, subtrees: np.ndarray) -> np.ndarray:
-    """The leaf index of each of ``subtrees``' first leaf: leaves before it in depth-first order."""
-    is_leaf = count == 1
-    return (np.cumsum(is_leaf, dtype=np.int32)[subtrees] - is_leaf[subtrees]).astype(np.int32)
+def _wide_slots(words: np.ndarray) -> _Slots:
+    """The wide nodes level by level (breadth first from the root): level k + 1 is the
+    openable slots of level k in row-major order, so the k-th inner slot (row-major, over
+    all levels) is wide node k + 1."""
+    root_count = int(_node_counts(words[:1])[0])
+    if root_count <= LEAF_NODE_COUNT:  # a tiny mesh: one node holding one leaf
+        one = np.array([[0] + [-1] * (WIDTH - 1)], dtype=np.int32)
+        return _Slots(one, np.array([[root_count] + [0] * (WIDTH - 1)], np.int32), np.zeros_like(one), 1)
+    parents, first, levels = np.zeros(1, np.int32), np.zeros(1, np.int32), []
+    while parents.size:
+        ids, count, leaves_first = _wide_children(words, parents, first)
+        levels.append((ids, count, leaves_first))
+        inner = count > LEAF_NODE_COUNT
+        parents, first = ids[inner], leaves_first[inner]
+    return _Slots(*(np.concatenate(parts) for parts in zip(*levels)), depth=len(levels))
 
 
 def collapse(nodes: np.ndarray, triangles_leaf_order: np.ndarray) -> WideBVH:
-    """The wide tree of a seed-layout binary tree and its leaf-ordered (n, 3, 3) triangles,
-    or their padded (n, 3, 4) device rows (layout.pack_leaf_triangles; w is not read)."""
+    """The wide tree of a checked seed-layout binary tree (validate.check_bvh) and its
+    leaf-ordered (n, 3, 3) triangles, or their padded (n, 3, 4) device rows
+    (layout.pack_leaf_triangles; w is not read).
+
+    Two passes: the wide nodes' slots level by level (:func:`_wide_slots`, which reads
+    only the binary nodes it meets), then the rows, written a chunk at a time: the nodes
+    (:func:`_fill_nodes`) and the leaf blocks (:func:`_fill_blocks`)."""
     tris = np.asarray(triangles_leaf_order, dtype=np.float32)
-    tris = np.ascontiguousarray(tris if tris.ndim == 3 and tris.shape[1:] == (3, 4) else tris.reshape(-1, 3, 3))
-    root_triangles = (int(nodes.view(np.float32).reshape(-1, 8)[0, 3:4].view(np.uint32)[0]) + 1) // 2
+    if not (tris.ndim == 3 and tris.shape[1:] == (3, 4)):
+        tris = seed_layout.pack_triangles(tris).reshape(-1, 3, 4)  # whole padded rows to gather
+    tris = np.ascontiguousarray(tris)
+    words = nodes.view(np.float32).reshape(-1, 8)
+    root_triangles = (int(_node_counts(words[:1])[0]) + 1) // 2
     if len(tris) != root_triangles:
         raise CacheIntegrityError(f"wide collapse: {len(tris)} triangles for a tree of {root_triangles} leaves")
-    levels, slots, words, count = _wide_levels(nodes)
-    n_nodes = sum(len(level) for level in levels)
-    used = slots >= 0
-    safe = np.maximum(slots, 0)
-    leaf_slot = used & (count[safe] <= LEAF_NODE_COUNT)
-    leaf_nodes = slots[leaf_slot]
-    n_blocks = len(leaf_nodes)
-
-    rows = seed_layout.aligned_zeros((n_nodes * NODE_FLOAT4S + n_blocks * BLOCK_FLOAT4S, 4), np.float32)
-    node_rows = rows[: n_nodes * NODE_FLOAT4S].reshape(n_nodes, NODE_ROWS, WIDTH)
-    _fill_planes(node_rows, words, safe, used)
-    del safe
-    node_rows.view(np.uint32)[:, ROW_CHILD] = _child_words(slots, used, leaf_slot)
-    _fill_blocks(rows[n_nodes * NODE_FLOAT4S:].reshape(n_blocks, BLOCK_FLOAT4S, 4), tris,
-                 _first_leaves(count, leaf_nodes), (count[leaf_nodes] + 1) // 2)
-    return WideBVH(rows=rows, n_nodes=n_nodes, n_blocks=n_blocks, depth=len(levels))
+    slots = _wide_slots(words)
+    n_nodes, leaf = len(slots.node), slots.leaf
+    first, count = slots.first[leaf], (slots.count[leaf] + 1) // 2
+    if len(first) and (first.min() < 0 or int((first + count).max()) > len(tris)):  # the blocks' gathers clip
+        raise CacheIntegrityError("wide collapse: the tree's leaf blocks run past its triangles")
+    rows = seed_layout.aligned_zeros((n_nodes * NODE_FLOAT4S + len(first) * BLOCK_FLOAT4S, 4), np.float32)
+    _fill_nodes(rows[: n_nodes * NODE_FLOAT4S].reshape(n_nodes, -1), words, slots.node,
+                _child_words(slots.count, leaf))
+    _fill_blocks(rows[n_nodes * NODE_FLOAT4S:].reshape(len(first), -1), tris, first, count)
+    return WideBVH(rows=rows, n_nodes=n_nodes, n_blocks=len(first), depth=slots.depth)
 
 
-def _fill_planes(node_rows, words, safe, used) -> None:
-    """Each wide node's six box-plane rows (lo x, hi x, lo y, hi y, lo z, hi z of its 4
-    slots), (+inf, -inf) in unused slots. The slots' binary nodes are gathered whole (one
-    32-byte row each, not six strided columns over every node), ``CHUNK_NODES`` wide nodes
-    at a time, so the gathered boxes stay in cache while their planes are written out."""
-    for s in range(0, len(node_rows), CHUNK_NODES):
-        boxes = np.take(words, safe[s:s + CHUNK_NODES], axis=0)  # (k, WIDTH, 8): bmin, count, bmax, extra
-        boxes[~used[s:s + CHUNK_NODES]] = _UNUSED_BOX
-        out = node_rows[s:s + CHUNK_NODES]
-        for row, word in enumerate(_PLANE_WORDS):
-            out[:, row] = boxes[:, :, word]
-
-
-def _child_words(slots, used, leaf_slot) -> np.ndarray:
+def _child_words(count, leaf_slot) -> np.ndarray:
     """(m, 4) uint32 child words: a wide node index, ``LEAF_BIT | block`` for a leaf,
-    ``EMPTY`` for an unused slot. Blocks are numbered in slot order, and so are wide nodes:
-    :func:`_wide_levels` makes the inner slots of each level, in row-major order, the next
-    level's nodes, so the k-th inner slot (row-major, over all levels) is wide node k + 1."""
-    child = np.full(slots.shape, EMPTY, dtype=np.uint32)
-    inner_slot = used & ~leaf_slot
+    ``EMPTY`` for an unused slot. Blocks are numbered in slot order, and so are wide nodes
+    (:func:`_wide_slots`: the k-th inner slot is wide node k + 1)."""
+    child = np.full(count.shape, EMPTY, dtype=np.uint32)
+    inner_slot = count > LEAF_NODE_COUNT
     child[inner_slot] = np.arange(1, int(inner_slot.sum()) + 1, dtype=np.uint32)
     child[leaf_slot] = LEAF_BIT | np.arange(int(leaf_slot.sum()), dtype=np.uint32)
     return child
 
 
-def _fill_blocks(blocks, tris, first, count) -> None:
-    """Each leaf block's header (first leaf, count) and its 9 coordinate rows, one lane a
-    triangle, unused lanes zero (``tris``: (n, 3, 3) or padded (n, 3, 4), C-contiguous, or
-    np.take would copy it whole for every block). A block's triangles are gathered whole,
-    ``CHUNK_BLOCKS`` blocks at a time, and written out row by row from the cached gather
-    (no (n_blocks, 4, 9) copy, no strided column gathers over every triangle)."""
-    header = blocks.view(np.uint32)[:, 0]
-    header[:, 0], header[:, 1] = first, count
-    lane = np.arange(LEAF_TRIANGLES, dtype=np.int32)
-    for s in range(0, len(blocks), CHUNK_BLOCKS):
-        has = lane < count[s:s + CHUNK_BLOCKS, None]
-        lanes = np.take(tris, np.where(has, first[s:s + CHUNK_BLOCKS, None] + lane, 0), axis=0)  # (k, 4, 3, 3 or 4)
-        lanes[~has] = 0.0
-        out = blocks[s:s + CHUNK_BLOCKS]
-        for c in range(9):  # coordinate rows v0.x .. v2.z
-            out[:, 1 + c] = lanes[:, :, c // 3, c % 3]
+@functools.lru_cache(maxsize=None)
+def _layout_table(item_words: int, words_of_row: tuple, chunk: int) -> np.ndarray:
+    """The np.take indices that lay out ``chunk`` outputs from their gathered items (flat,
+    ``WIDTH`` items of ``item_words`` words an output): output ``i``'s word ``(row, lane)``
+    is word ``words_of_row[row]`` of its item ``lane``. intp: np.take copies other index
+    types to intp on every call. Read-only, shared by every collapse."""
+    one = np.asarray(words_of_row, dtype=np.intp)[:, None] + np.arange(WIDTH, dtype=np.intp)[None, :] * item_words
+    table = np.arange(chunk, dtype=np.intp)[:, None] * (WIDTH * item_words) + one.reshape(1, -1)
+    table.flags.writeable = False
+    return table
+
+
+# A node's rows from its 4 slots' binary node rows: the six planes, then word 3 (where the
+# child word is put) and word 7 (zeroed: the padding row).
+_NODE_ROW_WORDS = tuple(_PLANE_WORDS) + (seed_layout.NODE_WORD_COUNT, seed_layout.NODE_WORD_EXTRA)
+
+
+def _fill_nodes(node_words, words, ids, child) -> None:
+    """Each wide node's 32 words: its slots' six box planes (+inf, -inf in unused slots),
+    the child words and a zero row. ``CHUNK_NODES`` wide nodes at a time, their slots'
+    binary nodes are gathered whole into a buffer, the child words put in their count
+    words and their extra words zeroed, and the buffer laid out into the rows."""
+    table = _layout_table(8, _NODE_ROW_WORDS, CHUNK_NODES)
+    whole = words.view(_V_NODE)[:, 0]
+    buffer = np.empty((CHUNK_NODES, WIDTH), _V_NODE)
+    for s in range(0, len(ids), CHUNK_NODES):
+        slot_ids = ids[s:s + CHUNK_NODES]
+        k = len(slot_ids)
+        boxes = buffer[:k]
+        # mode="clip": an np.take into ``out`` with the default mode="raise" goes through a
+        # copy; every id here was read by _wide_slots, which raises on a bad one.
+        np.take(whole, np.maximum(slot_ids, 0), out=boxes, mode="clip")
+        boxes[slot_ids < 0] = _UNUSED_BOX
+        bits = boxes.view(np.uint32).reshape(k, WIDTH, 8)
+        bits[:, :, seed_layout.NODE_WORD_COUNT] = child[s:s + CHUNK_NODES]
+        bits[:, :, seed_layout.NODE_WORD_EXTRA] = 0
+        np.take(bits.view(np.float32).reshape(-1), table[:k], out=node_words[s:s + k], mode="clip")
+
+
+# A block's rows from its 4 lanes' padded triangles (12 words each): the header from the
+# lanes' first w words (where first leaf, count, 0, 0 are put), then v0.x .. v2.z.
+_BLOCK_ROW_WORDS = (3,) + tuple(4 * (c // 3) + c % 3 for c in range(9))
+# By a block's triangle count: which lanes are unused, and each lane's leaf after the
+# block's first (an unused lane gathers the first triangle, then is zeroed).
+_LANE_UNUSED = np.arange(LEAF_TRIANGLES)[None, :] >= np.arange(LEAF_TRIANGLES + 1)[:, None]
+_LANE_OFFSETS = np.where(_LANE_UNUSED, 0, np.arange(LEAF_TRIANGLES)).astype(np.int32)
+_ZERO_TRIANGLE = np.zeros((), _V_TRIANGLE)
+
+
+def _fill_blocks(block_words, tris, first, count) -> None:
+    """Each leaf block's header (first leaf, count, 0, 0) and its 9 coordinate rows, one
+    lane a triangle, unused lanes zero (``tris``: padded (n, 3, 4), C-contiguous). A block's
+    triangles are gathered whole, ``CHUNK_BLOCKS`` blocks at a time, into a buffer where
+    unused lanes are zeroed and the header put in the lanes' first w words, then laid out
+    into the rows."""
+    table = _layout_table(12, _BLOCK_ROW_WORDS, CHUNK_BLOCKS)
+    whole = tris.reshape(-1, 12).view(_V_TRIANGLE)[:, 0]
+    buffer = np.empty((CHUNK_BLOCKS, WIDTH), _V_TRIANGLE)
+    for s in range(0, len(first), CHUNK_BLOCKS):
+        block_first, block_count = first[s:s + CHUNK_BLOCKS], count[s:s + CHUNK_BLOCKS]
+        k = len(block_first)
+        lanes = buffer[:k]
+        index = np.take(_LANE_OFFSETS, block_count, axis=0)
+        index += block_first[:, None]
+        np.take(whole, index, out=lanes, mode="clip")  # in range: collapse checked the blocks' ends
+        lanes[np.take(_LANE_UNUSED, block_count, axis=0)] = _ZERO_TRIANGLE
+        header = lanes.view(np.uint32).reshape(k, WIDTH, 12)[:, :, 3]
+        header[:, 0], header[:, 1], header[:, 2:] = block_first, block_count, 0
+        np.take(lanes.view(np.float32).reshape(-1), table[:k], out=block_words[s:s + k], mode="clip")
 
 
 def opencl_defines() -> str:

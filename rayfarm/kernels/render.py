@@ -100,7 +100,7 @@ class SceneBuffers:
     n_nodes: int  # mesh 0's nodes: what the single-level kernel walks
     n_triangles: int  # all meshes
     stack_size: int  # traversal B's stack: the deepest bottom level's depth + 2, bucketed
-    tri_order: np.ndarray  # global leaf g holds triangle tri_order[g] of its own mesh
+    tri_order: np.ndarray  # global leaf g holds triangle tri_order[g] of its own mesh (one mesh: the BVH's own array)
     bounds: tuple  # (bmin, bmax) of mesh 0's root, local coordinates
     slots: list = None  # MeshSlot per mesh
     device_bytes: int = 0
@@ -158,8 +158,10 @@ def _check_bvh(bvh, n_triangles: int) -> int:
 def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
     """float32 (n, 4) Kd per leaf-ordered triangle (w 1); white without materials.
 
-    One gather of whole (Kd, 1) rows into an array on the host alignment, which
-    :func:`_device_copies` can then use in place instead of copying."""
+    Written into an array on the host alignment, which :func:`_device_copies` can then
+    use in place instead of copying: one fill when every triangle has material 0 (a mesh
+    with one material, the common case), else whole (Kd, 1) rows gathered a chunk of
+    leaves at a time (no leaf-ordered material index array beside it)."""
     materials = getattr(mesh, "materials", None) or []
     out = layout.aligned_zeros((len(tri_order), 4), np.float32)
     if not materials:
@@ -167,8 +169,29 @@ def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
         return out
     kd = np.ones((len(materials), 4), dtype=np.float32)
     kd[:, :3] = np.array([m.kd for m in materials], dtype=np.float32).reshape(-1, 3)
-    np.take(kd, np.take(np.asarray(mesh.material_index), tri_order), axis=0, out=out)
+    index = np.asarray(mesh.material_index)
+    # Every leaf's Kd is Kd[0] when every index is 0: one read of the indices, no gather.
+    # (-1 or an index past the materials goes through the gather, which takes or refuses
+    # it as np.take does.)
+    same = len(index) == len(tri_order) and not index.any()
+    kd_rows = np.tile(kd[0], (min(ALBEDO_CHUNK, len(tri_order)), 1)) if same else None
+    for s in range(0, len(tri_order), ALBEDO_CHUNK):
+        chunk = out[s:s + ALBEDO_CHUNK]
+        if same:  # whole rows copied: ``out[...] = kd[0]`` loops over 4 floats at a time, 4x slower
+            chunk[...] = kd_rows[:len(chunk)]
+        else:
+            np.take(kd, np.take(index, tri_order[s:s + ALBEDO_CHUNK]), axis=0, out=chunk)
     return out
+
+
+ALBEDO_CHUNK = 1 << 16  # leaves whose material indices are gathered in one go (256 KB)
+
+
+def _leaf_order(bvh) -> np.ndarray:
+    """The BVH's tri_order as a signed index array: the builders' int32 array itself (a
+    copy to int64 was 8 B a triangle of fresh memory), any other integer type as int64."""
+    order = np.asarray(bvh.tri_order)
+    return order if order.dtype in (np.int32, np.int64) else order.astype(np.int64)
 
 
 def upload_scene(device_or_queue, mesh, bvh, bvh_layout: str = "seed") -> SceneBuffers:
@@ -203,7 +226,7 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
             raise SceneError("the scene has no triangles to render")
         bvh_depth = _check_bvh(bvh, len(triangles))
         nodes = np.ascontiguousarray(bvh.nodes)
-        tri_order = np.asarray(bvh.tri_order, dtype=np.int64)
+        tri_order = _leaf_order(bvh)
         centre = np.zeros(3) if world else np.asarray(getattr(mesh, "centre", (0.0, 0.0, 0.0)), dtype=np.float64)
         packed = layout.pack_leaf_triangles(triangles, tri_order)  # the leaf order, gathered once
         tree = layouts.device_tree(bvh_layout, nodes, bvh_depth, packed.reshape(-1, 3, 4))
@@ -694,7 +717,7 @@ def closest_hit(scene: SceneBuffers, origins, dirs, traversal="ordered", instanc
     cl.enqueue_copy(scene.queue, leaf, l_buf)
     cl.enqueue_copy(scene.queue, slot, s_buf)
     scene.queue.finish()
-    tri = np.where(leaf == NO_HIT, -1, scene.tri_order[np.minimum(leaf, scene.n_triangles - 1)])
+    tri = np.where(leaf == NO_HIT, np.int64(-1), scene.tri_order[np.minimum(leaf, scene.n_triangles - 1)])
     if not with_instance:
         return t, leaf, tri
     if instances is None:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rayfarm.bvh_cache import layout
 from rayfarm.scene.textures import sample_texture_bilinear
 
 LEAF_UV_FLOAT4S = 2  # (u0, v0, u1, v1), (u2, v2, texture index bits, 0)
@@ -61,46 +62,90 @@ def triangle_textures(mesh) -> np.ndarray:
 
 def pack_surfaces(meshes, orders) -> SurfaceArrays:
     """The surface buffers of meshes uploaded in ``orders`` (each mesh's tri_order), one
-    texture table for all (each mesh's indices offset by the textures before it)."""
+    texture table for all (each mesh's indices offset by the textures before it).
+
+    Each buffer is made once for all meshes, on the host alignment (layout.aligned_zeros,
+    so that the upload uses it in place), and filled ``SURFACE_CHUNK`` leaves at a time:
+    no leaf-ordered gather of a whole mesh's UVs or colours beside it, no concatenation."""
     textured = any(getattr(m, "textures", ()) and getattr(m, "uv", None) is not None for m in meshes)
     coloured = any(getattr(m, "vertex_colour", None) is not None for m in meshes)
     out = SurfaceArrays()
     if textured:
         out.leaf_uv, out.texels, out.tex_info = _pack_textures(meshes, orders)
     if coloured:
-        out.leaf_colour = np.concatenate([_leaf_colours(m, order) for m, order in zip(meshes, orders)])
+        out.leaf_colour = _leaf_colours(meshes, orders)
     return out
 
 
+SURFACE_CHUNK = 1 << 16  # leaves whose UVs or colours are gathered in one go (1.5-2.5 MB)
+
+
+def _chunks(n: int):
+    """Slices of SURFACE_CHUNK covering ``range(n)``."""
+    return [slice(s, s + SURFACE_CHUNK) for s in range(0, n, SURFACE_CHUNK)]
+
+
 def _pack_textures(meshes, orders) -> tuple:
-    uv_rows, texels, info = [], [], []
-    first = 0
+    """(leaf UV rows, texels, texture table) of every mesh, textures numbered in mesh order."""
+    leaf_uv = layout.aligned_zeros((sum(len(order) for order in orders), LEAF_UV_FLOAT4S, 4), np.float32)
+    pixels, info = [], []
+    start = first = 0
     for mesh, order in zip(meshes, orders):
-        n = len(order)
-        index = triangle_textures(mesh)[order]
-        base = len(info)
-        rows = np.zeros((n, LEAF_UV_FLOAT4S, 4), dtype=np.float32)
-        if mesh.uv is not None:
-            corners = np.asarray(mesh.uv, dtype=np.float32)[order]  # (n, 3, 2)
-            rows[:, 0, :2], rows[:, 0, 2:], rows[:, 1, :2] = corners[:, 0], corners[:, 1], corners[:, 2]
-        rows.view(np.int32)[:, 1, 2] = np.where(index >= 0, index + base, NO_TEXTURE)  # as_int in the kernel
-        uv_rows.append(rows.reshape(-1, 4))
+        _fill_leaf_uvs(leaf_uv[start:start + len(order)], mesh, order, base=len(info))
+        start += len(order)
         for texture in getattr(mesh, "textures", ()):
             h, w = texture.pixels.shape[:2]
             info.append((first, w, h, 0))
-            texels.append(np.ascontiguousarray(texture.pixels, dtype=np.float32).reshape(-1, 4))
+            pixels.append(texture.pixels)
             first += h * w
-    if not texels:  # textured meshes with no texture used: one dummy texel keeps buffers non-empty
-        texels, info = [np.ones((1, 4), np.float32)], [(0, 1, 1, 0)]
-    return np.concatenate(uv_rows), np.concatenate(texels), np.asarray(info, dtype=np.uint32)
+    if not pixels:  # textured meshes with no texture used: one dummy texel keeps buffers non-empty
+        pixels, info = [np.ones((1, 1, 4), np.float32)], [(0, 1, 1, 0)]
+    table = layout.aligned_zeros((len(info), 4), np.uint32)
+    table[...] = info
+    return leaf_uv.reshape(-1, 4), _texels(pixels, first or 1), table
 
 
-def _leaf_colours(mesh, order) -> np.ndarray:
-    """float32 (n * 3, 4) corner colours in leaf order; white for a mesh without any."""
-    n = len(order)
-    rows = np.ones((n, LEAF_COLOUR_FLOAT4S, 4), dtype=np.float32)
-    if getattr(mesh, "vertex_colour", None) is not None:
-        rows[:, :, :3] = np.asarray(mesh.vertex_colour, dtype=np.float32)[order]
+def _fill_leaf_uvs(rows, mesh, order, base: int) -> None:
+    """One mesh's (n, 2, 4) leaf UV rows: (u0, v0, u1, v1), (u2, v2, texture index + ``base``
+    or NO_TEXTURE as int bits, 0); zero UVs for a mesh without any."""
+    index = triangle_textures(mesh)
+    uv = None if mesh.uv is None else np.asarray(mesh.uv, dtype=np.float32)
+    words = rows.view(np.int32)
+    for part in _chunks(len(order)):
+        if uv is not None:
+            corners = np.take(uv, order[part], axis=0)  # (k, 3, 2)
+            block = rows[part]
+            block[:, 0, :2], block[:, 0, 2:], block[:, 1, :2] = corners[:, 0], corners[:, 1], corners[:, 2]
+        texture = np.take(index, order[part])
+        words[part, 1, 2] = np.where(texture >= 0, texture + base, NO_TEXTURE)  # as_int in the kernel
+
+
+def _texels(pixels: list, total: int) -> np.ndarray:
+    """Every texture's linear RGBA texels end to end, float32 (total, 4) on the host alignment."""
+    out = layout.aligned_zeros((total, 4), np.float32)
+    start = 0
+    for image in pixels:
+        texels = np.asarray(image, dtype=np.float32).reshape(-1, 4)
+        out[start:start + len(texels)] = texels
+        start += len(texels)
+    return out
+
+
+def _leaf_colours(meshes, orders) -> np.ndarray:
+    """float32 (n * 3, 4) corner colours of every mesh in leaf order (w 1); white for a mesh
+    without any."""
+    rows = layout.aligned_zeros((sum(len(order) for order in orders), LEAF_COLOUR_FLOAT4S, 4), np.float32)
+    start = 0
+    for mesh, order in zip(meshes, orders):
+        mine = rows[start:start + len(order)]
+        start += len(order)
+        if getattr(mesh, "vertex_colour", None) is None:
+            mine[...] = 1.0
+            continue
+        colours = np.asarray(mesh.vertex_colour, dtype=np.float32)
+        mine[:, :, 3] = 1.0
+        for part in _chunks(len(order)):
+            mine[part, :, :3] = np.take(colours, order[part], axis=0)
     return rows.reshape(-1, 4)
 
 

@@ -88,3 +88,17 @@ def test_float64_walk_of_the_wide_tree_finds_the_brute_force_hits(seed):
     assert np.array_equal(t, ref_t)
     differ = leaf != ref_leaf
     assert np.all(t[differ] == ref_t[differ])  # only ties
+
+
+def test_a_tree_whose_leaves_run_past_its_triangles_is_refused():
+    """Counts that disagree with the root (5 triangles, children claiming 4 each) would make
+    the leaf blocks gather past the triangles; the collapse refuses them instead."""
+    from rayfarm.bvh_cache import layout
+
+    nodes = layout.empty_nodes(5)
+    nodes["node_count"] = 1
+    nodes["node_count"][[0, 1, 8]] = [9, 7, 7]
+    nodes["bmax"] = 1.0
+    tris = np.zeros((5, 3, 3), np.float32)
+    with pytest.raises(CacheIntegrityError, match="run past"):
+        wide.collapse(nodes, tris)

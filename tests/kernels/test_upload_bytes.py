@@ -1,10 +1,13 @@
 """The upload's device bytes are the reference's, byte for byte (issue 15, "time to first tile").
 
 The wide collapse and the per-leaf albedo were made faster (whole-row gathers a block at
-a time instead of strided column gathers over every node and triangle). The reference
-here is that code as it was before, kept verbatim and slow: the device buffers
-:func:`upload_meshes` makes must hold exactly its bytes, on small, degenerate, random,
-multi-material, multi-mesh and shared scenes.
+a time instead of strided column gathers over every node and triangle), then again
+("scale with scene size": the collapse reads only the binary nodes it meets and lays out
+its rows through in-cache index tables; the albedo is one fill for one material; the
+surface buffers are made once, aligned, a chunk at a time). The references here are that
+code as it was before, kept verbatim and slow: the device buffers :func:`upload_meshes`
+makes must hold exactly their bytes, on small, degenerate, random, multi-material,
+multi-mesh, textured, coloured and shared scenes, with chunks cut small as well.
 """
 
 import pathlib
@@ -16,10 +19,12 @@ import pytest
 from rayfarm.bvh_cache import layout as seed_layout
 from rayfarm.bvh_cache import wide
 from rayfarm.bvh_cache.builders import build_bvh
-from rayfarm.kernels import render
+from rayfarm.kernels import render, surface
 
 SHARED = pathlib.Path("/work/shared/scenes")
 TEAPOT = SHARED / "teapot" / "teapot.obj"
+SIBENIK = SHARED / "sibenik" / "sibenik.obj"  # 15 materials, 3 textures, UVs
+CONFERENCE = SHARED / "conference" / "conference.ply"  # 331k triangles
 
 
 # ------------------------------------------------------------------ the reference (pre-issue-15 code)
@@ -123,6 +128,44 @@ def reference_albedo(mesh, tri_order) -> np.ndarray:
     return out
 
 
+def reference_surfaces(meshes, orders) -> list:
+    """The surface buffers (leaf UVs, texels, texture table, leaf colours; those the scene
+    has) as surface.pack_surfaces made them before issue 15's scale work."""
+    textured = any(getattr(m, "textures", ()) and getattr(m, "uv", None) is not None for m in meshes)
+    coloured = any(getattr(m, "vertex_colour", None) is not None for m in meshes)
+    out = []
+    if textured:
+        uv_rows, texels, info = [], [], []
+        first = 0
+        for mesh, order in zip(meshes, orders):
+            n = len(order)
+            index = surface.triangle_textures(mesh)[order]
+            base = len(info)
+            rows = np.zeros((n, surface.LEAF_UV_FLOAT4S, 4), dtype=np.float32)
+            if mesh.uv is not None:
+                corners = np.asarray(mesh.uv, dtype=np.float32)[order]
+                rows[:, 0, :2], rows[:, 0, 2:], rows[:, 1, :2] = corners[:, 0], corners[:, 1], corners[:, 2]
+            rows.view(np.int32)[:, 1, 2] = np.where(index >= 0, index + base, surface.NO_TEXTURE)
+            uv_rows.append(rows.reshape(-1, 4))
+            for texture in getattr(mesh, "textures", ()):
+                h, w = texture.pixels.shape[:2]
+                info.append((first, w, h, 0))
+                texels.append(np.ascontiguousarray(texture.pixels, dtype=np.float32).reshape(-1, 4))
+                first += h * w
+        if not texels:
+            texels, info = [np.ones((1, 4), np.float32)], [(0, 1, 1, 0)]
+        out += [np.concatenate(uv_rows), np.concatenate(texels), np.asarray(info, dtype=np.uint32)]
+    if coloured:
+        parts = []
+        for mesh, order in zip(meshes, orders):
+            rows = np.ones((len(order), surface.LEAF_COLOUR_FLOAT4S, 4), dtype=np.float32)
+            if getattr(mesh, "vertex_colour", None) is not None:
+                rows[:, :, :3] = np.asarray(mesh.vertex_colour, dtype=np.float32)[order]
+            parts.append(rows.reshape(-1, 4))
+        out.append(np.concatenate(parts))
+    return out
+
+
 # ------------------------------------------------------------------ the meshes
 
 
@@ -170,6 +213,36 @@ MESHES = {
 }
 
 
+def _painted(n, seed, textures=2, colours=True, uv=True):
+    """A mesh with per-corner UVs, ``textures`` small random textures (texture index per
+    triangle, some -1) and per-corner vertex colours (each when asked for)."""
+    rng = np.random.default_rng(seed)
+    mesh = _multi_material(n, seed)
+    mesh.textures = [SimpleNamespace(pixels=rng.uniform(0, 1, (3 + t, 5 + t, 4)).astype(np.float32))
+                     for t in range(textures)]
+    mesh.texture_index = rng.integers(-1, max(textures, 1), n).astype(np.int32)
+    mesh.uv = rng.uniform(-2, 3, (n, 3, 2)).astype(np.float32) if uv else None
+    mesh.vertex_colour = rng.uniform(0, 1, (n, 3, 3)).astype(np.float32) if colours else None
+    return mesh
+
+
+def _bare(mesh):
+    """A mesh with neither UVs, textures nor colours (as Mesh has them: None and empty)."""
+    mesh.uv, mesh.textures, mesh.vertex_colour = None, [], None
+    return mesh
+
+
+# Scenes of several meshes: textured and not, coloured and not, a textured one with no UVs.
+PAINTED = {
+    "textured": lambda: [_painted(500, 1, colours=False)],
+    "coloured": lambda: [_painted(500, 2, textures=0, uv=False)],
+    "both": lambda: [_painted(700, 3)],
+    "mixed": lambda: [_painted(300, 4), _bare(MESHES["materials"]()), _painted(200, 5, textures=1, colours=False),
+                      _painted(100, 6, textures=0, uv=False)],
+    "no-uv-mesh": lambda: [_painted(300, 7, colours=False), _painted(100, 8, textures=2, uv=False, colours=False)],
+}
+
+
 def _read_back(scene, buf, like: np.ndarray) -> np.ndarray:
     cl = render._cl()
     out = np.empty(like.nbytes, dtype=np.uint8)
@@ -188,7 +261,10 @@ def _check_upload(meshes, bvhs):
         nodes.append(reference_collapse(np.ascontiguousarray(bvh.nodes), leaf_order).reshape(-1, 8))
         tris.append(seed_layout.pack_triangles(leaf_order))
         albedo.append(reference_albedo(mesh, order))
-    for buf, parts in ((scene.nodes, nodes), (scene.triangles, tris), (scene.albedo, albedo)):
+    surfaces = reference_surfaces(meshes, [np.asarray(bvh.tri_order, dtype=np.int64) for bvh in bvhs])
+    assert len(scene.surface) == len(surfaces)
+    for buf, parts in ((scene.nodes, nodes), (scene.triangles, tris), (scene.albedo, albedo),
+                       *((b, [s]) for b, s in zip(scene.surface, surfaces))):
         expected = np.concatenate(parts)
         assert buf.size == expected.nbytes
         assert _read_back(scene, buf, expected).tobytes() == expected.tobytes()
@@ -258,3 +334,120 @@ def test_pack_leaf_triangles_is_pack_of_the_gather(n):
     assert n == 0 or got.ctypes.data % seed_layout.HOST_ALIGN == 0
     strided = np.asfortranarray(tris)  # not C-contiguous: gathered from a contiguous copy
     assert seed_layout.pack_leaf_triangles(strided, order).tobytes() == want.tobytes()
+
+
+# ------------------------------------------------------------------ issue 15, "scale with scene size"
+
+
+@pytest.fixture
+def small_chunks(monkeypatch):
+    """Every chunked loop of the upload cut into ragged little chunks."""
+    monkeypatch.setattr(wide, "CHUNK_NODES", 7)
+    monkeypatch.setattr(wide, "CHUNK_BLOCKS", 5)
+    monkeypatch.setattr(seed_layout, "PACK_CHUNK", 3)
+    monkeypatch.setattr(render, "ALBEDO_CHUNK", 11)
+    monkeypatch.setattr(surface, "SURFACE_CHUNK", 13)
+
+
+@pytest.mark.parametrize("name", sorted(MESHES))
+def test_collapse_in_small_chunks_matches_reference(name, small_chunks):
+    mesh = MESHES[name]()
+    bvh = build_bvh(mesh.local, "sweep")
+    leaf_order = mesh.local[bvh.tri_order]
+    packed = seed_layout.pack_leaf_triangles(mesh.local, bvh.tri_order).reshape(-1, 3, 4)
+    want = reference_collapse(np.ascontiguousarray(bvh.nodes), leaf_order).tobytes()
+    assert wide.collapse(np.ascontiguousarray(bvh.nodes), packed).rows.tobytes() == want
+
+
+@pytest.mark.parametrize("builder", ["sweep", "binned", "median"])
+@pytest.mark.parametrize("n, seed", [(20_000, 11), (60_000, 12)])
+def test_collapse_of_big_random_soups_matches_reference(n, seed, builder):
+    """Soups big enough for many chunks, deep trees and every block size."""
+    mesh = _mesh(_soup(n, seed))
+    bvh = build_bvh(mesh.local, builder)
+    nodes = np.ascontiguousarray(bvh.nodes)
+    packed = seed_layout.pack_leaf_triangles(mesh.local, bvh.tri_order).reshape(-1, 3, 4)
+    tree = wide.collapse(nodes, packed)
+    assert tree.rows.tobytes() == reference_collapse(nodes, mesh.local[bvh.tri_order]).tobytes()
+    assert tree.rows.ctypes.data % seed_layout.HOST_ALIGN == 0
+
+
+def test_leaf_albedo_in_small_chunks_matches_reference(small_chunks):
+    for mesh in (MESHES["materials"](), MESHES["soup-3000"]()):
+        order = np.random.default_rng(1).permutation(len(mesh.local))
+        assert render._leaf_albedo(mesh, order).tobytes() == reference_albedo(mesh, order).tobytes()
+
+
+def test_leaf_albedo_of_one_material_and_odd_indices_is_the_gather():
+    """The one-material fill is taken only when every index is 0; -1 (numpy's last
+    material) is gathered like before, an index past the materials fails like before."""
+    mesh = _mesh(_soup(50, 9), kds=((0.25, 0.5, 0.75),))
+    order = np.random.default_rng(2).permutation(50)
+    fill = render._leaf_albedo(mesh, order)
+    assert fill.tobytes() == reference_albedo(mesh, order).tobytes()
+    assert fill.ctypes.data % seed_layout.HOST_ALIGN == 0
+    mesh.material_index[[3, 17]] = -1
+    assert render._leaf_albedo(mesh, order).tobytes() == fill.tobytes()
+    mesh.material_index[5] = 1
+    with pytest.raises(IndexError):
+        render._leaf_albedo(mesh, order)
+
+
+@pytest.mark.parametrize("name", sorted(PAINTED))
+@pytest.mark.parametrize("chunks", ["whole", "small"])
+def test_surfaces_match_reference(name, chunks, monkeypatch):
+    if chunks == "small":
+        monkeypatch.setattr(surface, "SURFACE_CHUNK", 13)
+    meshes = PAINTED[name]()
+    orders = [np.random.default_rng(i).permutation(len(m.local)) for i, m in enumerate(meshes)]
+    got, want = surface.pack_surfaces(meshes, orders).arrays(), reference_surfaces(meshes, orders)
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        assert g.dtype == w.dtype and g.shape == w.shape and g.tobytes() == w.tobytes()
+        assert g.ctypes.data % seed_layout.HOST_ALIGN == 0  # used in place by the upload
+
+
+@pytest.mark.parametrize("name", sorted(PAINTED))
+def test_upload_of_painted_scenes_matches_reference(name, small_chunks):
+    meshes = PAINTED[name]()
+    scene = _check_upload(meshes, [build_bvh(m.local, "sweep") for m in meshes])
+    assert scene.textured == any(m.uv is not None and m.textures for m in meshes)
+
+
+def test_tri_order_is_the_bvhs_own_and_hits_are_int64():
+    """The upload keeps the builders' int32 tri_order (no int64 copy); closest_hit's input
+    triangles are int64 all the same, and other integer orders are taken as int64."""
+    mesh = MESHES["soup-3000"]()
+    bvh = build_bvh(mesh.local, "sweep")
+    assert render._leaf_order(bvh) is bvh.tri_order or bvh.tri_order.dtype != np.int32
+    scene = render.upload_scene(None, mesh, bvh, "wide")
+    origins = np.tile([[0.0, 0.0, 5.0]], (64, 1))
+    dirs = np.column_stack([np.linspace(-0.2, 0.2, 64), np.zeros(64), -np.ones(64)])
+    _, leaf, tri = render.closest_hit(scene, origins, dirs)
+    assert tri.dtype == np.int64 and np.all((tri == -1) == (leaf == render.NO_HIT))
+    hit = leaf != render.NO_HIT
+    assert hit.any() and np.array_equal(tri[hit], np.asarray(bvh.tri_order)[leaf[hit]])
+    for dtype in (np.uint32, np.int16, np.uint64):
+        other = SimpleNamespace(tri_order=np.arange(5, dtype=dtype))
+        assert render._leaf_order(other).dtype == np.int64
+
+
+def _shared(path):
+    from rayfarm.scene.mesh import load_mesh
+
+    return load_mesh(path)
+
+
+@pytest.mark.skipif(not SIBENIK.exists(), reason="needs /work/shared/scenes")
+def test_upload_sibenik_device_bytes_match_reference(small_chunks):
+    """Many materials (the albedo's gather), three textures and UVs (the surface buffers)."""
+    mesh = _shared(SIBENIK)
+    scene = _check_upload([mesh], [build_bvh(mesh.local, "sweep")])
+    assert scene.textured
+
+
+@pytest.mark.skipif(not CONFERENCE.exists(), reason="needs /work/shared/scenes")
+@pytest.mark.parametrize("builder", ["sweep", "binned"])
+def test_upload_conference_device_bytes_match_reference(builder):
+    mesh = _shared(CONFERENCE)
+    _check_upload([mesh], [build_bvh(mesh.local, builder)])
