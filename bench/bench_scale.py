@@ -195,12 +195,17 @@ def child_worker(args) -> dict:
 
 
 def _warm(queue) -> None:
-    """Compile the build and render programs on a tiny mesh, outside every timed stage."""
+    """Compile the build, tree-check and render programs on a small mesh, outside every
+    timed stage (8192 triangles: over validate.DEVICE_MIN_NODES, so the check's OpenCL
+    program is loaded here too, not in the first timed check)."""
     from rayfarm.bvh_cache.builders import build_bvh
+    from rayfarm.bvh_cache.validate import check_bvh
     from rayfarm.kernels.pipeline import prepare_scene
     from rayfarm.scene.mesh import Mesh
 
-    verts, faces = terrain(512)
+    verts, faces = terrain(8192)
+    bvh = build_bvh(verts[faces], "sweep")
+    check_bvh(bvh.nodes, bvh.tri_order, len(faces), verts[faces])
     mesh = Mesh.from_world(verts[faces])
     _first_tile(prepare_scene(queue, [mesh], lambda m: build_bvh(m.local, "sweep"), "sweep", 32, None, "wide"),
                 mesh.centre)
