@@ -146,6 +146,20 @@ inline void cand_take(cand_t *b, bool valid, double cost, int dist, int axis, in
     b->pos = take ? pos : b->pos;
 }
 
+// cand_take within one axis's sweep, which meets its planes in descending order:
+// the axis ties and each position is smaller than the best's, so `better` comes
+// down to the cost and then the distance (the first candidate beats the empty
+// best by its finite cost). The full compare chain, in both sweeps that take
+// this, was ~4 % of a Sibenik build.
+inline void cand_take_down(cand_t *b, bool valid, double cost, int dist, int axis, int pos)
+{
+    bool take = valid & ((cost < b->cost) | ((cost == b->cost) & (dist <= b->dist)));
+    b->cost = take ? cost : b->cost;
+    b->dist = take ? dist : b->dist;
+    b->axis = take ? axis : b->axis;
+    b->pos = take ? pos : b->pos;
+}
+
 inline void write_leaf(__global rf_node *nodes, __global int *tri_order, int ni, int s, ref_t r)
 {
     __global rf_node *nd = nodes + ni;
@@ -500,12 +514,6 @@ inline void bins_clear(bins_t *bins)
         for (int k = 0; k < RF_BINS; ++k) bins->count[a][k] = 0;
 }
 
-inline int bin_of(double c, double cmin, double scale)
-{
-    int b = (int)((c - cmin) * scale);
-    return b < RF_BINS - 1 ? b : RF_BINS - 1;
-}
-
 // Per axis, the bin scale (0 where all centroids share one coordinate: that axis
 // cannot be split).
 inline void bin_scales(double3 cmin, double3 cmax, double *scale)
@@ -535,24 +543,46 @@ inline void binned_bounds(__global const ref_t *refs, int s, int e, entry_t *en)
     en->known = 1;
 }
 
-// Bin every reference's box on every splittable axis.
-inline void binned_fill(bins_t *bins, __global const ref_t *refs, int s, int e,
-                        double3 cmin3, const double *scale)
+// A reference's bin on each axis, (int)((c - cmin) * scale) and at most
+// RF_BINS - 1 (reference.py's rule), on all three axes at once: the same IEEE
+// operations, in vectors.
+inline int3 ref_bins(ref_t r, double3 cmin3, double3 scale3)
+{
+    int3 k = convert_int3((ref_cent3(r) - cmin3) * scale3);
+    return k < RF_BINS - 1 ? k : (int3)(RF_BINS - 1);
+}
+
+// Grow a reference's bins. An axis that cannot be split has scale 0: all its
+// references land in bin 0, which binned_choose never reads, so no test here.
+inline void bins_add(bins_t *bins, ref_t r, int3 k)
+{
+    float8 tb = bin_box(r);
+    bin_grow(&bins->box[0][k.x], tb); bins->count[0][k.x] += 1;
+    bin_grow(&bins->box[1][k.y], tb); bins->count[1][k.y] += 1;
+    bin_grow(&bins->box[2][k.z], tb); bins->count[2][k.z] += 1;
+}
+
+// Bin every reference's box on every splittable axis, and keep its three bins
+// at its position in `kept` (4 bytes a position; RF_BINS <= 256): the partition
+// that follows reads each side from there (kept_bin) instead of working out the
+// bin again.
+inline void binned_fill(bins_t *bins, __global const ref_t *refs, __global uchar4 *kept,
+                        int s, int e, double3 cmin3, const double *scale)
 {
     bins_clear(bins);
     double3 scale3 = (double3)(scale[0], scale[1], scale[2]);
     for (int j = s; j < e; ++j) {
         ref_t r = refs[j];
-        float8 tb = bin_box(r);
-        // bin_of on all three axes at once: the same IEEE operations, in vectors
-        int3 k = convert_int3((ref_cent3(r) - cmin3) * scale3);
-        k = k < RF_BINS - 1 ? k : (int3)(RF_BINS - 1);
-        // an axis that cannot be split has scale 0: all its references land in
-        // bin 0, which binned_choose never reads, so no test here
-        bin_grow(&bins->box[0][k.x], tb); bins->count[0][k.x] += 1;
-        bin_grow(&bins->box[1][k.y], tb); bins->count[1][k.y] += 1;
-        bin_grow(&bins->box[2][k.z], tb); bins->count[2][k.z] += 1;
+        int3 k = ref_bins(r, cmin3, scale3);
+        bins_add(bins, r, k);
+        kept[j] = (uchar4)(convert_uchar3(k), 0);
     }
+}
+
+// The bin on `axis` that binned_fill kept for the reference at position p.
+inline int kept_bin(__global const uchar4 *kept, int p, int axis)
+{
+    return ((__global const uchar *)(kept + p))[axis];
 }
 
 // Cost the planes between bins; plane p puts bins [0, p) left. Returns the best
@@ -590,7 +620,7 @@ inline int binned_choose(const bins_t *bins, const double *scale, int n, int *ax
             bin_grow(&r, bins->box[a][full[q + 1]]);
             int nlp = left_count[q];
             double cost = left_area[q] * (double)nlp + box_area(box_of_bin(r)) * (double)(n - nlp);
-            cand_take(&best[a], true, cost, iabs(2 * nlp - n), a, full[q] + 1);
+            cand_take_down(&best[a], true, cost, iabs(2 * nlp - n), a, full[q] + 1);
         }
     }
     cand_take(&best[0], true, best[1].cost, best[1].dist, best[1].axis, best[1].pos);
@@ -606,32 +636,34 @@ inline int binned_choose(const bins_t *bins, const double *scale, int n, int *ax
 // would make it, bit for bit: where corners tie (-0.0 and 0.0) the last one in
 // that order wins. Left references are classified in their final order; right
 // ones in the reverse of it, so for them the earlier one wins (box_grow_first).
-inline int binned_partition(__global ref_t *refs, int s, int e, int axis, int plane,
-                            double cmin, double scale, entry_t *kids)
+//
+// A reference's side is its bin on the split axis as binned_fill kept it, at the
+// position p it had before the partition began: the reference at i came from i
+// after a left, and from the old j after a swap. A byte load and a compare put
+// the branch, mispredicted often (on a soup about as often as a coin), on a
+// short path, not behind the centroid's bin worked out again.
+inline int binned_partition(__global ref_t *refs, __global const uchar4 *kept, int s, int e,
+                            int axis, int plane, entry_t *kids)
 {
     double3 lmin = (double3)(INFINITY), lmax = (double3)(-INFINITY);
     double3 rmin = lmin, rmax = lmax;
     box_t lbox = box_empty(), rbox = box_empty();
-    int i = s, j = e - 1;
+    int i = s, j = e - 1, p = s;
     while (i <= j) {
         ref_t r = refs[i];
         double3 c = ref_cent3(r);
-        // the side from the split axis's floats alone (the same value as
-        // comp3(c, axis)): a shorter path to the branch, resolved sooner
-        __global const float *f = (__global const float *)(refs + i);
-        double ca = 0.5 * ((double)f[axis] + (double)f[4 + axis]);
-        if (bin_of(ca, cmin, scale) < plane) {
+        if (kept_bin(kept, p, axis) < plane) {
             box_grow(&lbox, ref_box(r));
             lmin = dvmin3(lmin, c);
             lmax = dvmax3(lmax, c);
-            ++i;
+            p = ++i;
         } else {
             box_grow_first(&rbox, ref_box(r));
             rmin = dvmin3(rmin, c);
             rmax = dvmax3(rmax, c);
             refs[i] = refs[j];
             refs[j] = r;
-            --j;
+            p = j--;
         }
     }
     kids[0].cmin = lmin; kids[0].cmax = lmax; kids[0].box = lbox;
@@ -639,8 +671,45 @@ inline int binned_partition(__global ref_t *refs, int s, int e, int axis, int pl
     return i - s;
 }
 
+// A box in double, for the small-range sweeps: its corners converted once per
+// reference instead of at every area. Converting a float to double is exact and
+// keeps the order (and the tie of -0.0 with 0.0), so a fold of dvmin3 / dvmax3
+// over converted corners is the converted fold of vmin3 / vmax3, and its area is
+// box_area's, bit for bit.
+typedef struct { double3 lo, hi; } dbox_t;
+
+inline dbox_t dbox_empty(void)
+{
+    dbox_t b;
+    b.lo = (double3)(INFINITY);
+    b.hi = (double3)(-INFINITY);
+    return b;
+}
+
+inline dbox_t ref_dbox(ref_t r)
+{
+    dbox_t b;
+    b.lo = (double3)((double)r.lo.x, (double)r.lo.y, (double)r.lo.z);
+    b.hi = (double3)((double)r.hi.x, (double)r.hi.y, (double)r.hi.z);
+    return b;
+}
+
+inline void dbox_grow(dbox_t *b, dbox_t o)
+{
+    b->lo = dvmin3(b->lo, o.lo);
+    b->hi = dvmax3(b->hi, o.hi);
+}
+
+// box_area's operations on a box already in double.
+inline double dbox_area(dbox_t b)
+{
+    double3 d = b.hi - b.lo;
+    double3 p = d * d.yzx;
+    return 2.0 * (p.x + p.y + p.z);
+}
+
 // A small range (2..RF_SMALL references) is built to the end in private memory,
-// by the same rules. bin_of never decreases as the centroid grows, so a list of
+// by the same rules. A bin never decreases as the centroid grows, so a list of
 // the node's references sorted by centroid on an axis is sorted by bin too: the
 // planes after the non-empty bins are where the bin changes along it, and their
 // prefix and suffix boxes and counts are the unions and counts binned_choose
@@ -653,6 +722,7 @@ inline int binned_partition(__global ref_t *refs, int s, int e, int axis, int pl
 // sides were mispredicted often enough to cost more than the work they skipped.
 typedef struct {
     ref_t r[RF_SMALL];          // by id: the range as loaded
+    dbox_t d[RF_SMALL];         // by id: the box in double, for the sweeps
     double3 c[RF_SMALL];        // centroids, by id
     double ca[3][RF_SMALL];     // the same, one array per axis, +inf past the range
     int4 bin[RF_SMALL];         // by id: its bins on the three axes in the current node
@@ -685,7 +755,7 @@ inline int small_choose(small_t *m, int s, int e, int *axis, box_t *node_box,
     *node_box = b;
     bin_scales(cmin3, cmax3, scale);
     double3 scale3 = (double3)(scale[0], scale[1], scale[2]);
-    for (int j = s; j < e; ++j) {  // bin_of on all three axes at once, as binned_fill
+    for (int j = s; j < e; ++j) {  // ref_bins's rule on all three axes at once
         int id = m->pos[j];
         int3 k = convert_int3((m->c[id] - cmin3) * scale3);
         m->bin[id] = (int4)(k < RF_BINS - 1 ? k : (int3)(RF_BINS - 1), 0);
@@ -695,24 +765,24 @@ inline int small_choose(small_t *m, int s, int e, int *axis, box_t *node_box,
     // The candidates are distinct (axis, plane) pairs and `better` is a total
     // order on them, so visiting the axes together picks the same plane.
     double left_area[3][RF_SMALL];
-    box_t l[3] = {box_empty(), box_empty(), box_empty()};
+    dbox_t l[3] = {dbox_empty(), dbox_empty(), dbox_empty()};
     for (int j = 0; j < n - 1; ++j)
 #pragma unroll
         for (int a = 0; a < 3; ++a) {
-            box_grow(&l[a], ref_box(m->r[m->ord[a][s + j]]));
-            left_area[a][j] = box_area(l[a]);
+            dbox_grow(&l[a], m->d[m->ord[a][s + j]]);
+            left_area[a][j] = dbox_area(l[a]);
         }
     cand_t best[3] = {cand_none(), cand_none(), cand_none()};  // one chain of selects per axis
-    box_t r[3] = {box_empty(), box_empty(), box_empty()};
+    dbox_t r[3] = {dbox_empty(), dbox_empty(), dbox_empty()};
     for (int j = n - 1; j >= 1; --j) {
         int dist = iabs(2 * j - n);
 #pragma unroll
         for (int a = 0; a < 3; ++a) {
-            box_grow(&r[a], ref_box(m->r[m->ord[a][s + j]]));
+            dbox_grow(&r[a], m->d[m->ord[a][s + j]]);
             // a candidate where the bin changes: the plane after bin `prev`
             int bin = comp4(m->bin[m->ord[a][s + j]], a), prev = comp4(m->bin[m->ord[a][s + j - 1]], a);
-            double cost = left_area[a][j - 1] * (double)j + box_area(r[a]) * (double)(n - j);
-            cand_take(&best[a], bin != prev, cost, dist, a, prev + 1);
+            double cost = left_area[a][j - 1] * (double)j + dbox_area(r[a]) * (double)(n - j);
+            cand_take_down(&best[a], bin != prev, cost, dist, a, prev + 1);
         }
     }
     cand_take(&best[0], true, best[1].cost, best[1].dist, best[1].axis, best[1].pos);
@@ -769,6 +839,7 @@ inline void build_small(__global const ref_t *refs, int4 task,
     }
     for (int j = 0; j < n0; ++j) {
         m.r[j] = refs[base + j];
+        m.d[j] = ref_dbox(m.r[j]);
         m.c[j] = ref_cent3(m.r[j]);
         m.ca[0][j] = m.c[j].x; m.ca[1][j] = m.c[j].y; m.ca[2][j] = m.c[j].z;
     }
@@ -808,7 +879,7 @@ inline void build_small(__global const ref_t *refs, int4 task,
             nl = n / 2;
             for (int j = s; j < s + nl; ++j) left |= 1u << m.pos[j];
         } else {
-            nl = 0;  // m.bin holds this node's bins: bin_of(c, cmin, scale) on the axis
+            nl = 0;  // m.bin holds this node's bins
             for (int j = s; j < e; ++j) {
                 int id = m.pos[j];
                 int side = comp4(m.bin[id], axis) < plane;
@@ -827,9 +898,9 @@ inline void build_small(__global const ref_t *refs, int4 task,
 }
 
 // One task of build_binned: the range `first`, built with its children below cutoff.
-inline void binned_task(__global ref_t *refs, __global rf_node *nodes, __global int *tri_order,
-                        int4 first, __global int4 *out_tasks, __global volatile int *out_count,
-                        int cutoff)
+inline void binned_task(__global ref_t *refs, __global uchar4 *kept, __global rf_node *nodes,
+                        __global int *tri_order, int4 first,
+                        __global int4 *out_tasks, __global volatile int *out_count, int cutoff)
 {
     entry_t stack[RF_STACK];
     int sp = 0;
@@ -851,7 +922,7 @@ inline void binned_task(__global ref_t *refs, __global rf_node *nodes, __global 
         if (!en.known) binned_bounds(refs, s, e, &en);
         double scale[3];
         bin_scales(en.cmin, en.cmax, scale);
-        binned_fill(&bins, refs, s, e, en.cmin, scale);
+        binned_fill(&bins, refs, kept, s, e, en.cmin, scale);
         int axis;
         int plane = binned_choose(&bins, scale, n, &axis);
         entry_t kids[2];
@@ -862,7 +933,7 @@ inline void binned_task(__global ref_t *refs, __global rf_node *nodes, __global 
             nl = n / 2;
             child_tasks(kids, task, nl);
         } else {
-            nl = binned_partition(refs, s, e, axis, plane, comp3(en.cmin, axis), scale[axis], kids);
+            nl = binned_partition(refs, kept, s, e, axis, plane, kids);
             child_tasks(kids, task, nl);
             kids[0].known = kids[1].known = 1;
         }
@@ -872,6 +943,7 @@ inline void binned_task(__global ref_t *refs, __global rf_node *nodes, __global 
 }
 
 __kernel void build_binned(__global ref_t *refs,           // n_tris, partitioned in place
+                           __global uchar4 *kept,          // n_tris: each one's bins (binned_fill)
                            __global rf_node *nodes,        // 2 n_tris - 1
                            __global int *tri_order,        // n_tris
                            __global const int4 *tasks,
@@ -881,7 +953,7 @@ __kernel void build_binned(__global ref_t *refs,           // n_tris, partitione
                            __global volatile int *next, int n_tasks)
 {
     for (int t = atomic_inc(next); t < n_tasks; t = atomic_inc(next))
-        binned_task(refs, nodes, tri_order, tasks[t], out_tasks, out_count, cutoff);
+        binned_task(refs, kept, nodes, tri_order, tasks[t], out_tasks, out_count, cutoff);
 }
 
 // ---------------------------------------------------------------------------
@@ -890,10 +962,12 @@ __kernel void build_binned(__global ref_t *refs,           // n_tris, partitione
 // A range too big for one core (builders.py decides which) is cut into chunks
 // of contiguous references (which work-items take one at a time, like a wave's
 // tasks) and split in four launches:
-// top_bin (each chunk's bins), top_choose (one work-item per range: the bins
-// merged in chunk order, the plane, the node), top_save (each chunk saves what
-// other chunks will need of it) and top_place (each chunk writes its slots of
-// the partitioned range in place, and the bounds of what it wrote). The result
+// top_bin (each chunk's bins, and each reference's bins kept, as binned_fill
+// keeps them), top_choose (one work-item per range: the bins merged in chunk
+// order, the plane, the node), top_save (each chunk saves what other chunks will
+// need of it) and top_place (each chunk writes its slots of the partitioned range
+// in place, and the bounds of what it wrote); the last two read each side from
+// the kept bins, by the reference's position before the partition. The result
 // is binned_partition's, bit for bit:
 //  * bins: a bin's box is a fold of bin_grow (the later operand wins a tie),
 //    which is associative, so chunk folds merged in chunk order give the serial
@@ -925,7 +999,6 @@ typedef char rf_check_bins_bytes[(sizeof(bins_t) == RF_BINS_BYTES) ? 1 : -1];
 // One range's split, as top_choose leaves it (builders.SPLIT_DTYPE).
 typedef struct {
     int nl, axis, plane, pad;  // plane 0: the middle split, no partition
-    double cmin, scale;        // the split axis's bin parameters
 } split_t;
 typedef char rf_check_split_bytes[(sizeof(split_t) == RF_SPLIT_BYTES) ? 1 : -1];
 
@@ -981,9 +1054,11 @@ inline void top_bounds_of(__global const part_t *parts, top_task_t t, entry_t *e
     en->known = 1;
 }
 
-inline bool split_left(ref_t r, split_t sp)
+// Is the reference at position p left of the split? Its bin on the split axis,
+// as top_bin kept it.
+inline bool kept_left(__global const uchar4 *kept, int p, split_t sp)
 {
-    return bin_of(ref_cent(r, sp.axis), sp.cmin, sp.scale) < sp.plane;
+    return kept_bin(kept, p, sp.axis) < sp.plane;
 }
 
 // The bounds of each chunk of the root, side 0 (the root has no split yet).
@@ -1006,9 +1081,9 @@ __kernel void top_bounds(__global const ref_t *refs, __global const top_chunk_t 
 }
 
 // Each chunk's bins, with its range's bin scales.
-inline void top_bin_chunk(int c, __global const ref_t *refs, __global const top_task_t *tasks,
-                          __global const top_chunk_t *chunks, __global const part_t *parts_in,
-                          __global bins_t *bins_out)
+inline void top_bin_chunk(int c, __global const ref_t *refs, __global uchar4 *kept,
+                          __global const top_task_t *tasks, __global const top_chunk_t *chunks,
+                          __global const part_t *parts_in, __global bins_t *bins_out)
 {
     top_chunk_t ch = chunks[c];
     entry_t en;
@@ -1016,17 +1091,17 @@ inline void top_bin_chunk(int c, __global const ref_t *refs, __global const top_
     double scale[3];
     bin_scales(en.cmin, en.cmax, scale);
     bins_t bins;
-    binned_fill(&bins, refs, ch.c0, ch.c1, en.cmin, scale);
+    binned_fill(&bins, refs, kept, ch.c0, ch.c1, en.cmin, scale);
     bins_out[c] = bins;
 }
 
-__kernel void top_bin(__global const ref_t *refs, __global const top_task_t *tasks,
+__kernel void top_bin(__global const ref_t *refs, __global uchar4 *kept, __global const top_task_t *tasks,
                       __global const top_chunk_t *chunks, __global const part_t *parts_in,
                       __global bins_t *bins_out,
                       __global volatile int *next, int n_chunks)
 {
     for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
-        top_bin_chunk(c, refs, tasks, chunks, parts_in, bins_out);
+        top_bin_chunk(c, refs, kept, tasks, chunks, parts_in, bins_out);
 }
 
 // One work-item per range: its bins merged in chunk order, its plane and its node.
@@ -1060,15 +1135,11 @@ __kernel void top_choose(__global const top_task_t *tasks, __global const part_t
         // identical centroids (no plane separates them): split in the middle
         sp.axis = 0;
         sp.nl = n / 2;
-        sp.cmin = 0.0;
-        sp.scale = 0.0;
     } else {
         int nl = 0;
         for (int k = 0; k < plane; ++k) nl += bins.count[axis][k];
         sp.axis = axis;
         sp.nl = nl;
-        sp.cmin = comp3(en.cmin, axis);
-        sp.scale = scale[axis];
     }
     write_inner(nodes, t.ni, n, en.box, sp.axis);
     splits[ti] = sp;
@@ -1078,7 +1149,8 @@ __kernel void top_choose(__global const top_task_t *tasks, __global const part_t
 // `saved`: its part of R from c0 up, its part of L from c1 - 1 down (both in
 // ascending position), counts[c] = (|R|, |L|) of the chunk; and the first
 // reference after it (edges[c]), which its last slot may take.
-inline void top_save_chunk(int c, __global const ref_t *refs, __global ref_t *saved, __global int *lists,
+inline void top_save_chunk(int c, __global const ref_t *refs, __global const uchar4 *kept,
+                           __global ref_t *saved, __global int *lists,
                            __global const top_task_t *tasks, __global const top_chunk_t *chunks,
                            __global const split_t *splits, __global int2 *counts, __global ref_t *edges)
 {
@@ -1092,7 +1164,7 @@ inline void top_save_chunk(int c, __global const ref_t *refs, __global ref_t *sa
     // counts say which of them it holds. Then the references themselves.
     int nr = 0, nlc = 0;
     for (int p = ch.c0; p < ch.c1; ++p) {
-        int left = split_left(refs[p], sp);
+        int left = kept_left(kept, p, sp);
         lists[ch.c0 + nr] = p;
         lists[ch.c1 - 1 - nlc] = p;
         nr += !left & (p <= m);
@@ -1104,20 +1176,22 @@ inline void top_save_chunk(int c, __global const ref_t *refs, __global ref_t *sa
     if (ch.c1 < t.e) edges[c] = refs[ch.c1];
 }
 
-__kernel void top_save(__global const ref_t *refs, __global ref_t *saved, __global int *lists,
+__kernel void top_save(__global const ref_t *refs, __global const uchar4 *kept,
+                       __global ref_t *saved, __global int *lists,
                        __global const top_task_t *tasks, __global const top_chunk_t *chunks,
                        __global const split_t *splits, __global int2 *counts, __global ref_t *edges,
                        __global volatile int *next, int n_chunks)
 {
     for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
-        top_save_chunk(c, refs, saved, lists, tasks, chunks, splits, counts, edges);
+        top_save_chunk(c, refs, kept, saved, lists, tasks, chunks, splits, counts, edges);
 }
 
 // Each chunk writes its slots of the partitioned range in place (the closed
 // form above; a slot is read only by its own chunk, before it is written, and
 // what other chunks need was saved), and the bounds of each side of them.
-inline void top_place_chunk(int c, __global ref_t *refs, __global const ref_t *saved,
-                            __global const top_task_t *tasks, __global const top_chunk_t *chunks,
+inline void top_place_chunk(int c, __global ref_t *refs, __global const uchar4 *kept,
+                            __global const ref_t *saved, __global const top_task_t *tasks,
+                            __global const top_chunk_t *chunks,
                             __global const split_t *splits, __global const int2 *counts,
                             __global const ref_t *edges, __global part_t *parts_out, int limit)
 {
@@ -1155,7 +1229,7 @@ inline void top_place_chunk(int c, __global ref_t *refs, __global const ref_t *s
     int end = min(ch.c1, m);
     for (int p = ch.c0; p < end; ++p) {
         ref_t x = refs[p];
-        if (!split_left(x, sp)) {
+        if (!kept_left(kept, p, sp)) {
             while (k >= lb[li] + nlc[li]) --li;
             x = saved[c1[li] - nlc[li] + (k - lb[li])];  // chunk li's L, k - lb[li] from the top
             refs[p] = x;
@@ -1168,14 +1242,14 @@ inline void top_place_chunk(int c, __global ref_t *refs, __global const ref_t *s
     int start = max(ch.c0, m);
     if (start < ch.c1) {
         // |L| in [m, start + 1): the chunks before this one, and x[start] itself
-        int seen = total_l - lb[me] - nlc[me] + (split_left(refs[start], sp) ? 1 : 0);
+        int seen = total_l - lb[me] - nlc[me] + (kept_left(kept, start, sp) ? 1 : 0);
         int ri = count - 1;
         for (int p = start; p < ch.c1; ++p) {
             int want = 0;  // an index into R, or -1 for x[p + 1] itself
             ref_t x;
             if (p < t.e - 1) {
                 x = p + 1 < ch.c1 ? refs[p + 1] : edges[c];
-                want = split_left(x, sp) ? total_l - seen++ : -1;
+                want = kept_left(kept, p + 1, sp) ? total_l - seen++ : -1;
             }
             if (want >= 0) {
                 while (want < rb[ri]) --ri;  // want only decreases along the chunk
@@ -1188,12 +1262,12 @@ inline void top_place_chunk(int c, __global ref_t *refs, __global const ref_t *s
     parts_out[c] = part;
 }
 
-__kernel void top_place(__global ref_t *refs, __global const ref_t *saved,
+__kernel void top_place(__global ref_t *refs, __global const uchar4 *kept, __global const ref_t *saved,
                         __global const top_task_t *tasks, __global const top_chunk_t *chunks,
                         __global const split_t *splits, __global const int2 *counts,
                         __global const ref_t *edges, __global part_t *parts_out, int limit,
                         __global volatile int *next, int n_chunks)
 {
     for (int c = atomic_inc(next); c < n_chunks; c = atomic_inc(next))
-        top_place_chunk(c, refs, saved, tasks, chunks, splits, counts, edges, parts_out, limit);
+        top_place_chunk(c, refs, kept, saved, tasks, chunks, splits, counts, edges, parts_out, limit);
 }

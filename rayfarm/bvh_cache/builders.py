@@ -52,7 +52,8 @@ partitions the other two, so every range stays sorted on every axis (O(n) per
 level). ``binned`` partitions one reference array in place, with the swap sequence
 of the seed's kernel (it decides the leaf order and the middle split of coincident
 centroids); the partition also yields each child's box and centroid bounds, so a
-child needs no bounds pass. Ranges of at most ``SMALL_RANGE`` triangles are built in
+child needs no bounds pass, and it reads each reference's side from the bins the
+node's binning kept for it (4 bytes a reference). Ranges of at most ``SMALL_RANGE`` triangles are built in
 private memory, and a node of two triangles is written by its rule at once.
 
 Node boxes are the exact float32 unions, folded in the order the seed's kernels
@@ -214,17 +215,35 @@ def _make_program(bins: int):
         + f"#define RF_TOP_CHUNK_BYTES {4 * len(TOP_CHUNK_FIELDS)}\n"
         + _SOURCE.read_text()
     )
-    return device, build_program(device, source)
+    # arg info: _kernel reads which arguments are scalars
+    return device, build_program(device, source, options=("-cl-kernel-arg-info",))
 
 
 def _kernel(program, name):
-    """The kernel object for ``name``, made once per program."""
+    """The kernel object for ``name``, made once per program, with its scalar
+    arguments' types declared: pyopencl then packs a scalar in about a microsecond,
+    where working out an untyped one's type took ~15 us (~0.5 ms a Sibenik build)."""
     import pyopencl as cl
 
     key = (id(program), name)
     if key not in _kernels:
-        _kernels[key] = (program, cl.Kernel(program, name))  # keep program alive with it
+        kernel = cl.Kernel(program, name)
+        kernel.set_scalar_arg_dtypes([_arg_dtype(kernel, i) for i in range(kernel.num_args)])
+        _kernels[key] = (program, kernel)  # keep program alive with it
     return _kernels[key][1]
+
+
+def _arg_dtype(kernel, i: int):
+    """None for a buffer argument, int32 for a scalar: every scalar of build.cl is an int."""
+    import pyopencl as cl
+
+    info = cl.kernel_arg_info
+    if kernel.get_arg_info(i, info.ADDRESS_QUALIFIER) != cl.kernel_arg_address_qualifier.PRIVATE:
+        return None
+    type_name = kernel.get_arg_info(i, info.TYPE_NAME)
+    if type_name != "int":
+        raise DeviceError(f"build kernel {kernel.function_name} argument {i} is a {type_name}, not an int")
+    return np.int32
 
 
 def _pull(queue, kernel, count: int, *args):
@@ -241,7 +260,7 @@ def _pull(queue, kernel, count: int, *args):
     mf = cl.mem_flags
     counter = cl.Buffer(queue.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=np.zeros(1, dtype=np.int32))
     items = PULL_ITEMS * queue.device.max_compute_units
-    return kernel(queue, (items,), (1,), *args, counter, np.int32(count))
+    return kernel(queue, (items,), (1,), *args, counter, int(count))
 
 
 def _run_waves(queue, kernel, fixed_args, tasks, cutoff, balance=WAVE_BALANCE):
@@ -257,25 +276,34 @@ def _run_waves(queue, kernel, fixed_args, tasks, cutoff, balance=WAVE_BALANCE):
     ctx = queue.context
     mf = cl.mem_flags
     cores = queue.device.max_compute_units
-    count = np.zeros(1, dtype=np.int32)
-    zero = np.zeros(1, dtype=np.int32)
-    count_buf = cl.Buffer(ctx, mf.READ_WRITE, 4)
     waves = 0
     while len(tasks):
         waves += 1
         task_buf = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=tasks)
-        out = np.empty((2 * len(tasks), 4), dtype=np.int32)
-        out_buf = cl.Buffer(ctx, mf.READ_WRITE, out.nbytes)
-        cl.enqueue_copy(queue, count_buf, zero, is_blocking=False)  # zero outlives the wave
+        out, whole, count_buf, out_buf = _wave_output(queue, 2 * len(tasks))
         scalars = list(fixed_args[1])
-        scalars[1] = np.int32(_wave_cutoff(tasks, cutoff, cores, balance))
+        scalars[1] = _wave_cutoff(tasks, cutoff, cores, balance)
         _pull(queue, kernel, len(tasks), *fixed_args[0], task_buf, out_buf, count_buf, *scalars)
-        cl.enqueue_copy(queue, count, count_buf, is_blocking=False)
-        cl.enqueue_copy(queue, out, out_buf)  # in order: count is read once this returns
+        cl.enqueue_copy(queue, out, whole)  # the count and the tasks in one read
+        count, emitted = int(out[0]), out[-8 * len(tasks):].reshape(-1, 4)
         # order of the next wave is irrelevant to the result (disjoint ranges); sort
         # anyway so big tasks start first and the launch is reproducible
-        tasks = _by_size(out[: int(count[0])])
+        tasks = _by_size(emitted[:count])
     return waves
+
+
+def _wave_output(queue, rows: int):
+    """Where a wave's kernel emits the next wave: (host array, its buffer, count
+    buffer, task buffer). The last two are regions of the first, which starts
+    zeroed: the count, then room for ``rows`` int4 tasks at the device's sub-buffer
+    alignment. So one read brings both back and no command zeroes the count (each
+    command costs ~30 us of PoCL's time between two waves)."""
+    import pyopencl as cl
+
+    skip = queue.device.mem_base_addr_align // 8  # bytes
+    out = np.zeros(skip // 4 + 4 * rows, dtype=np.int32)
+    whole = cl.Buffer(queue.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=out)
+    return out, whole, whole.get_sub_region(0, 4), whole.get_sub_region(skip, 16 * rows)
 
 
 def _wave_cutoff(tasks: np.ndarray, cutoff: int, cores: int, balance: int = WAVE_BALANCE) -> int:
@@ -309,8 +337,7 @@ assert REF_DTYPE.itemsize == 32
 # top_choose leaves it (``split_t``); a chunk's bounds (``part_t``, never read
 # here); a range and a chunk as the host hands them over (``top_task_t``,
 # ``top_chunk_t``).
-SPLIT_DTYPE = np.dtype([("nl", "<i4"), ("axis", "<i4"), ("plane", "<i4"), ("pad", "<i4"),
-                        ("cmin", "<f8"), ("scale", "<f8")])
+SPLIT_DTYPE = np.dtype([("nl", "<i4"), ("axis", "<i4"), ("plane", "<i4"), ("pad", "<i4")])
 PART_BYTES = 192
 TOP_TASK_FIELDS = ("s", "e", "ni", "chunk_first", "chunk_count", "part_first", "part_count", "side")
 TOP_CHUNK_FIELDS = ("c0", "c1", "task", "pad")
@@ -332,7 +359,13 @@ def _build_cl_boxes(lo: np.ndarray, hi: np.ndarray, builder: str, bins: int):
 
 
 def _refs_from_triangles(ctx, tris: np.ndarray):
-    """The reference buffer, made on the device (``make_refs``) from the triangles in place."""
+    """The reference buffer, made on the device (``make_refs``) from the triangles in place.
+
+    Returns once ``make_refs`` is enqueued, not run, so the host sets up the top
+    rounds meanwhile (on Sibenik the device's gap before their first kernel fell from
+    ~0.35 to ~0.07 ms). ``tris`` must stay alive and unchanged until the queue is
+    finished: the build finishes it before it returns.
+    """
     import pyopencl as cl
 
     queue, program, mf = ctx
@@ -343,8 +376,7 @@ def _refs_from_triangles(ctx, tris: np.ndarray):
     tri_buf = cl.Buffer(queue.context, mf.READ_ONLY | (mf.USE_HOST_PTR if in_place else mf.COPY_HOST_PTR), hostbuf=tris)
     refs = cl.Buffer(queue.context, mf.READ_WRITE, n * REF_DTYPE.itemsize)
     _kernel(program, "make_refs")(queue, (n,), None, tri_buf, refs)
-    queue.finish()  # tris is the caller's array: done with it before returning
-    tri_buf.release()
+    tri_buf.release()  # OpenCL keeps the buffer until make_refs has run
     return refs
 
 
@@ -368,7 +400,7 @@ def _sorted_refs(ctx, refs, n: int):
     out = cl.Buffer(c, mf.READ_WRITE, 3 * n * REF_DTYPE.itemsize)
     keys = cl.Buffer(c, mf.READ_WRITE, 3 * 2 * n * 8)
     vals = cl.Buffer(c, mf.READ_WRITE, 3 * 2 * n * 4)
-    _kernel(program, "sort_refs")(queue, (3,), (1,), refs, out, keys, vals, np.int32(n))
+    _kernel(program, "sort_refs")(queue, (3,), (1,), refs, out, keys, vals, n)
     for b in (keys, vals, refs):  # freed once the sort is done (an in-order queue)
         b.release()
     return out
@@ -378,14 +410,15 @@ def _build_cl_from(make_refs, n: int, builder: str, bins: int):
     """Run one builder's kernels over the references ``make_refs`` puts on the device:
     (nodes, tri_order, waves).
 
-    Memory: the device buffers are the references (32 B a primitive for ``binned``;
+    Memory: the device buffers are the references (for ``binned`` 32 B a primitive and
+    4 B of its bins;
     for ``sweep`` and ``median`` 3 x 32 B sorted, 32 B of partition space and 8 B of
     sweep areas, and while sorting the unsorted 32 B and 72 B of keys and indices),
     and the nodes and leaf order, which the kernels write straight into the returned
     host arrays (PoCL's device memory is host memory), so nothing is copied back.
     Peak above the input, nodes included, at 4M triangles: ``sweep`` ~185 B a
     triangle (the index-array build took ~125 B: streaming costs memory), ``binned``
-    ~80 B (~120 B), plus 36 B for its top rounds (room to save a reference and its
+    ~84 B (~120 B), plus 36 B for its top rounds (room to save a reference and its
     position for every triangle) from ``TOP_MIN`` triangles up.
     """
     import pyopencl as cl
@@ -403,17 +436,18 @@ def _build_cl_from(make_refs, n: int, builder: str, bins: int):
     order_buf = cl.Buffer(queue.context, mf.WRITE_ONLY | mf.USE_HOST_PTR, hostbuf=tri_order)
     first, balance = np.array([[0, n, 0, 0]], dtype=np.int32), WAVE_BALANCE
     if builder == "binned":
-        inputs = [refs]
+        kept = cl.Buffer(queue.context, mf.READ_WRITE, 4 * n)  # each reference's bins, by binned_fill
+        inputs = [refs, kept]
         kernel = _kernel(program, "build_binned")
-        fixed = ([refs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n))])
-        first, balance = _split_top(ctx, refs, nodes_buf, n, bins), BINNED_WAVE_BALANCE
+        fixed = ([*inputs, nodes_buf, order_buf], [n, _cutoff(n)])
+        first, balance = _split_top(ctx, refs, kept, nodes_buf, n, bins), BINNED_WAVE_BALANCE
     else:
         refs = _sorted_refs(ctx, refs, n)
         inputs = [refs, cl.Buffer(queue.context, mf.READ_WRITE, n * REF_DTYPE.itemsize),
                   cl.Buffer(queue.context, mf.READ_WRITE, 8 * n)]
         kernel = _kernel(program, "build_sorted")
         mode = 1 if builder == "median" else 0
-        fixed = ([*inputs, nodes_buf, order_buf], [np.int32(n), np.int32(_cutoff(n)), np.int32(mode)])
+        fixed = ([*inputs, nodes_buf, order_buf], [n, _cutoff(n), mode])
     waves = _run_waves(queue, kernel, fixed, first, _cutoff(n), balance)
     queue.finish()
     del fixed, refs
@@ -463,11 +497,11 @@ class _TopRounds:
 
     KERNELS = ("top_bounds", "top_bin", "top_choose", "top_save", "top_place")
 
-    def __init__(self, ctx, refs, nodes_buf, n: int, bins: int):
+    def __init__(self, ctx, refs, kept, nodes_buf, n: int, bins: int):
         import pyopencl as cl
 
         self.queue, program, self.mf = ctx
-        self.cl, self.refs, self.nodes_buf, self.bins = cl, refs, nodes_buf, bins
+        self.cl, self.refs, self.kept, self.nodes_buf, self.bins = cl, refs, kept, nodes_buf, bins
         self.k = {name: _kernel(program, name) for name in self.KERNELS}
         self.saved = self._scratch(n * REF_DTYPE.itemsize)
         self.lists = self._scratch(n * 4)
@@ -495,18 +529,18 @@ class _TopRounds:
         split_buf = self._scratch(splits.nbytes)
         counts, edges = self._scratch(nc * 8), self._scratch(nc * REF_DTYPE.itemsize)
         parts_out = self._scratch(nc * PART_BYTES)
-        _pull(q, self.k["top_bin"], nc, self.refs, task_buf, chunk_buf, parts, bins)
+        _pull(q, self.k["top_bin"], nc, self.refs, self.kept, task_buf, chunk_buf, parts, bins)
         self.k["top_choose"](q, (nt,), (1,), task_buf, parts, bins, split_buf, self.nodes_buf)
         read = self.cl.enqueue_copy(q, splits, split_buf, is_blocking=False)
-        _pull(q, self.k["top_save"], nc, self.refs, self.saved, self.lists, task_buf, chunk_buf, split_buf,
+        _pull(q, self.k["top_save"], nc, self.refs, self.kept, self.saved, self.lists, task_buf, chunk_buf, split_buf,
               counts, edges)
-        _pull(q, self.k["top_place"], nc, self.refs, self.saved, task_buf, chunk_buf, split_buf, counts, edges,
-              parts_out, np.int32(limit))
+        _pull(q, self.k["top_place"], nc, self.refs, self.kept, self.saved, task_buf, chunk_buf, split_buf, counts,
+              edges, parts_out, limit)
         read.wait()
         return splits["nl"].tolist(), parts_out
 
 
-def _split_top(ctx, refs, nodes_buf, n: int, bins: int) -> np.ndarray:
+def _split_top(ctx, refs, kept, nodes_buf, n: int, bins: int) -> np.ndarray:
     """Split binned's ranges that are too big for one core, each by many work-items
     (the top_* kernels), writing their nodes; returns the ranges left as the first
     wave's tasks (int32 (k, 4), biggest first).
@@ -518,7 +552,7 @@ def _split_top(ctx, refs, nodes_buf, n: int, bins: int) -> np.ndarray:
     limit = _top_limit(n, cores)
     if n < limit:
         return np.array([[0, n, 0, 0]], dtype=np.int32)
-    rounds = _TopRounds(ctx, refs, nodes_buf, n, bins)
+    rounds = _TopRounds(ctx, refs, kept, nodes_buf, n, bins)
     ranges, rest, parts = [(0, n, 0, 0, 0, 0)], [], None
     while ranges:
         tasks, chunks = _top_tables(ranges, cores)

@@ -8,6 +8,9 @@
 * node boxes with signed zeros: a corner where -0.0 and 0.0 tie gets the bits the
   fold over the node's order gives, as before the fast paths existed;
 * the wave schedule's cutoff;
+* binned's split ties: evenly spaced equal triangles, where many planes cost the
+  same and the tie-break (distance from the middle, then the first plane) decides;
+* the kernels' scalar arguments, declared as ints from the program's argument info;
 * binned's top rounds (a range split by one work-item per chunk of it), against the
   reference and against the same build with no top rounds, on ranges cut into many
   chunks, with ties, signed zeros and coincident centroids.
@@ -20,6 +23,7 @@ from rayfarm.bvh_cache import builders
 from rayfarm.bvh_cache.builders import SMALL_RANGE, build_bvh
 from rayfarm.bvh_cache.reference import reference_build
 from rayfarm.bvh_cache.sah import box_centroids, triangle_boxes
+from rayfarm.errors import DeviceError
 from tests.bvh_cache.bvh_checks import check_structure, identical_centroid_triangles, random_soup
 
 SIZES = sorted({2, 3, 4, 5, SMALL_RANGE - 1, SMALL_RANGE, SMALL_RANGE + 1, 2 * SMALL_RANGE + 1, 100})
@@ -156,6 +160,44 @@ def test_wave_cutoff_builds_to_the_end_only_when_balanced():
     lopsided = np.array([[0, 1000, 0, 0], [1000, 1100, 0, 0]], np.int32)
     assert builders._wave_cutoff(lopsided, 2048, cores=2) == 2048
     assert builders._wave_cutoff(tasks[:1], 2048, cores=2) == 2048  # one task: keep splitting
+
+
+def evenly_spaced_triangles(n, grid):
+    """n equal triangles at unit steps along x, or on a square grid in x and y."""
+    base = np.array([[0, 0, 0], [0.5, 0, 0], [0, 0.5, 0.5]], np.float32)
+    k = np.arange(n)
+    side = int(np.ceil(np.sqrt(n))) if grid else n
+    steps = np.stack([k % side, k // side, np.zeros_like(k)], axis=1)
+    return (base[None] + steps[:, None, :]).astype(np.float32)
+
+
+@pytest.mark.parametrize("bins", [2, 7, 32])
+@pytest.mark.parametrize("n", [17, 33, 100, 257, 1000])
+def test_evenly_spaced_ties_take_the_reference_plane(bins, n):
+    """Mirror-image planes cost the same and lie as far from the middle: the
+    smaller one wins, on the sweeps over bins and over small ranges alike."""
+    for grid in (False, True):
+        tris = evenly_spaced_triangles(n, grid)
+        bvh = build_bvh(tris, "binned", bins=bins)
+        nodes, order = reference_build(tris, "binned", bins=bins)
+        assert np.array_equal(bvh.tri_order, order), grid
+        assert np.array_equal(bvh.nodes, nodes), grid
+
+
+def test_scalar_arguments_are_declared_ints_and_nothing_else():
+    import pyopencl as cl
+
+    from rayfarm.kernels.device import build_program
+
+    device, program = builders._program(builders.DEFAULT_BINS)
+    kernel = builders._kernel(program, "build_binned")
+    scalars = [i for i in range(kernel.num_args) if builders._arg_dtype(kernel, i) is not None]
+    assert scalars == [7, 8, 10]  # n_tris, cutoff, n_tasks
+    source = "__kernel void probe(__global int *out, float x) { out[0] = (int)x; }"
+    probe = cl.Kernel(build_program(device, source, options=("-cl-kernel-arg-info",)), "probe")
+    assert builders._arg_dtype(probe, 0) is None
+    with pytest.raises(DeviceError, match="float, not an int"):
+        builders._arg_dtype(probe, 1)
 
 
 # ------------------------------------------------------------- binned's top rounds
