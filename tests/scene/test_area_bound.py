@@ -114,17 +114,23 @@ def test_exactly_collinear_and_point_triangles_are_never_kept():
     assert not kept_by_test(local, abc).any()
 
 
-def test_the_chunked_pass_is_the_reference(monkeypatch):
-    """mesh._triangle_pass (the test, then the rule on the rest) against the plain rule
-    and hashes, over several chunks of the slivers."""
-    monkeypatch.setattr(mesh_module, "CHUNK_TRIANGLES", 4096)
-    t = np.concatenate([slivers(5_000, 7, 1e-3, 1e5, -11), slivers(5_000, 8, 1, 0, -7)])
+def triangle_pass_of(t):
+    """``(part, float32 local positions, mesh._triangle_pass's (local, zero, hashes))`` of
+    float64 triangles ``t``, each corner its own position, as load_mesh runs the pass."""
     part = mesh_module.parts.MeshPart(t.reshape(-1, 3), np.arange(3 * len(t)).reshape(-1, 3),
                                       np.zeros(len(t), np.int32), [])
     lo, hi = mesh_module._check_finite("p", part)
     centre = mesh_module._centre(lo, hi)
     positions32 = mesh_module._local_positions(part, centre)
-    local, zero, hashes = mesh_module._triangle_pass(part, positions32, lo, hi, centre)
+    return part, positions32, mesh_module._triangle_pass(part, positions32, lo, hi, centre)
+
+
+def test_the_chunked_pass_is_the_reference(monkeypatch):
+    """mesh._triangle_pass (the test, then the rule on the rest) against the plain rule
+    and hashes, over several chunks of the slivers."""
+    monkeypatch.setattr(mesh_module, "CHUNK_TRIANGLES", 4096)
+    t = np.concatenate([slivers(5_000, 7, 1e-3, 1e5, -11), slivers(5_000, 8, 1, 0, -7)])
+    part, positions32, (local, zero, hashes) = triangle_pass_of(t)
     assert local.tobytes() == np.take(positions32, part.corners, axis=0).tobytes()
     np.testing.assert_array_equal(zero, reference_zero_area(t, local))
     np.testing.assert_array_equal(hashes, mesh_module._indexed_hashes(positions32, part.corners))
@@ -139,10 +145,5 @@ def test_no_test_where_subnormals_would_be_flushed(monkeypatch):
     monkeypatch.setattr(area_bound, "_subnormals_flushed", lambda: True)
     assert area_bound.bounds(np.full(3, -1.0), np.full(3, 1.0), (0.0, 0.0, 0.0)) is None
     t = slivers(3_000, 9, 1, 0, -7)
-    part = mesh_module.parts.MeshPart(t.reshape(-1, 3), np.arange(3 * len(t)).reshape(-1, 3),
-                                      np.zeros(len(t), np.int32), [])
-    lo, hi = mesh_module._check_finite("p", part)
-    centre = mesh_module._centre(lo, hi)
-    positions32 = mesh_module._local_positions(part, centre)
-    local, zero, _ = mesh_module._triangle_pass(part, positions32, lo, hi, centre)
+    _, _, (local, zero, _) = triangle_pass_of(t)
     np.testing.assert_array_equal(zero, reference_zero_area(t, local))
