@@ -23,7 +23,7 @@ file, so OBJ behaviour never depends on the library.
 Two readers, one meaning:
 
 * **The bulk reader** (:func:`_read_bulk`) reads the file once and never loops over
-  lines in Python: numpy finds the line starts and classifies each line by its first
+  lines in Python: numpy finds the line ends and classifies each line by its first
   bytes. The two layouts of big files, ``v`` lines of fixed-point decimals such as
   ``%.6f`` and ``f a b c`` triangles, are read a piece of lines at a time, each number
   from the 8-byte word its digits end in (:func:`_short_fixed_point`,
@@ -179,9 +179,26 @@ class _Lines:
     """Where each line of the file is and what it is."""
 
     data: bytes  # the whole file
-    starts: np.ndarray  # int64: first byte of each line
-    ends: np.ndarray  # int64: its "\n" (or the end of the file)
+    ends: np.ndarray  # _offset_dtype: each line's "\n" (or the end of the file)
     kind: np.ndarray  # uint8: _OTHER, _SKIP, _V, _VT or _F
+
+    # No array of line starts: each is one past the line before's end, and the readers
+    # take only the starts they use (a 4M-triangle file's were 48 MB of fresh memory).
+
+    @property
+    def starts(self) -> np.ndarray:
+        """The first byte of every line, as ``ends`` (a new array)."""
+        return self.starts_of(0, len(self.ends))
+
+    def starts_of(self, first: int, stop: int) -> np.ndarray:
+        """The first byte of each of the lines ``first`` to ``stop - 1``, as ``ends``."""
+        if first > 0 or stop == 0:
+            return self.ends[first - 1:stop - 1] + 1
+        return np.concatenate([np.zeros(1, self.ends.dtype), self.ends[:stop - 1] + 1])
+
+    def starts_at(self, which: np.ndarray) -> np.ndarray:
+        """The first byte of each line in ``which`` (line numbers, 0-based), as ``ends``."""
+        return np.where(which > 0, self.ends[which - 1] + 1, 0)
 
 
 def _read_bulk(path, data) -> _Faces:
@@ -249,27 +266,31 @@ def _byte_classes(data) -> tuple:
 
 
 def _lines(data) -> _Lines:
-    """Line starts, ends and kinds, from the bytes at each line's start."""
+    """Line ends and kinds, the kinds from the bytes at each line's start."""
     buf = np.frombuffer(data, np.uint8)
     steps = range(0, len(buf), PASS_STEP)
     # counted first, so that the ends are written once into their array (a list of
     # pieces and their concatenation were twice the memory, 8 bytes a line each)
     counts = [int(np.count_nonzero(buf[i:i + PASS_STEP] == ord("\n"))) for i in steps]
     unterminated = bool(data) and data[-1:] != b"\n"
-    ends = np.empty(sum(counts) + unterminated, np.int64)
+    ends = np.empty(sum(counts) + unterminated, _offset_dtype(len(data)))
     at = 0
     for i, count in zip(steps, counts):
         ends[at:at + count] = np.flatnonzero(buf[i:i + PASS_STEP] == ord("\n")) + i
         at += count
     if unterminated:
         ends[-1] = len(data)
-    starts = np.empty_like(ends)
-    starts[:1] = 0
-    starts[1:] = ends[:-1] + 1
-    kind = np.empty(len(starts), np.uint8)
-    for i in range(0, len(starts), LINE_STEP):
-        kind[i:i + LINE_STEP] = _kinds(buf, starts[i:i + LINE_STEP])
-    return _Lines(data, starts, ends, kind)
+    lines = _Lines(data, ends, np.empty(len(ends), np.uint8))
+    for i in range(0, len(ends), LINE_STEP):
+        lines.kind[i:i + LINE_STEP] = _kinds(buf, lines.starts_of(i, min(i + LINE_STEP, len(ends))))
+    return lines
+
+
+def _offset_dtype(size: int):
+    """The dtype of the line ends of a file of ``size`` bytes: int32 below 2 GB (half the
+    fresh memory of int64, 24 MB of a 4M-triangle file), with room for the ``+ 1`` of
+    a line start and the small offsets of a piece (:func:`_pieces`) without overflow."""
+    return np.int32 if size < 2**31 - 2**20 else np.int64
 
 
 def _kinds(buf: np.ndarray, starts: np.ndarray) -> np.ndarray:
@@ -312,7 +333,7 @@ def _statements(lines: _Lines, encoding: str) -> tuple:
     reads them; any other statement there is :class:`_NotBulk`."""
     names, slot_of, used_at, slots, mtllibs = [], {}, [], [], []
     for i in np.flatnonzero(lines.kind == _OTHER).tolist():
-        parts = lines.data[lines.starts[i]:lines.ends[i]].decode(encoding).split()
+        parts = lines.data[int(lines.starts_at(i)):lines.ends[i]].decode(encoding).split()
         if not parts or parts[0][0] == "#":
             continue
         key = parts[0]
@@ -347,8 +368,8 @@ def _block(lines: _Lines, kind: int) -> tuple:
         return b"", which
     cut = np.flatnonzero(np.diff(which) != 1) + 1
     first, last = which[np.r_[0, cut]], which[np.r_[cut - 1, len(which) - 1]]
-    view = memoryview(lines.data)
-    return b"".join([view[a:b] for a, b in zip(lines.starts[first].tolist(), (lines.ends[last] + 1).tolist())]), which
+    view, begins, ends = memoryview(lines.data), lines.starts_at(first).tolist(), (lines.ends[last] + 1).tolist()
+    return b"".join([view[a:b] for a, b in zip(begins, ends)]), which
 
 
 def _check_keywords(block: bytes, keyword: bytes, n: int) -> None:
@@ -380,7 +401,7 @@ def _vertex_lines(lines: _Lines) -> np.ndarray:
     if not len(which):
         return np.zeros((0, 3))
     _check_keywords(block, b"v", len(which))
-    length = lines.ends[which] - lines.starts[which]
+    length = lines.ends[which] - lines.starts_at(which)
     start = np.cumsum(length + 1) - (length + 1)  # each line's start in the block
     positions = _fixed_point(block, start, start + length)
     if positions is None:
@@ -636,14 +657,16 @@ def _pieces(lines: _Lines, kind: int):
     for run_start, run_end in _runs(lines.kind == kind):
         for first in range(run_start, run_end, PIECE_LINES):
             last = min(first + PIECE_LINES, run_end) - 1
-            begin, end = int(lines.starts[first]), min(int(lines.ends[last]) + 1, len(lines.data))
+            starts = lines.starts_of(first, last + 1)
+            begin, end = int(starts[0]), min(int(lines.ends[last]) + 1, len(lines.data))
             size = end - begin
             if len(scratch) < size + 2 * _PAD:
                 scratch = np.empty(size + 2 * _PAD + (size >> 3), np.uint8)
             u = scratch[:size + 2 * _PAD]
             u[:_PAD] = u[_PAD + size:] = ord(" ")
             u[_PAD:_PAD + size] = np.frombuffer(lines.data, np.uint8, size, begin)
-            yield u, lines.starts[first:last + 1] - (begin - _PAD)
+            starts -= begin - _PAD
+            yield u, starts
 
 
 def _runs(mask: np.ndarray) -> list:

@@ -99,3 +99,24 @@ def test_per_face_of_one_slot_is_a_fresh_writable_array():
     per_face = obj._per_face(np.array([0, 5], np.int32), np.broadcast_to(np.int64(0), 4))
     assert per_face.tolist() == [0] * 4 and per_face.flags.writeable
     assert obj._per_face(np.array([4, 5], np.int32), np.array([1, 0, 1])).tolist() == [5, 4, 5]
+
+
+def test_line_starts_of_and_at_are_the_starts():
+    """The starts the readers take a few at a time are those of the whole file."""
+    data = b"v 1 2 3\n\nf 1 2 3\r\n# x\nusemtl m\nf 1 2 3"
+    lines = obj._lines(data)
+    starts = lines.starts.tolist()
+    assert starts == [0, 8, 9, 18, 22, 31]
+    for first in range(len(starts) + 1):
+        for stop in range(first, len(starts) + 1):
+            assert lines.starts_of(first, stop).tolist() == starts[first:stop]
+    which = np.array([5, 0, 2, 2])
+    assert lines.starts_at(which).tolist() == [starts[i] for i in which]
+    assert all(int(lines.starts_at(i)) == s for i, s in enumerate(starts))
+
+
+def test_line_offsets_fit_their_dtype():
+    """int32 line ends only where every end, start and piece offset fits."""
+    assert obj._offset_dtype(160_000_000) == np.int32
+    assert obj._offset_dtype(2**31 - 2**20) == np.int64
+    assert obj._offset_dtype(2**33) == np.int64
