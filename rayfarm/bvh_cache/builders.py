@@ -429,6 +429,19 @@ def _build_cl_from(make_refs, n: int, builder: str, bins: int):
     queue = get_queue(device)
     mf = cl.mem_flags
     ctx = (queue, program, mf)
+    try:
+        return _run_build(ctx, make_refs, n, builder, bins)
+    finally:
+        # nothing may still read the caller's triangles (make_refs is not waited for) or
+        # write the returned arrays once this returns, an error on the way included
+        queue.finish()
+
+
+def _run_build(ctx, make_refs, n: int, builder: str, bins: int):
+    """:func:`_build_cl_from`'s body, on ``ctx`` = (queue, program, mem_flags)."""
+    import pyopencl as cl
+
+    queue, program, mf = ctx
     refs = make_refs(ctx)
     nodes = np.empty(max(2 * n - 1, 0), dtype=NODE_DTYPE)
     tri_order = np.empty(n, dtype=np.int32)

@@ -386,7 +386,8 @@ class BVHCache:
         except CacheIntegrityError as exc:
             self._reject(key, found.tier, exc, discarded)
             return None
-        if found.tier == "disk" and found.private and depth is None and self.sealer.usable():
+        if (found.tier == "disk" and found.private and depth is None and not self.sealer.newer(found.seal)
+                and self.sealer.usable()):
             self._store_disk(key, bvh, found.data)
         return bvh
 

@@ -8,7 +8,7 @@ checked, and only for those.
 
 A sealed entry file is the entry blob followed by :data:`SEAL_BYTES`::
 
-    SEAL_MAGIC (8 bytes) | depth (u32 LE) | HMAC-SHA256 (32 bytes)
+    SEAL_MAGIC (8 bytes) | CHECKS_VERSION (u32 LE) | depth (u32 LE) | HMAC-SHA256 (32 bytes)
 
 The MAC is keyed with a random secret kept beside the entries
 (``<cache_dir>/bvh/.seal-key``, mode 0600) and covers :data:`CHECKS_VERSION`, the
@@ -28,8 +28,11 @@ user is trusted anyway (docs/farm.md, "Trust boundary"). Everything the seal doe
 vouch for is checked in full as before: entries from Redis, from another version or
 another cache directory (other secret), entries written without a seal, files others
 may write. A version whose rules change bumps :data:`CHECKS_VERSION`, which unseals
-every older entry. Anything that goes wrong with the secret (no hard links, a
-foreign or group-readable key file) turns seals off: every hit is checked in full.
+every older entry (and an entry sealed by a newer version is checked in full but not
+rewritten: :meth:`Sealer.newer`). Anything that could let someone else choose the
+secret's bytes (a folder others may write, a symlink or a second hard link, a foreign or
+group-readable key file) or stops it being made (no hard links) turns seals off: every
+hit is checked in full.
 """
 
 import hashlib
@@ -46,9 +49,9 @@ from rayfarm import blob
 log = logging.getLogger(__name__)
 
 SEAL_MAGIC = b"RFSEAL1\n"
-_DEPTH = struct.Struct("<I")
+_FIELDS = struct.Struct("<II")  # the checks' version (in clear: see Sealer.newer) and the depth
 MAC_BYTES = 32
-SEAL_BYTES = len(SEAL_MAGIC) + _DEPTH.size + MAC_BYTES
+SEAL_BYTES = len(SEAL_MAGIC) + _FIELDS.size + MAC_BYTES
 SECRET_NAME = ".seal-key"
 SECRET_BYTES = 32
 # What a seal vouches for: the rules of rayfarm.bvh_cache.validate. Bump it whenever a
@@ -80,7 +83,7 @@ class Sealer:
         if secret is None:
             return None
         mac = self._mac(secret, key, data, n_triangles, depth)
-        return SEAL_MAGIC + _DEPTH.pack(depth) + mac
+        return SEAL_MAGIC + _FIELDS.pack(CHECKS_VERSION, depth) + mac
 
     def sealed_depth(self, key: str, data, seal, n_triangles: int):
         """The depth a valid seal vouches for, else None (no seal, seals off, a wrong MAC).
@@ -93,9 +96,21 @@ class Sealer:
         secret = self._get_secret()
         if secret is None:
             return None
-        (depth,) = _DEPTH.unpack_from(seal, len(SEAL_MAGIC))
+        version, depth = _FIELDS.unpack_from(seal, len(SEAL_MAGIC))
+        if version != CHECKS_VERSION:
+            return None
         mac = self._mac(secret, key, data, n_triangles, depth)
         return depth if hmac.compare_digest(mac, bytes(seal[-MAC_BYTES:])) else None
+
+    @staticmethod
+    def newer(seal) -> bool:
+        """Whether ``seal`` was made under newer rules than this version's: a newer rayfarm
+        sharing the directory wrote it. Such an entry is checked in full but not written
+        back, so that two versions at work on one directory do not rewrite each other's
+        entries on every hit."""
+        if seal is None or len(seal) != SEAL_BYTES or not seal.startswith(SEAL_MAGIC):
+            return False
+        return _FIELDS.unpack_from(seal, len(SEAL_MAGIC))[0] > CHECKS_VERSION
 
     @staticmethod
     def _mac(secret: bytes, key: str, data, n_triangles: int, depth: int) -> bytes:
@@ -107,6 +122,7 @@ class Sealer:
     def _get_secret(self):
         if self._secret is None and self.off_reason is None:
             try:
+                _check_folder(self.folder)
                 self._secret = _load_or_create_secret(self.folder / SECRET_NAME)
             except (OSError, ValueError) as exc:
                 self.off_reason = str(exc)
@@ -124,33 +140,59 @@ def split(raw):
     return raw, None
 
 
+def _check_folder(folder: pathlib.Path) -> None:
+    """Seals only in a folder this user owns and nobody else may write: whoever could
+    add files there could put a link to a file of known bytes where the secret goes."""
+    folder.mkdir(parents=True, exist_ok=True)
+    st = os.stat(folder)
+    if not is_private(st):
+        raise ValueError(f"the folder is not private to this user (mode {st.st_mode & 0o777:o})")
+
+
 def _load_or_create_secret(path: pathlib.Path) -> bytes:
-    """The folder's secret; made once, atomically (a temp file hard-linked into place,
-    so two processes starting together agree on one)."""
-    try:
-        return _read_secret(path)
-    except FileNotFoundError:
-        pass
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """The folder's secret; made once, atomically (a temp file, written and fsynced, then
+    hard-linked into place, so two processes starting together agree on one). A secret
+    of the wrong length (a crash before the data reached the disk) is made anew."""
+    for _ in range(2):
+        try:
+            return _read_secret(path)
+        except FileNotFoundError:
+            pass
+        except _ShortSecret:
+            os.unlink(path)
+        _create_secret(path)
+    return _read_secret(path)
+
+
+class _ShortSecret(ValueError):
+    """A private secret file that does not hold SECRET_BYTES bytes."""
+
+
+def _create_secret(path: pathlib.Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=SECRET_NAME + ".", suffix=".tmp", dir=path.parent)  # mode 0600
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(secrets.token_bytes(SECRET_BYTES))
+            f.flush()
+            os.fsync(f.fileno())
         try:
             os.link(tmp, path)
         except FileExistsError:
             pass  # another process made it first: use theirs
     finally:
         os.unlink(tmp)
-    return _read_secret(path)
 
 
 def _read_secret(path: pathlib.Path) -> bytes:
-    with open(path, "rb") as f:
+    """The secret, from a regular file (no symlink followed) with one link, this user's
+    and readable by nobody else. (A process that reads it in the instant another links it
+    into place sees two links: it works without seals, which costs speed only.)"""
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    with os.fdopen(fd, "rb") as f:
         st = os.fstat(f.fileno())
         secret = f.read(SECRET_BYTES + 1)
-    if not is_private(st) or st.st_mode & 0o044:
-        raise ValueError(f"{path} is not private to this user (mode {st.st_mode & 0o777:o})")
+    if not is_private(st) or st.st_mode & 0o044 or st.st_nlink != 1:
+        raise ValueError(f"{path} is not private to this user (mode {st.st_mode & 0o777:o}, {st.st_nlink} links)")
     if len(secret) != SECRET_BYTES:
-        raise ValueError(f"{path} holds {len(secret)} bytes, not {SECRET_BYTES}")
+        raise _ShortSecret(f"{path} holds {len(secret)} bytes, not {SECRET_BYTES}")
     return secret

@@ -139,10 +139,11 @@ def _damage(path, pos):
     os.chmod(path, 0o600)
 
 
-@pytest.mark.parametrize("damage", ["mac", "depth"])
+@pytest.mark.parametrize("damage", ["mac", "version", "depth"])
 def test_a_damaged_seal_means_a_full_check_not_a_failure(tmp_path, mesh, checks, damage):
     _, key, path = _written(tmp_path, mesh)
-    _damage(path, {"mac": lambda n: n - 1, "depth": lambda n: n - SEAL_BYTES + len(SEAL_MAGIC)}[damage])
+    field = len(SEAL_MAGIC) + {"version": 0, "depth": 4}.get(damage, 0)
+    _damage(path, {"mac": lambda n: n - 1}.get(damage, lambda n: n - SEAL_BYTES + field))
     restarted, build = make_cache(tmp_path)
     bvh, event = restarted.get(mesh, "sweep")
     assert event.tier == "disk" and event.discarded == () and build.calls == [] and checks == [True, True]
@@ -210,3 +211,52 @@ def test_a_big_sealed_tree_keeps_the_depth_the_device_check_found(tmp_path, chec
     assert event.tier == "disk" and checks == [True]
     assert bvh.checked.depth == validate.check_bvh_reference(bvh.nodes, bvh.tri_order, len(big), big)
     assert np.array_equal(bvh.nodes.view(np.uint32), build_bvh(big, "sweep").nodes.view(np.uint32))
+
+
+def test_an_entry_sealed_by_a_newer_version_is_checked_but_not_rewritten(tmp_path, mesh, checks, monkeypatch):
+    """Two versions at work on one directory must not rewrite each other's entries on
+    every hit: the older one checks the newer one's entries in full and leaves them."""
+    monkeypatch.setattr(seal_mod, "CHECKS_VERSION", seal_mod.CHECKS_VERSION + 1)
+    _, key, path = _written(tmp_path, mesh)
+    before = path.read_bytes()
+    monkeypatch.setattr(seal_mod, "CHECKS_VERSION", seal_mod.CHECKS_VERSION - 1)
+    older, build = make_cache(tmp_path)
+    _, event = older.get(mesh, "sweep")
+    older.flush()
+    assert event.tier == "disk" and build.calls == [] and checks == [True, True]
+    assert path.read_bytes() == before
+
+
+def test_a_secret_cut_short_by_a_crash_is_made_anew(tmp_path, mesh, checks):
+    cache, key, path = _written(tmp_path, mesh)
+    secret = cache.disk.dir / seal_mod.SECRET_NAME
+    secret.write_bytes(b"")  # what a crash before the data reached the disk can leave
+    os.chmod(secret, 0o600)
+    restarted, _ = make_cache(tmp_path)
+    assert restarted.sealer.usable() and len(secret.read_bytes()) == seal_mod.SECRET_BYTES
+    restarted.get(mesh, "sweep")
+    restarted.flush()
+    assert checks == [True, True]  # the old seal is a stranger's now: checked, then sealed again
+    _, event = make_cache(tmp_path)[0].get(mesh, "sweep")
+    assert event.tier == "disk" and checks == [True, True]
+
+
+@pytest.mark.parametrize("how", ["symlink", "hard link", "shared folder"])
+def test_a_secret_others_could_have_placed_turns_seals_off(tmp_path, mesh, checks, how):
+    """A secret reached through a link, or in a folder others may write, could be a file of
+    bytes somebody else knows: no seals then, every hit checked in full."""
+    cache, key, path = _written(tmp_path, mesh)
+    secret = cache.disk.dir / seal_mod.SECRET_NAME
+    known = tmp_path / "known"
+    known.write_bytes(secret.read_bytes())
+    os.chmod(known, 0o600)
+    if how == "shared folder":
+        os.chmod(cache.disk.dir, 0o777)
+    else:
+        secret.unlink()
+        (os.symlink if how == "symlink" else os.link)(known, secret)
+    restarted, _ = make_cache(tmp_path)
+    reason = {"symlink": "symbolic links", "hard link": "2 links", "shared folder": "folder is not private"}[how]
+    assert not restarted.sealer.usable() and reason in restarted.sealer.off_reason
+    _, event = restarted.get(mesh, "sweep")
+    assert event.tier == "disk" and checks == [True, True]
