@@ -4,7 +4,8 @@ For each scene (sweep builder, the farm's default) it times, as the median of
 ``--repeats`` runs:
 
 * **sweep build**: ``FlatBVH.build_seconds`` of the real builder (what a cache hit
-  saves), beside Embree's build of the same triangles (embreex, same run: the anchor);
+  saves), beside Embree's commit of the same triangles (``bench_build.time_embree``: its
+  BVH build alone, embreex's copy of the triangles excluded; same run: the anchor);
   every case is timed once per repeat, in turn, and ratios are medians of per-repeat
   ratios, so the load other processes put on this shared machine falls on all alike;
 * **cold**: ``BVHCache.get`` on an empty cache: build + write the disk entry;
@@ -301,7 +302,7 @@ def ms(seconds):
 
 def table(rows, labels) -> str:
     """Markdown: timings in ms and the target ratios."""
-    head = ["scene", "triangles", "Embree build", "sweep build", "key hash", "cold get", "memory hit",
+    head = ["scene", "triangles", "Embree commit", "sweep build", "key hash", "cold get", "memory hit",
             "disk hit", "disk hit, unsealed", "disk hit + upload"]
     for label in labels:
         head += [f"Redis hit ({label})", f"Redis ({label}) + upload"]

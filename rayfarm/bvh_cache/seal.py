@@ -91,14 +91,11 @@ class Sealer:
         Only call it for a file :func:`is_private` said yes to; the blob's digest is
         checked by whoever unpacks ``data``.
         """
-        if seal is None or len(seal) != SEAL_BYTES or not seal.startswith(SEAL_MAGIC):
+        fields = _fields(seal)
+        secret = None if fields is None else self._get_secret()
+        if secret is None or fields[0] != CHECKS_VERSION:
             return None
-        secret = self._get_secret()
-        if secret is None:
-            return None
-        version, depth = _FIELDS.unpack_from(seal, len(SEAL_MAGIC))
-        if version != CHECKS_VERSION:
-            return None
+        depth = fields[1]
         mac = self._mac(secret, key, data, n_triangles, depth)
         return depth if hmac.compare_digest(mac, bytes(seal[-MAC_BYTES:])) else None
 
@@ -108,9 +105,8 @@ class Sealer:
         sharing the directory wrote it. Such an entry is checked in full but not written
         back, so that two versions at work on one directory do not rewrite each other's
         entries on every hit."""
-        if seal is None or len(seal) != SEAL_BYTES or not seal.startswith(SEAL_MAGIC):
-            return False
-        return _FIELDS.unpack_from(seal, len(SEAL_MAGIC))[0] > CHECKS_VERSION
+        fields = _fields(seal)
+        return fields is not None and fields[0] > CHECKS_VERSION
 
     @staticmethod
     def _mac(secret: bytes, key: str, data, n_triangles: int, depth: int) -> bytes:
@@ -129,6 +125,13 @@ class Sealer:
                 log.info("BVH cache: disk entries are not sealed in %s (%s); every disk hit is checked in full",
                          self.folder, exc)
         return self._secret
+
+
+def _fields(seal):
+    """``(checks version, depth)`` of a well-formed seal, else None."""
+    if seal is None or len(seal) != SEAL_BYTES or not seal.startswith(SEAL_MAGIC):
+        return None
+    return _FIELDS.unpack_from(seal, len(SEAL_MAGIC))
 
 
 def split(raw):
