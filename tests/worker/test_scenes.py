@@ -3,6 +3,7 @@ any chunk is read, disk copies that spare Redis, corrupt copies discarded and re
 
 import hashlib
 import logging
+import threading
 
 import pytest
 
@@ -89,9 +90,23 @@ def test_a_scene_too_big_for_one_worker_is_rendered_by_a_bigger_one(redis_url, t
     """The small worker hands its tile back uncounted and leaves the job; the big one
     renders every tile, each stored once, on its first counted attempt."""
     farm, meta = _job(redis_url, tmp_path)
-    small, big = StandInRenderer(), StandInRenderer()
+    small_has_a_tile = threading.Event()  # the small worker asks its memory only once it holds a tile
+
+    def small_memory():
+        small_has_a_tile.set()
+        return 100
+
+    class WaitsForTheSmallWorker(StandInRenderer):
+        """Renders only once the small worker holds a tile: else the big one may finish the
+        job before the small one claims anything, and there is nothing to test."""
+
+        def render(self, *args):
+            assert small_has_a_tile.wait(30), "the small worker never claimed a tile"
+            return super().render(*args)
+
+    small, big = StandInRenderer(), WaitsForTheSmallWorker()
     _, (w_small, w_big) = run_farm(redis_url, [meta["id"]], [small, big], tmp_path,
-                                   worker_kws=[{"available_memory": lambda: 100}, {"available_memory": lambda: None}])
+                                   worker_kws=[{"available_memory": small_memory}, {"available_memory": lambda: None}])
     p = farm.progress(meta["id"])
     assert p["state"] == q.DONE, p
     assert small.rendered == [] and len(big.rendered) == p["tiles_total"] == p["tiles_done"]
