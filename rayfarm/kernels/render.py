@@ -2,7 +2,8 @@
 
 * :func:`upload_meshes` puts a scene's bottom levels (one flat BVH per distinct
   mesh, in the mesh's local frame), their leaf-ordered triangles and per-leaf
-  albedo on the device once, concatenated; the farm reuses the
+  albedo (one row when every leaf has the same, :func:`_one_albedo`) on the device
+  once, concatenated; the farm reuses the
   :class:`SceneBuffers` for every tile. :func:`upload_scene` is the one-mesh,
   world-space form the tests and benchmarks use.
 * :func:`upload_frame` puts one frame's top level and instances
@@ -96,7 +97,7 @@ class SceneBuffers:
     queue: object
     nodes: object  # cl.Buffer of NODE_DTYPE (2 float4 per node), every bottom level
     triangles: object  # cl.Buffer of leaf-ordered packed triangles (3 float4 each)
-    albedo: object  # cl.Buffer of float4 per global leaf (material Kd)
+    albedo: object  # cl.Buffer of float4 per global leaf (material Kd), or one float4 (one_albedo)
     n_nodes: int  # mesh 0's nodes: what the single-level kernel walks
     n_triangles: int  # all meshes
     stack_size: int  # traversal B's stack: the deepest bottom level's depth + 2, bucketed
@@ -108,6 +109,7 @@ class SceneBuffers:
     surface: list = None  # cl.Buffers after albedo: UVs + texels + texture table, colours (surface.py)
     textured: bool = False  # the scene has UVs and textures: RF_TEXTURES
     coloured: bool = False  # the scene has vertex colours: RF_VERTEX_COLOURS
+    one_albedo: bool = False  # every leaf has the Kd of albedo's one row: RF_ONE_ALBEDO
 
     @property
     def centre(self) -> np.ndarray:
@@ -187,6 +189,34 @@ def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
 ALBEDO_CHUNK = 1 << 16  # leaves whose material indices are gathered in one go (256 KB)
 
 
+def _one_albedo(meshes, counts):
+    """The float32 (1, 4) row (Kd, 1) that every leaf of every mesh in ``meshes`` (of
+    ``counts`` triangles) has,
+    on the host alignment, or None where leaves may differ. "Model only what a scene
+    requires": a scene of one material (the common case) then uploads that row, not
+    16 bytes a triangle (12 % of a wide scene's device memory), and the kernels read it
+    for every hit (RF_ONE_ALBEDO). One read of each mesh's material indices."""
+    rows = {_uniform_kd(mesh, n) for mesh, n in zip(meshes, counts)}
+    if len(rows) != 1 or None in rows:
+        return None
+    out = layout.aligned_zeros((1, 4), np.float32)
+    out[0] = np.frombuffer(rows.pop(), dtype=np.float32)
+    return out
+
+
+def _uniform_kd(mesh, n: int):
+    """The bytes of the (Kd, 1) float32 row every one of the ``n`` triangles of ``mesh`` has in
+    :func:`_leaf_albedo` (white without materials), or None where they may differ:
+    bytes, so that two meshes compare bit for bit."""
+    materials = getattr(mesh, "materials", None) or []
+    if not materials:
+        return np.ones(4, np.float32).tobytes()
+    index = np.asarray(mesh.material_index)
+    if len(index) != n or index.any():  # -1 or another material: _leaf_albedo's gather decides
+        return None
+    return np.array([*np.asarray(materials[0].kd, dtype=np.float32).reshape(3), 1.0], np.float32).tobytes()
+
+
 def _leaf_order(bvh) -> np.ndarray:
     """The BVH's tri_order as a signed index array: the builders' int32 array itself (a
     copy to int64 was 8 B a triangle of fresh memory), any other integer type as int64."""
@@ -217,7 +247,8 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
         raise SceneError("the scene has no meshes to render")
     if bvh_layout not in layouts.LAYOUT_NAMES:
         raise SceneError(f"unknown BVH layout {bvh_layout!r}; choose one of {', '.join(layouts.LAYOUT_NAMES)}")
-    nodes_all, tris_all, albedo_all, order_all, slots = [], [], [], [], []
+    one_albedo = _one_albedo(meshes, [len(mesh.triangles if world else mesh.local) for mesh in meshes])
+    nodes_all, tris_all, albedo_all, order_all, slots = [], [], [] if one_albedo is None else [one_albedo], [], []
     node_off = tri_off = stack_need = 0  # node_off counts pairs of float4 rows (one seed node)
     for mesh, bvh in zip(meshes, bvhs):
         coords = mesh.triangles if world else mesh.local
@@ -235,7 +266,8 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
         nodes_all.append(tree.rows)
         tris_all.append(packed)
         del packed
-        albedo_all.append(_leaf_albedo(mesh, tri_order))
+        if one_albedo is None:
+            albedo_all.append(_leaf_albedo(mesh, tri_order))
         order_all.append(tri_order)
         node_off += len(tree.rows)
         tri_off += len(triangles)
@@ -257,6 +289,7 @@ def _upload(device_or_queue, meshes, bvhs, world: bool, bvh_layout: str = "seed"
         surface=bufs[3:],
         textured=paint.textured,
         coloured=paint.coloured,
+        one_albedo=one_albedo is not None,
         n_nodes=n_nodes,
         n_triangles=tri_off,
         stack_size=stack,
@@ -361,7 +394,7 @@ def kernel_for(device, name: str, features: KernelFeatures):
 
 def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
     """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
-    shape = dict(stack_size=scene.stack_size, layout=scene.layout)
+    shape = dict(stack_size=scene.stack_size, layout=scene.layout, one_albedo=scene.one_albedo)
     shape["packets"] = bool(chosen.pop("packets", False)) and scene.layout == "wide" and frame is None \
         and packets_supported(scene.device)
     if not chosen.get("grey"):  # a grey albedo overrides every surface colour

@@ -84,7 +84,7 @@ inline float3 rf_surface_albedo(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, uint slot, u
 #if RF_GREY_ALBEDO
     return (float3)(grey);
 #else
-    float3 kd = albedo[leaf].xyz;
+    float3 kd = albedo[RF_ONE_ALBEDO ? 0u : leaf].xyz; /* one row: every leaf's Kd */
 #if RF_TEXTURES || RF_VERTEX_COLOURS
     float3 b = rf_scene_uvw(RF_SCENE_ARGS, slot, leaf, ray);
 #endif

@@ -238,6 +238,50 @@ def test_albedo_kd_grey_and_background():
     assert np.all(opaque[..., 3] == 1.0)
 
 
+def _per_leaf_albedo(scene, mesh):
+    """``scene`` with its one albedo row replaced by a row per leaf (RF_ONE_ALBEDO off)."""
+    import dataclasses
+
+    cl = render._cl()
+    rows = np.ascontiguousarray(render._leaf_albedo(mesh, np.asarray(scene.tri_order)))
+    buf = cl.Buffer(scene.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=rows)
+    return dataclasses.replace(scene, albedo=buf, one_albedo=False)
+
+
+def test_a_one_material_scene_uploads_one_albedo_row_and_renders_the_same_bits():
+    """16 bytes of albedo for the scene, not 16 a triangle; every pixel (colour, AO, the
+    albedo pass) as with the row per leaf."""
+    rng = np.random.default_rng(7)
+    tris = list(_scenes.floor_square(1.0)) + list(rng.uniform(-0.8, 0.8, (200, 3, 3)) * [1, 0.3, 1] + [0, 0.35, 0])
+    mesh = _scenes.soup(tris, kd=(0.9, 0.25, 0.1))
+    scene = _scenes.upload(mesh)
+    assert scene.one_albedo and scene.albedo.size == 16
+    camera = Camera((0.0, 1.5, -1.5), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0)
+    settings = RenderSettings(width=24, height=16, supersampling=2, samples=8, sampler="cosine", passes=("albedo",))
+    one, _ = render.render_tile(scene, camera, settings, Tile(0, 0, 24, 16))
+    per_leaf, _ = render.render_tile(_per_leaf_albedo(scene, mesh), camera, settings, Tile(0, 0, 24, 16))
+    assert one.tobytes() == per_leaf.tobytes()
+    hit = one[..., 3] == 1.0
+    assert hit.sum() > 100 and np.all(one[hit][:, 4:7] == np.float32((0.9, 0.25, 0.1)))  # the albedo pass: Kd
+
+
+def test_one_albedo_row_only_where_every_leaf_has_it():
+    kd = [(0.9, 0.25, 0.1), (0.2, 0.3, 0.4)]
+    two = _scenes.soup(_scenes.floor_square(1.0) + _scenes.floor_square(0.5, y=0.5), kd=kd[0])
+    two.materials = two.materials + [type(two.materials[0])(name="n", kd=kd[1], texture=None)]
+    two.material_index = np.array([0, 0, 1, 1], np.int32)
+    scene = _scenes.upload(two)
+    assert not scene.one_albedo and scene.albedo.size == 16 * 4
+    white = _scenes.soup(_scenes.floor_square(1.0))
+    white.materials = []
+    bare = _scenes.upload(white)
+    assert bare.one_albedo and render._one_albedo([white], [2]).tobytes() == np.ones(4, np.float32).tobytes()
+    a, b = _scenes.soup(_scenes.floor_square(1.0), kd=kd[0]), _scenes.soup(_scenes.floor_square(1.0), kd=kd[1])
+    assert render._one_albedo([a, a], [2, 2]) is not None and render._one_albedo([a, b], [2, 2]) is None
+    a.material_index = np.array([0, -1], np.int32)  # -1: the gather's rule (the last material), not assumed
+    assert render._one_albedo([a], [2]) is None
+
+
 @requires_shared
 def test_render_still_with_named_camera(tmp_path):
     from rayfarm.scheduler.output import read_png

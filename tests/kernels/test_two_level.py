@@ -419,7 +419,8 @@ def test_thousand_instances_share_one_bottom_level(tmp_path):
     one_meshes, _ = load_scene(one_job)
     assert prepared.buffers.device_bytes == prepare_scene(None, one_meshes, _bvh, bvh_layout="seed").buffers.device_bytes
     tris = len(meshes[0])
-    assert prepared.buffers.device_bytes == (2 * tris - 1) * 32 + tris * 48 + tris * 16  # nodes, triangles, Kd
+    assert prepared.buffers.one_albedo  # one material: one Kd row, not one a triangle
+    assert prepared.buffers.device_bytes == (2 * tris - 1) * 32 + tris * 48 + 16  # nodes, triangles, Kd
     # one frame, tiled 16x16 (6 tiles): one top level, kept on the device beside the bottom level
     camera, settings = job.camera_at(1), job.render
     image, stats = render_tiles(prepared, layout, camera, settings, frame=1)

@@ -263,6 +263,10 @@ def _check_upload(meshes, bvhs):
         albedo.append(reference_albedo(mesh, order))
     surfaces = reference_surfaces(meshes, [np.asarray(bvh.tri_order, dtype=np.int64) for bvh in bvhs])
     assert len(scene.surface) == len(surfaces)
+    leaf_rows = np.concatenate(albedo)
+    if scene.one_albedo:  # one row only where every leaf has it
+        assert (leaf_rows == leaf_rows[0]).all()
+        albedo = [leaf_rows[:1]]
     for buf, parts in ((scene.nodes, nodes), (scene.triangles, tris), (scene.albedo, albedo),
                        *((b, [s]) for b, s in zip(scene.surface, surfaces))):
         expected = np.concatenate(parts)
