@@ -21,7 +21,17 @@ peak above its RSS when the stage began, in bytes a triangle.
   (the embreex copy apart).
 
 Every stage's seconds are fitted against triangles on a log-log scale: the exponent
-(goal: <= 1.1, linear) is in the table and on docs/scale_stages.png. ``--farm`` adds a
+(goal: <= 1.1, linear) is in the table and on docs/scale_stages.png.
+
+**Warm memory.** Each child then runs again with every stage preceded by a touch of
+fresh memory (:func:`prefault`: 1.25 times that stage's cold peak, plus 64 MiB), freed at
+once. On a VM whose balloon reports free pages to the host (virtio-balloon
+``VIRTIO_BALLOON_F_REPORTING``, as these machines have), the first touch of memory the
+host has taken back costs a host fault: several times the guest's own page zeroing.
+Pages freed a moment ago are still backed, and the stage then gets them. The warm table
+is what the code costs when memory is already backed, as on a dedicated render node; the
+cold one is what a fresh process pays on this machine. :func:`fresh_memory_cost` measures
+both rates in the same run. ``--farm`` adds a
 ``rayfarm render --json`` of each PLY (embedded Redis, one local worker) with its stage
 seconds and the peak RSS of each process (render, worker, redis-server).
 
@@ -117,8 +127,11 @@ class PeakRSS:
             self.peak = max(self.peak, self.proc.memory_info().rss)
             time.sleep(0.005)
 
-    def stage(self, fn):
-        """(result, seconds, peak bytes above the RSS at the start) of ``fn()``."""
+    def stage(self, fn, warm_bytes=0):
+        """(result, seconds, peak bytes above the RSS at the start) of ``fn()``, after
+        :func:`prefault` of ``warm_bytes`` (not timed)."""
+        if warm_bytes:
+            prefault(warm_bytes)
         self.peak = self.base = self.proc.memory_info().rss
         t0 = time.perf_counter()
         out = fn()
@@ -127,18 +140,41 @@ class PeakRSS:
         return out, seconds, self.peak - self.base
 
 
+def prefault(nbytes: int) -> None:
+    """Touch ``nbytes`` of fresh memory and free it: the next allocations get those pages,
+    backed by the host (module doc, "Warm memory")."""
+    np.ones(int(nbytes), np.uint8)
+
+
+def _prefault_for(args, stage: str) -> int:
+    """The bytes to prefault before ``stage`` in a warm child (0 in a cold one)."""
+    return int(json.loads(args.warm or "{}").get(stage, 0))
+
+
+def child_memory(args) -> dict:
+    """:func:`fresh_memory_cost`'s two rates, in this fresh process."""
+    mb = 512
+    t0 = time.perf_counter()
+    np.ones(mb << 20, np.uint8)
+    cold = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    np.ones(mb << 20, np.uint8)  # the pages just freed
+    return {"cold_ms_per_mb": cold * 1e3 / mb, "warm_ms_per_mb": (time.perf_counter() - t0) * 1e3 / mb}
+
+
 def child_load(args) -> dict:
     """One loader on one file: seconds and peak above the child's idle RSS."""
     rss = PeakRSS()
     if args.loader == "rayfarm":
         from rayfarm.scene.mesh import load_mesh
 
-        mesh, seconds, peak = rss.stage(lambda: load_mesh([Path(args.file)]))
+        mesh, seconds, peak = rss.stage(lambda: load_mesh([Path(args.file)]), _prefault_for(args, "load"))
         n = len(mesh)
     else:
         import trimesh
 
-        mesh, seconds, peak = rss.stage(lambda: trimesh.load(args.file, force="mesh", process=False))
+        mesh, seconds, peak = rss.stage(lambda: trimesh.load(args.file, force="mesh", process=False),
+                                        _prefault_for(args, "load"))
         n = len(mesh.faces)
     return {"seconds": seconds, "peak": peak, "triangles": n}
 
@@ -153,9 +189,10 @@ def child_store(args) -> dict:
     farm = q.FarmQueue(connect(args.redis))
     mesh, _, load_peak = rss.stage(lambda: load_mesh([Path(args.file)]))
     before = int(farm.r.info("memory")["used_memory"])
-    scene, seconds, peak = rss.stage(lambda: farm.put_scene(mesh.to_blob(), triangles=len(mesh)))
+    scene, seconds, peak = rss.stage(lambda: farm.put_scene(mesh.to_blob(), triangles=len(mesh)),
+                                     _prefault_for(args, "store"))
     redis_bytes = int(farm.r.info("memory")["used_memory"]) - before
-    return {"seconds": seconds, "peak": max(load_peak, peak + load_peak), "scene": scene,
+    return {"seconds": seconds, "peak": max(load_peak, peak + load_peak), "stage_peak": peak, "scene": scene,
             "redis_bytes": redis_bytes, "triangles": len(mesh)}
 
 
@@ -174,17 +211,20 @@ def child_worker(args) -> dict:
     _warm(queue)
     rss = PeakRSS()
     idle = rss.base
-    out = {}
+    out = {"peaks": {}}
 
     def timed(name, fn):
-        value, out[name], _ = rss.stage(fn)
+        value, out[name], out["peaks"][name] = rss.stage(fn, _prefault_for(args, name))
         out["peak"] = max(out.get("peak", 0), rss.peak - idle)
         return value
 
     [blob] = timed("fetch", lambda: SceneSource(q.FarmQueue(client)).fetch([args.scene]))
     out["blob"] = len(blob)
     mesh = timed("verify", lambda: Mesh.from_blob(blob))
-    cache = BVHCache(cache_dir=args.cache_dir, redis_client=client, redis_max_entry_bytes=REDIS_ENTRY_CAP)
+    # a warm child builds too: a cache of its own (the cold child's entry is on disk and
+    # in Redis; the tiers are written after the timed build, in cache.flush, either way)
+    cache = BVHCache(cache_dir=tempfile.mkdtemp(prefix="scale-warm-"), redis_client=None) if args.warm else \
+        BVHCache(cache_dir=args.cache_dir, redis_client=client, redis_max_entry_bytes=REDIS_ENTRY_CAP)
     bvh = timed("build", lambda: cache.get(mesh.local, "sweep", 32)[0])
     cache.flush()
     prepared = timed("upload", lambda: prepare_scene(queue, [mesh], lambda m: bvh, "sweep", 32, None, "wide"))
@@ -240,7 +280,7 @@ def child_hit(args) -> dict:
         cache = BVHCache(cache_dir=tempfile.mkdtemp(prefix="scale-empty-"), redis_client=client,
                          redis_max_entry_bytes=REDIS_ENTRY_CAP)
     rss = PeakRSS()
-    (_, event), seconds, peak = rss.stage(lambda: cache.get(mesh.local, "sweep", 32))
+    (_, event), seconds, peak = rss.stage(lambda: cache.get(mesh.local, "sweep", 32), _prefault_for(args, "hit"))
     assert event.tier == args.tier, event.tier
     return {"seconds": seconds, "peak": peak}
 
@@ -253,12 +293,13 @@ def child_embree(args) -> dict:
 
     mesh = load_mesh([Path(args.file)])
     rss = PeakRSS()
-    (copy, commit), _, peak = rss.stage(lambda: embree_sample(np.ascontiguousarray(mesh.local, np.float32)))
+    (copy, commit), _, peak = rss.stage(lambda: embree_sample(np.ascontiguousarray(mesh.local, np.float32)),
+                                        _prefault_for(args, "embree"))
     return {"seconds": commit, "copy_seconds": copy, "peak": peak}
 
 
 CHILDREN = {"load": child_load, "store": child_store, "worker": child_worker, "hit": child_hit,
-            "embree": child_embree}
+            "embree": child_embree, "memory": child_memory}
 
 
 def run_child(kind: str, **options) -> dict:
@@ -275,31 +316,51 @@ def run_child(kind: str, **options) -> dict:
 # ------------------------------------------------------------------ one size
 
 
+def prefault_bytes(peak) -> int:
+    """What a warm child prefaults before a stage whose cold peak was ``peak`` bytes."""
+    return int(1.25 * max(int(peak or 0), 0)) + (64 << 20)
+
+
+def both(kind: str, stages: dict, **options) -> tuple:
+    """A child run cold, then warm (:func:`prefault` before each stage): ``stages`` maps
+    each warm stage name to the key of its peak in the cold result."""
+    cold = run_child(kind, **options)
+    peaks = {stage: prefault_bytes(_peak_of(cold, key)) for stage, key in stages.items()}
+    return cold, run_child(kind, warm=json.dumps(peaks), **options)
+
+
+def _peak_of(result: dict, key: str):
+    return result["peaks"][key] if key in result.get("peaks", {}) else result[key]
+
+
 def measure(n_triangles: int, tmp: Path, url: str) -> dict:
-    """Every stage at one size: {"triangles", stage: (seconds, peak bytes)}."""
+    """Every stage at one size: {"triangles", stage: (seconds, peak bytes), "warm":
+    {stage: seconds with warm memory}}."""
     verts, faces = terrain(n_triangles)
     obj, ply = tmp / f"terrain{n_triangles}.obj", tmp / f"terrain{n_triangles}.ply"
     write_obj(obj, verts, faces)
     write_ply(ply, verts, faces)
-    row = {"triangles": len(faces), "obj_bytes": obj.stat().st_size, "ply_bytes": ply.stat().st_size}
+    row = {"triangles": len(faces), "obj_bytes": obj.stat().st_size, "ply_bytes": ply.stat().st_size, "warm": {}}
     del verts, faces
+    warm = row["warm"]
     for name, loader, path in (("load_obj", "rayfarm", obj), ("load_ply", "rayfarm", ply),
                                ("trimesh_obj", "trimesh", obj), ("trimesh_ply", "trimesh", ply)):
-        r = run_child("load", loader=loader, file=path)
-        row[name] = (r["seconds"], r["peak"])
-    stored = run_child("store", file=ply, redis=url)
-    row["store"] = (stored["seconds"], stored["peak"])
+        r, w = both("load", {"load": "peak"}, loader=loader, file=path)
+        row[name], warm[name] = (r["seconds"], r["peak"]), w["seconds"]
+    stored, w = both("store", {"store": "stage_peak"}, file=ply, redis=url)
+    row["store"], warm["store"] = (stored["seconds"], stored["peak"]), w["seconds"]
     row["redis_bytes"] = stored["redis_bytes"]
     cache_dir = tmp / f"cache{n_triangles}"
-    worker = run_child("worker", scene=stored["scene"], redis=url, cache_dir=cache_dir)
-    for name in ("fetch", "verify", "build", "upload", "first_tile"):
-        row[name] = (worker[name], None)
+    names = ("fetch", "verify", "build", "upload", "first_tile")
+    worker, w = both("worker", {name: name for name in names}, scene=stored["scene"], redis=url, cache_dir=cache_dir)
+    for name in names:
+        row[name], warm[name] = (worker[name], None), w[name]
     row["worker_peak"], row["blob_bytes"] = worker["peak"], worker["blob"]
     for tier in ("disk", "redis"):
-        r = run_child("hit", scene=stored["scene"], redis=url, cache_dir=cache_dir, tier=tier)
-        row[f"{tier}_hit"] = (r["seconds"], r["peak"])
-    r = run_child("embree", file=ply)
-    row["embree_commit"] = (r["seconds"], r["peak"])
+        r, w = both("hit", {"hit": "peak"}, scene=stored["scene"], redis=url, cache_dir=cache_dir, tier=tier)
+        row[f"{tier}_hit"], warm[f"{tier}_hit"] = (r["seconds"], r["peak"]), w["seconds"]
+    r, w = both("embree", {"embree": "peak"}, file=ply)
+    row["embree_commit"], warm["embree_commit"] = (r["seconds"], r["peak"]), w["seconds"]
     row["embree_copy"] = r["copy_seconds"]  # embreex's Python-side copy: reported apart, in no fit
     obj.unlink()
     print(json.dumps(row), file=sys.stderr, flush=True)
@@ -345,9 +406,17 @@ def _process_kind(p) -> str:
 # ------------------------------------------------------------------ fits and docs
 
 
-def exponent(rows, name):
-    """The fitted exponent of ``name``'s seconds against triangles (log-log least squares)."""
-    pts = [(r["triangles"], r[name][0]) for r in rows if r[name][0] and r[name][0] > 0]
+def fresh_memory_cost() -> dict:
+    """This machine's cost of touching memory, in a fresh process: fresh pages (the
+    host may have to back them) and pages just freed, ms a MB."""
+    return run_child("memory")
+
+
+def exponent(rows, name, warm=False):
+    """The fitted exponent of ``name``'s seconds against triangles (log-log least squares),
+    cold or with warm memory."""
+    pts = [(r["triangles"], r["warm"][name] if warm else r[name][0]) for r in rows]
+    pts = [p for p in pts if p[1] and p[1] > 0]
     if len(pts) < 2:
         return None
     x, y = np.log10([p[0] for p in pts]), np.log10([p[1] for p in pts])
@@ -384,17 +453,19 @@ _PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 
             (255, 90, 160)]
 
 
-def table(rows, fits) -> str:
-    """Seconds per stage and size, the fitted exponent last."""
-    head = "| stage | " + " | ".join(f"{r['triangles'] / 1e6:.2f} M" for r in rows) + " | exponent |"
-    lines = [head, "|---" * (len(rows) + 2) + "|"]
+def table(rows, fits, warm_fits) -> str:
+    """Seconds per stage and size, cold then with warm memory, and both fitted exponents."""
+    sizes = [f"{r['triangles'] / 1e6:.2f} M" for r in rows]
+    head = "| stage | " + " | ".join(sizes) + " | exponent | warm: " + " | ".join(sizes) + " | warm exponent |"
+    lines = [head, "|---" * (2 * len(rows) + 3) + "|"]
     for name in STAGES:
         cells = [f"{r[name][0]:.3f}" for r in rows]
-        fit = fits.get(name)
-        lines.append(f"| {name} | " + " | ".join(cells) + (f" | {fit:.2f} |" if fit is not None else " | - |"))
+        warm = [f"{r['warm'][name]:.3f}" for r in rows]
+        fit, warm_fit = (f"{f:.2f}" if f is not None else "-" for f in (fits.get(name), warm_fits.get(name)))
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {fit} | " + " | ".join(warm) + f" | {warm_fit} |")
     if all("embree_copy" in r for r in rows):  # the anchor's overhead, not the anchor
         lines.append("| (embreex copy, not in the anchor) | " + " | ".join(f"{r['embree_copy']:.3f}" for r in rows)
-                     + " | - |")
+                     + " | - |" + " - |" * len(rows) + " - |")
     return "\n".join(lines)
 
 
@@ -431,15 +502,19 @@ FARM_CAPTION = ("`rayfarm render --json` of each PLY (160x90, 4 AO samples, 64-p
                 "a child of `render` and is left out (its memory is the blob: the table above).")
 
 
-def section(rows, fits, farm_rows, argv) -> str:
+def section(rows, fits, warm_fits, memory, farm_rows, argv) -> str:
     """The docs/BENCHMARKS.md "Scale" section."""
     today = datetime.date.today().isoformat()
     return f"""Command: `python bench/bench_scale.py {' '.join(argv)}` ({today}; {machine()}; PoCL CPU device).
 Generated terrains written as OBJ and binary PLY; each stage in its own process (bench/bench_scale.py
 says how). Seconds per stage, and the fitted exponent of seconds against triangles
-(goal: every exponent <= 1.1); plot: docs/scale_stages.png.
+(goal: every exponent <= 1.1); plot: docs/scale_stages.png. Each child ran twice: cold (a fresh
+process's memory, as a user gets it here) and warm (each stage just after a touch and free of
+fresh memory, so its pages are backed by the host: bench/bench_scale.py, "Warm memory"). This
+machine, in the same run: touching fresh memory {memory['cold_ms_per_mb']:.3f} ms a MB, memory just
+freed {memory['warm_ms_per_mb']:.3f} ms a MB.
 
-{table(rows, fits)}
+{table(rows, fits, warm_fits)}
 
 `first_tile` in the one-process run may include the render program's build when the scene's
 traversal stack size (a power of two over the tree depth) differs from the warm-up's; through
@@ -461,7 +536,7 @@ def parse(argv):
     p.add_argument("--sizes", type=float, nargs="+", default=[1, 4, 16], help="million triangles")
     p.add_argument("--farm", action="store_true", help="also `rayfarm render --json` each PLY")
     p.add_argument("--no-docs", action="store_true")
-    for name in ("child", "loader", "file", "redis", "scene", "cache-dir", "tier"):
+    for name in ("child", "loader", "file", "redis", "scene", "cache-dir", "tier", "warm"):
         p.add_argument(f"--{name}", help=argparse.SUPPRESS)
     return p.parse_args(argv)
 
@@ -475,6 +550,7 @@ def main(argv=None) -> int:
     from rayfarm.redisconn import EmbeddedRedis, connect
 
     rows, farm_rows = [], []
+    memory = fresh_memory_cost()
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d, EmbeddedRedis() as server:
         tmp = Path(d)
         for size in args.sizes:
@@ -485,7 +561,8 @@ def main(argv=None) -> int:
                 print(json.dumps(farm_rows[-1][1]), file=sys.stderr, flush=True)
             connect(server.url).flushall()  # the next size's Redis starts empty
     fits = {name: exponent(rows, name) for name in STAGES}
-    text = section(rows, fits, farm_rows, argv)
+    warm_fits = {name: exponent(rows, name, warm=True) for name in STAGES}
+    text = section(rows, fits, warm_fits, memory, farm_rows, argv)
     print(text)
     if not args.no_docs:
         plot(rows, fits, PLOT)
