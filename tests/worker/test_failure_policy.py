@@ -6,6 +6,8 @@ policy existed: attempts counted against the tile only, so one bad worker dead-l
 a job beside healthy ones.
 """
 
+import threading
+
 import numpy as np
 import pytest
 import redis
@@ -19,10 +21,32 @@ from tests.scheduler.farm_helpers import StandInRenderer, make_job, run_farm, st
 
 
 class FailingDevice(StandInRenderer):
-    """A worker whose device fails every tile (as a lost GPU does)."""
+    """A worker whose device fails every tile (as a lost GPU does); ``failed`` is set once
+    it has failed ``enough`` tiles."""
+
+    def __init__(self, enough=None, **kw):
+        super().__init__(**kw)
+        self.enough, self.failures, self.failed = enough, 0, threading.Event()
 
     def render(self, handle, meta, frame, tile):
+        with self.lock:
+            self.failures += 1
+            if self.enough is not None and self.failures >= self.enough:
+                self.failed.set()
         raise DeviceError("OpenCL device lost: CL_OUT_OF_RESOURCES")
+
+
+class WaitsFor(StandInRenderer):
+    """A healthy worker that renders only once ``event`` is set: the failing worker beside
+    it then meets the tiles it must fail, however the threads are scheduled."""
+
+    def __init__(self, event, **kw):
+        super().__init__(**kw)
+        self.event = event
+
+    def render(self, *args):
+        assert self.event.wait(30), "the failing worker never failed enough tiles"
+        return super().render(*args)
 
 
 class BrokenScene(StandInRenderer):
@@ -77,9 +101,8 @@ def test_a_failing_device_beside_healthy_workers_loses_no_tile(redis_url, tmp_pa
     """The bad worker is blocklisted for the job after BLOCKLIST_AFTER failures; its
     failures burn no tile attempts, so the job finishes with nothing dead."""
     farm, job_id = _submit(redis_url, tmp_path, frames="1-2")
-    # the healthy workers take 20 ms a tile, so the bad one meets the job's tiles
-    healthy = [StandInRenderer(delay_s=0.02), StandInRenderer(delay_s=0.02)]
-    _, workers = run_farm(redis_url, [job_id], [FailingDevice(), *healthy], tmp_path)
+    bad = FailingDevice(enough=failure.BLOCKLIST_AFTER)
+    _, workers = run_farm(redis_url, [job_id], [bad, WaitsFor(bad.failed), WaitsFor(bad.failed)], tmp_path)
     p = farm.progress(job_id)
     assert (p["state"], p["dead"], p["frames_done"]) == (q.DONE, 0, 2)
     assert farm.blocklisted(job_id) == {"w0"}
@@ -124,7 +147,8 @@ def test_a_worker_blocklisted_on_quarantine_after_jobs_is_quarantined(redis_url,
     heartbeat, while a healthy worker finishes every job."""
     farm = q.FarmQueue(connect(redis_url))
     ids = [submit_job(farm, make_job(tmp_path, name=f"j{i}", frames="1")) for i in range(failure.QUARANTINE_AFTER + 1)]
-    _, (bad, good) = run_farm(redis_url, ids, [FailingDevice(), StandInRenderer(delay_s=0.02)], tmp_path)
+    failing = FailingDevice(enough=failure.QUARANTINE_AFTER * failure.BLOCKLIST_AFTER)
+    _, (bad, good) = run_farm(redis_url, ids, [failing, WaitsFor(failing.failed)], tmp_path)
     assert all(farm.state(j) == q.DONE for j in ids)
     assert bad.quarantined and len(bad.blocklisted) == failure.QUARANTINE_AFTER
     assert bad.counters["tiles_failed"] == failure.QUARANTINE_AFTER * failure.BLOCKLIST_AFTER
