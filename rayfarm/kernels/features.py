@@ -11,8 +11,6 @@ settings and its scene:
   (two-level only: a translation keeps the ray's direction and its precomputation);
 * ``radius_finite``: AO rays end at ``ao_radius`` or at infinity;
 * ``grey``: one grey albedo or per-triangle material colours;
-* ``one_albedo``: the scene's albedo buffer is one Kd row that every triangle has (one
-  material, the common case), or a row per leaf;
 * ``textures`` / ``vertex_colours``: whether the albedo also samples textures at the
   hit's UV and multiplies by interpolated vertex colours (:mod:`rayfarm.kernels.surface`);
   only scenes that have them, and never with a grey albedo;
@@ -64,7 +62,6 @@ class KernelFeatures:
     affine: bool = False
     radius_finite: bool = False
     grey: bool = False
-    one_albedo: bool = False
     textures: bool = False
     vertex_colours: bool = False
     pixel_jitter: bool = False
@@ -102,7 +99,6 @@ class KernelFeatures:
             f"#define RF_TLAS_STACK_SIZE {int(self.tlas_stack_size)}",
             f"#define RF_RADIUS_FINITE {int(bool(self.radius_finite))}",
             f"#define RF_GREY_ALBEDO {int(bool(self.grey))}",
-            f"#define RF_ONE_ALBEDO {int(bool(self.one_albedo))}",
             f"#define RF_TEXTURES {int(bool(self.textures))}",
             f"#define RF_VERTEX_COLOURS {int(bool(self.vertex_colours))}",
             f"#define RF_PIXEL_JITTER {int(bool(self.pixel_jitter))}",
@@ -116,7 +112,7 @@ class KernelFeatures:
     def cache_key(self) -> tuple:
         """The fields as a tuple: equal keys mean the same program."""
         return (self.sampler, self.layout, self.traversal, self.any_traversal, self.two_level, self.affine,
-                self.radius_finite, self.grey, self.one_albedo, self.textures, self.vertex_colours, self.pixel_jitter,
+                self.radius_finite, self.grey, self.textures, self.vertex_colours, self.pixel_jitter,
                 int(self.stack_size), int(self.tlas_stack_size), self.passes, self.packets)
 
 

@@ -109,7 +109,7 @@ class SceneBuffers:
     surface: list = None  # cl.Buffers after albedo: UVs + texels + texture table, colours (surface.py)
     textured: bool = False  # the scene has UVs and textures: RF_TEXTURES
     coloured: bool = False  # the scene has vertex colours: RF_VERTEX_COLOURS
-    one_albedo: bool = False  # every leaf has the Kd of albedo's one row: RF_ONE_ALBEDO
+    one_albedo: bool = False  # every leaf has the Kd of albedo's one row (the kernels' albedo_step 0)
 
     @property
     def centre(self) -> np.ndarray:
@@ -195,7 +195,8 @@ def _one_albedo(meshes, counts):
     on the host alignment, or None where leaves may differ. "Model only what a scene
     requires": a scene of one material (the common case) then uploads that row, not
     16 bytes a triangle (12 % of a wide scene's device memory), and the kernels read it
-    for every hit (RF_ONE_ALBEDO). One read of each mesh's material indices."""
+    for every hit (``albedo_step`` 0, :func:`surface_args`). One read of each mesh's
+    material indices."""
     rows = {_uniform_kd(mesh, n) for mesh, n in zip(meshes, counts)}
     if len(rows) != 1 or None in rows:
         return None
@@ -394,7 +395,7 @@ def kernel_for(device, name: str, features: KernelFeatures):
 
 def scene_features(scene: SceneBuffers, frame=None, **chosen) -> KernelFeatures:
     """The features a scene (and a frame's instances, if two-level) needs, plus ``chosen``."""
-    shape = dict(stack_size=scene.stack_size, layout=scene.layout, one_albedo=scene.one_albedo)
+    shape = dict(stack_size=scene.stack_size, layout=scene.layout)
     shape["packets"] = bool(chosen.pop("packets", False)) and scene.layout == "wide" and frame is None \
         and packets_supported(scene.device)
     if not chosen.get("grey"):  # a grey albedo overrides every surface colour
@@ -465,9 +466,10 @@ def scene_args(scene: SceneBuffers, frame=None) -> list:
 
 
 def surface_args(scene: SceneBuffers, grey: bool) -> list:
-    """The RF_SURFACE_PARAMS arguments: albedo, then the surface buffers the features
-    (:func:`scene_features`) compile in; none of them with a grey albedo."""
-    return [scene.albedo] + ([] if grey else list(scene.surface or []))
+    """The RF_SURFACE_PARAMS arguments: albedo and its step (0: the one row every leaf
+    has), then the surface buffers the features (:func:`scene_features`) compile in;
+    none of them with a grey albedo."""
+    return [scene.albedo, np.uint32(0 if scene.one_albedo else 1)] + ([] if grey else list(scene.surface or []))
 
 
 def _cells_buffer(context, sampler: str, samples: int):

@@ -32,8 +32,10 @@ typedef char rf_check_leaf_colour[(RF_LEAF_COLOUR_FLOAT4S == 3u) ? 1 : -1];
 #define RF_VCOL_ARGS
 #endif
 /* What the render kernels take for surface colour, after RF_SCENE_PARAMS. */
-#define RF_SURFACE_PARAMS __global const float4* albedo RF_TEX_PARAMS RF_VCOL_PARAMS
-#define RF_SURFACE_ARGS albedo RF_TEX_ARGS RF_VCOL_ARGS
+/* albedo_step: 1 for a row per leaf, 0 for one row every leaf has (a one-material scene:
+ * a kernel argument, not a define, so that both kinds of scene share one program) */
+#define RF_SURFACE_PARAMS __global const float4* albedo, const uint albedo_step RF_TEX_PARAMS RF_VCOL_PARAMS
+#define RF_SURFACE_ARGS albedo, albedo_step RF_TEX_ARGS RF_VCOL_ARGS
 
 /* Barycentric weights of v0, v1, v2 at the ray's hit on `leaf` (object space for
  * instances: weights do not change under an affine map). */
@@ -84,7 +86,7 @@ inline float3 rf_surface_albedo(RF_SCENE_PARAMS, RF_SURFACE_PARAMS, uint slot, u
 #if RF_GREY_ALBEDO
     return (float3)(grey);
 #else
-    float3 kd = albedo[RF_ONE_ALBEDO ? 0u : leaf].xyz; /* one row: every leaf's Kd */
+    float3 kd = albedo[leaf * albedo_step].xyz;
 #if RF_TEXTURES || RF_VERTEX_COLOURS
     float3 b = rf_scene_uvw(RF_SCENE_ARGS, slot, leaf, ray);
 #endif

@@ -239,7 +239,7 @@ def test_albedo_kd_grey_and_background():
 
 
 def _per_leaf_albedo(scene, mesh):
-    """``scene`` with its one albedo row replaced by a row per leaf (RF_ONE_ALBEDO off)."""
+    """``scene`` with its one albedo row replaced by a row per leaf (albedo_step 1)."""
     import dataclasses
 
     cl = render._cl()
@@ -258,8 +258,10 @@ def test_a_one_material_scene_uploads_one_albedo_row_and_renders_the_same_bits()
     assert scene.one_albedo and scene.albedo.size == 16
     camera = Camera((0.0, 1.5, -1.5), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 60.0)
     settings = RenderSettings(width=24, height=16, supersampling=2, samples=8, sampler="cosine", passes=("albedo",))
+    rows = _per_leaf_albedo(scene, mesh)
+    assert render.scene_features(scene) == render.scene_features(rows)  # one program for both: a step, not a define
     one, _ = render.render_tile(scene, camera, settings, Tile(0, 0, 24, 16))
-    per_leaf, _ = render.render_tile(_per_leaf_albedo(scene, mesh), camera, settings, Tile(0, 0, 24, 16))
+    per_leaf, _ = render.render_tile(rows, camera, settings, Tile(0, 0, 24, 16))
     assert one.tobytes() == per_leaf.tobytes()
     hit = one[..., 3] == 1.0
     assert hit.sum() > 100 and np.all(one[hit][:, 4:7] == np.float32((0.9, 0.25, 0.1)))  # the albedo pass: Kd
