@@ -147,6 +147,9 @@ class Worker:
         self.stop = stop or threading.Event()
         self.current = None  # the Claim being rendered
         self.held = {}  # entry id -> Claim: every tile leased to us (rendering or being stored)
+        # entry ids of held tiles being stored, requeued or dropped: a lease that Redis has just
+        # acknowledged is not "taken over" when a heartbeat finds it gone (beat_now)
+        self.settling = set()
         self.prefetched = []  # (claim, perf_counter at claim) the finisher took for the render loop (<= 1)
         self.prepared = OrderedDict()  # "bvh_field|layout" -> Prepared
         self.metas = {}
@@ -224,6 +227,7 @@ class Worker:
             finisher.join()
             for claim, _ in self.prefetched:  # claimed but never started: hand them back
                 try:
+                    self.settle(claim)
                     self.farm.requeue(claim, uncount=True)
                 finally:
                     self.release(claim)
@@ -308,6 +312,7 @@ class Worker:
             if keep:
                 return ready
             try:
+                self.settle(ready)
                 self.farm.drop(ready)
             finally:
                 self.release(ready)
@@ -317,10 +322,23 @@ class Worker:
                 self.held[claim.entry_id] = claim
         return claim
 
+    def settle(self, claim) -> None:
+        """Mark a held tile as about to be stored, requeued or dropped, before the Redis call
+        that ends its lease (:meth:`release` forgets it after)."""
+        with self._lock:
+            self.settling.add(claim.entry_id)
+
     def release(self, claim) -> None:
         """Forget a tile that is stored, requeued or dead (its lease is no longer ours)."""
         with self._lock:
             self.held.pop(claim.entry_id, None)
+            self.settling.discard(claim.entry_id)
+
+    def _taken_over(self, claim) -> bool:
+        """Whether a tile whose lease could not be extended was taken from us: still held
+        and not being settled by this worker (then Redis acknowledged it for us)."""
+        with self._lock:
+            return claim.entry_id in self.held and claim.entry_id not in self.settling
 
     def process(self, claim):
         """Render one claimed tile; return it for the finisher, or None if handed back / failed."""
@@ -330,6 +348,7 @@ class Worker:
         if exhausted or self.stop.is_set():
             # A lease we hold but will not render must never be left to the heartbeat.
             try:
+                self.settle(claim)
                 if exhausted:  # counted at claim time, from queued jobs only
                     self.farm.dead_letter(claim, self.farm.last_error(claim) or "too many attempts",
                                           claim.attempts - 1)
@@ -360,6 +379,7 @@ class Worker:
         log.warning("tile %s of %s failed (%s error, attempt %d/%d): %s", claim.tile_id, claim.job_id, kind,
                     claim.attempts, max_attempts, err, extra={"job": claim.job_id, "tile": claim.tile_id})
         self.count(tiles_failed=1)
+        self.settle(claim)
         try:
             if kind == failure.PERMANENT:
                 self.farm.drop(claim)
@@ -452,6 +472,7 @@ class Worker:
             prefetch = self._prefetch_in_flight = not self.prefetched and not self.stop.is_set()
         try:
             then = self.candidates() if prefetch else None
+            self.settle(claim)
             code = self.farm.store(claim, blob, int(meta["tiles_per_frame"]), rays, seconds, then_claim=then,
                                    consumer=self.id)
             if then:  # the next tile, claimed in the same round trip, for the render loop
@@ -598,7 +619,7 @@ class Worker:
             in_hand = list(self.held.values())
             counters = dict(self.counters)
         for claim in in_hand:
-            if not self.farm.extend(claim, self.id):
+            if not self.farm.extend(claim, self.id) and self._taken_over(claim):
                 log.warning("lease on %s of %s was taken over; its result will be stored once anyway",
                             claim.tile_id, claim.job_id)
         current = self.current
