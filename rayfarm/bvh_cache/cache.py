@@ -335,10 +335,14 @@ class BVHCache:
         return sorted(set(by_tier["memory"]) | set(by_tier["disk"]))
 
     def held_keys_by_tier(self) -> dict:
-        """``{"memory": [...], "disk": [...]}`` (after the pending disk writes land)."""
-        self.flush()
+        """``{"memory": [...], "disk": [...]}``, a disk write still on its way counted as on
+        disk. Nothing waits for it: a worker's heartbeat lists these keys right after
+        extending its leases, and a large entry's write (GBs at 50M triangles) must not
+        hold up the next beat past the leases."""
+        with self._writes_lock:
+            pending = set(self._pending)
         disk = self._disk("list", self.disk.keys) or []
-        return {"memory": sorted({key for key, _ in self.memory.keys()}), "disk": sorted(disk)}
+        return {"memory": sorted({key for key, _ in self.memory.keys()}), "disk": sorted(set(disk) | pending)}
 
     def counters(self) -> dict:
         """Builds, hits per tier, build and wait seconds, corrupt entries dropped (since start)."""

@@ -8,6 +8,7 @@ order equal a fresh build's byte for byte.
 import hashlib
 import logging
 import os
+import threading
 import time
 
 import numpy as np
@@ -106,6 +107,24 @@ def test_fresh_cache_with_empty_disk_uses_redis(tmp_path, client, mesh):
     assert event.tier == "redis" and build.calls == []
     assert_same_tree(loaded, built)
     assert fresh.held_keys_by_tier()["disk"] == [event.key]  # copied down to the local disk
+
+
+def test_held_keys_list_a_disk_write_on_its_way_without_waiting_for_it(tmp_path, mesh):
+    """The worker's heartbeat lists these keys right after extending its leases: a large
+    entry's write must not hold it up."""
+    cache, _ = make_cache(tmp_path)
+    release, store = threading.Event(), cache.disk.store
+
+    def held_store(*args):
+        assert release.wait(10), "the listing waited for the write"
+        return store(*args)
+
+    cache.disk.store = held_store
+    _, event = cache.get(mesh, "sweep")
+    assert cache.held_keys_by_tier()["disk"] == [event.key]  # on its way, listed, not waited for
+    release.set()
+    cache.flush()
+    assert cache.held_keys_by_tier()["disk"] == [event.key]  # and on disk now
 
 
 def test_shared_tier_off_keeps_redis_out(tmp_path, client, mesh):
