@@ -161,28 +161,23 @@ def _leaf_albedo(mesh, tri_order: np.ndarray) -> np.ndarray:
     """float32 (n, 4) Kd per leaf-ordered triangle (w 1); white without materials.
 
     Written into an array on the host alignment, which :func:`_device_copies` can then
-    use in place instead of copying: one fill when every triangle has material 0 (a mesh
-    with one material, the common case), else whole (Kd, 1) rows gathered a chunk of
-    leaves at a time (no leaf-ordered material index array beside it)."""
-    materials = getattr(mesh, "materials", None) or []
+    use in place instead of copying: one fill when every triangle has the same row
+    (:func:`_uniform_kd`), else whole (Kd, 1) rows gathered a chunk of leaves at a time
+    (no leaf-ordered material index array beside it)."""
     out = layout.aligned_zeros((len(tri_order), 4), np.float32)
-    if not materials:
-        out[...] = 1.0
+    row = _uniform_kd(mesh, len(tri_order))
+    if row is not None:  # whole rows copied: ``out[...] = row`` loops over 4 floats at a time, 4x slower
+        rows = np.tile(np.frombuffer(row, dtype=np.float32), (min(ALBEDO_CHUNK, len(tri_order)), 1))
+        for s in range(0, len(tri_order), ALBEDO_CHUNK):
+            chunk = out[s:s + ALBEDO_CHUNK]
+            chunk[...] = rows[:len(chunk)]
         return out
-    kd = np.ones((len(materials), 4), dtype=np.float32)
-    kd[:, :3] = np.array([m.kd for m in materials], dtype=np.float32).reshape(-1, 3)
+    kd = np.ones((len(mesh.materials), 4), dtype=np.float32)
+    kd[:, :3] = np.array([m.kd for m in mesh.materials], dtype=np.float32).reshape(-1, 3)
     index = np.asarray(mesh.material_index)
-    # Every leaf's Kd is Kd[0] when every index is 0: one read of the indices, no gather.
-    # (-1 or an index past the materials goes through the gather, which takes or refuses
-    # it as np.take does.)
-    same = len(index) == len(tri_order) and not index.any()
-    kd_rows = np.tile(kd[0], (min(ALBEDO_CHUNK, len(tri_order)), 1)) if same else None
     for s in range(0, len(tri_order), ALBEDO_CHUNK):
-        chunk = out[s:s + ALBEDO_CHUNK]
-        if same:  # whole rows copied: ``out[...] = kd[0]`` loops over 4 floats at a time, 4x slower
-            chunk[...] = kd_rows[:len(chunk)]
-        else:
-            np.take(kd, np.take(index, tri_order[s:s + ALBEDO_CHUNK]), axis=0, out=chunk)
+        # -1 or an index past the materials: taken or refused as np.take does
+        np.take(kd, np.take(index, tri_order[s:s + ALBEDO_CHUNK]), axis=0, out=out[s:s + ALBEDO_CHUNK])
     return out
 
 
@@ -190,10 +185,9 @@ ALBEDO_CHUNK = 1 << 16  # leaves whose material indices are gathered in one go (
 
 
 def _one_albedo(meshes, counts):
-    """The float32 (1, 4) row (Kd, 1) that every leaf of every mesh in ``meshes`` (of
-    ``counts`` triangles) has,
-    on the host alignment, or None where leaves may differ. "Model only what a scene
-    requires": a scene of one material (the common case) then uploads that row, not
+    """The float32 (1, 4) row (Kd, 1), on the host alignment, that every leaf of every
+    mesh in ``meshes`` (of ``counts`` triangles) has, or None where leaves may differ.
+    "Model only what a scene requires": a scene of one material (the common case) then uploads that row, not
     16 bytes a triangle (12 % of a wide scene's device memory), and the kernels read it
     for every hit (``albedo_step`` 0, :func:`surface_args`). One read of each mesh's
     material indices."""
@@ -206,14 +200,14 @@ def _one_albedo(meshes, counts):
 
 
 def _uniform_kd(mesh, n: int):
-    """The bytes of the (Kd, 1) float32 row every one of the ``n`` triangles of ``mesh`` has in
-    :func:`_leaf_albedo` (white without materials), or None where they may differ:
-    bytes, so that two meshes compare bit for bit."""
+    """The bytes of the (Kd, 1) float32 row every one of the ``n`` triangles of ``mesh``
+    has (white without materials; Kd[0] when every index is 0, one read of the indices),
+    or None where they may differ: bytes, so that two meshes compare bit for bit."""
     materials = getattr(mesh, "materials", None) or []
     if not materials:
         return np.ones(4, np.float32).tobytes()
     index = np.asarray(mesh.material_index)
-    if len(index) != n or index.any():  # -1 or another material: _leaf_albedo's gather decides
+    if len(index) != n or index.any():  # -1 or another material: the gather decides
         return None
     return np.array([*np.asarray(materials[0].kd, dtype=np.float32).reshape(3), 1.0], np.float32).tobytes()
 
