@@ -7,8 +7,11 @@ RUN apt-get update && apt-get install -y --no-install-recommends pocl-opencl-icd
     && rm -rf /var/lib/apt/lists/*
 RUN useradd --create-home --uid 1000 rayfarm  # the uid deploy/k8s runs as
 WORKDIR /opt/rayfarm
-COPY pyproject.toml README.md ./
+COPY pyproject.toml setup.py README.md ./
 COPY rayfarm ./rayfarm
-RUN pip install --no-cache-dir .
+# gcc only for the build of the loader's C passes (rayfarm/scene/native.c), removed after
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev \
+    && pip install --no-cache-dir . \
+    && apt-get purge -y --auto-remove gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 USER rayfarm
 ENTRYPOINT ["rayfarm"]

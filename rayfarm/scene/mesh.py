@@ -75,7 +75,7 @@ import numpy as np
 from rayfarm import blob, limits
 from rayfarm.errors import CacheIntegrityError, SceneError
 from rayfarm.limits import MAX_MESH_FILE_BYTES
-from rayfarm.scene import area_bound, gltf, parts, ply
+from rayfarm.scene import area_bound, gltf, native, parts, ply
 from rayfarm.scene.materials import WHITE, Material, default_material
 from rayfarm.scene.obj import read_obj
 from rayfarm.scene.textures import Texture, texture_hash
@@ -521,6 +521,17 @@ def _shared_hashes(hashes: np.ndarray) -> np.ndarray:
     finds the values that repeat. (Sorting was the cost: ~70 ns a hash here.) Where a
     round keeps nearly all (the hashes left are mostly repeated ones), they are sorted.
     """
+    lib = native.library()
+    left = _thinned(hashes) if lib is None else native.crowded_rounds(lib, hashes, SORT_HASHES_BELOW)
+    left = np.sort(left)
+    repeats = left[1:][left[1:] == left[:-1]]  # sorted: each value once is a run's first
+    return repeats[np.r_[True, repeats[1:] != repeats[:-1]]] if len(repeats) else repeats
+
+
+def _thinned(hashes: np.ndarray) -> np.ndarray:
+    """The bucket rounds of :func:`_shared_hashes` in numpy (the reference of
+    :func:`rayfarm.scene.native.crowded_rounds`): a subset of ``hashes`` that keeps every
+    repeated value, at most SORT_HASHES_BELOW long unless the rounds stop thinning."""
     left, round_ = hashes, 0
     while len(left) > SORT_HASHES_BELOW:
         before = len(left)
@@ -529,9 +540,7 @@ def _shared_hashes(hashes: np.ndarray) -> np.ndarray:
         round_ += 1
         if len(left) > before - before // 8:  # nearly all repeats (a mesh stored twice): rounds thin no more
             break
-    left = np.sort(left)
-    repeats = left[1:][left[1:] == left[:-1]]  # sorted: each value once is a run's first
-    return repeats[np.r_[True, repeats[1:] != repeats[:-1]]] if len(repeats) else repeats
+    return left
 
 
 def _crowded(left: np.ndarray, round_: int, bits: int, out: np.ndarray) -> np.ndarray:
@@ -923,6 +932,24 @@ def _zero_area_of_part(part: parts.MeshPart, local: np.ndarray, largest: float) 
 
 
 def _triangle_pass(part: parts.MeshPart, local_positions: np.ndarray, lo, hi, centre) -> tuple:
+    """``(local, zero, hashes)`` of a part's triangles (:func:`_triangle_pass_numpy`), by
+    the C pass of :mod:`~rayfarm.scene.native` where it is built and reads the corners in
+    place: the same bits."""
+    lib = native.library()
+    if lib is None or native.corner_layout(part.corners) is None:
+        return _triangle_pass_numpy(part, local_positions, lo, hi, centre)
+    local, maybe, hashes = native.triangle_pass(lib, local_positions, part.corners, area_bound.bounds(lo, hi, centre))
+    zero = np.zeros(len(local), dtype=bool)
+    largest = max(np.abs(lo).max(), np.abs(hi).max())
+    rows = np.flatnonzero(maybe)  # none, on most meshes: those the float32 bound did not prove kept
+    for chunk in _chunks(len(rows)):
+        at = rows[chunk]
+        source = np.take(part.positions, part.corners[at].astype(np.intp), axis=0)
+        zero[at] = _zero_area_rows(_rows(source), _rows(local[at]), largest)
+    return local, zero, hashes
+
+
+def _triangle_pass_numpy(part: parts.MeshPart, local_positions: np.ndarray, lo, hi, centre) -> tuple:
     """``(local, zero, hashes)`` of a part's triangles in one pass, a chunk at a time: the
     float32 local corners gathered from ``local_positions`` (:func:`_local_positions`),
     the :func:`zero_area_mask` of each triangle and its :func:`_triangle_hashes`. Each

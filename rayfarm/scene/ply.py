@@ -49,6 +49,7 @@ import numpy as np
 
 from rayfarm import limits
 from rayfarm.errors import SceneError
+from rayfarm.scene import native
 from rayfarm.scene.materials import default_material, missing_asset
 from rayfarm.scene.parts import MeshPart, corner_values, index_rows
 from rayfarm.scene.textures import TextureTable, srgb_to_linear
@@ -360,7 +361,10 @@ def _mesh_part(path, vertices: np.ndarray, faces: dict, face_element: Element, s
 
 def _index_range(triangles: np.ndarray) -> tuple:
     """``(min, max)`` corner index, a chunk of :func:`~rayfarm.scene.parts.index_rows` at a
-    time (the file's int32 are unaligned)."""
+    time (the file's int32 are unaligned), or by :mod:`~rayfarm.scene.native` in place."""
+    lib = native.library()
+    if lib is not None and native.corner_layout(triangles) is not None:
+        return native.index_range(lib, triangles)
     step = 1 << 16
     lows, highs = [], []
     for i in range(0, len(triangles), step):

@@ -1,0 +1,192 @@
+/* The loader's per-triangle passes in C: rayfarm/scene/native.py loads this file's shared
+ * library with ctypes and says what each function is the fast copy of. Every function
+ * computes the same bits as its numpy reference in rayfarm/scene/mesh.py (the tests
+ * compare them); none allocates, none keeps a pointer past its return.
+ *
+ * Built with -ffp-contract=off and without fast-math: the zero-area prefilter is a proof
+ * about IEEE float32 roundings (rayfarm/scene/area_bound.py), which a fused multiply-add
+ * or a reassociation would void. Corner indices are read with memcpy because a binary
+ * PLY's are int32 13 bytes apart (unaligned). */
+
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define MIX_XY 0x9E3779B97F4A7C15ULL
+#define MIX_Z 0xC2B2AE3D27D4EB4FULL
+#define MIX_OUT 0x94D049BB133111EBULL
+
+static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
+                                      0x165667B19E3779F9ULL};
+
+/* One corner index: a signed integer of index_bytes (4 or 8) at p, host byte order. */
+static inline int64_t read_index(const char *p, int index_bytes) {
+    if (index_bytes == 4) {
+        int32_t v;
+        memcpy(&v, p, 4);
+        return v;
+    }
+    int64_t v;
+    memcpy(&v, p, 8);
+    return v;
+}
+
+/* mesh._corner_hashes of one float32 corner (-0.0 hashed as 0.0). */
+static inline uint64_t corner_hash(const float *xyz) {
+    uint32_t bits[3];
+    for (int k = 0; k < 3; k++) {
+        float v = xyz[k] + 0.0f;  /* -0.0 + 0.0 is 0.0 */
+        memcpy(&bits[k], &v, 4);
+    }
+    uint64_t h = ((uint64_t)bits[1] << 32) | bits[0];
+    h *= MIX_XY;
+    h ^= (uint64_t)bits[2] * MIX_Z;
+    h ^= h >> 31;
+    h *= MIX_OUT;
+    h ^= h >> 29;
+    return h;
+}
+
+/* The smallest and largest of the n x 3 corner indices at corners (row i, corner k at
+ * corners + i * row_stride + k * col_stride); parts.index_rows' min and max (ply._index_range). */
+void rf_index_range(const char *corners, int64_t n, int64_t row_stride, int64_t col_stride,
+                    int index_bytes, int64_t *low, int64_t *high) {
+    int64_t lo = INT64_MAX, hi = INT64_MIN;
+    for (int64_t i = 0; i < n; i++) {
+        const char *row = corners + i * row_stride;
+        for (int k = 0; k < 3; k++) {
+            int64_t v = read_index(row + k * col_stride, index_bytes);
+            lo = v < lo ? v : lo;
+            hi = v > hi ? v : hi;
+        }
+    }
+    *low = lo;
+    *high = hi;
+}
+
+/* mesh._position_hashes: corner_hash of each of the m float32 (m, 3) positions. */
+void rf_position_hashes(const float *positions, int64_t m, uint64_t *out) {
+    for (int64_t i = 0; i < m; i++)
+        out[i] = corner_hash(positions + 3 * i);
+}
+
+/* The larger of a and b, as maxss computes it (b where either is NaN; none is here: the
+ * corners are finite and bounded). */
+static inline float larger(float a, float b) { return a > b ? a : b; }
+
+/* area_bound.surely_kept of n triangles' float32 local corners f (n, 9), into maybe
+ * (1: not proved kept), in its order of operations: each difference, product and sum
+ * rounded to float32 once. Returns how many are maybe. Straight-line code over
+ * contiguous corners, so that it runs apart from the gather's random reads. */
+static int64_t not_proved_kept(const float *f, int64_t n, float alpha, float beta, float gamma,
+                               uint8_t *maybe) {
+    int64_t count = 0;
+    for (int64_t i = 0; i < n; i++, f += 9) {
+        float d0 = f[3] - f[0], d1 = f[4] - f[1], d2 = f[5] - f[2];  /* w1 - w0 */
+        float e0 = f[6] - f[0], e1 = f[7] - f[1], e2 = f[8] - f[2];  /* w2 - w0 */
+        float cx = fabsf(d1 * e2 - d2 * e1);  /* np.cross's components */
+        float cy = fabsf(d2 * e0 - d0 * e2);
+        float cz = fabsf(d0 * e1 - d1 * e0);
+        float t = larger(larger(cx, cy), cz);
+        float m = larger(larger(larger(fabsf(d0), fabsf(d1)), larger(fabsf(d2), fabsf(e0))),
+                         larger(fabsf(e1), fabsf(e2)));
+        float threshold = (m * alpha + beta) * m + gamma;  /* no contraction: -ffp-contract=off */
+        uint8_t not_kept = !(t > threshold);
+        maybe[i] = not_kept;
+        count += not_kept;
+    }
+    return count;
+}
+
+/* Triangles a block of the pass gathers before it tests them: their corners (36 KB) are
+ * still in the first-level cache when the bound reads them. */
+#define PASS_BLOCK 1024
+
+/* mesh._triangle_pass's gather, prefilter and hashes for n triangles: local_out (n, 9)
+ * float32 = local_positions at each triangle's corners, hashes_out (n,) = the sum of its
+ * corners' position_hashes, maybe_out (n,) = 1 where area_bound.surely_kept does not
+ * prove the triangle kept (every triangle when use_bound is 0). Returns how many are
+ * maybe, or -1 where a corner index is outside 0 .. n_positions - 1 (nothing is read
+ * there; the reader has checked, so this is a guard, not a rule). */
+int64_t rf_triangle_pass(const float *local_positions, int64_t n_positions,
+                         const uint64_t *position_hashes, const char *corners, int64_t n,
+                         int64_t row_stride, int64_t col_stride, int index_bytes, int use_bound,
+                         float alpha, float beta, float gamma, float *local_out,
+                         uint64_t *hashes_out, uint8_t *maybe_out) {
+    int64_t maybe = 0;
+    for (int64_t start = 0; start < n; start += PASS_BLOCK) {
+        int64_t end = start + PASS_BLOCK < n ? start + PASS_BLOCK : n;
+        for (int64_t i = start; i < end; i++) {
+            const char *row = corners + i * row_stride;
+            float *f = local_out + 9 * i;
+            uint64_t h = 0;
+            for (int k = 0; k < 3; k++) {
+                int64_t v = read_index(row + k * col_stride, index_bytes);
+                if (v < 0 || v >= n_positions)
+                    return -1;
+                memcpy(f + 3 * k, local_positions + 3 * v, 12);
+                h += position_hashes[v];
+            }
+            hashes_out[i] = h;
+        }
+        if (use_bound) {
+            maybe += not_proved_kept(local_out + 9 * start, end - start, alpha, beta, gamma,
+                                     maybe_out + start);
+        } else {
+            memset(maybe_out + start, 1, (size_t)(end - start));
+            maybe += end - start;
+        }
+    }
+    return maybe;
+}
+
+/* mesh._crowded for every round until few are left: the hashes of src (n, uint64) whose
+ * bucket in a round holds another of them, round after round, written to the front of
+ * dst (which needs room for n; the first round reads src, the later ones dst in place).
+ * The bucket of h in round r is the top `bits` of h * ROUND_MIX[r % 4], bits chosen from
+ * how many are left, plus spare_bits. A hash that repeats shares its bucket in every
+ * round, so it is never dropped; the others thin out. seen and twice are bitsets of
+ * 2**max_bits bits (zeroed here). Stops when at most stop_below are left, or when a round
+ * keeps more than 7/8 (mostly repeated hashes: a mesh stored twice). Returns how many are
+ * left, in their order. */
+int64_t rf_crowded_rounds(const uint64_t *src, uint64_t *dst, int64_t n, int64_t stop_below,
+                          int spare_bits, int max_bits, uint64_t *seen, uint64_t *twice) {
+    if (n <= stop_below) {
+        memmove(dst, src, (size_t)n * 8);
+        return n;
+    }
+    const uint64_t *in = src;
+    int round = 0;
+    while (n > stop_below) {
+        int bits = spare_bits;
+        for (int64_t v = n - 1; v > 0; v >>= 1)
+            bits++;
+        bits = bits > max_bits ? max_bits : bits;
+        bits = bits < 6 ? 6 : bits;
+        size_t words = (size_t)1 << (bits - 6);
+        memset(seen, 0, words * 8);
+        memset(twice, 0, words * 8);
+        uint64_t mix = ROUND_MIX[round % 4];
+        int shift = 64 - bits;
+        for (int64_t i = 0; i < n; i++) {
+            uint64_t b = (in[i] * mix) >> shift;
+            uint64_t bit = 1ULL << (b & 63), w = b >> 6;
+            twice[w] |= seen[w] & bit;
+            seen[w] |= bit;
+        }
+        int64_t kept = 0;
+        for (int64_t i = 0; i < n; i++) {
+            uint64_t h = in[i];
+            uint64_t b = (h * mix) >> shift;
+            dst[kept] = h;  /* written at or before where it was read: in place is safe */
+            kept += (twice[b >> 6] >> (b & 63)) & 1;
+        }
+        in = dst;
+        round++;
+        int64_t before = n;
+        n = kept;
+        if (n > before - before / 8)
+            break;
+    }
+    return n;
+}

@@ -1,0 +1,129 @@
+"""The loader's per-triangle passes in C (``native.c``, built at install as the optional
+extension ``rayfarm.scene._native`` and called through ctypes), and whether they are here.
+
+Each function here is the fast copy of a numpy function in :mod:`rayfarm.scene.mesh` or
+:mod:`rayfarm.scene.ply`, which stays the reference (tests/scene/test_native.py compares
+their bits) and the fallback: where the install found no C compiler, or where
+``RAYFARM_NATIVE=0`` is set, :func:`library` is None and the loader runs the numpy
+passes. Why C: numpy needs a pass over memory per operation, and the gather, the float32
+zero-area bound and the hashes were ~37 ns a triangle and the duplicate count's rounds
+~20 against a budget of ~38 for all of a 500 MB/s binary PLY load (issue 15). ctypes
+releases the GIL during each call; none of the calls allocates.
+"""
+
+import ctypes
+import importlib.util
+import os
+import threading
+
+import numpy as np
+
+# RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
+ENV_SWITCH = "RAYFARM_NATIVE"
+
+_lock = threading.Lock()
+_loaded = []  # [library or None], once per process
+
+_P = ctypes.c_void_p
+_I64 = ctypes.c_int64
+_SIGNATURES = {
+    "rf_index_range": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
+    "rf_position_hashes": (None, [_P, _I64, _P]),
+    "rf_triangle_pass": (_I64, [_P, _I64, _P, _P, _I64, _I64, _I64, ctypes.c_int, ctypes.c_int,
+                                ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
+    "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P]),
+}
+
+
+def library():
+    """The loaded C library, or None (not built here, or switched off by ENV_SWITCH)."""
+    if os.environ.get(ENV_SWITCH, "1") == "0":
+        return None
+    with _lock:
+        if not _loaded:
+            _loaded.append(_load())
+    return _loaded[0]
+
+
+def _load():
+    spec = importlib.util.find_spec("rayfarm.scene._native")
+    if spec is None or not spec.origin:
+        return None
+    lib = ctypes.CDLL(spec.origin)
+    for name, (restype, argtypes) in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.restype, fn.argtypes = restype, argtypes
+    return lib
+
+
+def corner_layout(corners: np.ndarray):
+    """``(row_stride, col_stride, index_bytes)`` of an ``(n, 3)`` corner array the C passes
+    read in place (host-order int32 or int64, any strides: a PLY's records too), or None."""
+    if corners.ndim != 2 or corners.shape[1] != 3 or corners.dtype.kind != "i":
+        return None
+    if corners.dtype.itemsize not in (4, 8) or not corners.dtype.isnative:
+        return None
+    return corners.strides[0], corners.strides[1], corners.dtype.itemsize
+
+
+def index_range(lib, corners: np.ndarray) -> tuple:
+    """``(min, max)`` corner index (:func:`rayfarm.scene.ply._index_range`); ``corners``
+    must have a :func:`corner_layout`."""
+    row, col, size = corner_layout(corners)
+    low, high = ctypes.c_int64(), ctypes.c_int64()
+    lib.rf_index_range(corners.ctypes.data, len(corners), row, col, size, ctypes.byref(low), ctypes.byref(high))
+    return low.value, high.value
+
+
+def position_hashes(lib, positions32: np.ndarray) -> np.ndarray:
+    """:func:`rayfarm.scene.mesh._position_hashes` of C-contiguous float32 ``(m, 3)``."""
+    positions32 = _contiguous(positions32, np.float32)
+    out = np.empty(len(positions32), np.uint64)
+    lib.rf_position_hashes(positions32.ctypes.data, len(positions32), out.ctypes.data)
+    return out
+
+
+def triangle_pass(lib, local_positions: np.ndarray, corners: np.ndarray, abc) -> tuple:
+    """``(local, maybe, hashes)``: float32 ``(n, 3, 3)`` ``local_positions[corners]``, bool
+    ``(n,)`` not proved kept by :func:`rayfarm.scene.area_bound.surely_kept` for ``abc``
+    (all True where ``abc`` is None), and each triangle's summed position hash
+    (:func:`rayfarm.scene.mesh._summed_hashes`). ``corners`` must have a
+    :func:`corner_layout` and indices inside ``local_positions`` (ValueError otherwise)."""
+    local_positions = _contiguous(local_positions, np.float32)
+    per_position = position_hashes(lib, local_positions)
+    row, col, size = corner_layout(corners)
+    n = len(corners)
+    local = np.empty((n, 3, 3), np.float32)
+    maybe = np.empty(n, np.uint8)
+    hashes = np.empty(n, np.uint64)
+    alpha, beta, gamma = (0.0, 0.0, 0.0) if abc is None else (float(x) for x in abc)
+    count = lib.rf_triangle_pass(local_positions.ctypes.data, len(local_positions), per_position.ctypes.data,
+                                 corners.ctypes.data, n, row, col, size, int(abc is not None),
+                                 alpha, beta, gamma, local.ctypes.data, hashes.ctypes.data, maybe.ctypes.data)
+    if count < 0:
+        raise ValueError("a corner index is outside the positions")
+    return local, maybe.view(bool), hashes
+
+
+# Bits of bucket above log2(hashes left): 8 buckets a hash keep ~12 % of the distinct
+# hashes a round (1 - e^-1/8), where one a hash keeps ~63 %.
+SPARE_BITS = 3
+MAX_BITS = 32  # two bitsets of 2^32 bits are 1 GiB; reached only past 500M hashes
+
+
+def crowded_rounds(lib, hashes: np.ndarray, stop_below: int) -> np.ndarray:
+    """uint64 ``hashes`` thinned, round after round, to those whose bucket holds another
+    (:func:`rayfarm.scene.mesh._crowded`; every repeated value stays), until at most
+    ``stop_below`` are left or a round keeps more than 7/8; a new array (only the pages
+    of it that the first round's survivors reach are touched)."""
+    hashes = _contiguous(hashes, np.uint64)
+    left = np.empty(len(hashes), np.uint64)
+    bits = min(max(int(len(hashes) - 1).bit_length() + SPARE_BITS, 6), MAX_BITS)
+    seen, twice = np.empty(1 << (bits - 6), np.uint64), np.empty(1 << (bits - 6), np.uint64)
+    kept = lib.rf_crowded_rounds(hashes.ctypes.data, left.ctypes.data, len(hashes), stop_below, SPARE_BITS,
+                                 bits, seen.ctypes.data, twice.ctypes.data)
+    return left[:kept]
+
+
+def _contiguous(array: np.ndarray, dtype) -> np.ndarray:
+    return np.ascontiguousarray(array, dtype=dtype)
