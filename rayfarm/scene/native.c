@@ -140,53 +140,88 @@ int64_t rf_triangle_pass(const float *local_positions, int64_t n_positions,
     return maybe;
 }
 
-/* mesh._crowded for every round until few are left: the hashes of src (n, uint64) whose
- * bucket in a round holds another of them, round after round, written to the front of
- * dst (which needs room for n; the first round reads src, the later ones dst in place).
- * The bucket of h in round r is the top `bits` of h * ROUND_MIX[r % 4], bits chosen from
- * how many are left, plus spare_bits. A hash that repeats shares its bucket in every
- * round, so it is never dropped; the others thin out. seen and twice are bitsets of
- * 2**max_bits bits (zeroed here). Stops when at most stop_below are left, or when a round
- * keeps more than 7/8 (mostly repeated hashes: a mesh stored twice). Returns how many are
- * left, in their order. */
-int64_t rf_crowded_rounds(const uint64_t *src, uint64_t *dst, int64_t n, int64_t stop_below,
-                          int spare_bits, int max_bits, uint64_t *seen, uint64_t *twice) {
-    if (n <= stop_below) {
-        memmove(dst, src, (size_t)n * 8);
-        return n;
-    }
-    const uint64_t *in = src;
-    int round = 0;
-    while (n > stop_below) {
-        int bits = spare_bits;
-        for (int64_t v = n - 1; v > 0; v >>= 1)
-            bits++;
+static int bit_length(int64_t v) {
+    int bits = 0;
+    for (; v > 0; v >>= 1)
+        bits++;
+    return bits;
+}
+
+/* Rounds of mesh._crowded from round `round` on: the hashes of in (m) whose bucket holds
+ * another of them, round after round, written to the front of out (out may be in, or
+ * before it: each is written at or before where it was read). The bucket of h in round r
+ * is the top `bits` of h * ROUND_MIX[r % 4], bits from how many are left plus
+ * spare_bits (at most max_bits). A hash that repeats shares its bucket in every round, so
+ * it is never dropped; the others thin out. table: 2 * 2^(max_bits - 6) words, the
+ * "seen" and "seen twice" bitsets word by word (one cache line for both). Stops when at
+ * most stop_below are left, or when a round keeps more than 7/8 (mostly repeated hashes:
+ * a mesh stored twice). Returns how many are left, in their order. */
+static int64_t thin(const uint64_t *in, uint64_t *out, int64_t m, int64_t stop_below, int round,
+                    int spare_bits, int max_bits, uint64_t *table) {
+    while (m > stop_below) {
+        int bits = bit_length(m - 1) + spare_bits;
         bits = bits > max_bits ? max_bits : bits;
         bits = bits < 6 ? 6 : bits;
-        size_t words = (size_t)1 << (bits - 6);
-        memset(seen, 0, words * 8);
-        memset(twice, 0, words * 8);
+        memset(table, 0, ((size_t)1 << (bits - 6)) * 16);
         uint64_t mix = ROUND_MIX[round % 4];
         int shift = 64 - bits;
-        for (int64_t i = 0; i < n; i++) {
+        for (int64_t i = 0; i < m; i++) {
             uint64_t b = (in[i] * mix) >> shift;
-            uint64_t bit = 1ULL << (b & 63), w = b >> 6;
-            twice[w] |= seen[w] & bit;
-            seen[w] |= bit;
+            uint64_t bit = 1ULL << (b & 63), w = 2 * (b >> 6);
+            table[w + 1] |= table[w] & bit;
+            table[w] |= bit;
         }
         int64_t kept = 0;
-        for (int64_t i = 0; i < n; i++) {
+        for (int64_t i = 0; i < m; i++) {
             uint64_t h = in[i];
             uint64_t b = (h * mix) >> shift;
-            dst[kept] = h;  /* written at or before where it was read: in place is safe */
-            kept += (twice[b >> 6] >> (b & 63)) & 1;
+            out[kept] = h;
+            kept += (table[2 * (b >> 6) + 1] >> (b & 63)) & 1;
         }
-        in = dst;
+        in = out;
         round++;
-        int64_t before = n;
-        n = kept;
-        if (n > before - before / 8)
+        int64_t before = m;
+        m = kept;
+        if (m > before - before / 8)
             break;
     }
-    return n;
+    if (in != out)
+        memmove(out, in, (size_t)m * 8);
+    return m;
+}
+
+/* Hashes a partition holds on average: its bitsets (8 buckets a hash) are then 128 KB and
+ * stay in the second-level cache, where one table for all of 16M hashes (32 MB) sent
+ * every access to memory (23 ns a hash against 7 at 4M). */
+#define PARTITION_HASHES (1 << 16)
+
+/* mesh._shared_hashes' rounds (mesh._thinned): a subset of src (n, uint64) that holds
+ * every value src has more than once, written to the front of dst (room for n). Where n
+ * is large the hashes are first split by their top partition_bits (equal hashes share a
+ * partition), and each partition is thinned apart (thin, from round 1, whose multiplier
+ * mixes the bits the partition shares) to at most stop_below >> partition_bits.
+ * counts: room for 2^partition_bits + 1; table: see thin, for max_bits. Returns how
+ * many are left. */
+int64_t rf_crowded_rounds(const uint64_t *src, uint64_t *dst, int64_t n, int64_t stop_below,
+                          int spare_bits, int max_bits, uint64_t *table, int64_t *counts,
+                          int partition_bits) {
+    if (partition_bits == 0)
+        return thin(src, dst, n, stop_below, 0, spare_bits, max_bits, table);
+    int64_t parts = (int64_t)1 << partition_bits;
+    int shift = 64 - partition_bits;
+    memset(counts, 0, (size_t)(parts + 1) * 8);
+    for (int64_t i = 0; i < n; i++)
+        counts[(src[i] >> shift) + 1]++;
+    for (int64_t p = 0; p < parts; p++)
+        counts[p + 1] += counts[p];  /* counts[p]: where partition p starts */
+    int64_t *next = counts;  /* advanced to each partition's end by the scatter */
+    for (int64_t i = 0; i < n; i++)
+        dst[next[src[i] >> shift]++] = src[i];
+    int64_t kept = 0, start = 0, stop = stop_below >> partition_bits;
+    for (int64_t p = 0; p < parts; p++) {
+        int64_t end = next[p];  /* after the scatter: partition p's end, p + 1's start */
+        kept += thin(dst + start, dst + kept, end - start, stop, 1, spare_bits, max_bits, table);
+        start = end;
+    }
+    return kept;
 }

@@ -31,7 +31,7 @@ _SIGNATURES = {
     "rf_position_hashes": (None, [_P, _I64, _P]),
     "rf_triangle_pass": (_I64, [_P, _I64, _P, _P, _I64, _I64, _I64, ctypes.c_int, ctypes.c_int,
                                 ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
-    "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P]),
+    "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P, ctypes.c_int]),
 }
 
 
@@ -108,20 +108,25 @@ def triangle_pass(lib, local_positions: np.ndarray, corners: np.ndarray, abc) ->
 # Bits of bucket above log2(hashes left): 8 buckets a hash keep ~12 % of the distinct
 # hashes a round (1 - e^-1/8), where one a hash keeps ~63 %.
 SPARE_BITS = 3
-MAX_BITS = 32  # two bitsets of 2^32 bits are 1 GiB; reached only past 500M hashes
+MAX_BITS = 32  # the bitsets of 2^32 buckets are 1 GiB; reached only past 500M hashes
+# native.c's PARTITION_HASHES: about this many hashes a partition.
+PARTITION_HASHES = 1 << 16
 
 
 def crowded_rounds(lib, hashes: np.ndarray, stop_below: int) -> np.ndarray:
-    """uint64 ``hashes`` thinned, round after round, to those whose bucket holds another
-    (:func:`rayfarm.scene.mesh._crowded`; every repeated value stays), until at most
-    ``stop_below`` are left or a round keeps more than 7/8; a new array (only the pages
-    of it that the first round's survivors reach are touched)."""
+    """A subset of uint64 ``hashes`` that keeps every repeated value, thinned round after
+    round to those whose bucket holds another (:func:`rayfarm.scene.mesh._thinned`), in
+    cache-sized partitions by their top bits where there are many; a new array, at most
+    about ``stop_below`` long unless the rounds stop thinning (a round keeps over 7/8)."""
     hashes = _contiguous(hashes, np.uint64)
-    left = np.empty(len(hashes), np.uint64)
-    bits = min(max(int(len(hashes) - 1).bit_length() + SPARE_BITS, 6), MAX_BITS)
-    seen, twice = np.empty(1 << (bits - 6), np.uint64), np.empty(1 << (bits - 6), np.uint64)
-    kept = lib.rf_crowded_rounds(hashes.ctypes.data, left.ctypes.data, len(hashes), stop_below, SPARE_BITS,
-                                 bits, seen.ctypes.data, twice.ctypes.data)
+    n = len(hashes)
+    left = np.empty(n, np.uint64)
+    partition_bits = max(int(n // PARTITION_HASHES).bit_length() - 1, 0) if n > stop_below else 0
+    bits = min(max(int(max(n >> partition_bits, 1) - 1).bit_length() + SPARE_BITS, 6), MAX_BITS)
+    table = np.empty(2 << (bits - 6), np.uint64)
+    counts = np.empty((1 << partition_bits) + 1, np.int64)
+    kept = lib.rf_crowded_rounds(hashes.ctypes.data, left.ctypes.data, n, stop_below, SPARE_BITS, bits,
+                                 table.ctypes.data, counts.ctypes.data, partition_bits)
     return left[:kept]
 
 

@@ -165,6 +165,18 @@ def test_the_rounds_stop_on_a_mesh_stored_twice(lib):
     np.testing.assert_array_equal(mesh_module._shared_hashes(hashes), np.unique(once))
 
 
+def test_one_crowded_partition(lib):
+    """A third of the hashes one value: its partition is far over the size the bitsets
+    are made for, and it and the near misses around it are still told apart."""
+    hashes = np.random.default_rng(5).integers(0, 2**64 - 1, 600_000, dtype=np.uint64, endpoint=True)
+    hashes[::3] = hashes[1]
+    hashes[1:3000:3] = hashes[1] + np.arange(1, 1001, dtype=np.uint64)  # the same top bits, all distinct
+    values, counts = np.unique(hashes, return_counts=True)
+    left = native.crowded_rounds(lib, hashes, mesh_module.SORT_HASHES_BELOW)
+    assert np.isin(values[counts > 1], left).all()
+    np.testing.assert_array_equal(mesh_module._shared_hashes(hashes), values[counts > 1])
+
+
 def test_the_numpy_rounds_are_the_same_set(lib, monkeypatch):
     hashes = hashes_with_repeats(400_000, 9)
     fast = mesh_module._shared_hashes(hashes)
