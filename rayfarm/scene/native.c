@@ -16,6 +16,10 @@
 #define MIX_Z 0xC2B2AE3D27D4EB4FULL
 #define MIX_OUT 0x94D049BB133111EBULL
 
+/* native.py's ABI_VERSION: raised with every change of a signature or of what a function
+ * computes, so that a library left from an older build is not called. */
+int rf_abi_version(void) { return 2; }
+
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
 
@@ -176,7 +180,7 @@ static int64_t thin(const uint64_t *in, uint64_t *out, int64_t m, int64_t stop_b
             uint64_t h = in[i];
             uint64_t b = (h * mix) >> shift;
             out[kept] = h;
-            kept += (table[2 * (b >> 6) + 1] >> (b & 63)) & 1;
+            kept += (int64_t)((table[2 * (b >> 6) + 1] >> (b & 63)) & 1);
         }
         in = out;
         round++;

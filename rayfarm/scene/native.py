@@ -7,17 +7,22 @@ their bits) and the fallback: where the install found no C compiler, or where
 ``RAYFARM_NATIVE=0`` is set, :func:`library` is None and the loader runs the numpy
 passes. Why C: numpy needs a pass over memory per operation, and the gather, the float32
 zero-area bound and the hashes were ~37 ns a triangle and the duplicate count's rounds
-~20 against a budget of ~38 for all of a 500 MB/s binary PLY load (issue 15). ctypes
-releases the GIL during each call; none of the calls allocates.
+~20 against a budget of ~38 for all of a 500 MB/s binary PLY load (issue 15); in C they
+are ~10 and ~7 (4M and 16M triangles). ctypes releases the GIL during each call; none of
+the calls allocates. A library whose ``rf_abi_version`` is not :data:`ABI_VERSION` (left
+from an older build) is not used: the numpy passes run, with a warning to rebuild.
 """
 
 import ctypes
 import importlib.util
 import os
 import threading
+import warnings
 
 import numpy as np
 
+# native.c's rf_abi_version: the signatures and meaning of the functions below.
+ABI_VERSION = 2
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -50,6 +55,11 @@ def _load():
     if spec is None or not spec.origin:
         return None
     lib = ctypes.CDLL(spec.origin)
+    version = getattr(lib, "rf_abi_version", None)
+    if version is None or version() != ABI_VERSION:
+        warnings.warn(f"{spec.origin} is from another build of rayfarm; the loader runs its numpy passes "
+                      "(rebuild: pip install -e .)", RuntimeWarning, stacklevel=3)
+        return None
     for name, (restype, argtypes) in _SIGNATURES.items():
         fn = getattr(lib, name)
         fn.restype, fn.argtypes = restype, argtypes

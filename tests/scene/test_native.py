@@ -35,6 +35,13 @@ def test_the_switch_turns_it_off(monkeypatch):
     assert native.library() is None
 
 
+def test_a_library_from_another_build_is_not_called(lib, monkeypatch):
+    monkeypatch.setattr(native, "_loaded", [])  # loaded afresh, then forgotten
+    monkeypatch.setattr(native, "ABI_VERSION", native.ABI_VERSION + 1)
+    with pytest.warns(RuntimeWarning, match="another build of rayfarm"):
+        assert native.library() is None
+
+
 def record_view(corners: np.ndarray) -> np.ndarray:
     """``corners`` as a binary PLY reader holds them: int32 inside 13-byte face records
     (a uchar count first), so 4-byte aligned in no row but every fourth."""
