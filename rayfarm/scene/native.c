@@ -1,4 +1,4 @@
-/* The loader's per-triangle passes in C: rayfarm/scene/native.py loads this file's shared
+/* The loader's per-triangle passes and a reader of plain OBJ files in C: rayfarm/scene/native.py loads this file's shared
  * library with ctypes and says what each function is the fast copy of. Every function
  * computes the same bits as its numpy reference in rayfarm/scene/mesh.py (the tests
  * compare them); none allocates, none keeps a pointer past its return.
@@ -18,7 +18,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 2; }
+int rf_abi_version(void) { return 3; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -228,4 +228,160 @@ int64_t rf_crowded_rounds(const uint64_t *src, uint64_t *dst, int64_t n, int64_t
         start = end;
     }
     return kept;
+}
+
+/* ------------------------------------------------------------------ OBJ of two line kinds */
+
+/* 10^p, exact in double for p <= 22 (5^22 < 2^53). */
+static const double POW10[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,
+                                 1e8,  1e9,  1e10, 1e11, 1e12, 1e13, 1e14, 1e15,
+                                 1e16, 1e17, 1e18, 1e19, 1e20, 1e21, 1e22};
+#define EXACT_MANTISSA (1ULL << 53)
+#define MAX_DIGITS 18 /* below 10^18 an unsigned 64-bit sum cannot wrap */
+
+/* Lines of each of the two kinds rf_obj_plain reads: those starting "v" or "f" and a
+ * space or tab (the parse decides whether they are in its layout). */
+void rf_obj_count(const char *data, int64_t size, int64_t *n_v, int64_t *n_f) {
+    int64_t v = 0, f = 0;
+    const char *p = data, *end = data + size;
+    while (p < end) {
+        if (p + 1 < end && (p[1] == ' ' || p[1] == '\t')) {
+            v += p[0] == 'v';
+            f += p[0] == 'f';
+        }
+        const char *nl = memchr(p, '\n', (size_t)(end - p));
+        p = nl ? nl + 1 : end;
+    }
+    *n_v = v;
+    *n_f = f;
+}
+
+static inline int is_blank(char c) { return c == ' ' || c == '\t'; }
+
+/* The spaces and tabs from p on; a "\r" only right before the line's end. */
+static inline const char *skip_blanks(const char *p, const char *line_end) {
+    while (p < line_end && is_blank(*p))
+        p++;
+    return p;
+}
+
+/* One decimal [+-]digits[.digits] (a digit on at least one side of the dot) from p, as
+ * the nearest double: mantissa / 10^places, both exact, so one rounding, which is what
+ * Python's float() of the token gives (correctly rounded, Clinger's fast path). Returns
+ * the byte after it, or NULL where the token is not of that form or not exact so. */
+static const char *read_decimal(const char *p, const char *line_end, double *out) {
+    int negative = 0;
+    if (p < line_end && (*p == '-' || *p == '+')) {
+        negative = *p == '-';
+        p++;
+    }
+    uint64_t m = 0;
+    int digits = 0, significant = 0, places = 0, dot = 0;
+    for (; p < line_end; p++) {
+        char c = *p;
+        if (c >= '0' && c <= '9') {
+            digits++;
+            if ((m != 0 || c != '0') && ++significant > MAX_DIGITS)
+                return NULL; /* leading zeros do not count: m is still 0 */
+            m = m * 10 + (uint64_t)(c - '0');
+            places += dot;
+        } else if (c == '.' && !dot) {
+            dot = 1;
+        } else {
+            break;
+        }
+    }
+    if (digits == 0 || m >= EXACT_MANTISSA || places > 22)
+        return NULL;
+    if (p < line_end && !is_blank(*p))
+        return NULL; /* an exponent, a letter, a second dot, a comment */
+    double value = (double)m / (negative ? -POW10[places] : POW10[places]); /* -0.0 stays */
+    *out = value;
+    return p;
+}
+
+/* One face index: digits (18 at most after leading zeros), at least 1. */
+static const char *read_index_token(const char *p, const char *line_end, int64_t *out) {
+    uint64_t v = 0;
+    int digits = 0, significant = 0;
+    for (; p < line_end && *p >= '0' && *p <= '9'; p++) {
+        digits++;
+        if ((v != 0 || *p != '0') && ++significant > MAX_DIGITS)
+            return NULL;
+        v = v * 10 + (uint64_t)(*p - '0');
+    }
+    if (digits == 0 || v == 0 || (p < line_end && !is_blank(*p)))
+        return NULL;
+    *out = (int64_t)v;
+    return p;
+}
+
+/* The OBJ file data (size bytes) when it holds only lines "v x y z" (three decimals of
+ * read_decimal's form), "f a b c" (three indices from 1 up to the number of "v" lines),
+ * "#" comments and blank lines, every byte printable ASCII, a tab or a line end ("\r"
+ * only before "\n"), and no whitespace before a keyword: positions (n_v, 3) and
+ * zero-based corners (n_f, 3), n_v and n_f from rf_obj_count. Returns 0, or the 1-based
+ * number of the first line not in that layout (the numpy readers then read the file;
+ * they decide what it means and word any error). */
+int64_t rf_obj_plain(const char *data, int64_t size, double *positions, int64_t n_v,
+                     int64_t *corners, int64_t n_f) {
+    const char *p = data, *end = data + size;
+    int64_t line = 0, v = 0, f = 0;
+    while (p < end) {
+        line++;
+        const char *nl = memchr(p, '\n', (size_t)(end - p));
+        const char *line_end = nl ? nl : end;
+        const char *next = nl ? nl + 1 : end;
+        if (line_end > p && line_end[-1] == '\r')
+            line_end--;
+        const char *q = skip_blanks(p, line_end);
+        if (q == line_end) {
+            p = next; /* blank */
+            continue;
+        }
+        if (*p == '#') { /* a comment: any printable ASCII (v and f lines: the parse checks every byte) */
+            for (q = p; q < line_end; q++)
+                if ((unsigned char)*q > 126 || ((unsigned char)*q < 32 && *q != '\t'))
+                    return line;
+            p = next;
+            continue;
+        }
+        if (q != p || line_end - p < 2 || !is_blank(p[1]))
+            return line;
+        q = p + 1; /* past the keyword */
+        if (*p == 'v') {
+            if (v == n_v)
+                return line;
+            for (int k = 0; k < 3; k++) {
+                q = skip_blanks(q, line_end);
+                q = read_decimal(q, line_end, positions + 3 * v + k);
+                if (q == NULL)
+                    return line;
+            }
+            v++;
+        } else if (*p == 'f') {
+            if (f == n_f)
+                return line;
+            for (int k = 0; k < 3; k++) {
+                int64_t index;
+                q = skip_blanks(q, line_end);
+                q = read_index_token(q, line_end, &index);
+                if (q == NULL)
+                    return line;
+                corners[3 * f + k] = index - 1;
+            }
+            f++;
+        } else {
+            return line;
+        }
+        if (skip_blanks(q, line_end) != line_end)
+            return line; /* a fourth number, a comment after the numbers */
+        p = next;
+    }
+    if (v != n_v || f != n_f || f == 0)
+        return line + 1;
+    for (int64_t i = 0; i < 3 * n_f; i++)
+        if (corners[i] >= n_v)
+            return line + 1; /* the reference names the face */
+    return 0;
 }

@@ -22,7 +22,7 @@ import warnings
 import numpy as np
 
 # native.c's rf_abi_version: the signatures and meaning of the functions below.
-ABI_VERSION = 2
+ABI_VERSION = 3
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -36,6 +36,8 @@ _SIGNATURES = {
     "rf_position_hashes": (None, [_P, _I64, _P]),
     "rf_triangle_pass": (_I64, [_P, _I64, _P, _P, _I64, _I64, _I64, ctypes.c_int, ctypes.c_int,
                                 ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
+    "rf_obj_count": (None, [ctypes.c_char_p, _I64, _P, _P]),
+    "rf_obj_plain": (_I64, [ctypes.c_char_p, _I64, _P, _I64, _P, _I64]),
     "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P, ctypes.c_int]),
 }
 
@@ -138,6 +140,28 @@ def crowded_rounds(lib, hashes: np.ndarray, stop_below: int) -> np.ndarray:
     kept = lib.rf_crowded_rounds(hashes.ctypes.data, left.ctypes.data, n, stop_below, SPARE_BITS, bits,
                                  table.ctypes.data, counts.ctypes.data, partition_bits)
     return left[:kept]
+
+
+def obj_counts(lib, data: bytes) -> tuple:
+    """``(v lines, f lines)`` of OBJ bytes, as :func:`obj_plain` will read them (lines that
+    start ``v`` or ``f`` and a space or tab)."""
+    n_v, n_f = ctypes.c_int64(), ctypes.c_int64()
+    lib.rf_obj_count(data, len(data), ctypes.byref(n_v), ctypes.byref(n_f))
+    return n_v.value, n_f.value
+
+
+def obj_plain(lib, data: bytes, n_v: int, n_f: int):
+    """``(positions, corners)`` of an OBJ file that holds only ``v x y z`` lines of plain
+    decimals, ``f a b c`` triangles of positive indices, comments and blank lines
+    (native.c's rf_obj_plain says exactly which): float64 ``(n_v, 3)``, each the nearest
+    double to its decimal, as ``float()`` reads it, and int64 ``(n_f, 3)`` zero-based
+    indices, all inside the positions. None for any other file: the numpy readers of
+    :mod:`rayfarm.scene.obj` then read it, and word any error."""
+    positions = np.empty((n_v, 3), np.float64)
+    corners = np.empty((n_f, 3), np.int64)
+    if lib.rf_obj_plain(data, len(data), positions.ctypes.data, n_v, corners.ctypes.data, n_f) != 0:
+        return None
+    return positions, corners
 
 
 def _contiguous(array: np.ndarray, dtype) -> np.ndarray:

@@ -20,7 +20,13 @@ CRLF); negative indices count back from the ``v`` lines seen before the face; po
 are fan-triangulated (0, k, k+1); every index is checked. It is used for every OBJ
 file, so OBJ behaviour never depends on the library.
 
-Two readers, one meaning:
+Three readers, one meaning:
+
+* **The plain reader** (:func:`_read_plain`, C in :mod:`rayfarm.scene.native`) reads
+  files of ``v x y z`` lines of plain decimals, ``f a b c`` lines of positive indices,
+  comments and blank lines, the layout generators and converters write for big meshes,
+  in one pass; on the first line of anything else it returns None and the bulk reader
+  reads the file. Where the C library is not built, the bulk reader reads every file.
 
 * **The bulk reader** (:func:`_read_bulk`) reads the file once and never loops over
   lines in Python: numpy finds the line ends and classifies each line by its first
@@ -60,6 +66,7 @@ import numpy as np
 
 from rayfarm import limits
 from rayfarm.errors import SceneError
+from rayfarm.scene import native
 from rayfarm.scene.materials import (DEFAULT_MATERIAL_NAME, FALLBACK_GREY, Material, default_material,
                                      missing_asset, read_mtl)
 from rayfarm.scene.parts import MeshPart
@@ -86,12 +93,35 @@ def read_obj(path, strict: bool = False) -> MeshPart:
     the textures of the used materials (``strict``: a missing MTL or texture is an error)."""
     path = pathlib.Path(path)
     data = _file_bytes(path)
-    try:
-        faces = _read_bulk(path, data)
-    except _NotBulk as why:
-        log.debug("%s: read line by line (%s)", path, why)
-        faces = _read_reference(path, data)
+    faces = _read_plain(path, data)
+    if faces is None:
+        try:
+            faces = _read_bulk(path, data)
+        except _NotBulk as why:
+            log.debug("%s: read line by line (%s)", path, why)
+            faces = _read_reference(path, data)
     return _mesh_part(path, faces, strict)
+
+
+def _read_plain(path, data) -> "_Faces | None":
+    """A file of ``v x y z`` and ``f a b c`` lines only (and comments and blank lines: the
+    layout of the big files that generators and converters write), by the C reader of
+    :mod:`~rayfarm.scene.native` in one pass; None for any other file, and where the C
+    reader is not built (the bulk reader then reads it, to the same bits)."""
+    lib = native.library()
+    if lib is None:
+        return None
+    n_v, n_f = native.obj_counts(lib, data)
+    if n_f == 0:
+        return None
+    limits.check_scene_triangles(n_f, str(path))  # as the bulk reader: one triangle a face at least
+    read = native.obj_plain(lib, data, n_v, n_f)
+    if read is None:
+        return None
+    positions, corners = read
+    # read-only broadcasts: no 8 bytes a face for what every face has
+    triangles, no_material = np.broadcast_to(np.int64(3), n_f), np.broadcast_to(np.int64(-1), n_f)
+    return _Faces(positions, corners.reshape(-1), triangles, no_material, [], [], None)
 
 
 def _file_bytes(path: pathlib.Path) -> bytes:
