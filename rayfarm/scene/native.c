@@ -18,7 +18,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 3; }
+int rf_abi_version(void) { return 4; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -320,12 +320,14 @@ static const char *read_index_token(const char *p, const char *line_end, int64_t
  * read_decimal's form), "f a b c" (three indices from 1 up to the number of "v" lines),
  * "#" comments and blank lines, every byte printable ASCII, a tab or a line end ("\r"
  * only before "\n"), and no whitespace before a keyword: positions (n_v, 3) and
- * zero-based corners (n_f, 3), n_v and n_f from rf_obj_count. Returns 0, or the 1-based
+ * zero-based int32 corners (n_f, 3), n_v and n_f from rf_obj_count. Returns 0, or the 1-based
  * number of the first line not in that layout (the numpy readers then read the file;
  * they decide what it means and word any error). */
 int64_t rf_obj_plain(const char *data, int64_t size, double *positions, int64_t n_v,
-                     int64_t *corners, int64_t n_f) {
+                     int32_t *corners, int64_t n_f) {
     const char *p = data, *end = data + size;
+    if (n_v > INT32_MAX)
+        return 1; /* int32 corners (12 bytes a triangle less than int64); past any file limit */
     int64_t line = 0, v = 0, f = 0;
     while (p < end) {
         line++;
@@ -368,7 +370,9 @@ int64_t rf_obj_plain(const char *data, int64_t size, double *positions, int64_t 
                 q = read_index_token(q, line_end, &index);
                 if (q == NULL)
                     return line;
-                corners[3 * f + k] = index - 1;
+                if (index > n_v)
+                    return line; /* past every "v" line: the reference names the face */
+                corners[3 * f + k] = (int32_t)(index - 1);
             }
             f++;
         } else {
@@ -380,8 +384,5 @@ int64_t rf_obj_plain(const char *data, int64_t size, double *positions, int64_t 
     }
     if (v != n_v || f != n_f || f == 0)
         return line + 1;
-    for (int64_t i = 0; i < 3 * n_f; i++)
-        if (corners[i] >= n_v)
-            return line + 1; /* the reference names the face */
     return 0;
 }

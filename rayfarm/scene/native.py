@@ -22,7 +22,7 @@ import warnings
 import numpy as np
 
 # native.c's rf_abi_version: the signatures and meaning of the functions below.
-ABI_VERSION = 3
+ABI_VERSION = 4
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -154,11 +154,12 @@ def obj_plain(lib, data: bytes, n_v: int, n_f: int):
     """``(positions, corners)`` of an OBJ file that holds only ``v x y z`` lines of plain
     decimals, ``f a b c`` triangles of positive indices, comments and blank lines
     (native.c's rf_obj_plain says exactly which): float64 ``(n_v, 3)``, each the nearest
-    double to its decimal, as ``float()`` reads it, and int64 ``(n_f, 3)`` zero-based
-    indices, all inside the positions. None for any other file: the numpy readers of
+    double to its decimal, as ``float()`` reads it, and int32 ``(n_f, 3)`` zero-based
+    indices, all inside the positions (int32: 12 bytes a triangle less to touch, and no
+    file under the size limit has 2^31 positions). None for any other file: the numpy readers of
     :mod:`rayfarm.scene.obj` then read it, and word any error."""
     positions = np.empty((n_v, 3), np.float64)
-    corners = np.empty((n_f, 3), np.int64)
+    corners = np.empty((n_f, 3), np.int32)
     if lib.rf_obj_plain(data, len(data), positions.ctypes.data, n_v, corners.ctypes.data, n_f) != 0:
         return None
     return positions, corners

@@ -136,7 +136,7 @@ class _Faces:
     """What either reader makes of a file, before triangulation and materials."""
 
     positions: np.ndarray  # float64 (n, 3), every "v" line, finite
-    index: np.ndarray  # int64 (corners,): zero-based position of every face corner, checked
+    index: np.ndarray  # int64 (corners,): zero-based position of every face corner, checked (int32: plain reader)
     sizes: np.ndarray  # int64 (faces,): corners per face, >= 3
     face_material: np.ndarray  # int64 (faces,): slot in material_names, -1 before any usemtl
     material_names: list  # usemtl names in first-use order

@@ -24,11 +24,16 @@ def lib():
 
 
 def plain_or_none(path):
-    """The C reader's result, checked against the reference's where it gives one."""
+    """The C reader's result, checked against the reference's where it gives one: the
+    same bits, but for its corners' int32 (the reference's are int64)."""
     data = pathlib.Path(path).read_bytes()
     plain = obj._read_plain(path, data)
     if plain is not None:
-        assert_same_faces(plain, obj._read_reference(path, data))  # never a file the reference refuses
+        reference = obj._read_reference(path, data)  # never a file the reference refuses
+        assert plain.index.dtype == np.int32
+        np.testing.assert_array_equal(plain.index, reference.index)
+        reference.index = plain.index
+        assert_same_faces(plain, reference)
     return plain
 
 
