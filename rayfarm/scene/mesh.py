@@ -529,9 +529,10 @@ def _shared_hashes(hashes: np.ndarray) -> np.ndarray:
 
 
 def _thinned(hashes: np.ndarray) -> np.ndarray:
-    """The bucket rounds of :func:`_shared_hashes` in numpy (the reference of
-    :func:`rayfarm.scene.native.crowded_rounds`): a subset of ``hashes`` that keeps every
-    repeated value, at most SORT_HASHES_BELOW long unless the rounds stop thinning."""
+    """The bucket rounds of :func:`_shared_hashes` in numpy (where the C library is not
+    here; :func:`rayfarm.scene.native.crowded_rounds` keeps another subset, with the same
+    repeated values): a subset of ``hashes`` that keeps every repeated value, at most
+    SORT_HASHES_BELOW long unless the rounds stop thinning."""
     left, round_ = hashes, 0
     while len(left) > SORT_HASHES_BELOW:
         before = len(left)

@@ -1,7 +1,10 @@
-/* The loader's per-triangle passes and a reader of plain OBJ files in C: rayfarm/scene/native.py loads this file's shared
- * library with ctypes and says what each function is the fast copy of. Every function
- * computes the same bits as its numpy reference in rayfarm/scene/mesh.py (the tests
- * compare them); none allocates, none keeps a pointer past its return.
+/* rayfarm's C library: the loader's per-triangle passes and a reader of plain OBJ files,
+ * loaded by rayfarm/scene/native.py with ctypes, which says what each function is the fast
+ * copy of. The passes compute the bits of their numpy references (mesh.py, ply.py); the
+ * duplicate rounds keep every repeated hash, as mesh._thinned does, though not the same
+ * subset of the others; the OBJ reader gives obj._read_reference's positions and corners
+ * or nothing. The tests compare them. No function allocates or keeps a pointer past its
+ * return.
  *
  * Built with -ffp-contract=off and without fast-math: the zero-area prefilter is a proof
  * about IEEE float32 roundings (rayfarm/scene/area_bound.py), which a fused multiply-add
@@ -194,14 +197,10 @@ static int64_t thin(const uint64_t *in, uint64_t *out, int64_t m, int64_t stop_b
     return m;
 }
 
-/* Hashes a partition holds on average: its bitsets (8 buckets a hash) are then 128 KB and
- * stay in the second-level cache, where one table for all of 16M hashes (32 MB) sent
- * every access to memory (23 ns a hash against 7 at 4M). */
-#define PARTITION_HASHES (1 << 16)
-
 /* mesh._shared_hashes' rounds (mesh._thinned): a subset of src (n, uint64) that holds
  * every value src has more than once, written to the front of dst (room for n). Where n
- * is large the hashes are first split by their top partition_bits (equal hashes share a
+ * is large (native.py: PARTITION_HASHES, so that a partition's bitsets stay in the L2
+ * cache) the hashes are first split by their top partition_bits (equal hashes share a
  * partition), and each partition is thinned apart (thin, from round 1, whose multiplier
  * mixes the bits the partition shares) to at most stop_below >> partition_bits.
  * counts: room for 2^partition_bits + 1; table: see thin, for max_bits. Returns how
@@ -258,7 +257,7 @@ void rf_obj_count(const char *data, int64_t size, int64_t *n_v, int64_t *n_f) {
 
 static inline int is_blank(char c) { return c == ' ' || c == '\t'; }
 
-/* The spaces and tabs from p on; a "\r" only right before the line's end. */
+/* The first byte from p on that is not a space or a tab (line_end at most). */
 static inline const char *skip_blanks(const char *p, const char *line_end) {
     while (p < line_end && is_blank(*p))
         p++;

@@ -1,16 +1,27 @@
-"""The loader's per-triangle passes in C (``native.c``, built at install as the optional
-extension ``rayfarm.scene._native`` and called through ctypes), and whether they are here.
+"""The bindings of rayfarm's C library (``native.c``, built at install as the optional
+extension ``rayfarm.scene._native`` and called through ctypes): the loader's per-triangle
+passes and its reader of plain OBJ files, and whether they are here.
 
-Each function here is the fast copy of a numpy function in :mod:`rayfarm.scene.mesh` or
-:mod:`rayfarm.scene.ply`, which stays the reference (tests/scene/test_native.py compares
-their bits) and the fallback: where the install found no C compiler, or where
-``RAYFARM_NATIVE=0`` is set, :func:`library` is None and the loader runs the numpy
-passes. Why C: numpy needs a pass over memory per operation, and the gather, the float32
+Each is the fast copy of numpy code that stays the reference (tests/scene/test_native.py
+and test_obj_plain.py compare them) and the fallback: where the install found no C
+compiler, where the library does not load, or where ``RAYFARM_NATIVE=0`` is set,
+:func:`library` is None and the loader runs the numpy code.
+
+* the gather, float32 zero-area bound and hashes: the bits of
+  :func:`rayfarm.scene.mesh._triangle_pass_numpy`;
+* the duplicate count's rounds: a subset of the hashes that holds every repeated value,
+  as :func:`rayfarm.scene.mesh._thinned` is (other subsets: its buckets differ), so
+  :func:`rayfarm.scene.mesh._shared_hashes` returns the same values;
+* the PLY index range: :func:`rayfarm.scene.ply._index_range`'s;
+* plain OBJ files: the positions and corners of :func:`rayfarm.scene.obj._read_reference`
+  (the corners as int32).
+
+Why C: numpy needs a pass over memory per operation, and the gather, the float32
 zero-area bound and the hashes were ~37 ns a triangle and the duplicate count's rounds
 ~20 against a budget of ~38 for all of a 500 MB/s binary PLY load (issue 15); in C they
 are ~10 and ~7 (4M and 16M triangles). ctypes releases the GIL during each call; none of
 the calls allocates. A library whose ``rf_abi_version`` is not :data:`ABI_VERSION` (left
-from an older build) is not used: the numpy passes run, with a warning to rebuild.
+from an older build) is not used: the numpy code runs, with a warning to rebuild.
 """
 
 import ctypes
@@ -56,7 +67,12 @@ def _load():
     spec = importlib.util.find_spec("rayfarm.scene._native")
     if spec is None or not spec.origin:
         return None
-    lib = ctypes.CDLL(spec.origin)
+    try:
+        lib = ctypes.CDLL(spec.origin)
+    except OSError as exc:  # a broken build: the numpy code, not an error blamed on a mesh
+        warnings.warn(f"{spec.origin} does not load ({exc}); the loader runs its numpy passes "
+                      "(rebuild: pip install -e .)", RuntimeWarning, stacklevel=3)
+        return None
     version = getattr(lib, "rf_abi_version", None)
     if version is None or version() != ABI_VERSION:
         warnings.warn(f"{spec.origin} is from another build of rayfarm; the loader runs its numpy passes "
@@ -120,8 +136,10 @@ def triangle_pass(lib, local_positions: np.ndarray, corners: np.ndarray, abc) ->
 # Bits of bucket above log2(hashes left): 8 buckets a hash keep ~12 % of the distinct
 # hashes a round (1 - e^-1/8), where one a hash keeps ~63 %.
 SPARE_BITS = 3
-MAX_BITS = 32  # the bitsets of 2^32 buckets are 1 GiB; reached only past 500M hashes
-# native.c's PARTITION_HASHES: about this many hashes a partition.
+MAX_BITS = 32  # a cap on the bucket bits: partitions keep them near 19 (PARTITION_HASHES)
+# About this many hashes a partition: its bitsets (8 buckets a hash) are then 128 KB and
+# stay in the second-level cache, where one table for all of 16M hashes (32 MB) sent
+# every access to memory (23 ns a hash against 7 at 4M).
 PARTITION_HASHES = 1 << 16
 
 
@@ -166,4 +184,6 @@ def obj_plain(lib, data: bytes, n_v: int, n_f: int):
 
 
 def _contiguous(array: np.ndarray, dtype) -> np.ndarray:
-    return np.ascontiguousarray(array, dtype=dtype)
+    """``array`` as C-contiguous and aligned ``dtype`` (a copy only where it is not): what
+    the C code reads with plain loads."""
+    return np.require(array, dtype=dtype, requirements=["C", "A"])

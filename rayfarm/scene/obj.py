@@ -112,9 +112,8 @@ def _read_plain(path, data) -> "_Faces | None":
     if lib is None:
         return None
     n_v, n_f = native.obj_counts(lib, data)
-    if n_f == 0:
-        return None
-    limits.check_scene_triangles(n_f, str(path))  # as the bulk reader: one triangle a face at least
+    if n_f == 0 or n_f > limits.MAX_SCENE_TRIANGLES:
+        return None  # over the limit: the bulk reader says so, after its own checks of the bytes
     read = native.obj_plain(lib, data, n_v, n_f)
     if read is None:
         return None
@@ -133,7 +132,7 @@ def _file_bytes(path: pathlib.Path) -> bytes:
 
 @dataclasses.dataclass
 class _Faces:
-    """What either reader makes of a file, before triangulation and materials."""
+    """What each reader makes of a file, before triangulation and materials."""
 
     positions: np.ndarray  # float64 (n, 3), every "v" line, finite
     index: np.ndarray  # int64 (corners,): zero-based position of every face corner, checked (int32: plain reader)

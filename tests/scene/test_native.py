@@ -42,6 +42,26 @@ def test_a_library_from_another_build_is_not_called(lib, monkeypatch):
         assert native.library() is None
 
 
+def test_a_library_that_does_not_load_is_not_an_error(monkeypatch):
+    """A broken .so: the numpy passes and a warning, not an OSError blamed on a mesh."""
+    def broken(path):
+        raise OSError(f"{path}: invalid ELF header")
+
+    monkeypatch.setattr(native, "_loaded", [])
+    monkeypatch.setattr(native.ctypes, "CDLL", broken)
+    if native.importlib.util.find_spec("rayfarm.scene._native") is None:
+        pytest.skip("rayfarm.scene._native is not built here")
+    with pytest.warns(RuntimeWarning, match="does not load"):
+        assert native.library() is None
+
+
+def test_unaligned_positions_are_read_as_numpy_reads_them(lib):
+    positions = np.random.default_rng(1).normal(size=(1000, 3)).astype(np.float32)
+    raw = np.frombuffer(b"\0" + positions.tobytes(), np.float32, offset=1).reshape(-1, 3)
+    assert not raw.flags.aligned
+    np.testing.assert_array_equal(native.position_hashes(lib, raw), mesh_module._position_hashes(positions))
+
+
 def record_view(corners: np.ndarray) -> np.ndarray:
     """``corners`` as a binary PLY reader holds them: int32 inside 13-byte face records
     (a uchar count first), so 4-byte aligned in no row but every fourth."""

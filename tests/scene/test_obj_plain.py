@@ -58,6 +58,16 @@ def test_bad_files_are_left_to_the_numpy_readers(tmp_path, name):
     assert str(got.value) == str(expected.value)
 
 
+def test_over_the_limit_the_bulk_reader_speaks(tmp_path, monkeypatch):
+    """Past MAX_SCENE_TRIANGLES the C reader steps aside, so the message (and which check
+    comes first) is the bulk reader's."""
+    monkeypatch.setattr(obj.limits, "MAX_SCENE_TRIANGLES", 1)
+    path = write(tmp_path, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 3 2 1\n")
+    assert obj._read_plain(path, path.read_bytes()) is None
+    with pytest.raises(SceneError, match="MAX_SCENE_TRIANGLES"):
+        obj.read_obj(path)
+
+
 # Each on its own is out of the plain layout, valid OBJ or not.
 OUT = ["v 1e-3 0 0", "v 1 0 0 1", "v 1.0.0 0 0", "v 0 0 0 # c", "  v 0 0 0", "v 1_0 0 0", "v 0x1p3 0 0",
        "v inf 0 0", "v nan 0 0", "v 12345678901234567 0 0", "v 0.00000000000000000000001 0 0", "vn 0 0 1",
