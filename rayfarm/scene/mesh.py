@@ -854,11 +854,10 @@ def _used_box(part: parts.MeshPart) -> tuple:
     finite (an unused NaN is no error), the used positions are found."""
     positions = part.positions
     lo, hi, at = np.empty(3), np.empty(3), []
+    lows, highs = _column_extremes(positions)
     for k in range(3):
-        column = positions[:, k]
-        first_low, first_high = int(np.argmin(column)), int(np.argmax(column))  # NaN: the first NaN
-        lo[k], hi[k] = column[first_low], column[first_high]
-        at += [first_low, first_high]
+        lo[k], hi[k] = positions[lows[k], k], positions[highs[k], k]
+        at += [lows[k], highs[k]]
     if not (np.isfinite(lo).all() and np.isfinite(hi).all()):
         return corner_box(_used_positions(part))
     if any((lo[k] == 0 or hi[k] == 0) and _mixed_zeros(positions[:, k]) for k in range(3)):
@@ -866,6 +865,16 @@ def _used_box(part: parts.MeshPart) -> tuple:
     if not _all_used(part.corners, set(at), len(positions)):
         return corner_box(_used_positions(part))
     return lo, hi
+
+
+def _column_extremes(positions: np.ndarray) -> tuple:
+    """``(argmin, argmax)`` of each column of ``positions`` as lists (numpy's: a column's
+    first NaN where it has one), in one C pass where the library is here."""
+    lib = native.library()
+    if lib is not None and native.position_layout(positions) is not None:
+        return native.column_extremes(lib, positions)
+    columns = [positions[:, k] for k in range(3)]
+    return [int(np.argmin(c)) for c in columns], [int(np.argmax(c)) for c in columns]
 
 
 def _mixed_zeros(column: np.ndarray) -> bool:
@@ -904,7 +913,16 @@ def _used_positions(part: parts.MeshPart) -> np.ndarray:
 
 def _local_positions(part: parts.MeshPart, centre: tuple) -> np.ndarray:
     """float32 ``positions - centre``, rounded once: gathered by the corners, the same bits
-    as the float64 corners less the centre rounded to float32, from a third as many rows."""
+    as the float64 corners less the centre rounded to float32, from a third as many rows
+    (:func:`_local_positions_numpy`, in C where the library is here)."""
+    lib = native.library()
+    if lib is not None and native.position_layout(part.positions) is not None:
+        return native.local_positions(lib, part.positions, centre)
+    return _local_positions_numpy(part, centre)
+
+
+def _local_positions_numpy(part: parts.MeshPart, centre: tuple) -> np.ndarray:
+    """:func:`_local_positions` in numpy, a chunk of rows at a time."""
     local = np.empty(part.positions.shape, np.float32)
     source, out = np.ascontiguousarray(part.positions).reshape(-1), local.reshape(-1)
     # flat rows with the centre tiled: (v, 3) - (3,) has an inner loop of 3 (3-4 times slower)

@@ -21,7 +21,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 4; }
+int rf_abi_version(void) { return 5; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -384,4 +384,62 @@ int64_t rf_obj_plain(const char *data, int64_t size, double *positions, int64_t 
     if (v != n_v || f != n_f || f == 0)
         return line + 1;
     return 0;
+}
+
+/* ------------------------------------------------------------------ positions */
+
+/* One coordinate, float32 or float64 at p (any alignment), as a double (exact). */
+static inline double read_coordinate(const char *p, int is_double) {
+    if (is_double) {
+        double v;
+        memcpy(&v, p, 8);
+        return v;
+    }
+    float v;
+    memcpy(&v, p, 4);
+    return v;
+}
+
+/* np.argmin and np.argmax of each of the three columns of m >= 1 positions (row i,
+ * column k at base + i * row_stride + k * col_stride): the first row holding the
+ * column's least (greatest) value, or its first NaN where it has one, as numpy gives. */
+void rf_column_extremes(const char *base, int64_t m, int64_t row_stride, int64_t col_stride,
+                        int is_double, int64_t *low_at, int64_t *high_at) {
+    double low[3], high[3];
+    int nan[3];
+    for (int k = 0; k < 3; k++) {
+        low[k] = high[k] = read_coordinate(base + k * col_stride, is_double);
+        low_at[k] = high_at[k] = 0;
+        nan[k] = low[k] != low[k];
+    }
+    for (int64_t i = 1; i < m; i++) {
+        const char *row = base + i * row_stride;
+        for (int k = 0; k < 3; k++) {
+            if (nan[k])
+                continue;
+            double v = read_coordinate(row + k * col_stride, is_double);
+            if (v != v) {
+                low_at[k] = high_at[k] = i;
+                nan[k] = 1;
+            } else if (v < low[k]) {
+                low[k] = v;
+                low_at[k] = i;
+            } else if (v > high[k]) {
+                high[k] = v;
+                high_at[k] = i;
+            }
+        }
+    }
+}
+
+/* mesh._local_positions: float32(float64(v) - centre) of each coordinate of m positions
+ * (laid out as in rf_column_extremes), into out (m, 3): the float64 difference rounded to
+ * float32 once. */
+void rf_local_positions(const char *base, int64_t m, int64_t row_stride, int64_t col_stride,
+                        int is_double, const double *centre, float *out) {
+    for (int64_t i = 0; i < m; i++) {
+        const char *row = base + i * row_stride;
+        for (int k = 0; k < 3; k++)
+            out[3 * i + k] = (float)(read_coordinate(row + k * col_stride, is_double) - centre[k]);
+    }
 }

@@ -12,7 +12,9 @@ compiler, where the library does not load, or where ``RAYFARM_NATIVE=0`` is set,
 * the duplicate count's rounds: a subset of the hashes that holds every repeated value,
   as :func:`rayfarm.scene.mesh._thinned` is (other subsets: its buckets differ), so
   :func:`rayfarm.scene.mesh._shared_hashes` returns the same values;
-* the PLY index range: :func:`rayfarm.scene.ply._index_range`'s;
+* the PLY index range: :func:`rayfarm.scene.ply._index_range`'s; the positions' column
+  extremes and float32 local positions: those of :func:`rayfarm.scene.mesh._used_box`'s
+  argmin and argmax and of :func:`rayfarm.scene.mesh._local_positions_numpy`;
 * plain OBJ files: the positions and corners of :func:`rayfarm.scene.obj._read_reference`
   (the corners as int32).
 
@@ -33,7 +35,7 @@ import warnings
 import numpy as np
 
 # native.c's rf_abi_version: the signatures and meaning of the functions below.
-ABI_VERSION = 4
+ABI_VERSION = 5
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -49,6 +51,8 @@ _SIGNATURES = {
                                 ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
     "rf_obj_count": (None, [ctypes.c_char_p, _I64, _P, _P]),
     "rf_obj_plain": (_I64, [ctypes.c_char_p, _I64, _P, _I64, _P, _I64]),
+    "rf_column_extremes": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
+    "rf_local_positions": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P, ctypes.c_int]),
 }
 
@@ -92,6 +96,37 @@ def corner_layout(corners: np.ndarray):
     if corners.dtype.itemsize not in (4, 8) or not corners.dtype.isnative:
         return None
     return corners.strides[0], corners.strides[1], corners.dtype.itemsize
+
+
+def position_layout(positions: np.ndarray):
+    """``(row_stride, col_stride, is_double)`` of a non-empty ``(m, 3)`` float32 or
+    float64 position array the C code reads in place (any strides and alignment: a
+    binary PLY's are a view of the file), or None."""
+    if positions.ndim != 2 or positions.shape[1] != 3 or not len(positions):
+        return None
+    if positions.dtype not in (np.dtype("=f4"), np.dtype("=f8")):
+        return None
+    return positions.strides[0], positions.strides[1], int(positions.dtype.itemsize == 8)
+
+
+def column_extremes(lib, positions: np.ndarray) -> tuple:
+    """``(argmin, argmax)`` of each column of ``positions`` (which has a
+    :func:`position_layout`), as lists of three row indices: numpy's (the first of equal
+    values; a column's first NaN where it has one)."""
+    low, high = np.empty(3, np.int64), np.empty(3, np.int64)
+    lib.rf_column_extremes(positions.ctypes.data, len(positions), *position_layout(positions),
+                           low.ctypes.data, high.ctypes.data)
+    return low.tolist(), high.tolist()
+
+
+def local_positions(lib, positions: np.ndarray, centre) -> np.ndarray:
+    """float32 ``(m, 3)``: ``positions - centre`` in float64, rounded to float32 once
+    (``positions`` has a :func:`position_layout`)."""
+    out = np.empty((len(positions), 3), np.float32)
+    c = np.asarray(centre, dtype=np.float64)
+    lib.rf_local_positions(positions.ctypes.data, len(positions), *position_layout(positions), c.ctypes.data,
+                           out.ctypes.data)
+    return out
 
 
 def index_range(lib, corners: np.ndarray) -> tuple:

@@ -159,6 +159,58 @@ def test_an_index_outside_the_positions_is_refused(lib):
             native.triangle_pass(lib, positions, record_view(corners), None)
 
 
+def positions_cases():
+    """Positions as readers hold them (float32, float64, float32 at an odd byte of a file),
+    with ties at the extremes, both zeros, infinities and NaN first, inside and last."""
+    rng = np.random.default_rng(6)
+    base = rng.normal(size=(5000, 3)) * 10.0 ** rng.integers(-3, 4, size=(5000, 1))
+    base[[10, 4000], 0] = base[:, 0].max()  # a tie: the first is numpy's
+    base[[7, 9], 1] = [0.0, -0.0]
+    base[:, 2] = np.abs(base[:, 2])
+    base[[3, 33], 2] = [-0.0, 0.0]  # the least z: zeros of both signs
+    cases = {}
+    for name, dtype in (("float32", np.float32), ("float64", np.float64)):
+        cases[name] = base.astype(dtype)
+        odd = np.frombuffer(b"\0" + base.astype(dtype).tobytes(), dtype, offset=1).reshape(-1, 3)
+        assert not odd.flags.aligned
+        cases[name + " unaligned"] = odd
+        for where in (0, 2500, 4999):
+            bad = base.astype(dtype)
+            bad[where, 1], bad[where + 1 if where < 4999 else 0, 2] = np.nan, np.inf
+            bad[2, 2] = np.nan if where == 2500 else bad[2, 2]
+            cases[f"{name} nan at {where}"] = bad
+    return cases
+
+
+POSITIONS = positions_cases()
+
+
+@pytest.mark.parametrize("name", sorted(POSITIONS))
+def test_column_extremes_are_numpys(lib, name):
+    positions = POSITIONS[name]
+    columns = [positions[:, k] for k in range(3)]
+    expected = [int(np.argmin(c)) for c in columns], [int(np.argmax(c)) for c in columns]
+    assert native.column_extremes(lib, positions) == expected
+    assert native.column_extremes(lib, positions[:1]) == ([0, 0, 0], [0, 0, 0])
+
+
+@pytest.mark.parametrize("name", [n for n in sorted(POSITIONS) if "nan" not in n])
+@pytest.mark.parametrize("centre", [(0.0, 0.0, 0.0), (0.1, -3.3, 1e7), (1e-30, 2.5, -0.0)])
+def test_local_positions_are_numpys(lib, name, centre):
+    part = parts.MeshPart(POSITIONS[name], np.zeros((1, 3), np.int64), np.zeros(1, np.int32), [])
+    fast = native.local_positions(lib, part.positions, centre)
+    assert fast.tobytes() == mesh_module._local_positions_numpy(part, centre).tobytes()
+    assert fast.tobytes() == (part.positions.astype(np.float64) - np.asarray(centre)).astype(np.float32).tobytes()
+
+
+def test_position_layouts_it_does_not_read():
+    assert native.position_layout(np.zeros((0, 3), np.float32)) is None
+    assert native.position_layout(np.zeros((3, 3), np.float16)) is None
+    assert native.position_layout(np.zeros((3, 3), np.int32)) is None
+    assert native.position_layout(np.zeros((3, 2), np.float64)) is None
+    assert native.position_layout(np.zeros((3, 3), np.float64)) == (24, 8, 1)
+
+
 def hashes_with_repeats(n, seed):
     rng = np.random.default_rng(seed)
     hashes = rng.integers(0, 2**64 - 1, n, dtype=np.uint64, endpoint=True)
