@@ -938,6 +938,13 @@ def _local_positions_numpy(part: parts.MeshPart, centre: tuple) -> np.ndarray:
     return local
 
 
+def _zero_area_by_rule(positions: np.ndarray, index: np.ndarray, local: np.ndarray, largest: float) -> np.ndarray:
+    """:func:`_zero_area_rows` of the triangles whose intp ``(k, 3)`` corner indices into
+    ``positions`` are ``index`` and whose float32 local corners are ``local``: their float64
+    source rows gathered here, ``largest`` bounding every coordinate."""
+    return _zero_area_rows(_rows(np.take(positions, index, axis=0)), _rows(local), largest)
+
+
 def _zero_area_of_part(part: parts.MeshPart, local: np.ndarray, largest: float) -> np.ndarray:
     """:func:`zero_area_mask` of a part's triangles, whose float32 local corners are
     ``local`` and coordinates at most ``largest`` in magnitude: a chunk at a time, each
@@ -945,8 +952,7 @@ def _zero_area_of_part(part: parts.MeshPart, local: np.ndarray, largest: float) 
     mesh). The reference for :func:`_triangle_pass`'s zero-area mask."""
     mask = np.empty(len(local), dtype=bool)
     for chunk in _chunks(len(local)):
-        source = np.take(part.positions, parts.index_rows(part.corners, chunk), axis=0)
-        mask[chunk] = _zero_area_rows(_rows(source), _rows(local[chunk]), largest)
+        mask[chunk] = _zero_area_by_rule(part.positions, parts.index_rows(part.corners, chunk), local[chunk], largest)
     return mask
 
 
@@ -963,8 +969,7 @@ def _triangle_pass(part: parts.MeshPart, local_positions: np.ndarray, lo, hi, ce
     rows = np.flatnonzero(maybe)  # none, on most meshes: those the float32 bound did not prove kept
     for chunk in _chunks(len(rows)):
         at = rows[chunk]
-        source = np.take(part.positions, part.corners[at].astype(np.intp), axis=0)
-        zero[at] = _zero_area_rows(_rows(source), _rows(local[at]), largest)
+        zero[at] = _zero_area_by_rule(part.positions, part.corners[at].astype(np.intp), local[at], largest)
     return local, zero, hashes
 
 
@@ -997,8 +1002,7 @@ def _triangle_pass_numpy(part: parts.MeshPart, local_positions: np.ndarray, lo, 
         else:
             maybe = np.flatnonzero(~area_bound.surely_kept(local[chunk], abc, scratch))
         if len(maybe):
-            source = np.take(part.positions, index[maybe], axis=0)
-            zero[chunk][maybe] = _zero_area_rows(_rows(source), _rows(local[chunk][maybe]), largest)
+            zero[chunk][maybe] = _zero_area_by_rule(part.positions, index[maybe], local[chunk][maybe], largest)
         _summed_hashes(per_position, index, hashes[chunk])
     return local, zero, hashes
 
