@@ -509,7 +509,7 @@ def section(rows, fits, warm_fits, memory, farm_rows, argv) -> str:
 
     passes = "C (rayfarm/scene/native.c)" if native.library() is not None else "numpy (the C library not built or off)"
     return f"""Command: `python bench/bench_scale.py {' '.join(argv)}` ({today}; {machine()}; PoCL CPU device;
-the loader's passes and plain-OBJ reader: {passes}).
+the loader's passes and OBJ reader: {passes}).
 Generated terrains written as OBJ and binary PLY; each stage in its own process (bench/bench_scale.py
 says how). Seconds per stage, and the fitted exponent of seconds against triangles
 (goal: every exponent <= 1.1); plot: docs/scale_stages.png. Each child ran twice: cold (a fresh

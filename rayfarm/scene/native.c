@@ -1,10 +1,10 @@
-/* rayfarm's C library: the loader's per-triangle passes and a reader of plain OBJ files,
+/* rayfarm's C library: the loader's per-triangle passes and a reader of OBJ files,
  * loaded by rayfarm/scene/native.py with ctypes, which says what each function is the fast
  * copy of. The passes compute the bits of their numpy references (mesh.py, ply.py); the
  * duplicate rounds keep every repeated hash, as mesh._thinned does, though not the same
- * subset of the others; the OBJ reader gives obj._read_reference's positions and corners
- * or nothing. The tests compare them. No function allocates or keeps a pointer past its
- * return.
+ * subset of the others; the OBJ reader gives obj._read_reference's reading of a file in
+ * the layouts that exporters write, or nothing. The tests compare them. No function
+ * allocates or keeps a pointer past its return.
  *
  * Built with -ffp-contract=off and without fast-math: the zero-area prefilter is a proof
  * about IEEE float32 roundings (rayfarm/scene/area_bound.py), which a fused multiply-add
@@ -12,6 +12,7 @@
  * PLY's are int32 13 bytes apart (unaligned). */
 
 #include <math.h>
+#include <stddef.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -21,7 +22,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 5; }
+int rf_abi_version(void) { return 6; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -229,7 +230,7 @@ int64_t rf_crowded_rounds(const uint64_t *src, uint64_t *dst, int64_t n, int64_t
     return kept;
 }
 
-/* ------------------------------------------------------------------ OBJ of two line kinds */
+/* ------------------------------------------------------------------ OBJ files */
 
 /* 10^p, exact in double for p <= 22 (5^22 < 2^53). */
 static const double POW10[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,
@@ -238,30 +239,94 @@ static const double POW10[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,
 #define EXACT_MANTISSA (1ULL << 53)
 #define MAX_DIGITS 18 /* below 10^18 an unsigned 64-bit sum cannot wrap */
 
-/* Lines of each of the two kinds rf_obj_plain reads: those starting "v" or "f" and a
- * space or tab (the parse decides whether they are in its layout). */
-void rf_obj_count(const char *data, int64_t size, int64_t *n_v, int64_t *n_f) {
-    int64_t v = 0, f = 0;
-    const char *p = data, *end = data + size;
-    while (p < end) {
-        if (p + 1 < end && (p[1] == ' ' || p[1] == '\t')) {
-            v += p[0] == 'v';
-            f += p[0] == 'f';
-        }
-        const char *nl = memchr(p, '\n', (size_t)(end - p));
-        p = nl ? nl + 1 : end;
-    }
-    *n_v = v;
-    *n_f = f;
-}
+/* The statements the reader knows, by a line's first word; also the slots of
+ * rf_obj_count's counts (OBJ_CORNERS: the corners of every "f" line). KW_SKIPPED: those
+ * of obj._IGNORED that exporters write (normals, groups, objects, smoothing, lines,
+ * points), read past as the reference does. */
+enum { KW_OTHER, KW_SKIPPED, KW_V, KW_VT, KW_F, KW_USEMTL, KW_MTLLIB, OBJ_CORNERS, OBJ_COUNTS };
 
 static inline int is_blank(char c) { return c == ' ' || c == '\t'; }
+
+/* is_blank without a branch, for loops the compiler vectorises. */
+static inline int blank_bit(char c) { return (c == ' ') | (c == '\t'); }
 
 /* The first byte from p on that is not a space or a tab (line_end at most). */
 static inline const char *skip_blanks(const char *p, const char *line_end) {
     while (p < line_end && is_blank(*p))
         p++;
     return p;
+}
+
+/* The end of the word at p: its first space or tab, or line_end. */
+static inline const char *word_end_of(const char *p, const char *line_end) {
+    while (p < line_end && !is_blank(*p))
+        p++;
+    return p;
+}
+
+/* The KW_ of the word p .. word_end. */
+static int keyword(const char *p, const char *word_end) {
+    ptrdiff_t n = word_end - p;
+    if (n == 1) {
+        switch (*p) {
+        case 'v':
+            return KW_V;
+        case 'f':
+            return KW_F;
+        case 'g': case 'o': case 's': case 'l': case 'p':
+            return KW_SKIPPED;
+        }
+        return KW_OTHER;
+    }
+    if (n == 2 && p[0] == 'v')
+        return p[1] == 't' ? KW_VT : (p[1] == 'n' || p[1] == 'p') ? KW_SKIPPED : KW_OTHER;
+    if (n == 6 && memcmp(p, "usemtl", 6) == 0)
+        return KW_USEMTL;
+    if (n == 6 && memcmp(p, "mtllib", 6) == 0)
+        return KW_MTLLIB;
+    return KW_OTHER;
+}
+
+/* Whether p .. end is printable ASCII and tabs only: no byte that str.splitlines breaks a
+ * line at or str.split splits at (the reference's), and the same text in UTF-8 and Latin-1. */
+static int printable(const char *p, const char *end) {
+    for (; p < end; p++) {
+        unsigned char c = (unsigned char)*p;
+        if (c > 126 || (c < 32 && c != '\t'))
+            return 0;
+    }
+    return 1;
+}
+
+/* The line from p (data .. end): its end without a "\r" before the "\n", and the next line's start. */
+static inline const char *line_of(const char *p, const char *end, const char **next) {
+    const char *nl = memchr(p, '\n', (size_t)(end - p));
+    const char *line_end = nl ? nl : end;
+    *next = nl ? nl + 1 : end;
+    if (line_end > p && line_end[-1] == '\r')
+        line_end--;
+    return line_end;
+}
+
+/* counts[KW_...] of the lines of OBJ data, by their first word (one that starts the line:
+ * a line with blanks before its word is KW_OTHER, as rf_obj_read takes it), and
+ * counts[OBJ_CORNERS], the words after "f" on "f" lines: what rf_obj_read fills. */
+void rf_obj_count(const char *data, int64_t size, int64_t *counts) {
+    int64_t c[OBJ_COUNTS] = {0};
+    const char *p = data, *end = data + size, *next;
+    for (; p < end; p = next) {
+        const char *line_end = line_of(p, end, &next);
+        const char *word_end = word_end_of(p, line_end);
+        int kw = keyword(p, word_end);
+        c[kw]++;
+        if (kw == KW_F) {
+            int64_t words = 0; /* words start where a blank is followed by a non-blank */
+            for (const char *q = word_end + 1; q < line_end; q++)
+                words += blank_bit(q[-1]) & (blank_bit(q[0]) ^ 1);
+            c[OBJ_CORNERS] += words;
+        }
+    }
+    memcpy(counts, c, sizeof c);
 }
 
 /* One decimal [+-]digits[.digits] (a digit on at least one side of the dot) from p, as
@@ -299,8 +364,12 @@ static const char *read_decimal(const char *p, const char *line_end, double *out
     return p;
 }
 
-/* One face index: digits (18 at most after leading zeros), at least 1. */
-static const char *read_index_token(const char *p, const char *line_end, int64_t *out) {
+/* One index field of a face corner from p: [-]digits (18 at most after leading zeros),
+ * or nothing where `empty_ok` (the field is then 0). Returns the byte after it, or NULL
+ * where it is not of that form or is not followed by a "/", a blank or the line's end. */
+static const char *read_index_field(const char *p, const char *line_end, int empty_ok, int64_t *out) {
+    int negative = p < line_end && *p == '-';
+    p += negative;
     uint64_t v = 0;
     int digits = 0, significant = 0;
     for (; p < line_end && *p >= '0' && *p <= '9'; p++) {
@@ -309,80 +378,139 @@ static const char *read_index_token(const char *p, const char *line_end, int64_t
             return NULL;
         v = v * 10 + (uint64_t)(*p - '0');
     }
-    if (digits == 0 || v == 0 || (p < line_end && !is_blank(*p)))
+    if ((digits == 0 && (negative || !empty_ok)) || (p < line_end && *p != '/' && !is_blank(*p)))
         return NULL;
-    *out = (int64_t)v;
+    *out = negative ? -(int64_t)v : (int64_t)v;
     return p;
 }
 
-/* The OBJ file data (size bytes) when it holds only lines "v x y z" (three decimals of
- * read_decimal's form), "f a b c" (three indices from 1 up to the number of "v" lines),
- * "#" comments and blank lines, every byte printable ASCII, a tab or a line end ("\r"
- * only before "\n"), and no whitespace before a keyword: positions (n_v, 3) and
- * zero-based int32 corners (n_f, 3), n_v and n_f from rf_obj_count. Returns 0, or the 1-based
- * number of the first line not in that layout (the numpy readers then read the file;
- * they decide what it means and word any error). */
-int64_t rf_obj_plain(const char *data, int64_t size, double *positions, int64_t n_v,
-                     int32_t *corners, int64_t n_f) {
-    const char *p = data, *end = data + size;
-    if (n_v > INT32_MAX)
+/* A face's index (1-based, or negative: back from the `before` defined so far) of one of
+ * `total` rows, zero-based; -1 where it names none of them (0 among them). */
+static inline int64_t resolved(int64_t raw, int64_t before, int64_t total) {
+    int64_t index = raw > 0 ? raw - 1 : before + raw;
+    return raw != 0 && index >= 0 && index < total ? index : -1;
+}
+
+/* obj._read_reference's reading of OBJ data (size bytes) when every line is one of: "v"
+ * with three decimals of read_decimal's form first (whatever follows them is ignored, as
+ * the reference ignores w and colours), "vt" with one or two such decimals first (v is 0
+ * where it is missing), "f" with three or more corners "p", "p/t", "p/t/n" or "p//n" of
+ * [-]digits (every p inside the positions; every t inside the vt lines where a vt line
+ * comes before the face), "usemtl" and "mtllib" (their text is left to native.py), the
+ * statements of KW_SKIPPED, "#" comments and blank lines; every byte printable ASCII, a
+ * tab or a line end ("\r" only before "\n"), and no blank before a line's first word.
+ *
+ * counts: rf_obj_count's. Fills positions (n_v, 3); uv_table (n_vt, 2); corners
+ * (n_corners,), zero-based, negative indices resolved; uv_corners (n_corners,), each
+ * corner's zero-based vt row or -1 (none, or a face before the first vt line), where not
+ * NULL; sizes (n_f,) corners a face, where not NULL; usemtl (n_usemtl, 3): the faces
+ * before each usemtl line and the bounds of its text after the keyword; mtllib
+ * (n_mtllib, 2): the same bounds; info[0]: the first corner of the first face after a vt
+ * line (-1: none). Returns 0, or the 1-based
+ * number of the first line not in that layout (the numpy readers then read the file; they
+ * decide what it means and word any error). */
+int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, double *positions,
+                    double *uv_table, int32_t *corners, int32_t *uv_corners, int32_t *sizes,
+                    int64_t *usemtl, int64_t *mtllib, int64_t *info) {
+    const int64_t n_v = counts[KW_V], n_vt = counts[KW_VT], n_f = counts[KW_F];
+    const int64_t n_corners = counts[OBJ_CORNERS], n_usemtl = counts[KW_USEMTL], n_mtllib = counts[KW_MTLLIB];
+    if (n_v > INT32_MAX || n_vt > INT32_MAX)
         return 1; /* int32 corners (12 bytes a triangle less than int64); past any file limit */
-    int64_t line = 0, v = 0, f = 0;
-    while (p < end) {
+    const char *p = data, *end = data + size, *next;
+    int64_t line = 0, v = 0, vt = 0, f = 0, c = 0, u = 0, m = 0, first_uv = -1;
+    for (; p < end; p = next) {
         line++;
-        const char *nl = memchr(p, '\n', (size_t)(end - p));
-        const char *line_end = nl ? nl : end;
-        const char *next = nl ? nl + 1 : end;
-        if (line_end > p && line_end[-1] == '\r')
-            line_end--;
+        const char *line_end = line_of(p, end, &next);
         const char *q = skip_blanks(p, line_end);
-        if (q == line_end) {
-            p = next; /* blank */
+        if (q == line_end)
+            continue; /* blank */
+        if (*p == '#') {
+            if (!printable(p, line_end))
+                return line;
             continue;
         }
-        if (*p == '#') { /* a comment: any printable ASCII (v and f lines: the parse checks every byte) */
-            for (q = p; q < line_end; q++)
-                if ((unsigned char)*q > 126 || ((unsigned char)*q < 32 && *q != '\t'))
-                    return line;
-            p = next;
-            continue;
-        }
-        if (q != p || line_end - p < 2 || !is_blank(p[1]))
-            return line;
-        q = p + 1; /* past the keyword */
-        if (*p == 'v') {
+        if (q != p)
+            return line; /* a blank before the first word */
+        q = word_end_of(p, line_end);
+        switch (keyword(p, q)) {
+        case KW_V:
             if (v == n_v)
                 return line;
-            for (int k = 0; k < 3; k++) {
-                q = skip_blanks(q, line_end);
-                q = read_decimal(q, line_end, positions + 3 * v + k);
-                if (q == NULL)
+            for (int k = 0; k < 3; k++)
+                if ((q = read_decimal(skip_blanks(q, line_end), line_end, positions + 3 * v + k)) == NULL)
                     return line;
-            }
             v++;
-        } else if (*p == 'f') {
+            break;
+        case KW_VT:
+            if (vt == n_vt || (q = read_decimal(skip_blanks(q, line_end), line_end, uv_table + 2 * vt)) == NULL)
+                return line;
+            uv_table[2 * vt + 1] = 0.0; /* "vt u": the reference's "0" */
+            q = skip_blanks(q, line_end);
+            if (q < line_end && (q = read_decimal(q, line_end, uv_table + 2 * vt + 1)) == NULL)
+                return line;
+            vt++;
+            break;
+        case KW_F: {
             if (f == n_f)
                 return line;
-            for (int k = 0; k < 3; k++) {
-                int64_t index;
-                q = skip_blanks(q, line_end);
-                q = read_index_token(q, line_end, &index);
-                if (q == NULL)
+            int64_t first = c;
+            if (vt > 0 && first_uv < 0)
+                first_uv = first;
+            for (q = skip_blanks(q, line_end); q < line_end; q = skip_blanks(q, line_end)) {
+                int64_t raw, raw_t = 0, raw_n;
+                if (c == n_corners || (q = read_index_field(q, line_end, 0, &raw)) == NULL)
                     return line;
-                if (index > n_v)
-                    return line; /* past every "v" line: the reference names the face */
-                corners[3 * f + k] = (int32_t)(index - 1);
+                int64_t index = resolved(raw, v, n_v);
+                if (index < 0)
+                    return line; /* 0, past the positions, or back past the first: the reference names it */
+                if (q < line_end && *q == '/') {
+                    if ((q = read_index_field(q + 1, line_end, 1, &raw_t)) == NULL)
+                        return line;
+                    if (q < line_end && *q == '/' && (q = read_index_field(q + 1, line_end, 1, &raw_n)) == NULL)
+                        return line;
+                    if (q < line_end && !is_blank(*q))
+                        return line; /* a third slash */
+                }
+                int64_t t = -1;
+                if (vt > 0 && raw_t != 0 && (t = resolved(raw_t, vt, n_vt)) < 0)
+                    return line;
+                corners[c] = (int32_t)index;
+                if (uv_corners)
+                    uv_corners[c] = (int32_t)t;
+                c++;
             }
+            if (c - first < 3)
+                return line;
+            if (sizes)
+                sizes[f] = (int32_t)(c - first);
             f++;
-        } else {
+            break;
+        }
+        case KW_USEMTL:
+        case KW_MTLLIB: {
+            int is_usemtl = keyword(p, q) == KW_USEMTL;
+            if ((is_usemtl ? u == n_usemtl : m == n_mtllib) || !printable(q, line_end))
+                return line;
+            int64_t *row = is_usemtl ? usemtl + 3 * u++ : mtllib + 2 * m++;
+            if (is_usemtl)
+                *row++ = f;
+            row[0] = q - data;
+            row[1] = line_end - data;
+            continue;
+        }
+        case KW_SKIPPED:
+            if (!printable(q, line_end))
+                return line;
+            continue;
+        default:
             return line;
         }
-        if (skip_blanks(q, line_end) != line_end)
-            return line; /* a fourth number, a comment after the numbers */
-        p = next;
+        if (!printable(q, line_end))
+            return line; /* what follows v's and vt's numbers is ignored, and must be text */
     }
-    if (v != n_v || f != n_f || f == 0)
+    if (v != n_v || vt != n_vt || f != n_f || c != n_corners || u != n_usemtl || m != n_mtllib || f == 0)
         return line + 1;
+    info[0] = first_uv;
     return 0;
 }
 

@@ -1,9 +1,9 @@
 """The bindings of rayfarm's C library (``native.c``, built at install as the optional
 extension ``rayfarm.scene._native`` and called through ctypes): the loader's per-triangle
-passes and its reader of plain OBJ files, and whether they are here.
+passes and its OBJ reader, and whether they are here.
 
 Each is the fast copy of numpy code that stays the reference (tests/scene/test_native.py
-and test_obj_plain.py compare them) and the fallback: where the install found no C
+and test_obj_native.py compare them) and the fallback: where the install found no C
 compiler, where the library does not load, or where ``RAYFARM_NATIVE=0`` is set,
 :func:`library` is None and the loader runs the numpy code.
 
@@ -15,8 +15,8 @@ compiler, where the library does not load, or where ``RAYFARM_NATIVE=0`` is set,
 * the PLY index range: :func:`rayfarm.scene.ply._index_range`'s; the positions' column
   extremes and float32 local positions: those of :func:`rayfarm.scene.mesh._used_box`'s
   argmin and argmax and of :func:`rayfarm.scene.mesh._local_positions_numpy`;
-* plain OBJ files: the positions and corners of :func:`rayfarm.scene.obj._read_reference`
-  (the corners as int32).
+* OBJ files in the layouts exporters write: :func:`rayfarm.scene.obj._read_reference`'s
+  reading (the corners as int32), or None for any other file.
 
 Why C: numpy needs a pass over memory per operation, and the gather, the float32
 zero-area bound and the hashes were ~37 ns a triangle and the duplicate count's rounds
@@ -27,6 +27,7 @@ from an older build) is not used: the numpy code runs, with a warning to rebuild
 """
 
 import ctypes
+import dataclasses
 import importlib.util
 import os
 import threading
@@ -35,7 +36,7 @@ import warnings
 import numpy as np
 
 # native.c's rf_abi_version: the signatures and meaning of the functions below.
-ABI_VERSION = 5
+ABI_VERSION = 6
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -49,8 +50,8 @@ _SIGNATURES = {
     "rf_position_hashes": (None, [_P, _I64, _P]),
     "rf_triangle_pass": (_I64, [_P, _I64, _P, _P, _I64, _I64, _I64, ctypes.c_int, ctypes.c_int,
                                 ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
-    "rf_obj_count": (None, [ctypes.c_char_p, _I64, _P, _P]),
-    "rf_obj_plain": (_I64, [ctypes.c_char_p, _I64, _P, _I64, _P, _I64]),
+    "rf_obj_count": (None, [ctypes.c_char_p, _I64, _P]),
+    "rf_obj_read": (_I64, [ctypes.c_char_p, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P]),
     "rf_column_extremes": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_local_positions": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P, ctypes.c_int]),
@@ -195,27 +196,61 @@ def crowded_rounds(lib, hashes: np.ndarray, stop_below: int) -> np.ndarray:
     return left[:kept]
 
 
-def obj_counts(lib, data: bytes) -> tuple:
-    """``(v lines, f lines)`` of OBJ bytes, as :func:`obj_plain` will read them (lines that
-    start ``v`` or ``f`` and a space or tab)."""
-    n_v, n_f = ctypes.c_int64(), ctypes.c_int64()
-    lib.rf_obj_count(data, len(data), ctypes.byref(n_v), ctypes.byref(n_f))
-    return n_v.value, n_f.value
+# rf_obj_count's slots (native.c's KW_ enum): lines by their first word, and corners.
+OBJ_V, OBJ_VT, OBJ_F, OBJ_USEMTL, OBJ_MTLLIB, OBJ_CORNERS, OBJ_COUNTS = 2, 3, 4, 5, 6, 7, 8
 
 
-def obj_plain(lib, data: bytes, n_v: int, n_f: int):
-    """``(positions, corners)`` of an OBJ file that holds only ``v x y z`` lines of plain
-    decimals, ``f a b c`` triangles of positive indices, comments and blank lines
-    (native.c's rf_obj_plain says exactly which): float64 ``(n_v, 3)``, each the nearest
-    double to its decimal, as ``float()`` reads it, and int32 ``(n_f, 3)`` zero-based
-    indices, all inside the positions (int32: 12 bytes a triangle less to touch, and no
-    file under the size limit has 2^31 positions). None for any other file: the numpy readers of
-    :mod:`rayfarm.scene.obj` then read it, and word any error."""
+def obj_counts(lib, data: bytes) -> np.ndarray:
+    """int64 counts of OBJ bytes' lines by their first word, at ``OBJ_V`` ... ``OBJ_MTLLIB``,
+    and ``OBJ_CORNERS``, the words of every ``f`` line after the ``f``: what :func:`obj_read`
+    will fill, if the file is in its layout."""
+    counts = np.zeros(OBJ_COUNTS, np.int64)
+    lib.rf_obj_count(data, len(data), counts.ctypes.data)
+    return counts
+
+
+@dataclasses.dataclass
+class ObjRead:
+    """What the C reader makes of an OBJ file (native.c's rf_obj_read says which files)."""
+
+    positions: np.ndarray  # float64 (v, 3): every "v" line, each the nearest double to its decimal
+    uv_table: np.ndarray  # float64 (vt, 2): every "vt" line's u and v (0 where it has no v)
+    corners: np.ndarray  # int32 (corners,): each face corner's zero-based position, checked
+    uv_corners: np.ndarray | None  # int32 (corners,): its vt row, -1 for none; None: no vt lines
+    sizes: np.ndarray | None  # int32 (faces,): corners a face; None: every face a triangle
+    first_uv_corner: int  # the first corner of the first face after a vt line; -1: none
+    usemtl: np.ndarray  # int64 (k, 3): faces before each usemtl line, bounds of its text
+    mtllib: np.ndarray  # int64 (k, 2): the bounds of each mtllib line's text
+
+
+def obj_read(lib, data: bytes, counts: np.ndarray) -> "ObjRead | None":
+    """An OBJ file in the layouts exporters write (``v``, ``vt``, polygon faces of
+    ``p``, ``p/t``, ``p/t/n`` or ``p//n`` corners with negative indices, ``usemtl``,
+    ``mtllib``, the statements the reference reads past, comments; native.c's rf_obj_read
+    says exactly which), with ``counts`` from :func:`obj_counts`; None for any other file
+    (the numpy readers of :mod:`rayfarm.scene.obj` then read it, and word any error).
+    int32 corners: 12 bytes a triangle less to touch than int64, and no file under the
+    size limit has 2^31 positions."""
+    n_v, n_vt, n_f, n_corners = (int(counts[k]) for k in (OBJ_V, OBJ_VT, OBJ_F, OBJ_CORNERS))
     positions = np.empty((n_v, 3), np.float64)
-    corners = np.empty((n_f, 3), np.int32)
-    if lib.rf_obj_plain(data, len(data), positions.ctypes.data, n_v, corners.ctypes.data, n_f) != 0:
+    uv_table = np.empty((n_vt, 2), np.float64)
+    corners = np.empty(n_corners, np.int32)
+    uv_corners = np.empty(n_corners, np.int32) if n_vt else None
+    # every face has three corners or more, so as many corners as 3 a face means triangles
+    sizes = None if n_corners == 3 * n_f else np.empty(n_f, np.int32)
+    usemtl = np.empty((int(counts[OBJ_USEMTL]), 3), np.int64)
+    mtllib = np.empty((int(counts[OBJ_MTLLIB]), 2), np.int64)
+    info = np.empty(1, np.int64)
+    if lib.rf_obj_read(data, len(data), counts.ctypes.data, positions.ctypes.data, uv_table.ctypes.data,
+                       corners.ctypes.data, _address(uv_corners), _address(sizes), usemtl.ctypes.data,
+                       mtllib.ctypes.data, info.ctypes.data) != 0:
         return None
-    return positions, corners
+    return ObjRead(positions, uv_table, corners, uv_corners, sizes, int(info[0]), usemtl, mtllib)
+
+
+def _address(array):
+    """An array's data pointer for C, or None (NULL) for no array."""
+    return None if array is None else array.ctypes.data
 
 
 def _contiguous(array: np.ndarray, dtype) -> np.ndarray:

@@ -22,11 +22,14 @@ file, so OBJ behaviour never depends on the library.
 
 Three readers, one meaning:
 
-* **The plain reader** (:func:`_read_plain`, C in :mod:`rayfarm.scene.native`) reads
-  files of ``v x y z`` lines of plain decimals, ``f a b c`` lines of positive indices,
-  comments and blank lines, the layout generators and converters write for big meshes,
-  in one pass; on the first line of anything else it returns None and the bulk reader
-  reads the file. Where the C library is not built, the bulk reader reads every file.
+* **The C reader** (:func:`_read_native`, C in :mod:`rayfarm.scene.native`) reads the
+  layouts that exporters, generators and converters write: ``v`` and ``vt`` lines of
+  plain decimals, polygon faces of ``p``, ``p/t``, ``p/t/n`` and ``p//n`` corners (negative
+  indices too), ``usemtl``, ``mtllib``, the statements read past (``vn``, ``g``, ``o``,
+  ``s``, ...), comments and blank lines, all in printable ASCII, in one pass; on the
+  first line of anything else (an exponent, a leading blank, a non-ASCII byte, an index
+  out of range, ...) it returns None and the bulk reader reads the file. Where the C
+  library is not built, the bulk reader reads every file.
 
 * **The bulk reader** (:func:`_read_bulk`) reads the file once and never loops over
   lines in Python: numpy finds the line ends and classifies each line by its first
@@ -93,7 +96,7 @@ def read_obj(path, strict: bool = False) -> MeshPart:
     the textures of the used materials (``strict``: a missing MTL or texture is an error)."""
     path = pathlib.Path(path)
     data = _file_bytes(path)
-    faces = _read_plain(path, data)
+    faces = _read_native(path, data)
     if faces is None:
         try:
             faces = _read_bulk(path, data)
@@ -103,24 +106,48 @@ def read_obj(path, strict: bool = False) -> MeshPart:
     return _mesh_part(path, faces, strict)
 
 
-def _read_plain(path, data) -> "_Faces | None":
-    """A file of ``v x y z`` and ``f a b c`` lines only (and comments and blank lines: the
-    layout of the big files that generators and converters write), by the C reader of
-    :mod:`~rayfarm.scene.native` in one pass; None for any other file, and where the C
-    reader is not built (the bulk reader then reads it, to the same bits)."""
+def _read_native(path, data) -> "_Faces | None":
+    """The file by the C reader of :mod:`~rayfarm.scene.native` in one pass, where it is
+    in the layouts that exporters and generators write (``v``, ``vt``, polygon faces with
+    ``p/t/n`` corners and negative indices, ``usemtl``, ``mtllib``, normals, groups,
+    comments; native.c's rf_obj_read says exactly which); None for any other file, and
+    where the C reader is not built (the bulk reader then reads it, to the same bits)."""
     lib = native.library()
     if lib is None:
         return None
-    n_v, n_f = native.obj_counts(lib, data)
-    if n_f == 0 or n_f > limits.MAX_SCENE_TRIANGLES:
+    counts = native.obj_counts(lib, data)
+    n_f = int(counts[native.OBJ_F])
+    if n_f == 0 or int(counts[native.OBJ_CORNERS]) - 2 * n_f > limits.MAX_SCENE_TRIANGLES:
         return None  # over the limit: the bulk reader says so, after its own checks of the bytes
-    read = native.obj_plain(lib, data, n_v, n_f)
+    read = native.obj_read(lib, data, counts)
     if read is None:
         return None
-    positions, corners = read
     # read-only broadcasts: no 8 bytes a face for what every face has
-    triangles, no_material = np.broadcast_to(np.int64(3), n_f), np.broadcast_to(np.int64(-1), n_f)
-    return _Faces(positions, corners.reshape(-1), triangles, no_material, [], [], None)
+    sizes = np.broadcast_to(np.int64(3), n_f) if read.sizes is None else read.sizes.astype(np.int64)
+    names, face_material = _usemtl_slots(data, read.usemtl, n_f)
+    mtllibs = [name for start, end in read.mtllib.tolist() for name in data[start:end].decode("ascii").split()]
+    uv = None
+    if read.first_uv_corner >= 0:  # a face after a vt line; row -1 is (0, 0), a corner without vt
+        table = np.concatenate([read.uv_table, np.zeros((1, 2))]).astype(np.float32)
+        uv = np.take(table, read.uv_corners, axis=0)
+    return _Faces(read.positions, read.corners, sizes, face_material, names, mtllibs, uv)
+
+
+def _usemtl_slots(data: bytes, usemtl: np.ndarray, n_faces: int) -> tuple:
+    """``(material names in first-use order, int64 slot of each face, -1 before any
+    usemtl)`` of the C reader's usemtl lines (``usemtl``: the faces before each, and the
+    bounds of its text), named as the reference names them."""
+    if not len(usemtl):
+        return [], np.broadcast_to(np.int64(-1), n_faces)
+    names, slot_of, slots = [], {}, [-1]
+    for start, end in usemtl[:, 1:].tolist():
+        name = " ".join(data[start:end].decode("ascii").split()) or DEFAULT_MATERIAL_NAME
+        if name not in slot_of:
+            slot_of[name] = len(names)
+            names.append(name)
+        slots.append(slot_of[name])
+    bounds = np.concatenate([[0], usemtl[:, 0], [n_faces]])
+    return names, np.repeat(np.asarray(slots, np.int64), np.diff(bounds))
 
 
 def _file_bytes(path: pathlib.Path) -> bytes:
@@ -135,7 +162,7 @@ class _Faces:
     """What each reader makes of a file, before triangulation and materials."""
 
     positions: np.ndarray  # float64 (n, 3), every "v" line, finite
-    index: np.ndarray  # int64 (corners,): zero-based position of every face corner, checked (int32: plain reader)
+    index: np.ndarray  # int64 (corners,): zero-based position of every face corner, checked (int32: the C reader)
     sizes: np.ndarray  # int64 (faces,): corners per face, >= 3
     face_material: np.ndarray  # int64 (faces,): slot in material_names, -1 before any usemtl
     material_names: list  # usemtl names in first-use order
