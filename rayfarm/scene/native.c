@@ -22,7 +22,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 6; }
+int rf_abi_version(void) { return 7; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -329,10 +329,11 @@ void rf_obj_count(const char *data, int64_t size, int64_t *counts) {
     memcpy(counts, c, sizeof c);
 }
 
-/* One decimal [+-]digits[.digits] (a digit on at least one side of the dot) from p, as
- * the nearest double: mantissa / 10^places, both exact, so one rounding, which is what
- * Python's float() of the token gives (correctly rounded, Clinger's fast path). Returns
- * the byte after it, or NULL where the token is not of that form or not exact so. */
+/* One decimal [+-]digits[.digits][(e|E)[+-]digits] (a digit on at least one side of the
+ * dot) from p, as the nearest double: mantissa times or over 10^k, both exact (k <= 22),
+ * so one rounding, which is what Python's float() of the token gives (correctly rounded,
+ * Clinger's fast path). Returns the byte after it, or NULL where the token is not of
+ * that form or not exact so. */
 static const char *read_decimal(const char *p, const char *line_end, double *out) {
     int negative = 0;
     if (p < line_end && (*p == '-' || *p == '+')) {
@@ -355,12 +356,28 @@ static const char *read_decimal(const char *p, const char *line_end, double *out
             break;
         }
     }
-    if (digits == 0 || m >= EXACT_MANTISSA || places > 22)
+    if (digits == 0 || m >= EXACT_MANTISSA)
+        return NULL;
+    int scale = -places; /* the value is m * 10^scale */
+    if (p < line_end && (*p == 'e' || *p == 'E')) {
+        p++;
+        int exp_negative = p < line_end && *p == '-', exp_digits = 0, exponent = 0;
+        p += p < line_end && (*p == '-' || *p == '+');
+        for (; p < line_end && *p >= '0' && *p <= '9'; p++)
+            if (++exp_digits > 4)
+                return NULL; /* far past any exact power: not this path's */
+            else
+                exponent = exponent * 10 + (*p - '0');
+        if (exp_digits == 0)
+            return NULL;
+        scale += exp_negative ? -exponent : exponent;
+    }
+    if (scale < -22 || scale > 22)
         return NULL;
     if (p < line_end && !is_blank(*p))
-        return NULL; /* an exponent, a letter, a second dot, a comment */
-    double value = (double)m / (negative ? -POW10[places] : POW10[places]); /* -0.0 stays */
-    *out = value;
+        return NULL; /* a letter, a second dot, a comment */
+    double magnitude = scale < 0 ? (double)m / POW10[-scale] : (double)m * POW10[scale];
+    *out = negative ? -magnitude : magnitude; /* -0.0 stays */
     return p;
 }
 

@@ -24,12 +24,13 @@ Three readers, one meaning:
 
 * **The C reader** (:func:`_read_native`, C in :mod:`rayfarm.scene.native`) reads the
   layouts that exporters, generators and converters write: ``v`` and ``vt`` lines of
-  plain decimals, polygon faces of ``p``, ``p/t``, ``p/t/n`` and ``p//n`` corners (negative
-  indices too), ``usemtl``, ``mtllib``, the statements read past (``vn``, ``g``, ``o``,
-  ``s``, ...), comments and blank lines, all in printable ASCII, in one pass; on the
-  first line of anything else (an exponent, a leading blank, a non-ASCII byte, an index
-  out of range, ...) it returns None and the bulk reader reads the file. Where the C
-  library is not built, the bulk reader reads every file.
+  decimals (exponents too, wherever mantissa and power of ten are exact), polygon faces
+  of ``p``, ``p/t``, ``p/t/n`` and ``p//n`` corners (negative indices too), ``usemtl``,
+  ``mtllib``, the statements read past (``vn``, ``g``, ``o``, ``s``, ...), comments and
+  blank lines, all in printable ASCII, in one pass; on the first line of anything else
+  (17 significant digits, a leading blank, a non-ASCII byte, an index out of range, ...)
+  it returns None and the bulk reader reads the file. Where the C library is not built,
+  the bulk reader reads every file.
 
 * **The bulk reader** (:func:`_read_bulk`) reads the file once and never loops over
   lines in Python: numpy finds the line ends and classifies each line by its first
