@@ -13,7 +13,9 @@
 
 #include <math.h>
 #include <stddef.h>
+#include <locale.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 #define MIX_XY 0x9E3779B97F4A7C15ULL
@@ -22,7 +24,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 7; }
+int rf_abi_version(void) { return 8; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -329,12 +331,17 @@ void rf_obj_count(const char *data, int64_t size, int64_t *counts) {
     memcpy(counts, c, sizeof c);
 }
 
+/* Longest decimal token handed to strtod (a copy, NUL-terminated: the file's bytes are not). */
+#define MAX_TOKEN 64
+
 /* One decimal [+-]digits[.digits][(e|E)[+-]digits] (a digit on at least one side of the
- * dot) from p, as the nearest double: mantissa times or over 10^k, both exact (k <= 22),
- * so one rounding, which is what Python's float() of the token gives (correctly rounded,
- * Clinger's fast path). Returns the byte after it, or NULL where the token is not of
- * that form or not exact so. */
-static const char *read_decimal(const char *p, const char *line_end, double *out) {
+ * dot) from p, as the nearest double, which is what Python's float() of the token gives:
+ * mantissa times or over 10^k where both are exact (k <= 22; one rounding: Clinger's fast
+ * path), else, where `strtod_ok` (the C locale's "." is the decimal point), strtod's
+ * correctly rounded value. Returns the byte after it, or NULL where the token is not of
+ * that form, or its value is not finite (the numpy readers then say so). */
+static const char *read_decimal(const char *p, const char *line_end, int strtod_ok, double *out) {
+    const char *token = p;
     int negative = 0;
     if (p < line_end && (*p == '-' || *p == '+')) {
         negative = *p == '-';
@@ -347,7 +354,7 @@ static const char *read_decimal(const char *p, const char *line_end, double *out
         if (c >= '0' && c <= '9') {
             digits++;
             if ((m != 0 || c != '0') && ++significant > MAX_DIGITS)
-                return NULL; /* leading zeros do not count: m is still 0 */
+                continue; /* leading zeros do not count (m is still 0); past 18, strtod's */
             m = m * 10 + (uint64_t)(c - '0');
             places += dot;
         } else if (c == '.' && !dot) {
@@ -356,28 +363,37 @@ static const char *read_decimal(const char *p, const char *line_end, double *out
             break;
         }
     }
-    if (digits == 0 || m >= EXACT_MANTISSA)
+    if (digits == 0)
         return NULL;
-    int scale = -places; /* the value is m * 10^scale */
+    int scale = -places, exp_digits = 0; /* the value is m * 10^scale */
     if (p < line_end && (*p == 'e' || *p == 'E')) {
         p++;
-        int exp_negative = p < line_end && *p == '-', exp_digits = 0, exponent = 0;
+        int exp_negative = p < line_end && *p == '-', exponent = 0;
         p += p < line_end && (*p == '-' || *p == '+');
         for (; p < line_end && *p >= '0' && *p <= '9'; p++)
-            if (++exp_digits > 4)
-                return NULL; /* far past any exact power: not this path's */
-            else
+            if (++exp_digits <= 4)
                 exponent = exponent * 10 + (*p - '0');
         if (exp_digits == 0)
             return NULL;
         scale += exp_negative ? -exponent : exponent;
     }
-    if (scale < -22 || scale > 22)
-        return NULL;
     if (p < line_end && !is_blank(*p))
         return NULL; /* a letter, a second dot, a comment */
-    double magnitude = scale < 0 ? (double)m / POW10[-scale] : (double)m * POW10[scale];
-    *out = negative ? -magnitude : magnitude; /* -0.0 stays */
+    if (significant <= MAX_DIGITS && m < EXACT_MANTISSA && exp_digits <= 4 && scale >= -22 && scale <= 22) {
+        double magnitude = scale < 0 ? (double)m / POW10[-scale] : (double)m * POW10[scale];
+        *out = negative ? -magnitude : magnitude; /* -0.0 stays */
+        return p;
+    }
+    char copy[MAX_TOKEN + 1];
+    if (!strtod_ok || p - token > MAX_TOKEN)
+        return NULL;
+    memcpy(copy, token, (size_t)(p - token));
+    copy[p - token] = '\0';
+    char *stop;
+    double value = strtod(copy, &stop); /* the form is checked above: no hex, inf, nan or blanks */
+    if (stop != copy + (p - token) || !isfinite(value))
+        return NULL;
+    *out = value;
     return p;
 }
 
@@ -434,6 +450,7 @@ int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, doubl
     if (n_v > INT32_MAX || n_vt > INT32_MAX)
         return 1; /* int32 corners (12 bytes a triangle less than int64); past any file limit */
     const char *p = data, *end = data + size, *next;
+    const int strtod_ok = strcmp(localeconv()->decimal_point, ".") == 0;
     int64_t line = 0, v = 0, vt = 0, f = 0, c = 0, u = 0, m = 0, first_uv = -1;
     for (; p < end; p = next) {
         line++;
@@ -454,16 +471,16 @@ int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, doubl
             if (v == n_v)
                 return line;
             for (int k = 0; k < 3; k++)
-                if ((q = read_decimal(skip_blanks(q, line_end), line_end, positions + 3 * v + k)) == NULL)
+                if ((q = read_decimal(skip_blanks(q, line_end), line_end, strtod_ok, positions + 3 * v + k)) == NULL)
                     return line;
             v++;
             break;
         case KW_VT:
-            if (vt == n_vt || (q = read_decimal(skip_blanks(q, line_end), line_end, uv_table + 2 * vt)) == NULL)
+            if (vt == n_vt || (q = read_decimal(skip_blanks(q, line_end), line_end, strtod_ok, uv_table + 2 * vt)) == NULL)
                 return line;
             uv_table[2 * vt + 1] = 0.0; /* "vt u": the reference's "0" */
             q = skip_blanks(q, line_end);
-            if (q < line_end && (q = read_decimal(q, line_end, uv_table + 2 * vt + 1)) == NULL)
+            if (q < line_end && (q = read_decimal(q, line_end, strtod_ok, uv_table + 2 * vt + 1)) == NULL)
                 return line;
             vt++;
             break;

@@ -24,11 +24,11 @@ Three readers, one meaning:
 
 * **The C reader** (:func:`_read_native`, C in :mod:`rayfarm.scene.native`) reads the
   layouts that exporters, generators and converters write: ``v`` and ``vt`` lines of
-  decimals (exponents too, wherever mantissa and power of ten are exact), polygon faces
+  decimals (with exponents too; each float()'s nearest double), polygon faces
   of ``p``, ``p/t``, ``p/t/n`` and ``p//n`` corners (negative indices too), ``usemtl``,
   ``mtllib``, the statements read past (``vn``, ``g``, ``o``, ``s``, ...), comments and
   blank lines, all in printable ASCII, in one pass; on the first line of anything else
-  (17 significant digits, a leading blank, a non-ASCII byte, an index out of range, ...)
+  (``inf``, a hexadecimal float, a leading blank, a non-ASCII byte, an index out of range, ...)
   it returns None and the bulk reader reads the file. Where the C library is not built,
   the bulk reader reads every file.
 
@@ -129,6 +129,8 @@ def _read_native(path, data) -> "_Faces | None":
     mtllibs = [name for start, end in read.mtllib.tolist() for name in data[start:end].decode("ascii").split()]
     uv = None
     if read.first_uv_corner >= 0:  # a face after a vt line; row -1 is (0, 0), a corner without vt
+        if not (np.abs(read.uv_table) <= np.finfo(np.float32).max).all():
+            return None  # past float32: the reference names the line
         table = np.concatenate([read.uv_table, np.zeros((1, 2))]).astype(np.float32)
         uv = np.take(table, read.uv_corners, axis=0)
     return _Faces(read.positions, read.corners, sizes, face_material, names, mtllibs, uv)

@@ -56,9 +56,9 @@ def native_or_none(path):
     return read
 
 
-# test_obj_bulk's valid files that are all in the C reader's layout ("many places": 17 digits).
+# test_obj_bulk's valid files that are all in the C reader's layout.
 IN_LAYOUT = ["crlf", "fixed point", "no final newline", "fixed point, last line unterminated", "spaces and tabs",
-             "positive index to a later vertex", "w and vertex colours", "groups and comments",
+             "many places", "mixed decimals and exponents", "positive index to a later vertex", "w and vertex colours", "groups and comments",
              "quads of all forms", "faces before vt", "interleaved objects", "comment after a vertex",
              "junk after three coordinates"]
 
@@ -92,11 +92,11 @@ def test_over_the_limit_the_bulk_reader_speaks(tmp_path, monkeypatch, faces):
 
 
 # Each on its own is out of the C reader's layout, valid OBJ or not.
-OUT = ["v 1e-23 0 0", "v 1e23 0 0", "v 1e99999 0 0", "v 1e 0 0", "v 1e+ 0 0", "v .e5 0 0", "v 1e5.0 0 0", "v 1.0.0 0 0", "  v 0 0 0", "v 1_0 0 0", "v 0x1p3 0 0", "v inf 0 0", "v nan 0 0",
-       "v 12345678901234567 0 0", "v 0.00000000000000000000001 0 0", "v 0 0", "v", "v 0 0 0 caf\xe9",
+OUT = ["v 1e99999 0 0", "v 1e400 0 0", "v -1e309 0 0", "vt 1e39 0", "vt 0 -1e300", "v 1e 0 0", "v 1e+ 0 0", "v .e5 0 0", "v 1e5.0 0 0", "v 1.0.0 0 0", "  v 0 0 0", "v 1_0 0 0", "v 0x1p3 0 0", "v inf 0 0", "v nan 0 0",
+       "v 0.%s 0 0" % ("1" * 80), "v 0 0", "v", "v 0 0 0 caf\xe9",
        "f 1 2 0", "f 1 2 0\nv 1 1 1", "f 1 2 99", "f -4 -2 -1", "f 1 2 3 # c", "f 1 2", "f", "f +1 2 3", "f 1/1/1/1 2 3", "f 1/x 2 3",
        "f 1//x 2 3", "f 1/- 2 3", "f 1 2/1 3-", "f 1/1 2/1 3/2", "f 1/-2 2 3", "f 1/0x1 2 3",
-       "vt 1e-30", "vt", "vt x", "vt 0 1e23", "vt 0 1E", "vt 0 0 \x0c", "usemtl caf\xe9", "mtllib a\x1cb", "vn 0 0 \xe9", "g a\x1fb",
+       "vt", "vt x", "vt 0 1E", "vt 0 0 \x0c", "usemtl caf\xe9", "mtllib a\x1cb", "vn 0 0 \xe9", "g a\x1fb",
        "bogus 1", "curv 0 1", "v 0\r0 0", "# caf\xe9", "#\x85", "v 0 0 \x0b0", "\tv 0 0 0", "v- 0 0 0", "vt- 0 0"]
 
 
@@ -110,7 +110,7 @@ def test_lines_out_of_the_layout_leave_the_file_to_the_numpy_readers(tmp_path, l
 
 
 # Each on its own is in the layout: the file is the reference's reading of it.
-IN = ["v 1 0 0 1", "v 1e-3 2.5E+2 -0", "v 1.e3 -1.5e-07 0e0", "vt 1e-5 .5e1", "v 0 0 0 # c", "v 0 0 0 0.5 0.2 0.3", "vn 0 0 1", "vp 0.5", "vt 0 0", "vt 0.5", "vt 0.1 0.2 0.3",
+IN = ["v 1e-23 1e23 -1e-400", "v 12345678901234567 0.00000000000000000000001 0.30000000000000004", "v 0.%s 1e-99999 0" % ("1" * 60), "vt 1e-30 3.4e38", "vt 0 1e23", "v 1 0 0 1", "v 1e-3 2.5E+2 -0", "v 1.e3 -1.5e-07 0e0", "vt 1e-5 .5e1", "v 0 0 0 # c", "v 0 0 0 0.5 0.2 0.3", "vn 0 0 1", "vp 0.5", "vt 0 0", "vt 0.5", "vt 0.1 0.2 0.3",
       "vt -0 +.5", "usemtl a", "usemtl  b   c ", "usemtl", "mtllib a.mtl b.mtl", "mtllib", "o x", "g", "g a b",
       "s off", "s 1", "l 1 2", "p 1", "#", "#f 1 2", "", " \t", "f 1 2 3 4", "f 1 2 3 4 1 2", "f -1 -2 -3",
       "f 1/1 2/1 3/1", "f 1//1 2//1 3//1", "f 1/1/1 2/1/1 3/1/1", "f 1/ 2/ 3/", "f 1// 2// 3//", "f 1/0 2/-0 3/-1",
@@ -149,29 +149,37 @@ def test_a_vt_after_the_last_face_gives_no_uv(tmp_path):
 
 def test_decimals_are_the_nearest_doubles(tmp_path):
     """Every decimal form it reads (signs, no digit before or after the dot, leading zeros,
-    15 significant digits, 22 places, -0, exponents) is float() of its text, in v and vt
-    lines."""
+    15 significant digits, 22 places, -0, exponents; past the exact path strtod's: 17 and
+    40 digits, subnormals, the extremes) is float() of its text, in v and vt lines (vt: then
+    rounded to float32, in a second file: the shortest reprs would overflow it)."""
     rng = np.random.default_rng(8)
     tokens = ["-0", "+0.0", "-0.000000", "1.", ".5", "-.25", "+3", "007.50", "0.1", "0.3", "123456789012345",
               "0.000000000000000000001", "9007199254740991", "-900719925474099.1",  # 2^53 - 1: the last exact
               "1e-3", "2.5E+2", "-1.5e-07", "1.e3", "123456789012345e-22", "9007199254740991e22", "0e0", "-0e5",
               "0.00000000000000000000001e5", "7E22", "-3e-22"]
     tokens += [f"{x:.6e}" for x in rng.uniform(-1, 1, 300) * 10.0 ** rng.integers(-15, 16, 300)]
+    # past the exact path, strtod's: shortest reprs of 17 digits, 40 digits, subnormals, the extremes
+    tokens += [repr(float(x)) for x in rng.standard_normal(300) * 10.0 ** rng.integers(-300, 300, 300)]
+    tokens += [f"{x:.40f}" for x in rng.uniform(-1, 1, 30)] + [f"{x:.25e}" for x in rng.uniform(-1, 1, 30)]
+    tokens += ["4.9e-324", "2e-324", "-2.2250738585072014e-308", "1.7976931348623157e308", "0.30000000000000004",
+               "9007199254740993", "123456789012345678901234567890", "1e-9999", "-0e-9999"]
     tokens += [f"{x:.{p}f}" for x, p in zip(rng.uniform(-1e4, 1e4, 300), rng.integers(0, 11, 300))]  # <= 15 digits
     tokens += [f"{x:.15f}" for x in rng.uniform(-1, 1, 300)]  # 15 places: the most below 2^53
-    while len(tokens) % 6:
+    while len(tokens) % 3:
         tokens.append("1")
     lines = [f"v {a} {b} {c}" for a, b, c in zip(tokens[0::3], tokens[1::3], tokens[2::3])]
-    uvs = [f"vt {u} {v}" for u, v in zip(tokens[0::2], tokens[1::2])]
-    path = write(tmp_path, "\n".join(lines + uvs + ["f 1/1 2/2 3/3"] + [f"f 1 2 3/{k}" for k in range(1, len(uvs) + 1)])
-                 + "\n")
-    read = native_or_none(path)
+    read = native_or_none(write(tmp_path, "\n".join(lines + ["f 1 2 3"]) + "\n"))
     assert read is not None
     expected = np.array([[float(t) for t in line.split()[1:]] for line in lines])
     assert read.positions.tobytes() == expected.tobytes()  # -0.0 kept, to the bit
     assert np.signbit(read.positions).sum() == np.signbit(expected).sum() > 3
+    small = [t for t in tokens if abs(float(t)) <= float(np.finfo(np.float32).max)]
+    uvs = [f"vt {u} {v}" for u, v in zip(small[0::2], small[1::2])]
+    faces = [f"f 1 2 3/{k}" for k in range(1, len(uvs) + 1)]
+    read = native_or_none(write(tmp_path, "\n".join(["v 0 0 0", "v 1 0 0", "v 0 1 0"] + uvs + faces) + "\n", "uv.obj"))
+    assert read is not None
     uv = np.array([[float(t) for t in line.split()[1:]] for line in uvs], np.float32)  # rounded once, to float32
-    assert read.uv[5::3].tobytes() == uv.tobytes()
+    assert read.uv[2::3].tobytes() == uv.tobytes() and len(uv) > 500
 
 
 # What the big files look like: fixed-point or shortest-repr decimals, comments, and
