@@ -6,8 +6,10 @@ binary PLY into a temp dir (not timed). Each stage runs in its own child process
 peak resident memory is its own: the child samples its RSS every 5 ms and reports the
 peak above its RSS when the stage began, in bytes a triangle.
 
-* **load**: ``load_mesh`` on the OBJ and on the PLY (rayfarm's readers), and trimesh's
-  loader on the same files (the anchor, ``force="mesh"``, no processing);
+* **load**: ``load_mesh`` on the OBJ, on an OBJ as exporters write it (``vt``, ``vn``,
+  ``usemtl``, ``f a/a/a``) and on the PLY (rayfarm's readers), and trimesh's loader on the
+  same files (the anchor, ``force="mesh"``, no processing; for the exporter's OBJ its parse,
+  ``trimesh.exchange.obj.load_obj``, since ``trimesh.load`` wants Pillow for its texture);
 * **store**: the submitter's blob (``Mesh.to_blob``) into an embedded Redis
   (``put_scene``: sha256 and chunk digests in the same pass); Redis's ``used_memory``
   grows by about the blob;
@@ -64,7 +66,7 @@ TILE = 64  # the first tile's edge, output pixels
 # The Redis tier shares entries up to 256 MiB (~3.9M triangles); lifted here so that the
 # Redis hit can be timed at every size.
 REDIS_ENTRY_CAP = 2**40
-STAGES = ("load_obj", "load_ply", "trimesh_obj", "trimesh_ply", "store", "fetch", "verify", "build", "disk_hit",
+STAGES = ("load_obj", "load_obj_exporter", "load_ply", "trimesh_obj", "trimesh_obj_exporter", "trimesh_ply", "store", "fetch", "verify", "build", "disk_hit",
           "redis_hit", "upload", "first_tile", "embree_commit")
 
 
@@ -94,6 +96,22 @@ def write_obj(path: Path, verts, faces) -> None:
             np.savetxt(f, block, fmt="v %.6f %.6f %.6f")
         for block in np.array_split(faces + 1, max(1, len(faces) // 1_000_000)):
             np.savetxt(f, block, fmt="f %d %d %d")
+
+
+def write_exporter_obj(path: Path, verts, faces) -> None:
+    """An OBJ as exporters write one: ``mtllib``, ``o``, ``v``, ``vt`` (x and z over the
+    terrain), ``vn``, ``usemtl``, ``s``, then ``f a/a/a b/b/b c/c/c`` (1-based)."""
+    uv = (verts[:, [0, 2]] + 1.0) / 2.0
+    with open(path, "w") as f:
+        f.write("mtllib terrain.mtl\no terrain\n")
+        for block in np.array_split(verts, max(1, len(verts) // 1_000_000)):
+            np.savetxt(f, block, fmt="v %.6f %.6f %.6f")
+        for block in np.array_split(uv, max(1, len(uv) // 1_000_000)):
+            np.savetxt(f, block, fmt="vt %.6f %.6f")
+        f.write("vn 0.0000 1.0000 0.0000\n" * len(verts))  # the same up a vertex: the reader skips vn anyway
+        f.write("usemtl ground\ns 1\n")
+        for block in np.array_split(faces + 1, max(1, len(faces) // 1_000_000)):
+            np.savetxt(f, np.repeat(block, 3, axis=1), fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
 
 
 def write_ply(path: Path, verts, faces) -> None:
@@ -170,6 +188,15 @@ def child_load(args) -> dict:
 
         mesh, seconds, peak = rss.stage(lambda: load_mesh([Path(args.file)]), _prefault_for(args, "load"))
         n = len(mesh)
+    elif args.loader == "trimesh-parse":  # its OBJ parse: trimesh.load's textured visual needs Pillow
+        from trimesh.exchange.obj import load_obj
+
+        def parse():
+            with open(args.file, "rb") as f:
+                return load_obj(f, skip_materials=True)["geometry"]
+
+        geometry, seconds, peak = rss.stage(parse, _prefault_for(args, "load"))
+        n = sum(len(g["faces"]) for g in geometry.values())
     else:
         import trimesh
 
@@ -338,13 +365,17 @@ def measure(n_triangles: int, tmp: Path, url: str) -> dict:
     {stage: seconds with warm memory}}."""
     verts, faces = terrain(n_triangles)
     obj, ply = tmp / f"terrain{n_triangles}.obj", tmp / f"terrain{n_triangles}.ply"
+    exporter = tmp / f"terrain{n_triangles}-exporter.obj"
     write_obj(obj, verts, faces)
+    write_exporter_obj(exporter, verts, faces)
     write_ply(ply, verts, faces)
-    row = {"triangles": len(faces), "obj_bytes": obj.stat().st_size, "ply_bytes": ply.stat().st_size, "warm": {}}
+    row = {"triangles": len(faces), "obj_bytes": obj.stat().st_size, "ply_bytes": ply.stat().st_size,
+           "obj_exporter_bytes": exporter.stat().st_size, "warm": {}}
     del verts, faces
     warm = row["warm"]
-    for name, loader, path in (("load_obj", "rayfarm", obj), ("load_ply", "rayfarm", ply),
-                               ("trimesh_obj", "trimesh", obj), ("trimesh_ply", "trimesh", ply)):
+    for name, loader, path in (("load_obj", "rayfarm", obj), ("load_obj_exporter", "rayfarm", exporter),
+                               ("load_ply", "rayfarm", ply), ("trimesh_obj", "trimesh", obj),
+                               ("trimesh_obj_exporter", "trimesh-parse", exporter), ("trimesh_ply", "trimesh", ply)):
         r, w = both("load", {"load": "peak"}, loader=loader, file=path)
         row[name], warm[name] = (r["seconds"], r["peak"]), w["seconds"]
     stored, w = both("store", {"store": "stage_peak"}, file=ply, redis=url)
@@ -363,6 +394,7 @@ def measure(n_triangles: int, tmp: Path, url: str) -> dict:
     row["embree_commit"], warm["embree_commit"] = (r["seconds"], r["peak"]), w["seconds"]
     row["embree_copy"] = r["copy_seconds"]  # embreex's Python-side copy: reported apart, in no fit
     obj.unlink()
+    exporter.unlink()
     print(json.dumps(row), file=sys.stderr, flush=True)
     return row
 
@@ -471,13 +503,32 @@ def table(rows, fits, warm_fits) -> str:
 
 def memory_table(rows) -> str:
     """Peak bytes a triangle per process and stage."""
-    lines = ["| triangles | OBJ load | PLY load | submitter (load + store) | Redis | worker (above idle + blob) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| triangles | OBJ load | exporter OBJ load | PLY load | submitter (load + store) | Redis | "
+             "worker (above idle + blob) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
         n = r["triangles"]
-        lines.append(f"| {n / 1e6:.2f} M | {r['load_obj'][1] / n:.0f} | {r['load_ply'][1] / n:.0f} | "
+        lines.append(f"| {n / 1e6:.2f} M | {r['load_obj'][1] / n:.0f} | {r['load_obj_exporter'][1] / n:.0f} | "
+                     f"{r['load_ply'][1] / n:.0f} | "
                      f"{r['store'][1] / n:.0f} | {r['redis_bytes'] / n:.0f} | "
                      f"{(r['worker_peak'] - r['blob_bytes']) / n:.0f} |")
+    return "\n".join(lines)
+
+
+LOADS = (("load_obj", "obj_bytes", "OBJ (v, f a b c)"), ("load_obj_exporter", "obj_exporter_bytes",
+         "exporter OBJ (v, vt, vn, usemtl, f a/a/a)"), ("load_ply", "ply_bytes", "binary PLY"))
+
+
+def load_table(rows) -> str:
+    """Each loader's MB of file a second, cold and warm, ours against trimesh's (goals:
+    100 MB/s of OBJ, 500 of binary PLY)."""
+    sizes = [f"{r['triangles'] / 1e6:.2f} M" for r in rows]
+    lines = ["| file | loader | " + " | ".join(sizes) + " | warm: " + " | ".join(sizes) + " |",
+             "|---" * (2 * len(rows) + 2) + "|"]
+    for ours, size_key, label in LOADS:
+        for loader, name in (("rayfarm", ours), ("trimesh", ours.replace("load_", "trimesh_"))):
+            cold = [f"{r[size_key] / r[name][0] / 1e6:.0f}" for r in rows]
+            warm = [f"{r[size_key] / r['warm'][name] / 1e6:.0f}" for r in rows]
+            lines.append(f"| {label} | {loader} | " + " | ".join(cold) + " | " + " | ".join(warm) + " |")
     return "\n".join(lines)
 
 
@@ -510,7 +561,7 @@ def section(rows, fits, warm_fits, memory, farm_rows, argv) -> str:
     passes = "C (rayfarm/scene/native.c)" if native.library() is not None else "numpy (the C library not built or off)"
     return f"""Command: `python bench/bench_scale.py {' '.join(argv)}` ({today}; {machine()}; PoCL CPU device;
 the loader's passes and OBJ reader: {passes}).
-Generated terrains written as OBJ and binary PLY; each stage in its own process (bench/bench_scale.py
+Generated terrains written as OBJ (plain, and as exporters write it) and binary PLY; each stage in its own process (bench/bench_scale.py
 says how). Seconds per stage, and the fitted exponent of seconds against triangles
 (goal: every exponent <= 1.1); plot: docs/scale_stages.png. Each child ran twice: cold (a fresh
 process's memory, as a user gets it here) and warm (each stage just after a touch and free of
@@ -519,6 +570,10 @@ machine, in the same run: touching fresh memory {memory['cold_ms_per_mb']:.3f} m
 freed {memory['warm_ms_per_mb']:.3f} ms a MB.
 
 {table(rows, fits, warm_fits)}
+
+Loads in MB of file a second (the goals: 100 MB/s of OBJ and 500 of binary PLY on one core):
+
+{load_table(rows)}
 
 `first_tile` in the one-process run may include the render program's build when the scene's
 traversal stack size (a power of two over the tree depth) differs from the warm-up's; through
