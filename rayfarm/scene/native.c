@@ -24,7 +24,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 8; }
+int rf_abi_version(void) { return 9; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -247,6 +247,11 @@ static const double POW10[23] = {1e0,  1e1,  1e2,  1e3,  1e4,  1e5,  1e6,  1e7,
  * points), read past as the reference does. */
 enum { KW_OTHER, KW_SKIPPED, KW_V, KW_VT, KW_F, KW_USEMTL, KW_MTLLIB, OBJ_CORNERS, OBJ_COUNTS };
 
+/* rf_obj_read's state from one block of lines to the next: the lines, v, vt and f lines,
+ * corners, usemtl and mtllib lines read so far, and the first corner of the first face
+ * after a vt line (-1: none yet). */
+enum { S_LINE, S_V, S_VT, S_F, S_CORNER, S_USEMTL, S_MTLLIB, S_FIRST_UV, OBJ_STATE };
+
 static inline int is_blank(char c) { return c == ' ' || c == '\t'; }
 
 /* is_blank without a branch, for loops the compiler vectorises. */
@@ -310,9 +315,10 @@ static inline const char *line_of(const char *p, const char *end, const char **n
     return line_end;
 }
 
-/* counts[KW_...] of the lines of OBJ data, by their first word (one that starts the line:
- * a line with blanks before its word is KW_OTHER, as rf_obj_read takes it), and
- * counts[OBJ_CORNERS], the words after "f" on "f" lines: what rf_obj_read fills. */
+/* Adds to counts[KW_...] the lines of OBJ data (a block of whole lines), by their first
+ * word (one that starts the line: a line with blanks before its word is KW_OTHER, as
+ * rf_obj_read takes it), and to counts[OBJ_CORNERS] the words after "f" on "f" lines:
+ * what rf_obj_read fills. */
 void rf_obj_count(const char *data, int64_t size, int64_t *counts) {
     int64_t c[OBJ_COUNTS] = {0};
     const char *p = data, *end = data + size, *next;
@@ -328,7 +334,8 @@ void rf_obj_count(const char *data, int64_t size, int64_t *counts) {
             c[OBJ_CORNERS] += words;
         }
     }
-    memcpy(counts, c, sizeof c);
+    for (int k = 0; k < OBJ_COUNTS; k++)
+        counts[k] += c[k];
 }
 
 /* Longest decimal token handed to strtod (a copy, NUL-terminated: the file's bytes are not). */
@@ -424,7 +431,8 @@ static inline int64_t resolved(int64_t raw, int64_t before, int64_t total) {
     return raw != 0 && index >= 0 && index < total ? index : -1;
 }
 
-/* obj._read_reference's reading of OBJ data (size bytes) when every line is one of: "v"
+/* obj._read_reference's reading of OBJ data, a block of whole lines (size bytes) at a
+ * time, when every line is one of: "v"
  * with three decimals of read_decimal's form first (whatever follows them is ignored, as
  * the reference ignores w and colours), "vt" with one or two such decimals first (v is 0
  * where it is missing), "f" with three or more corners "p", "p/t", "p/t/n" or "p//n" of
@@ -433,25 +441,27 @@ static inline int64_t resolved(int64_t raw, int64_t before, int64_t total) {
  * statements of KW_SKIPPED, "#" comments and blank lines; every byte printable ASCII, a
  * tab or a line end ("\r" only before "\n"), and no blank before a line's first word.
  *
- * counts: rf_obj_count's. Fills positions (n_v, 3); uv_table (n_vt, 2); corners
- * (n_corners,), zero-based, negative indices resolved; uv_corners (n_corners,), each
- * corner's zero-based vt row or -1 (none, or a face before the first vt line), where not
- * NULL; sizes (n_f,) corners a face, where not NULL; usemtl (n_usemtl, 3): the faces
- * before each usemtl line and the bounds of its text after the keyword; mtllib
- * (n_mtllib, 2): the same bounds; info[0]: the first corner of the first face after a vt
- * line (-1: none). Returns 0, or the 1-based
- * number of the first line not in that layout (the numpy readers then read the file; they
- * decide what it means and word any error). */
-int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, double *positions,
-                    double *uv_table, int32_t *corners, int32_t *uv_corners, int32_t *sizes,
-                    int64_t *usemtl, int64_t *mtllib, int64_t *info) {
+ * counts: rf_obj_count's of the whole file; state (OBJ_STATE, all 0 but S_FIRST_UV -1
+ * before the first block) is carried from block to block. Fills positions (n_v, 3);
+ * uv_table (n_vt, 2); corners (n_corners,), zero-based, negative indices resolved;
+ * uv_corners (n_corners,), each corner's zero-based vt row or -1 (none, or a face before
+ * the first vt line), where not NULL; sizes (n_f,) corners a face, where not NULL; usemtl
+ * (n_usemtl, 3): the faces before each usemtl line and the bounds of its text after the
+ * keyword, in this block's data; mtllib (n_mtllib, 2): the same bounds. Returns 0, or the
+ * 1-based number of the first line not in that layout, or past the counts (the numpy
+ * readers then read the file; they decide what it means and word any error). Whether
+ * the whole file was read is the caller's check: the state's against the counts. */
+int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, int64_t *state,
+                    double *positions, double *uv_table, int32_t *corners, int32_t *uv_corners,
+                    int32_t *sizes, int64_t *usemtl, int64_t *mtllib) {
     const int64_t n_v = counts[KW_V], n_vt = counts[KW_VT], n_f = counts[KW_F];
     const int64_t n_corners = counts[OBJ_CORNERS], n_usemtl = counts[KW_USEMTL], n_mtllib = counts[KW_MTLLIB];
     if (n_v > INT32_MAX || n_vt > INT32_MAX)
         return 1; /* int32 corners (12 bytes a triangle less than int64); past any file limit */
     const char *p = data, *end = data + size, *next;
     const int strtod_ok = strcmp(localeconv()->decimal_point, ".") == 0;
-    int64_t line = 0, v = 0, vt = 0, f = 0, c = 0, u = 0, m = 0, first_uv = -1;
+    int64_t line = state[S_LINE], v = state[S_V], vt = state[S_VT], f = state[S_F], c = state[S_CORNER];
+    int64_t u = state[S_USEMTL], m = state[S_MTLLIB], first_uv = state[S_FIRST_UV];
     for (; p < end; p = next) {
         line++;
         const char *line_end = line_of(p, end, &next);
@@ -542,9 +552,8 @@ int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, doubl
         if (!printable(q, line_end))
             return line; /* what follows v's and vt's numbers is ignored, and must be text */
     }
-    if (v != n_v || vt != n_vt || f != n_f || c != n_corners || u != n_usemtl || m != n_mtllib || f == 0)
-        return line + 1;
-    info[0] = first_uv;
+    state[S_LINE] = line, state[S_V] = v, state[S_VT] = vt, state[S_F] = f, state[S_CORNER] = c;
+    state[S_USEMTL] = u, state[S_MTLLIB] = m, state[S_FIRST_UV] = first_uv;
     return 0;
 }
 

@@ -36,7 +36,7 @@ import warnings
 import numpy as np
 
 # native.c's rf_abi_version: the signatures and meaning of the functions below.
-ABI_VERSION = 8
+ABI_VERSION = 9
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -50,8 +50,8 @@ _SIGNATURES = {
     "rf_position_hashes": (None, [_P, _I64, _P]),
     "rf_triangle_pass": (_I64, [_P, _I64, _P, _P, _I64, _I64, _I64, ctypes.c_int, ctypes.c_int,
                                 ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
-    "rf_obj_count": (None, [ctypes.c_char_p, _I64, _P]),
-    "rf_obj_read": (_I64, [ctypes.c_char_p, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P]),
+    "rf_obj_count": (None, [_P, _I64, _P]),
+    "rf_obj_read": (_I64, [_P, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P]),
     "rf_column_extremes": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_local_positions": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P, ctypes.c_int]),
@@ -198,14 +198,66 @@ def crowded_rounds(lib, hashes: np.ndarray, stop_below: int) -> np.ndarray:
 
 # rf_obj_count's slots (native.c's KW_ enum): lines by their first word, and corners.
 OBJ_V, OBJ_VT, OBJ_F, OBJ_USEMTL, OBJ_MTLLIB, OBJ_CORNERS, OBJ_COUNTS = 2, 3, 4, 5, 6, 7, 8
+# rf_obj_read's state from block to block (native.c's S_ enum).
+S_V, S_VT, S_F, S_CORNER, S_USEMTL, S_MTLLIB, S_FIRST_UV, OBJ_STATE = 1, 2, 3, 4, 5, 6, 7, 8
+# The OBJ reader reads a file a block of lines at a time into one buffer, twice (counts,
+# then values): no copy of the file in memory (a 16M-triangle exporter's OBJ is 1.7 GB,
+# all of it fresh pages), and each block is parsed while the cache still holds it.
+OBJ_BLOCK_BYTES = 1 << 22
+# A line longer than this (the buffer grows to hold one) is not in the reader's layout.
+MAX_OBJ_LINE_BYTES = 1 << 26
 
 
-def obj_counts(lib, data: bytes) -> np.ndarray:
-    """int64 counts of OBJ bytes' lines by their first word, at ``OBJ_V`` ... ``OBJ_MTLLIB``,
-    and ``OBJ_CORNERS``, the words of every ``f`` line after the ``f``: what :func:`obj_read`
-    will fill, if the file is in its layout."""
+class _LongLine(Exception):
+    """A line longer than MAX_OBJ_LINE_BYTES."""
+
+
+def _line_blocks(path):
+    """``(buffer, size)`` of each block of whole lines of the file (the last may end
+    without a newline), read into one reused bytearray of OBJ_BLOCK_BYTES (grown to hold
+    a longer line): the next block overwrites it."""
+    buf, start = bytearray(OBJ_BLOCK_BYTES), 0  # start: the bytes of a line carried over
+    with open(path, "rb") as f:
+        while True:
+            with memoryview(buf) as view:
+                end = start + f.readinto(view[start:])
+            if end == start:  # the end of the file
+                if start:
+                    yield buf, start
+                return
+            cut = buf.rfind(b"\n", 0, end) + 1
+            if cut == 0:  # no line ends yet: the buffer holds part of one line
+                if end == len(buf):
+                    if len(buf) >= MAX_OBJ_LINE_BYTES:
+                        raise _LongLine
+                    buf.extend(bytes(len(buf)))
+                start = end
+                continue
+            yield buf, cut
+            buf[:end - cut] = buf[cut:end]
+            start = end - cut
+
+
+def _buffer_address(buf: bytearray) -> int:
+    """The address of a bytearray's bytes, valid until it is resized."""
+    head = ctypes.c_char.from_buffer(buf)
+    try:
+        return ctypes.addressof(head)
+    finally:
+        del head  # releases the export, so that _line_blocks may grow the buffer
+
+
+def obj_counts(lib, path) -> np.ndarray:
+    """int64 counts of an OBJ file's lines by their first word, at ``OBJ_V`` ...
+    ``OBJ_MTLLIB``, and ``OBJ_CORNERS``, the words of every ``f`` line after the ``f``:
+    what :func:`obj_read` will fill, if the file is in its layout; None for a line over
+    MAX_OBJ_LINE_BYTES."""
     counts = np.zeros(OBJ_COUNTS, np.int64)
-    lib.rf_obj_count(data, len(data), counts.ctypes.data)
+    try:
+        for buf, size in _line_blocks(path):
+            lib.rf_obj_count(_buffer_address(buf), size, counts.ctypes.data)
+    except _LongLine:
+        return None
     return counts
 
 
@@ -219,18 +271,19 @@ class ObjRead:
     uv_corners: np.ndarray | None  # int32 (corners,): its vt row, -1 for none; None: no vt lines
     sizes: np.ndarray | None  # int32 (faces,): corners a face; None: every face a triangle
     first_uv_corner: int  # the first corner of the first face after a vt line; -1: none
-    usemtl: np.ndarray  # int64 (k, 3): faces before each usemtl line, bounds of its text
-    mtllib: np.ndarray  # int64 (k, 2): the bounds of each mtllib line's text
+    usemtl_faces: np.ndarray  # int64 (k,): the faces before each usemtl line
+    usemtl_text: list  # bytes: each usemtl line's text after the keyword
+    mtllib_text: list  # bytes: each mtllib line's text after the keyword
 
 
-def obj_read(lib, data: bytes, counts: np.ndarray) -> "ObjRead | None":
+def obj_read(lib, path, counts: np.ndarray) -> "ObjRead | None":
     """An OBJ file in the layouts exporters write (``v``, ``vt``, polygon faces of
     ``p``, ``p/t``, ``p/t/n`` or ``p//n`` corners with negative indices, ``usemtl``,
     ``mtllib``, the statements the reference reads past, comments; native.c's rf_obj_read
-    says exactly which), with ``counts`` from :func:`obj_counts`; None for any other file
-    (the numpy readers of :mod:`rayfarm.scene.obj` then read it, and word any error).
-    int32 corners: 12 bytes a triangle less to touch than int64, and no file under the
-    size limit has 2^31 positions."""
+    says exactly which), with ``counts`` from :func:`obj_counts`; None for any other file,
+    and for one that changed since it was counted (the numpy readers of
+    :mod:`rayfarm.scene.obj` then read it, and word any error). int32 corners: 12 bytes a
+    triangle less to touch than int64, and no file under the size limit has 2^31 positions."""
     n_v, n_vt, n_f, n_corners = (int(counts[k]) for k in (OBJ_V, OBJ_VT, OBJ_F, OBJ_CORNERS))
     positions = np.empty((n_v, 3), np.float64)
     uv_table = np.empty((n_vt, 2), np.float64)
@@ -240,12 +293,26 @@ def obj_read(lib, data: bytes, counts: np.ndarray) -> "ObjRead | None":
     sizes = None if n_corners == 3 * n_f else np.empty(n_f, np.int32)
     usemtl = np.empty((int(counts[OBJ_USEMTL]), 3), np.int64)
     mtllib = np.empty((int(counts[OBJ_MTLLIB]), 2), np.int64)
-    info = np.empty(1, np.int64)
-    if lib.rf_obj_read(data, len(data), counts.ctypes.data, positions.ctypes.data, uv_table.ctypes.data,
-                       corners.ctypes.data, _address(uv_corners), _address(sizes), usemtl.ctypes.data,
-                       mtllib.ctypes.data, info.ctypes.data) != 0:
+    state = np.zeros(OBJ_STATE, np.int64)
+    state[S_FIRST_UV] = -1
+    usemtl_text, mtllib_text = [], []
+    try:
+        for buf, size in _line_blocks(path):
+            u, m = int(state[S_USEMTL]), int(state[S_MTLLIB])
+            if lib.rf_obj_read(_buffer_address(buf), size, counts.ctypes.data, state.ctypes.data, positions.ctypes.data,
+                               uv_table.ctypes.data, corners.ctypes.data, _address(uv_corners), _address(sizes),
+                               usemtl.ctypes.data, mtllib.ctypes.data) != 0:
+                return None
+            # the text's bounds are in this block's bytes: taken now, before the next block
+            usemtl_text += [bytes(buf[a:b]) for a, b in usemtl[u:int(state[S_USEMTL]), 1:].tolist()]
+            mtllib_text += [bytes(buf[a:b]) for a, b in mtllib[m:int(state[S_MTLLIB])].tolist()]
+    except _LongLine:
         return None
-    return ObjRead(positions, uv_table, corners, uv_corners, sizes, int(info[0]), usemtl, mtllib)
+    read = [state[k] for k in (S_V, S_VT, S_F, S_CORNER, S_USEMTL, S_MTLLIB)]
+    if read != [counts[k] for k in (OBJ_V, OBJ_VT, OBJ_F, OBJ_CORNERS, OBJ_USEMTL, OBJ_MTLLIB)] or n_f == 0:
+        return None  # the file changed between the passes
+    return ObjRead(positions, uv_table, corners, uv_corners, sizes, int(state[S_FIRST_UV]), usemtl[:, 0],
+                   usemtl_text, mtllib_text)
 
 
 def _address(array):

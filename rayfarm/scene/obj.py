@@ -96,9 +96,9 @@ def read_obj(path, strict: bool = False) -> MeshPart:
     int32 material indices, materials, per-corner UVs when the file has ``vt`` lines, and
     the textures of the used materials (``strict``: a missing MTL or texture is an error)."""
     path = pathlib.Path(path)
-    data = _file_bytes(path)
-    faces = _read_native(path, data)
+    faces = _read_native(path)
     if faces is None:
+        data = _file_bytes(path)
         try:
             faces = _read_bulk(path, data)
         except _NotBulk as why:
@@ -107,26 +107,29 @@ def read_obj(path, strict: bool = False) -> MeshPart:
     return _mesh_part(path, faces, strict)
 
 
-def _read_native(path, data) -> "_Faces | None":
-    """The file by the C reader of :mod:`~rayfarm.scene.native` in one pass, where it is
-    in the layouts that exporters and generators write (``v``, ``vt``, polygon faces with
-    ``p/t/n`` corners and negative indices, ``usemtl``, ``mtllib``, normals, groups,
-    comments; native.c's rf_obj_read says exactly which); None for any other file, and
-    where the C reader is not built (the bulk reader then reads it, to the same bits)."""
+def _read_native(path) -> "_Faces | None":
+    """The file by the C reader of :mod:`~rayfarm.scene.native`, a block of lines at a
+    time (no copy of the file in memory), where it is in the layouts that exporters and
+    generators write (``v``, ``vt``, polygon faces with ``p/t/n`` corners and negative
+    indices, ``usemtl``, ``mtllib``, normals, groups, comments; native.c's rf_obj_read says
+    exactly which); None for any other file, and where the C reader is not built (the
+    bulk reader then reads it, to the same bits)."""
     lib = native.library()
     if lib is None:
         return None
-    counts = native.obj_counts(lib, data)
+    counts = native.obj_counts(lib, path)
+    if counts is None:
+        return None
     n_f = int(counts[native.OBJ_F])
     if n_f == 0 or int(counts[native.OBJ_CORNERS]) - 2 * n_f > limits.MAX_SCENE_TRIANGLES:
         return None  # over the limit: the bulk reader says so, after its own checks of the bytes
-    read = native.obj_read(lib, data, counts)
+    read = native.obj_read(lib, path, counts)
     if read is None:
         return None
     # read-only broadcasts: no 8 bytes a face for what every face has
     sizes = np.broadcast_to(np.int64(3), n_f) if read.sizes is None else read.sizes.astype(np.int64)
-    names, face_material = _usemtl_slots(data, read.usemtl, n_f)
-    mtllibs = [name for start, end in read.mtllib.tolist() for name in data[start:end].decode("ascii").split()]
+    names, face_material = _usemtl_slots(read.usemtl_faces, read.usemtl_text, n_f)
+    mtllibs = [name for text in read.mtllib_text for name in text.decode("ascii").split()]
     uv = None
     if read.first_uv_corner >= 0:  # a face after a vt line; row -1 is (0, 0), a corner without vt
         if not (np.abs(read.uv_table) <= np.finfo(np.float32).max).all():
@@ -136,20 +139,20 @@ def _read_native(path, data) -> "_Faces | None":
     return _Faces(read.positions, read.corners, sizes, face_material, names, mtllibs, uv)
 
 
-def _usemtl_slots(data: bytes, usemtl: np.ndarray, n_faces: int) -> tuple:
+def _usemtl_slots(faces_before: np.ndarray, texts: list, n_faces: int) -> tuple:
     """``(material names in first-use order, int64 slot of each face, -1 before any
-    usemtl)`` of the C reader's usemtl lines (``usemtl``: the faces before each, and the
-    bounds of its text), named as the reference names them."""
-    if not len(usemtl):
+    usemtl)`` of the C reader's usemtl lines (the faces before each, and its text after
+    the keyword), named as the reference names them."""
+    if not texts:
         return [], np.broadcast_to(np.int64(-1), n_faces)
     names, slot_of, slots = [], {}, [-1]
-    for start, end in usemtl[:, 1:].tolist():
-        name = " ".join(data[start:end].decode("ascii").split()) or DEFAULT_MATERIAL_NAME
+    for text in texts:
+        name = " ".join(text.decode("ascii").split()) or DEFAULT_MATERIAL_NAME
         if name not in slot_of:
             slot_of[name] = len(names)
             names.append(name)
         slots.append(slot_of[name])
-    bounds = np.concatenate([[0], usemtl[:, 0], [n_faces]])
+    bounds = np.concatenate([[0], faces_before, [n_faces]])
     return names, np.repeat(np.asarray(slots, np.int64), np.diff(bounds))
 
 

@@ -46,7 +46,7 @@ def native_or_none(path):
     """The C reader's result, checked against the reference's where it gives one: the
     same bits, but for its corners' int32 (the reference's are int64)."""
     data = pathlib.Path(path).read_bytes()
-    read = obj._read_native(path, data)
+    read = obj._read_native(path)
     if read is not None:
         reference = obj._read_reference(path, data)  # never a file the reference refuses
         assert read.index.dtype == np.int32
@@ -72,7 +72,7 @@ def test_valid_files_are_the_reference_or_none(tmp_path, name):
 @pytest.mark.parametrize("name", sorted(BAD))
 def test_bad_files_are_left_to_the_numpy_readers(tmp_path, name):
     path = write(tmp_path, "v 0 0 0\nv 1 0 0\nv 0 1 0\n" + BAD[name])
-    assert obj._read_native(path, path.read_bytes()) is None
+    assert obj._read_native(path) is None
     with pytest.raises(SceneError) as expected:
         obj._read_reference(path, path.read_bytes())
     with pytest.raises(SceneError) as got:
@@ -86,7 +86,7 @@ def test_over_the_limit_the_bulk_reader_speaks(tmp_path, monkeypatch, faces):
     aside, so the message (and which check comes first) is the bulk reader's."""
     monkeypatch.setattr(obj.limits, "MAX_SCENE_TRIANGLES", 1)
     path = write(tmp_path, "v 0 0 0\nv 1 0 0\nv 0 1 0\n" + faces)
-    assert obj._read_native(path, path.read_bytes()) is None
+    assert obj._read_native(path) is None
     with pytest.raises(SceneError, match="MAX_SCENE_TRIANGLES"):
         obj.read_obj(path)
 
@@ -104,9 +104,9 @@ OUT = ["v 1e99999 0 0", "v 1e400 0 0", "v -1e309 0 0", "vt 1e39 0", "vt 0 -1e300
 def test_lines_out_of_the_layout_leave_the_file_to_the_numpy_readers(tmp_path, line):
     head = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\n"
     path = write(tmp_path, f"{head}{line}\nf 1 2 3\n")
-    assert obj._read_native(path, path.read_bytes()) is None
+    assert obj._read_native(path) is None
     without = write(tmp_path, f"{head}f 1 2 3\n", "b.obj")
-    assert obj._read_native(without, without.read_bytes()) is not None  # the line, not the rest
+    assert obj._read_native(without) is not None  # the line, not the rest
 
 
 # Each on its own is in the layout: the file is the reference's reading of it.
@@ -250,3 +250,52 @@ def test_every_shared_scene_is_read_by_the_c_reader(path):
 @pytest.mark.parametrize("path", EXAMPLE_OBJS, ids=lambda p: p.split("/")[-1])
 def test_every_bundled_scene_is_read_by_the_c_reader(path):
     assert native_or_none(pathlib.Path(path)) is not None
+
+
+# A file whose usemtl, mtllib and face lines cross the boundaries of small blocks.
+_BLOCKED = ("mtllib a.mtl b.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0.25 0.5\nusemtl  red  one \n"
+            "f 1/1 2/1/1 -1//1 -4/-1\r\nusemtl blue\nf 4 3 2\nmtllib c.mtl\nusemtl red one\n# a comment\nf 1/-1 2/ 3/0")
+
+
+@pytest.mark.parametrize("block", [1, 2, 3, 5, 8, 13, 64])
+def test_blocks_of_any_size_read_as_one(tmp_path, monkeypatch, block):
+    """The reader reads a block of lines at a time into one buffer (grown for a longer
+    line): every block size gives the reading of the whole file at once."""
+    path = write(tmp_path, _BLOCKED)
+    whole = native_or_none(path)
+    monkeypatch.setattr(native, "OBJ_BLOCK_BYTES", block)
+    blocked = native_or_none(path)
+    assert whole is not None and blocked is not None
+    np.testing.assert_array_equal(blocked.index, whole.index)
+    assert_same_faces(blocked, whole)
+    assert blocked.material_names == ["red one", "blue"] and blocked.mtllibs == ["a.mtl", "b.mtl", "c.mtl"]
+
+
+def test_a_line_past_the_longest_is_left_to_the_numpy_readers(tmp_path, monkeypatch):
+    monkeypatch.setattr(native, "OBJ_BLOCK_BYTES", 8)
+    monkeypatch.setattr(native, "MAX_OBJ_LINE_BYTES", 32)
+    path = write(tmp_path, "v 0 0 0\nv 1 0 0\nv 0 1 0\n#" + "x" * 40 + "\nf 1 2 3\n")
+    assert obj._read_native(path) is None
+    monkeypatch.setattr(native, "MAX_OBJ_LINE_BYTES", 64)
+    assert native_or_none(path) is not None
+
+
+@pytest.mark.parametrize("change", ["v 0 0 1\nf 1 2 4\n", None])
+def test_a_file_changed_between_the_passes_is_left_to_the_numpy_readers(tmp_path, monkeypatch, change):
+    """The counts come from a first pass over the file and the values from a second: a
+    file that grew or was cut in between is not read from both (the numpy readers then
+    read it as it is)."""
+    text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\nf 3 2 1\n"
+    path = write(tmp_path, text)
+    counted = native.obj_counts
+
+    def count_then_change(lib, file):
+        counts = counted(lib, file)
+        write(tmp_path, text + change if change else text[:-8])
+        return counts
+
+    monkeypatch.setattr(native, "obj_counts", count_then_change)
+    assert obj._read_native(path) is None
+    monkeypatch.setattr(native, "obj_counts", counted)
+    reference = obj._read_reference(path, path.read_bytes())
+    assert len(obj.read_obj(path).triangles) == len(reference.sizes) == (3 if change else 1)
