@@ -13,7 +13,6 @@
 
 #include <math.h>
 #include <stddef.h>
-#include <locale.h>
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
@@ -24,7 +23,7 @@
 
 /* native.py's ABI_VERSION: raised with every change of a signature or of what a function
  * computes, so that a library left from an older build is not called. */
-int rf_abi_version(void) { return 9; }
+int rf_abi_version(void) { return 10; }
 
 static const uint64_t ROUND_MIX[4] = {1ULL, 0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
                                       0x165667B19E3779F9ULL};
@@ -329,8 +328,8 @@ void rf_obj_count(const char *data, int64_t size, int64_t *counts) {
         c[kw]++;
         if (kw == KW_F) {
             int64_t words = 0; /* words start where a blank is followed by a non-blank */
-            for (const char *q = word_end + 1; q < line_end; q++)
-                words += blank_bit(q[-1]) & (blank_bit(q[0]) ^ 1);
+            for (const char *q = word_end; q + 1 < line_end; q++)
+                words += blank_bit(q[0]) & (blank_bit(q[1]) ^ 1);
             c[OBJ_CORNERS] += words;
         }
     }
@@ -404,17 +403,17 @@ static const char *read_decimal(const char *p, const char *line_end, int strtod_
     return p;
 }
 
-/* One index field of a face corner from p: [-]digits (18 at most after leading zeros),
- * or nothing where `empty_ok` (the field is then 0). Returns the byte after it, or NULL
- * where it is not of that form or is not followed by a "/", a blank or the line's end. */
+/* One index field of a face corner from p: [-]digits (18 at most, leading zeros counted:
+ * the reference's int() refuses over 4300 digits, zeros too), or nothing where `empty_ok`
+ * (the field is then 0). Returns the byte after it, or NULL where it is not of that form
+ * or is not followed by a "/", a blank or the line's end. */
 static const char *read_index_field(const char *p, const char *line_end, int empty_ok, int64_t *out) {
     int negative = p < line_end && *p == '-';
     p += negative;
     uint64_t v = 0;
-    int digits = 0, significant = 0;
+    int digits = 0;
     for (; p < line_end && *p >= '0' && *p <= '9'; p++) {
-        digits++;
-        if ((v != 0 || *p != '0') && ++significant > MAX_DIGITS)
+        if (++digits > MAX_DIGITS)
             return NULL;
         v = v * 10 + (uint64_t)(*p - '0');
     }
@@ -442,7 +441,9 @@ static inline int64_t resolved(int64_t raw, int64_t before, int64_t total) {
  * tab or a line end ("\r" only before "\n"), and no blank before a line's first word.
  *
  * counts: rf_obj_count's of the whole file; state (OBJ_STATE, all 0 but S_FIRST_UV -1
- * before the first block) is carried from block to block. Fills positions (n_v, 3);
+ * before the first block) is carried from block to block; strtod_ok: the C locale's
+ * decimal point is "." (native.py asks, under the GIL: localeconv is not thread-safe), so
+ * strtod reads decimals as float() does. Fills positions (n_v, 3);
  * uv_table (n_vt, 2); corners (n_corners,), zero-based, negative indices resolved;
  * uv_corners (n_corners,), each corner's zero-based vt row or -1 (none, or a face before
  * the first vt line), where not NULL; sizes (n_f,) corners a face, where not NULL; usemtl
@@ -452,14 +453,13 @@ static inline int64_t resolved(int64_t raw, int64_t before, int64_t total) {
  * readers then read the file; they decide what it means and word any error). Whether
  * the whole file was read is the caller's check: the state's against the counts. */
 int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, int64_t *state,
-                    double *positions, double *uv_table, int32_t *corners, int32_t *uv_corners,
-                    int32_t *sizes, int64_t *usemtl, int64_t *mtllib) {
+                    int strtod_ok, double *positions, double *uv_table, int32_t *corners,
+                    int32_t *uv_corners, int32_t *sizes, int64_t *usemtl, int64_t *mtllib) {
     const int64_t n_v = counts[KW_V], n_vt = counts[KW_VT], n_f = counts[KW_F];
     const int64_t n_corners = counts[OBJ_CORNERS], n_usemtl = counts[KW_USEMTL], n_mtllib = counts[KW_MTLLIB];
     if (n_v > INT32_MAX || n_vt > INT32_MAX)
         return 1; /* int32 corners (12 bytes a triangle less than int64); past any file limit */
     const char *p = data, *end = data + size, *next;
-    const int strtod_ok = strcmp(localeconv()->decimal_point, ".") == 0;
     int64_t line = state[S_LINE], v = state[S_V], vt = state[S_VT], f = state[S_F], c = state[S_CORNER];
     int64_t u = state[S_USEMTL], m = state[S_MTLLIB], first_uv = state[S_FIRST_UV];
     for (; p < end; p = next) {

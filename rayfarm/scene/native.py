@@ -29,6 +29,7 @@ from an older build) is not used: the numpy code runs, with a warning to rebuild
 import ctypes
 import dataclasses
 import importlib.util
+import locale
 import os
 import threading
 import warnings
@@ -36,7 +37,7 @@ import warnings
 import numpy as np
 
 # native.c's rf_abi_version: the signatures and meaning of the functions below.
-ABI_VERSION = 9
+ABI_VERSION = 10
 # RAYFARM_NATIVE=0: the numpy passes even where the C library is built (benchmarks, tests).
 ENV_SWITCH = "RAYFARM_NATIVE"
 
@@ -51,7 +52,7 @@ _SIGNATURES = {
     "rf_triangle_pass": (_I64, [_P, _I64, _P, _P, _I64, _I64, _I64, ctypes.c_int, ctypes.c_int,
                                 ctypes.c_float, ctypes.c_float, ctypes.c_float, _P, _P, _P]),
     "rf_obj_count": (None, [_P, _I64, _P]),
-    "rf_obj_read": (_I64, [_P, _I64, _P, _P, _P, _P, _P, _P, _P, _P, _P]),
+    "rf_obj_read": (_I64, [_P, _I64, _P, _P, ctypes.c_int, _P, _P, _P, _P, _P, _P, _P]),
     "rf_column_extremes": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_local_positions": (None, [_P, _I64, _I64, _I64, ctypes.c_int, _P, _P]),
     "rf_crowded_rounds": (_I64, [_P, _P, _I64, _I64, ctypes.c_int, ctypes.c_int, _P, _P, ctypes.c_int]),
@@ -296,12 +297,13 @@ def obj_read(lib, path, counts: np.ndarray) -> "ObjRead | None":
     state = np.zeros(OBJ_STATE, np.int64)
     state[S_FIRST_UV] = -1
     usemtl_text, mtllib_text = [], []
+    strtod_ok = int(locale.localeconv()["decimal_point"] == ".")  # strtod reads as float() does
     try:
         for buf, size in _line_blocks(path):
             u, m = int(state[S_USEMTL]), int(state[S_MTLLIB])
-            if lib.rf_obj_read(_buffer_address(buf), size, counts.ctypes.data, state.ctypes.data, positions.ctypes.data,
-                               uv_table.ctypes.data, corners.ctypes.data, _address(uv_corners), _address(sizes),
-                               usemtl.ctypes.data, mtllib.ctypes.data) != 0:
+            if lib.rf_obj_read(_buffer_address(buf), size, counts.ctypes.data, state.ctypes.data, strtod_ok,
+                               positions.ctypes.data, uv_table.ctypes.data, corners.ctypes.data,
+                               _address(uv_corners), _address(sizes), usemtl.ctypes.data, mtllib.ctypes.data) != 0:
                 return None
             # the text's bounds are in this block's bytes: taken now, before the next block
             usemtl_text += [bytes(buf[a:b]) for a, b in usemtl[u:int(state[S_USEMTL]), 1:].tolist()]

@@ -94,10 +94,23 @@ def test_over_the_limit_the_bulk_reader_speaks(tmp_path, monkeypatch, faces):
 # Each on its own is out of the C reader's layout, valid OBJ or not.
 OUT = ["v 1e99999 0 0", "v 1e400 0 0", "v -1e309 0 0", "vt 1e39 0", "vt 0 -1e300", "v 1e 0 0", "v 1e+ 0 0", "v .e5 0 0", "v 1e5.0 0 0", "v 1.0.0 0 0", "  v 0 0 0", "v 1_0 0 0", "v 0x1p3 0 0", "v inf 0 0", "v nan 0 0",
        "v 0.%s 0 0" % ("1" * 80), "v 0 0", "v", "v 0 0 0 caf\xe9",
-       "f 1 2 0", "f 1 2 0\nv 1 1 1", "f 1 2 99", "f -4 -2 -1", "f 1 2 3 # c", "f 1 2", "f", "f +1 2 3", "f 1/1/1/1 2 3", "f 1/x 2 3",
+       "f 1 2 0", "f 1 2 0\nv 1 1 1", "f 1 2 99", "f %s1 2 3" % ("0" * 18), "f 1/%s1 2 3" % ("0" * 18),
+       "f 1/%s 2 3" % ("0" * 19), "f -4 -2 -1", "f 1 2 3 # c", "f 1 2", "f", "f +1 2 3", "f 1/1/1/1 2 3", "f 1/x 2 3",
        "f 1//x 2 3", "f 1/- 2 3", "f 1 2/1 3-", "f 1/1 2/1 3/2", "f 1/-2 2 3", "f 1/0x1 2 3",
        "vt", "vt x", "vt 0 1E", "vt 0 0 \x0c", "usemtl caf\xe9", "mtllib a\x1cb", "vn 0 0 \xe9", "g a\x1fb",
        "bogus 1", "curv 0 1", "v 0\r0 0", "# caf\xe9", "#\x85", "v 0 0 \x0b0", "\tv 0 0 0", "v- 0 0 0", "vt- 0 0"]
+
+
+def test_an_index_of_more_digits_than_int_reads_is_left_to_the_numpy_readers(tmp_path):
+    """The reference's int() refuses a string of over 4300 digits, leading zeros too
+    (helper-41's fuzzing found the C reader taking one as 1): the C reader reads at most
+    18 digits an index. (The bulk reader reads such a file as 1, as before: the
+    reference's refusal is Python's limit on int(), PYTHONINTMAXSTRDIGITS, not OBJ's.)"""
+    for corner in ("0" * 4300 + "1", "1/" + "0" * 4300 + "1"):
+        path = write(tmp_path, f"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf {corner} 2 3\n")
+        assert obj._read_native(path) is None
+        with pytest.raises(SceneError, match="bad (face|texture coordinate) index"):
+            obj._read_reference(path, path.read_bytes())
 
 
 @pytest.mark.parametrize("line", OUT)
@@ -114,7 +127,7 @@ IN = ["v 1e-23 1e23 -1e-400", "v 12345678901234567 0.00000000000000000000001 0.3
       "vt -0 +.5", "usemtl a", "usemtl  b   c ", "usemtl", "mtllib a.mtl b.mtl", "mtllib", "o x", "g", "g a b",
       "s off", "s 1", "l 1 2", "p 1", "#", "#f 1 2", "", " \t", "f 1 2 3 4", "f 1 2 3 4 1 2", "f -1 -2 -3",
       "f 1/1 2/1 3/1", "f 1//1 2//1 3//1", "f 1/1/1 2/1/1 3/1/1", "f 1/ 2/ 3/", "f 1// 2// 3//", "f 1/0 2/-0 3/-1",
-      "f 003 2 1", "f 1/1/-1 2 3", "f\t1\t2\t3", "f 1 2 3 ", "f 3 4 5"]
+      "f 003 2 1", "f %s3 2 1" % ("0" * 17), "f 1/%s1 2/0 3" % ("0" * 17), "f 1/1/-1 2 3", "f\t1\t2\t3", "f 1 2 3 ", "f 3 4 5"]
 
 
 @pytest.mark.parametrize("line", IN)
@@ -299,3 +312,14 @@ def test_a_file_changed_between_the_passes_is_left_to_the_numpy_readers(tmp_path
     monkeypatch.setattr(native, "obj_counts", counted)
     reference = obj._read_reference(path, path.read_bytes())
     assert len(obj.read_obj(path).triangles) == len(reference.sizes) == (3 if change else 1)
+
+
+def test_where_the_decimal_point_is_not_a_dot_strtod_is_not_asked(tmp_path, monkeypatch):
+    """strtod reads the C locale's decimal point: under a locale whose point is ","
+    only the exact path reads decimals (still float()'s bits), and a file with a decimal
+    past it is left to the numpy readers."""
+    monkeypatch.setattr(native.locale, "localeconv", lambda: {"decimal_point": ","})
+    exact = write(tmp_path, "v 0.5 1e-3 -2\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    assert native_or_none(exact).positions[0].tolist() == [0.5, 0.001, -2.0]
+    past = write(tmp_path, "v 0.30000000000000004 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "b.obj")
+    assert obj._read_native(past) is None
