@@ -64,6 +64,7 @@ the MTL's folder; a missing library or texture is a warning unless ``strict``
 import dataclasses
 import logging
 import pathlib
+import re
 import warnings
 
 import numpy as np
@@ -988,6 +989,14 @@ def _to_numbers(path, strings, dtype, line_numbers, per_line, what):
     try:
         return np.array(strings, dtype=dtype)
     except (ValueError, OverflowError):
+        if np.dtype(dtype).kind == "i":
+            # int() refuses over 4300 digits (sys.set_int_max_str_digits), leading zeros
+            # too: an index's meaning must not hang on the interpreter's setting
+            strings = [_LEADING_ZEROS.sub(r"\1", s) for s in strings]
+            try:
+                return np.array(strings, dtype=dtype)
+            except (ValueError, OverflowError):
+                pass
         for i, s in enumerate(strings):
             try:
                 dtype(s)
@@ -995,6 +1004,9 @@ def _to_numbers(path, strings, dtype, line_numbers, per_line, what):
                 lineno = line_numbers[np.searchsorted(per_line, i, side="right") - 1]
                 raise SceneError(f"{path}:{lineno}: bad {what} {_excerpt(s)}") from None
         raise
+
+
+_LEADING_ZEROS = re.compile(r"^([+-]?)0+(?=\d)")
 
 
 def _positions(path, tok: _ObjTokens) -> np.ndarray:

@@ -102,15 +102,20 @@ OUT = ["v 1e99999 0 0", "v 1e400 0 0", "v -1e309 0 0", "vt 1e39 0", "vt 0 -1e300
 
 
 def test_an_index_of_more_digits_than_int_reads_is_left_to_the_numpy_readers(tmp_path):
-    """The reference's int() refuses a string of over 4300 digits, leading zeros too
-    (helper-41's fuzzing found the C reader taking one as 1): the C reader reads at most
-    18 digits an index. (The bulk reader reads such a file as 1, as before: the
-    reference's refusal is Python's limit on int(), PYTHONINTMAXSTRDIGITS, not OBJ's.)"""
-    for corner in ("0" * 4300 + "1", "1/" + "0" * 4300 + "1"):
-        path = write(tmp_path, f"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf {corner} 2 3\n")
+    """int() refuses a string of over 4300 digits, leading zeros too (helper-41's fuzzing
+    found the C reader taking one, where the reference refused it): the C reader reads at
+    most 18 digits an index, and the reference strips leading zeros where int() refuses,
+    so every reader gives an index its meaning whatever the interpreter's limit."""
+    for corner in ("0" * 4300 + "1", "1/" + "0" * 4300 + "1", "-" + "0" * 4300 + "1"):
+        path = write(tmp_path, f"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0.5 0.5\nf {corner} 2 3\n")
         assert obj._read_native(path) is None
-        with pytest.raises(SceneError, match="bad (face|texture coordinate) index"):
-            obj._read_reference(path, path.read_bytes())
+        data = path.read_bytes()
+        reference = obj._read_reference(path, data)
+        assert reference.index.tolist() == [2 if corner.startswith("-") else 0, 1, 2]
+        assert_same_faces(obj._read_bulk(path, data), reference)
+    path = write(tmp_path, "v 0 0 0\nv 1 0 0\nv 0 1 0\nf %s 2 3\n" % ("1" * 4301))
+    with pytest.raises(SceneError, match=":4: bad face index"):
+        obj.read_obj(path)
 
 
 @pytest.mark.parametrize("line", OUT)
