@@ -66,8 +66,8 @@ TILE = 64  # the first tile's edge, output pixels
 # The Redis tier shares entries up to 256 MiB (~3.9M triangles); lifted here so that the
 # Redis hit can be timed at every size.
 REDIS_ENTRY_CAP = 2**40
-STAGES = ("load_obj", "load_obj_exporter", "load_ply", "trimesh_obj", "trimesh_obj_exporter", "trimesh_ply", "store", "fetch", "verify", "build", "disk_hit",
-          "redis_hit", "upload", "first_tile", "embree_commit")
+STAGES = ("load_obj", "load_obj_exporter", "load_ply", "trimesh_obj", "trimesh_obj_exporter", "trimesh_ply",
+          "store", "fetch", "verify", "build", "disk_hit", "redis_hit", "upload", "first_tile", "embree_commit")
 
 
 # ------------------------------------------------------------------ the scenes
@@ -92,10 +92,14 @@ def terrain(n_triangles: int):
 def write_obj(path: Path, verts, faces) -> None:
     """An OBJ: ``v x y z`` lines, then ``f a b c`` (1-based), in blocks (numpy formatting)."""
     with open(path, "w") as f:
-        for block in np.array_split(verts, max(1, len(verts) // 1_000_000)):
-            np.savetxt(f, block, fmt="v %.6f %.6f %.6f")
-        for block in np.array_split(faces + 1, max(1, len(faces) // 1_000_000)):
-            np.savetxt(f, block, fmt="f %d %d %d")
+        _write_rows(f, verts, "v %.6f %.6f %.6f")
+        _write_rows(f, faces + 1, "f %d %d %d")
+
+
+def _write_rows(f, rows, fmt: str) -> None:
+    """``rows`` as text lines of ``fmt``, a million at a time (numpy formatting)."""
+    for block in np.array_split(rows, max(1, len(rows) // 1_000_000)):
+        np.savetxt(f, block, fmt=fmt)
 
 
 def write_exporter_obj(path: Path, verts, faces) -> None:
@@ -104,14 +108,11 @@ def write_exporter_obj(path: Path, verts, faces) -> None:
     uv = (verts[:, [0, 2]] + 1.0) / 2.0
     with open(path, "w") as f:
         f.write("mtllib terrain.mtl\no terrain\n")
-        for block in np.array_split(verts, max(1, len(verts) // 1_000_000)):
-            np.savetxt(f, block, fmt="v %.6f %.6f %.6f")
-        for block in np.array_split(uv, max(1, len(uv) // 1_000_000)):
-            np.savetxt(f, block, fmt="vt %.6f %.6f")
+        _write_rows(f, verts, "v %.6f %.6f %.6f")
+        _write_rows(f, uv, "vt %.6f %.6f")
         f.write("vn 0.0000 1.0000 0.0000\n" * len(verts))  # the same up a vertex: the reader skips vn anyway
         f.write("usemtl ground\ns 1\n")
-        for block in np.array_split(faces + 1, max(1, len(faces) // 1_000_000)):
-            np.savetxt(f, np.repeat(block, 3, axis=1), fmt="f %d/%d/%d %d/%d/%d %d/%d/%d")
+        _write_rows(f, np.repeat(faces + 1, 3, axis=1), "f %d/%d/%d %d/%d/%d %d/%d/%d")
 
 
 def write_ply(path: Path, verts, faces) -> None:

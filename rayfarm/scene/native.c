@@ -531,17 +531,20 @@ int64_t rf_obj_read(const char *data, int64_t size, const int64_t *counts, int64
             break;
         }
         case KW_USEMTL:
-        case KW_MTLLIB: {
-            int is_usemtl = keyword(p, q) == KW_USEMTL;
-            if ((is_usemtl ? u == n_usemtl : m == n_mtllib) || !printable(q, line_end))
+            if (u == n_usemtl || !printable(q, line_end))
                 return line;
-            int64_t *row = is_usemtl ? usemtl + 3 * u++ : mtllib + 2 * m++;
-            if (is_usemtl)
-                *row++ = f;
-            row[0] = q - data;
-            row[1] = line_end - data;
+            usemtl[3 * u] = f;
+            usemtl[3 * u + 1] = q - data;
+            usemtl[3 * u + 2] = line_end - data;
+            u++;
             continue;
-        }
+        case KW_MTLLIB:
+            if (m == n_mtllib || !printable(q, line_end))
+                return line;
+            mtllib[2 * m] = q - data;
+            mtllib[2 * m + 1] = line_end - data;
+            m++;
+            continue;
         case KW_SKIPPED:
             if (!printable(q, line_end))
                 return line;

@@ -311,7 +311,7 @@ def obj_read(lib, path, counts: np.ndarray) -> "ObjRead | None":
     except _LongLine:
         return None
     read = [state[k] for k in (S_V, S_VT, S_F, S_CORNER, S_USEMTL, S_MTLLIB)]
-    if read != [counts[k] for k in (OBJ_V, OBJ_VT, OBJ_F, OBJ_CORNERS, OBJ_USEMTL, OBJ_MTLLIB)] or n_f == 0:
+    if read != [counts[k] for k in (OBJ_V, OBJ_VT, OBJ_F, OBJ_CORNERS, OBJ_USEMTL, OBJ_MTLLIB)]:
         return None  # the file changed between the passes
     return ObjRead(positions, uv_table, corners, uv_corners, sizes, int(state[S_FIRST_UV]), usemtl[:, 0],
                    usemtl_text, mtllib_text)

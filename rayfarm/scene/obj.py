@@ -27,7 +27,8 @@ Three readers, one meaning:
   decimals (with exponents too; each float()'s nearest double), polygon faces
   of ``p``, ``p/t``, ``p/t/n`` and ``p//n`` corners (negative indices too), ``usemtl``,
   ``mtllib``, the statements read past (``vn``, ``g``, ``o``, ``s``, ...), comments and
-  blank lines, all in printable ASCII, in one pass; on the first line of anything else
+  blank lines, all in printable ASCII, a block of lines at a time (two passes: counts,
+  then values; the file is never in memory whole); on the first line of anything else
   (``inf``, a hexadecimal float, a leading blank, a non-ASCII byte, an index out of range, ...)
   it returns None and the bulk reader reads the file. Where the C library is not built,
   the bulk reader reads every file.
